@@ -1,0 +1,63 @@
+"""Small input checks shared by the public API.
+
+Every check raises ``ValueError`` whose message names the field, the value received and
+the allowed range, so a bad configuration is reported where it was written.
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+import numpy as np
+from numpy.typing import NDArray
+
+
+def positive(name: str, value: float) -> float:
+    """Return ``value`` as float if it is finite and > 0, else raise."""
+    value = float(value)
+    if not np.isfinite(value) or value <= 0.0:
+        raise ValueError(f"{name} must be a finite number > 0, got {value!r}")
+    return value
+
+
+def non_negative(name: str, value: float) -> float:
+    """Return ``value`` as float if it is finite and >= 0, else raise."""
+    value = float(value)
+    if not np.isfinite(value) or value < 0.0:
+        raise ValueError(f"{name} must be a finite number >= 0, got {value!r}")
+    return value
+
+
+def in_range(name: str, value: float, low: float, high: float) -> float:
+    """Return ``value`` as float if ``low <= value <= high``, else raise."""
+    value = float(value)
+    if not np.isfinite(value) or not low <= value <= high:
+        raise ValueError(f"{name} must lie in [{low}, {high}], got {value!r}")
+    return value
+
+
+def integer_at_least(name: str, value: Any, low: int) -> int:
+    """Return ``value`` as int if it is an integer >= ``low``, else raise."""
+    if isinstance(value, bool) or int(value) != value or int(value) < low:
+        raise ValueError(f"{name} must be an integer >= {low}, got {value!r}")
+    return int(value)
+
+
+def finite_array(
+    name: str, value: Any, shape: tuple[int | None, ...] | None = None
+) -> NDArray[np.float64]:
+    """Return ``value`` as a float64 array, checking finiteness and (optionally) shape.
+
+    ``None`` entries in ``shape`` accept any length along that axis.
+    """
+    array = np.asarray(value, dtype=np.float64)
+    if shape is not None:
+        ok = array.ndim == len(shape) and all(
+            want is None or want == got for want, got in zip(shape, array.shape)
+        )
+        if not ok:
+            shown = tuple("*" if s is None else s for s in shape)
+            raise ValueError(f"{name} must have shape {shown}, got {array.shape}")
+    if not np.all(np.isfinite(array)):
+        raise ValueError(f"{name} must be finite (no NaN or inf)")
+    return array

@@ -1,0 +1,163 @@
+"""Deformable bounding box (DBB) model, Section III-A of the paper.
+
+The model maps the deformation inputs ``[G_x'', G_y'', phi'']`` to the accelerations of
+the box's dimensions and yaw through a constant interaction matrix J (eq. 4), and the
+control vector ``u = [G_x'', G_y'', phi'', c_tx''^BB, c_ty''^BB]`` (eq. 18) to the
+grippers' accelerations (eqs. 9-11).
+
+Frames (DESIGN.md section 1): world z up; R = R_z(theta) (eq. 11) maps BB coordinates to
+the world; a point in BB coordinates is ``p_BB = R^T (p - c)``. Only the planar (x, y)
+part of eq. 9 is used: grippers move on a plane at fixed height.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+from numpy.typing import NDArray
+
+from dbb_gym import _validation as check
+
+#: Columns of J that must be zero: deformations do not depend on phi'' (Section III-A).
+FREE_PARAMETERS = 9
+
+
+def rotation_2d(theta: NDArray[np.float64] | float) -> NDArray[np.float64]:
+    """Planar block of R (eq. 11), shape ``(..., 2, 2)``."""
+    c, s = np.cos(theta), np.sin(theta)
+    return np.stack([np.stack([c, -s], -1), np.stack([s, c], -1)], -2)
+
+
+def wrap_angle(angle: NDArray[np.float64] | float) -> NDArray[np.float64]:
+    """Wrap angles to (-pi, pi]."""
+    return np.pi - np.mod(np.pi - np.asarray(angle, dtype=np.float64), 2.0 * np.pi)
+
+
+def _cross_z(omega: NDArray[np.float64], p: NDArray[np.float64]) -> NDArray[np.float64]:
+    """``[0, 0, omega] x [p_x, p_y, 0]`` in the plane: ``omega * [-p_y, p_x]``."""
+    return omega[..., None] * np.stack([-p[..., 1], p[..., 0]], -1)
+
+
+def check_proposition_1(grasp_points: NDArray[np.float64], center: NDArray[np.float64]) -> None:
+    """Raise unless consecutive grippers are less than pi apart around ``center``.
+
+    Proposition 1 of the paper: with every angular gap between neighbouring grippers
+    (sorted by angle around the BB centroid c) below pi, each BB horizontal axis has a
+    gripper on either side for any orientation, so the half-inputs of eq. (9) balance
+    (Remark 1).
+
+    Args:
+        grasp_points: ``(N, 2)`` planar gripper positions (m), N >= 3.
+        center: ``(2,)`` planar BB centroid (m).
+    """
+    points = check.finite_array("grasp_points", grasp_points, (None, 2))
+    c = check.finite_array("center", center, (2,))
+    if points.shape[0] < 3:
+        raise ValueError(f"grasp_points needs N >= 3 grippers, got N = {points.shape[0]}")
+    rel = points - c
+    if np.any(np.hypot(rel[:, 0], rel[:, 1]) < 1e-9):
+        raise ValueError("grasp_points: a gripper sits on the BB centroid (Proposition 1 "
+                         "needs every gripper at a defined angle around c)")
+    angles = np.sort(np.arctan2(rel[:, 1], rel[:, 0]))
+    gaps = np.diff(np.r_[angles, angles[0] + 2.0 * np.pi])
+    largest = float(np.max(gaps))
+    if largest >= np.pi - 1e-9:
+        raise ValueError(
+            "grasp layout violates Proposition 1: neighbouring grippers must be less than "
+            f"pi rad apart around the BB centroid, largest gap is {largest:.4f} rad "
+            "(allowed range: (0, pi))"
+        )
+
+
+@dataclass(frozen=True)
+class DBBModel:
+    """Identified DBB model: the interaction matrix J of eq. (4).
+
+    Attributes:
+        interaction_matrix: ``(4, 3)`` J mapping ``[G_x'', G_y'', phi'']`` to
+            ``[d_x'', d_y'', d_z'', theta'']``; ``k13 = k23 = k33 = 0``.
+    """
+
+    interaction_matrix: NDArray[np.float64]
+
+    def __post_init__(self) -> None:
+        J = check.finite_array("interaction_matrix", self.interaction_matrix, (4, 3))
+        if np.any(J[:3, 2] != 0.0):
+            raise ValueError(
+                "interaction_matrix: k13, k23, k33 must be 0 (deformations do not depend "
+                f"on phi'', Section III-A), got {J[:3, 2].tolist()}"
+            )
+        J = J.copy()
+        J.flags.writeable = False
+        object.__setattr__(self, "interaction_matrix", J)
+
+    @property
+    def J(self) -> NDArray[np.float64]:  # noqa: N802 - the paper's symbol
+        """Alias of :attr:`interaction_matrix`."""
+        return self.interaction_matrix
+
+    @property
+    def extended_matrix(self) -> NDArray[np.float64]:
+        """J_ext of eq. (28), ``(6, 5)``: maps u to ``[d'', theta'', c_tx''^BB, c_ty''^BB]``."""
+        J_ext = np.zeros((6, 5))
+        J_ext[:4, :3] = self.interaction_matrix
+        J_ext[4:, 3:] = np.eye(2)
+        return J_ext
+
+    def predict(self, inputs: NDArray[np.float64]) -> NDArray[np.float64]:
+        """``[d_x'', d_y'', d_z'', theta'']`` for inputs ``(..., 3)`` (eq. 4), shape ``(..., 4)``."""
+        return np.asarray(inputs, dtype=np.float64) @ self.interaction_matrix.T
+
+    def to_list(self) -> list[list[float]]:
+        """J as a nested list (the ``"J"`` entry of the identification JSON)."""
+        return self.interaction_matrix.tolist()
+
+
+def gripper_accelerations(
+    gripper_positions: NDArray[np.float64],
+    gripper_velocities: NDArray[np.float64],
+    center: NDArray[np.float64],
+    center_velocity: NDArray[np.float64],
+    yaw: NDArray[np.float64],
+    yaw_rate: NDArray[np.float64],
+    u: NDArray[np.float64],
+) -> NDArray[np.float64]:
+    """Planar gripper accelerations from the control vector u. Eqs. (9)-(11) of the paper.
+
+    ``p_i'' = R (c_t''^BB + phi'' x p_i^BB + phi' x (phi' x p_i^BB) + 2 phi' x p_i'^BB
+    + G'' o sgn(p_i^BB) / 2)`` with ``p_i^BB = R^T (p_i - c)`` (eq. 10) and ``p_i'^BB``
+    the gripper's velocity relative to the rotating BB frame,
+    ``R^T (p_i' - c') - phi' x p_i^BB``; ``phi' = theta'`` (DESIGN.md section 4).
+
+    Args:
+        gripper_positions: ``(B, N, 2)`` planar positions p_i (m).
+        gripper_velocities: ``(B, N, 2)`` planar velocities (m/s).
+        center: ``(B, 2)`` planar BB centroid c (m) (a ``(B, 3)`` array is accepted;
+            z is ignored).
+        center_velocity: ``(B, 2)`` or ``(B, 3)`` centroid velocity (m/s).
+        yaw: ``(B,)`` BB yaw theta (rad).
+        yaw_rate: ``(B,)`` BB yaw rate (rad/s).
+        u: ``(B, 5)`` control vector of eq. (18) (m/s^2, rad/s^2).
+
+    Returns:
+        ``(B, N, 2)`` gripper accelerations in the world frame (m/s^2).
+    """
+    p = np.asarray(gripper_positions, dtype=np.float64)
+    pd = np.asarray(gripper_velocities, dtype=np.float64)
+    c = np.asarray(center, dtype=np.float64)[..., :2]
+    cd = np.asarray(center_velocity, dtype=np.float64)[..., :2]
+    yaw = np.asarray(yaw, dtype=np.float64)
+    w = np.asarray(yaw_rate, dtype=np.float64)
+    u = np.asarray(u, dtype=np.float64)
+    R = rotation_2d(yaw)  # (B, 2, 2)
+    p_bb = np.einsum("bji,bnj->bni", R, p - c[:, None])  # R^T (p - c), eq. (10)
+    pd_bb = np.einsum("bji,bnj->bni", R, pd - cd[:, None]) - _cross_z(w[:, None], p_bb)
+    a_bb = (
+        u[:, None, 3:5]
+        + _cross_z(u[:, None, 2], p_bb)
+        - (w * w)[:, None, None] * p_bb
+        + 2.0 * _cross_z(w[:, None], pd_bb)
+        + 0.5 * u[:, None, 0:2] * np.sign(p_bb)
+    )
+    return np.einsum("bij,bnj->bni", R, a_bb)

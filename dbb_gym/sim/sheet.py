@@ -1,0 +1,466 @@
+"""Batched mass-spring-damper sheet held by kinematic grippers.
+
+This is the simulated "real" object of the paper (Section V: a 2 x 3 m sheet of 77
+point masses, 20 N/m, 0.5 N s/m, 0.025 kg; DESIGN.md section 2). The package's
+controllers never read its parameters: they see node positions (the measured points
+v_m of Definition 1) and the grippers' states.
+
+Conventions
+-----------
+* World frame z up, floor at z = 0.
+* Nodes form an ``nx x ny`` grid; node ``(ix, iy)`` has index ``iy * nx + ix`` and rest
+  position ``(-Lx/2 + ix Lx/(nx-1), -Ly/2 + iy Ly/(ny-1), z_g)``: the sheet's nominal
+  x side (length ``Lx``) lies along the world x axis at zero yaw.
+* Every public array carries a leading batch axis ``B``; internally node arrays are
+  stored node-major ``(n, B, 3)`` so that the spring scatter is one sparse product
+  without copies. The public properties return batch-first views.
+"""
+
+from __future__ import annotations
+
+import functools
+import math
+from dataclasses import dataclass, field, replace
+
+import numpy as np
+import scipy.sparse as sp
+from numpy.typing import NDArray
+
+from dbb_gym import _validation as check
+from dbb_gym.model.dbb import check_proposition_1
+
+GRAVITY = 9.81  # m/s^2
+
+
+@dataclass(frozen=True)
+class SheetConfig:
+    """Material and geometry of the simulated sheet.
+
+    Attributes:
+        size: ``(Lx, Ly)`` side lengths of the flat sheet (m); Lx along the BB x axis.
+        grid: ``(nx, ny)`` number of nodes along each side (>= 2 each).
+        stiffness: spring constant of every structural and shear spring (N/m).
+        damping: damper along each spring's axis (N s/m), acting on the relative
+            velocity projected on the spring. The paper's "0.5 N s/m".
+        nodal_mass: mass of each node (kg).
+        air_drag: linear drag of each node against the world frame (N s/m); 0 = off.
+        shear: add diagonal (shear) springs.
+        bending: add 2-hop (bending) springs along both grid directions.
+        bending_stiffness: stiffness of the bending springs (N/m); ``None`` = ``stiffness``.
+        gravity: gravitational acceleration (m/s^2).
+        floor: nodes cannot go below z = 0 (unilateral contact, no friction).
+        gripper_height: height z_g of the grippers' plane (m).
+        substep_safety: fraction (0, 1] of the stability limit used as the substep.
+    """
+
+    size: tuple[float, float] = (2.0, 3.0)
+    grid: tuple[int, int] = (7, 11)
+    stiffness: float = 20.0
+    damping: float = 0.5
+    nodal_mass: float = 0.025
+    air_drag: float = 0.0
+    shear: bool = True
+    bending: bool = False
+    bending_stiffness: float | None = None
+    gravity: float = GRAVITY
+    floor: bool = True
+    gripper_height: float = 1.7
+    substep_safety: float = 0.8
+
+    def __post_init__(self) -> None:
+        if len(self.size) != 2:
+            raise ValueError(f"size must be (Lx, Ly), got {self.size!r}")
+        if len(self.grid) != 2:
+            raise ValueError(f"grid must be (nx, ny), got {self.grid!r}")
+        object.__setattr__(
+            self, "size", (check.positive("size[0]", self.size[0]),
+                           check.positive("size[1]", self.size[1]))
+        )
+        object.__setattr__(
+            self, "grid", (check.integer_at_least("grid[0]", self.grid[0], 2),
+                           check.integer_at_least("grid[1]", self.grid[1], 2))
+        )
+        check.positive("stiffness", self.stiffness)
+        check.non_negative("damping", self.damping)
+        check.positive("nodal_mass", self.nodal_mass)
+        check.non_negative("air_drag", self.air_drag)
+        check.non_negative("gravity", self.gravity)
+        check.positive("gripper_height", self.gripper_height)
+        check.in_range("substep_safety", self.substep_safety, 1e-3, 1.0)
+        if self.bending_stiffness is not None:
+            check.positive("bending_stiffness", self.bending_stiffness)
+
+    @property
+    def num_nodes(self) -> int:
+        """Number of point masses ``nx * ny``."""
+        return self.grid[0] * self.grid[1]
+
+    def node_index(self, ix: int, iy: int) -> int:
+        """Index of grid node ``(ix, iy)``."""
+        nx, ny = self.grid
+        if not (0 <= ix < nx and 0 <= iy < ny):
+            raise ValueError(f"grid node ({ix}, {iy}) must lie in [0, {nx - 1}] x [0, {ny - 1}]")
+        return iy * nx + ix
+
+    def rest_positions(self) -> NDArray[np.float64]:
+        """Flat, unstretched node positions centred at the origin, shape ``(n, 3)``."""
+        (lx, ly), (nx, ny) = self.size, self.grid
+        xs = np.linspace(-lx / 2, lx / 2, nx)
+        ys = np.linspace(-ly / 2, ly / 2, ny)
+        gx, gy = np.meshgrid(xs, ys)  # (ny, nx): index iy * nx + ix after ravel
+        return np.stack([gx.ravel(), gy.ravel(), np.full(nx * ny, self.gripper_height)], axis=1)
+
+
+@dataclass(frozen=True)
+class GraspLayout:
+    """Which nodes the grippers hold, in counter-clockwise order around the sheet.
+
+    Build one with :meth:`corners`, :meth:`paper_three`, :meth:`paper_five` or
+    :meth:`from_nodes`; :class:`SheetSim` checks it against the sheet (range, uniqueness,
+    N >= 3, Proposition 1).
+    """
+
+    nodes: tuple[int, ...]
+    name: str = "custom"
+
+    @classmethod
+    def corners(cls, config: SheetConfig) -> GraspLayout:
+        """Four grippers at the sheet's corners (paper configurations 1 and 4)."""
+        nx, ny = config.grid
+        idx = config.node_index
+        return cls((idx(0, 0), idx(nx - 1, 0), idx(nx - 1, ny - 1), idx(0, ny - 1)), "corners")
+
+    @classmethod
+    def paper_three(cls, config: SheetConfig) -> GraspLayout:
+        """Paper configuration 2: the two corners of one long (y) side and the middle node
+        of the opposite long side."""
+        nx, ny = config.grid
+        idx = config.node_index
+        return cls((idx(0, 0), idx(nx - 1, (ny - 1) // 2), idx(0, ny - 1)), "three")
+
+    @classmethod
+    def paper_five(cls, config: SheetConfig) -> GraspLayout:
+        """Paper configuration 3: the four corners plus the middle node of one long side."""
+        nx, ny = config.grid
+        idx = config.node_index
+        return cls(
+            (idx(0, 0), idx(nx - 1, 0), idx(nx - 1, (ny - 1) // 2), idx(nx - 1, ny - 1),
+             idx(0, ny - 1)),
+            "five",
+        )
+
+    @classmethod
+    def from_nodes(cls, nodes: tuple[int, ...] | list[int], name: str = "custom") -> GraspLayout:
+        """Any node indices (checked against the sheet by :class:`SheetSim`)."""
+        return cls(tuple(int(n) for n in nodes), name)
+
+    @property
+    def num_grippers(self) -> int:
+        """Number of grippers N."""
+        return len(self.nodes)
+
+    def validate(self, config: SheetConfig) -> None:
+        """Raise ``ValueError`` unless the layout fits the sheet and Proposition 1 holds."""
+        n = config.num_nodes
+        if len(self.nodes) < 3:
+            raise ValueError(f"grasp layout needs N >= 3 grippers, got N = {len(self.nodes)}")
+        for k, node in enumerate(self.nodes):
+            if not 0 <= node < n:
+                raise ValueError(f"grasp node index nodes[{k}] = {node} must lie in [0, {n - 1}]")
+        if len(set(self.nodes)) != len(self.nodes):
+            raise ValueError(f"grasp nodes must be distinct, got {self.nodes}")
+        rest = config.rest_positions()[list(self.nodes), :2]
+        check_proposition_1(rest, np.zeros(2))
+
+
+@dataclass(frozen=True)
+class SheetTopology:
+    """Springs of a sheet and their constants, derived once from a :class:`SheetConfig`."""
+
+    first: NDArray[np.intp]  # (S,) node index at one end
+    second: NDArray[np.intp]  # (S,) node index at the other end
+    rest_length: NDArray[np.float64]  # (S,) m
+    stiffness: NDArray[np.float64]  # (S,) N/m
+    damping: NDArray[np.float64]  # (S,) N s/m
+    incidence: sp.csr_matrix = field(repr=False)  # (n, S): +1 at first, -1 at second
+
+    @classmethod
+    def build(cls, config: SheetConfig) -> SheetTopology:
+        nx, ny = config.grid
+        idx = np.arange(nx * ny).reshape(ny, nx)  # idx[iy, ix]
+        pairs: list[tuple[NDArray[np.intp], NDArray[np.intp], float]] = []
+        k, kb = config.stiffness, config.bending_stiffness or config.stiffness
+        pairs.append((idx[:, :-1].ravel(), idx[:, 1:].ravel(), k))  # structural along x
+        pairs.append((idx[:-1, :].ravel(), idx[1:, :].ravel(), k))  # structural along y
+        if config.shear:
+            pairs.append((idx[:-1, :-1].ravel(), idx[1:, 1:].ravel(), k))
+            pairs.append((idx[:-1, 1:].ravel(), idx[1:, :-1].ravel(), k))
+        if config.bending:
+            pairs.append((idx[:, :-2].ravel(), idx[:, 2:].ravel(), kb))
+            pairs.append((idx[:-2, :].ravel(), idx[2:, :].ravel(), kb))
+        first = np.concatenate([p[0] for p in pairs])
+        second = np.concatenate([p[1] for p in pairs])
+        stiffness = np.concatenate([np.full(p[0].size, p[2]) for p in pairs])
+        # Damping proportional to stiffness per spring (Rayleigh-like): c_s = c k_s / k.
+        damping = stiffness * (config.damping / config.stiffness)
+        rest = config.rest_positions()
+        rest_length = np.linalg.norm(rest[second] - rest[first], axis=1)
+        s = first.size
+        incidence = sp.csr_matrix(
+            (np.r_[np.ones(s), -np.ones(s)], (np.r_[first, second], np.r_[np.arange(s), np.arange(s)])),
+            shape=(nx * ny, s),
+        )
+        return cls(first, second, rest_length, stiffness, damping, incidence)
+
+    def laplacian_max_eigenvalue(self, weights: NDArray[np.float64], num_nodes: int) -> float:
+        """Largest eigenvalue of the weighted graph Laplacian (an upper bound of the 3-D
+        stiffness or damping matrix's, for any configuration of the sheet)."""
+        lap = self.incidence @ sp.diags(weights) @ self.incidence.T
+        if num_nodes <= 600:
+            return float(np.linalg.eigvalsh(lap.toarray())[-1])
+        return float(np.max(2.0 * np.asarray(abs(lap).sum(axis=1)).ravel()) / 2.0)
+
+
+def stable_substep(config: SheetConfig, topology: SheetTopology) -> float:
+    """Largest stable substep of semi-implicit Euler for this sheet, times the safety.
+
+    For a mode with stiffness rate w^2 = lambda_K / m and damping rate beta = lambda_C / m,
+    semi-implicit Euler is stable iff ``h^2 w^2 + 2 h beta < 4`` (Jury test on the 2 x 2
+    update matrix). The worst mode is bounded by the Laplacians' largest eigenvalues;
+    nodal air drag adds ``c_air / m`` to beta.
+    """
+    n, m = config.num_nodes, config.nodal_mass
+    w2 = topology.laplacian_max_eigenvalue(topology.stiffness, n) / m
+    beta = topology.laplacian_max_eigenvalue(topology.damping, n) / m + config.air_drag / m
+    h_max = (-beta + math.sqrt(beta * beta + 4.0 * w2)) / w2
+    return config.substep_safety * h_max
+
+
+class SheetSim:
+    """B sheets, each held by N double-integrator grippers, stepped at once.
+
+    Each call to :meth:`step` advances every environment by one control period
+    ``control_dt`` with constant planar gripper accelerations, in ``num_substeps``
+    semi-implicit Euler substeps. Grasped nodes are kinematic: every substep their
+    position and velocity are overwritten with their gripper's (z = z_g, vz = 0).
+
+    Args:
+        config: material and geometry.
+        grasp: grasp layout (validated, including Proposition 1).
+        num_envs: batch size B >= 1.
+        control_dt: control period (s).
+        max_speed: a node faster than this (m/s) marks its environment diverged.
+        initial_state: ``"settled"`` (default) starts every env from the cached hanging
+            equilibrium; ``"flat"`` from the flat, unstretched sheet at the grippers'
+            height (used to compute that equilibrium).
+    """
+
+    def __init__(
+        self,
+        config: SheetConfig,
+        grasp: GraspLayout,
+        num_envs: int = 1,
+        control_dt: float = 0.05,
+        max_speed: float = 50.0,
+        initial_state: str = "settled",
+    ) -> None:
+        if initial_state not in ("settled", "flat"):
+            raise ValueError(f"initial_state must be 'settled' or 'flat', got {initial_state!r}")
+        grasp.validate(config)
+        self.config = config
+        self.grasp = grasp
+        self.num_envs = check.integer_at_least("num_envs", num_envs, 1)
+        self.control_dt = check.positive("control_dt", control_dt)
+        self.max_speed = check.positive("max_speed", max_speed)
+        self.topology = SheetTopology.build(config)
+        self.num_substeps = max(1, math.ceil(self.control_dt / stable_substep(config, self.topology)))
+        self.substep = self.control_dt / self.num_substeps
+        self._grasp_nodes = np.asarray(grasp.nodes, dtype=np.intp)
+        n, b, g = config.num_nodes, self.num_envs, grasp.num_grippers
+        self._x = np.zeros((n, b, 3))
+        self._v = np.zeros((n, b, 3))
+        self._gp = np.zeros((g, b, 2))
+        self._gv = np.zeros((g, b, 2))
+        self._grasp_force = np.zeros((g, b, 3))
+        self.time = np.zeros(b)
+        self.diverged = np.zeros(b, dtype=bool)
+        self._flat_start = initial_state == "flat"
+        self.reset()
+
+    # ------------------------------------------------------------------ state access
+    @property
+    def num_nodes(self) -> int:
+        """Number of sheet nodes n."""
+        return self.config.num_nodes
+
+    @property
+    def num_grippers(self) -> int:
+        """Number of grippers N."""
+        return self.grasp.num_grippers
+
+    @property
+    def nodes(self) -> NDArray[np.float64]:
+        """Node positions (m), view of shape ``(B, n, 3)``."""
+        return self._x.swapaxes(0, 1)
+
+    @property
+    def node_velocities(self) -> NDArray[np.float64]:
+        """Node velocities (m/s), view of shape ``(B, n, 3)``."""
+        return self._v.swapaxes(0, 1)
+
+    @property
+    def gripper_positions(self) -> NDArray[np.float64]:
+        """Planar gripper positions (m), view of shape ``(B, N, 2)``."""
+        return self._gp.swapaxes(0, 1)
+
+    @property
+    def gripper_velocities(self) -> NDArray[np.float64]:
+        """Planar gripper velocities (m/s), view of shape ``(B, N, 2)``."""
+        return self._gv.swapaxes(0, 1)
+
+    @property
+    def grasp_forces(self) -> NDArray[np.float64]:
+        """Force (N) each gripper applies to hold its node against springs and gravity at
+        the last substep (inertia of the node excluded), view of shape ``(B, N, 3)``."""
+        return self._grasp_force.swapaxes(0, 1)
+
+    def get_state(self) -> dict[str, NDArray[np.float64]]:
+        """Copy of the full dynamic state (batch-first arrays)."""
+        return {
+            "nodes": self.nodes.copy(),
+            "node_velocities": self.node_velocities.copy(),
+            "gripper_positions": self.gripper_positions.copy(),
+            "gripper_velocities": self.gripper_velocities.copy(),
+            "time": self.time.copy(),
+            "diverged": self.diverged.copy(),
+        }
+
+    def set_state(self, state: dict[str, NDArray[np.float64]]) -> None:
+        """Restore a state produced by :meth:`get_state` (same B, n, N)."""
+        self._x[...] = np.swapaxes(state["nodes"], 0, 1)
+        self._v[...] = np.swapaxes(state["node_velocities"], 0, 1)
+        self._gp[...] = np.swapaxes(state["gripper_positions"], 0, 1)
+        self._gv[...] = np.swapaxes(state["gripper_velocities"], 0, 1)
+        self.time[...] = state["time"]
+        self.diverged[...] = state["diverged"]
+
+    # ------------------------------------------------------------------ reset / step
+    def reset(
+        self,
+        positions: NDArray[np.float64] | None = None,
+        yaws: NDArray[np.float64] | None = None,
+        env_mask: NDArray[np.bool_] | None = None,
+    ) -> None:
+        """Place the settled rest state of the sheet, at rest, in the selected envs.
+
+        Args:
+            positions: ``(B, 2)`` planar position of the rest sheet's grid centre (m);
+                default the origin.
+            yaws: ``(B,)`` yaw of the sheet's x side (rad); default 0.
+            env_mask: ``(B,)`` which environments to reset; default all.
+        """
+        b = self.num_envs
+        pos = np.zeros((b, 2)) if positions is None else check.finite_array(
+            "positions", positions, (b, 2))
+        yaw = np.zeros(b) if yaws is None else check.finite_array("yaws", yaws, (b,))
+        mask = np.ones(b, dtype=bool) if env_mask is None else np.asarray(env_mask, dtype=bool)
+        if mask.shape != (b,):
+            raise ValueError(f"env_mask must have shape ({b},), got {mask.shape}")
+        if self._flat_start:
+            rest = self.config.rest_positions()
+        else:
+            rest = settled_rest_state(self.config, self.grasp)  # (n, 3), centred, yaw 0
+        cos, sin = np.cos(yaw[mask]), np.sin(yaw[mask])
+        x = rest[:, None, 0] * cos - rest[:, None, 1] * sin + pos[mask, 0]
+        y = rest[:, None, 0] * sin + rest[:, None, 1] * cos + pos[mask, 1]
+        self._x[:, mask, 0] = x
+        self._x[:, mask, 1] = y
+        self._x[:, mask, 2] = rest[:, None, 2]
+        self._v[:, mask] = 0.0
+        self._gp[:, mask] = self._x[self._grasp_nodes][:, mask, :2]
+        self._gv[:, mask] = 0.0
+        self._grasp_force[:, mask] = 0.0
+        self.time[mask] = 0.0
+        self.diverged[mask] = False
+
+    def step(self, gripper_accelerations: NDArray[np.float64]) -> NDArray[np.bool_]:
+        """Advance one control period with constant planar gripper accelerations.
+
+        Args:
+            gripper_accelerations: ``(B, N, 2)`` accelerations (m/s^2), finite.
+
+        Returns:
+            ``(B,)`` boolean mask of environments that diverged (now or earlier, since
+            their last reset): a non-finite state or a node faster than ``max_speed``.
+        """
+        b, g = self.num_envs, self.num_grippers
+        acc = check.finite_array("gripper_accelerations", gripper_accelerations, (b, g, 2))
+        acc = np.ascontiguousarray(acc.swapaxes(0, 1))  # (N, B, 2)
+        with np.errstate(invalid="ignore", over="ignore", divide="ignore"):
+            for _ in range(self.num_substeps):
+                self._substep(acc)
+            speed2 = np.einsum("nbk,nbk->b", self._v, self._v)
+            bad = ~np.isfinite(speed2) | (np.max(np.einsum("nbk,nbk->nb", self._v, self._v),
+                                                  axis=0) > self.max_speed**2)
+        self.diverged |= bad
+        self.time += self.control_dt
+        return self.diverged.copy()
+
+    def _forces(self) -> NDArray[np.float64]:
+        """Spring, damper, gravity and drag forces on every node, ``(n, B, 3)``."""
+        top, x, v = self.topology, self._x, self._v
+        delta = x[top.second] - x[top.first]  # (S, B, 3)
+        length = np.sqrt(np.einsum("sbk,sbk->sb", delta, delta))
+        unit = delta / np.maximum(length, 1e-12)[..., None]
+        rel_vel = v[top.second] - v[top.first]
+        tension = top.stiffness[:, None] * (length - top.rest_length[:, None])
+        tension += top.damping[:, None] * np.einsum("sbk,sbk->sb", rel_vel, unit)
+        pull = tension[..., None] * unit  # force on `first`, towards `second`
+        s, b = pull.shape[0], self.num_envs
+        force = (top.incidence @ pull.reshape(s, 3 * b)).reshape(-1, b, 3)
+        force[..., 2] -= self.config.nodal_mass * self.config.gravity
+        if self.config.air_drag > 0.0:
+            force -= self.config.air_drag * v
+        return force
+
+    def _substep(self, acc: NDArray[np.float64]) -> None:
+        h, cfg, grasp = self.substep, self.config, self._grasp_nodes
+        force = self._forces()
+        self._grasp_force[...] = -force[grasp]
+        self._v += (h / cfg.nodal_mass) * force
+        self._x += h * self._v
+        self._gp += h * self._gv + (0.5 * h * h) * acc
+        self._gv += h * acc
+        self._x[grasp, :, :2] = self._gp
+        self._x[grasp, :, 2] = cfg.gripper_height
+        self._v[grasp, :, :2] = self._gv
+        self._v[grasp, :, 2] = 0.0
+        if cfg.floor:
+            below = self._x[..., 2] < 0.0
+            if below.any():
+                self._x[..., 2][below] = 0.0
+                vz = self._v[..., 2]
+                vz[below] = np.maximum(vz[below], 0.0)
+
+
+@functools.lru_cache(maxsize=32)
+def settled_rest_state(config: SheetConfig, grasp: GraspLayout) -> NDArray[np.float64]:
+    """Equilibrium node positions ``(n, 3)`` of the sheet hanging from its grippers.
+
+    Starts flat at the grippers' height and integrates with extra nodal drag (a fast
+    critically-damped settle that does not change the equilibrium) until every node is
+    slower than 1e-5 m/s, or 60 s of simulated time. Cached per (config, grasp).
+    """
+
+    settle_cfg = replace(config, air_drag=max(config.air_drag, 20.0 * config.nodal_mass))
+    sim = SheetSim(settle_cfg, grasp, num_envs=1, initial_state="flat")
+    zero = np.zeros((1, grasp.num_grippers, 2))
+    for _ in range(int(60.0 / sim.control_dt)):
+        sim.step(zero)
+        if np.max(np.abs(sim.node_velocities)) < 1e-5:
+            break
+    if sim.diverged[0]:
+        raise RuntimeError("sheet diverged while settling: check the material parameters")
+    state = sim.nodes[0].copy()
+    state.flags.writeable = False
+    return state
