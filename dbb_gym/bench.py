@@ -1,0 +1,67 @@
+"""``dbb-gym bench``: speed of the package's hot paths, as medians over repeats.
+
+Absolute timings on shared machines are noisy: every figure is the median of
+``repeats`` runs measured in one process, and ratios between rows are the robust part.
+"""
+
+from __future__ import annotations
+
+import time
+from collections.abc import Callable
+from typing import Any
+
+import numpy as np
+
+from dbb_gym.model.configurations import paper_configuration
+
+
+def _median_rate(run: Callable[[], None], work: int, repeats: int) -> float:
+    rates = []
+    for _ in range(repeats):
+        start = time.perf_counter()
+        run()
+        rates.append(work / (time.perf_counter() - start))
+    return float(np.median(rates))
+
+
+def physics_step_rates(
+    batch_sizes: tuple[int, ...] = (1, 64, 256), steps: int = 200, repeats: int = 5
+) -> list[dict[str, Any]]:
+    """Env-steps/s of :class:`~dbb_gym.sim.sheet.SheetSim` (one 0.05 s control period per
+    step) on the paper's sheet, four corner grippers, small random accelerations."""
+    from dbb_gym.sim.sheet import SheetSim
+
+    sheet, grasp = paper_configuration(1)
+    rows = []
+    for b in batch_sizes:
+        sim = SheetSim(sheet, grasp, num_envs=b)
+        acc = np.random.default_rng(0).uniform(-0.05, 0.05, size=(b, grasp.num_grippers, 2))
+
+        def run(sim: SheetSim = sim, acc: np.ndarray = acc) -> None:
+            sim.reset()
+            for _ in range(steps):
+                sim.step(acc)
+
+        rows.append({
+            "benchmark": "physics step",
+            "batch": b,
+            "substeps": sim.num_substeps,
+            "env_steps_per_s": _median_rate(run, steps * b, repeats),
+        })
+    return rows
+
+
+def run_benchmarks(repeats: int = 5) -> list[dict[str, Any]]:
+    """All benchmarks, as rows of a table."""
+    return physics_step_rates(repeats=repeats)
+
+
+def format_rows(rows: list[dict[str, Any]]) -> str:
+    """Markdown table of benchmark rows."""
+    keys = list(dict.fromkeys(k for row in rows for k in row))
+    lines = ["| " + " | ".join(keys) + " |", "|" + "---|" * len(keys)]
+    for row in rows:
+        cells = [f"{row[k]:,.0f}" if isinstance(row.get(k), float) else str(row.get(k, ""))
+                 for k in keys]
+        lines.append("| " + " | ".join(cells) + " |")
+    return "\n".join(lines)

@@ -1,0 +1,110 @@
+"""The ``dbb-gym`` command line.
+
+Subcommands:
+
+``identify``       identify the DBB model of one Section V-A configuration (JSON + summary)
+``observability``  reproduce Figures 2 and 3 of Section V-A (PNG + data)
+``bench``          speed of the hot paths (medians)
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from pathlib import Path
+
+
+def _identify(args: argparse.Namespace) -> int:
+    from dbb_gym.analysis.observability import format_identification, identify
+
+    record = identify(
+        configuration=args.configuration, samples=args.samples, index=args.index,
+        pool_size=args.pool, validation_size=args.validation, seed=args.seed,
+        tolerance=args.tolerance,
+    )
+    if args.json:
+        Path(args.json).parent.mkdir(parents=True, exist_ok=True)
+        Path(args.json).write_text(json.dumps(record, indent=2))
+    print(format_identification(record))
+    if args.json:
+        print(f"wrote {args.json}")
+    return 0
+
+
+def _observability(args: argparse.Namespace) -> int:
+    from dbb_gym.analysis.observability import (
+        StudySettings,
+        observability_study,
+        summarize_study,
+        write_study,
+    )
+
+    settings = StudySettings(
+        configurations=tuple(args.configurations), pool_size=args.pool,
+        sizes=tuple(range(3, args.max_size + 1)), restarts=args.restarts, seed=args.seed,
+    )
+    result = observability_study(settings, progress=not args.quiet)
+    paths = write_study(result, Path(args.out))
+    print(summarize_study(result))
+    for path in paths:
+        print(f"wrote {path}")
+    return 0
+
+
+def _bench(args: argparse.Namespace) -> int:
+    from dbb_gym.bench import format_rows, run_benchmarks
+
+    rows = run_benchmarks(repeats=args.repeats)
+    print(format_rows(rows))
+    if args.json:
+        Path(args.json).write_text(json.dumps(rows, indent=2))
+    return 0
+
+
+def build_parser() -> argparse.ArgumentParser:
+    """The argument parser of ``dbb-gym``."""
+    parser = argparse.ArgumentParser(prog="dbb-gym", description=__doc__,
+                                     formatter_class=argparse.RawDescriptionHelpFormatter)
+    sub = parser.add_subparsers(dest="command", required=True)
+
+    p = sub.add_parser("identify", help="identify J for a Section V-A configuration")
+    p.add_argument("--configuration", type=int, choices=(1, 2, 3, 4), default=1,
+                   help="1: 4 corners; 2: 3 grippers; 3: 5 grippers; 4: 4 corners, 200 N/m")
+    p.add_argument("--samples", type=int, default=7, help="experiment size S (>= 3)")
+    p.add_argument("--index", choices=("O1", "O2", "O3", "O4", "O5"), default="O1",
+                   help="observability index maximised by Algorithm 1")
+    p.add_argument("--pool", type=int, default=2500, help="candidate inputs in the pool")
+    p.add_argument("--validation", type=int, default=256,
+                   help="held-out random inputs measured for a validation MSE (0: none)")
+    p.add_argument("--tolerance", type=float, default=1e-3, help="Algorithm 1 tolerance")
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--json", metavar="FILE", help="write the result as JSON")
+    p.set_defaults(func=_identify)
+
+    p = sub.add_parser("observability", help="reproduce Figures 2 and 3 (Section V-A)")
+    p.add_argument("--out", default="out/observability", help="output folder")
+    p.add_argument("--configurations", type=int, nargs="+", default=[1, 2, 3, 4],
+                   choices=(1, 2, 3, 4))
+    p.add_argument("--pool", type=int, default=2500, help="candidates per configuration")
+    p.add_argument("--max-size", type=int, default=50, help="largest experiment size S")
+    p.add_argument("--restarts", type=int, default=20, help="designs per (index, S)")
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--quiet", action="store_true", help="no progress bars")
+    p.set_defaults(func=_observability)
+
+    p = sub.add_parser("bench", help="benchmark the hot paths")
+    p.add_argument("--repeats", type=int, default=5)
+    p.add_argument("--json", metavar="FILE", help="also write the rows as JSON")
+    p.set_defaults(func=_bench)
+    return parser
+
+
+def main(argv: list[str] | None = None) -> int:
+    """Entry point of the ``dbb-gym`` console script."""
+    args = build_parser().parse_args(argv)
+    return int(args.func(args))
+
+
+if __name__ == "__main__":
+    sys.exit(main())
