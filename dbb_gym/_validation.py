@@ -53,7 +53,7 @@ def finite_array(
     array = np.asarray(value, dtype=np.float64)
     if shape is not None:
         ok = array.ndim == len(shape) and all(
-            want is None or want == got for want, got in zip(shape, array.shape)
+            want is None or want == got for want, got in zip(shape, array.shape, strict=True)
         )
         if not ok:
             shown = tuple("*" if s is None else s for s in shape)

@@ -27,8 +27,10 @@ def _median_rate(run: Callable[[], None], work: int, repeats: int) -> float:
 def physics_step_rates(
     batch_sizes: tuple[int, ...] = (1, 64, 256), steps: int = 200, repeats: int = 5
 ) -> list[dict[str, Any]]:
-    """Env-steps/s of :class:`~dbb_gym.sim.sheet.SheetSim` (one 0.05 s control period per
-    step) on the paper's sheet, four corner grippers, small random accelerations."""
+    """Env-steps/s of :class:`~dbb_gym.sim.sheet.SheetSim`, one 0.05 s period per step.
+
+    The paper's sheet, four corner grippers, small random accelerations.
+    """
     from dbb_gym.sim.sheet import SheetSim
 
     sheet, grasp = paper_configuration(1)

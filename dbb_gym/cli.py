@@ -4,6 +4,7 @@ Subcommands:
 
 ``identify``       identify the DBB model of one Section V-A configuration (JSON + summary)
 ``observability``  reproduce Figures 2 and 3 of Section V-A (PNG + data)
+``yaw-study``      compare the bounding-box yaw estimators on the simulated sheet
 ``bench``          speed of the hot paths (medians)
 """
 
@@ -52,6 +53,20 @@ def _observability(args: argparse.Namespace) -> int:
     return 0
 
 
+def _yaw_study(args: argparse.Namespace) -> int:
+    from dbb_gym.analysis.yaw_study import format_yaw_study, plot_yaw_study, yaw_study
+
+    result = yaw_study()
+    out = Path(args.out)
+    out.mkdir(parents=True, exist_ok=True)
+    (out / "yaw_study.json").write_text(json.dumps(result, indent=1))
+    (out / "yaw_study.md").write_text(format_yaw_study(result) + "\n")
+    plot_yaw_study(result, str(out / "yaw_study.png"))
+    print(format_yaw_study(result))
+    print(f"wrote {out}/yaw_study.{{json,md,png}}")
+    return 0
+
+
 def _bench(args: argparse.Namespace) -> int:
     from dbb_gym.bench import format_rows, run_benchmarks
 
@@ -92,6 +107,10 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--quiet", action="store_true", help="no progress bars")
     p.set_defaults(func=_observability)
+
+    p = sub.add_parser("yaw-study", help="compare the yaw estimators (DESIGN.md 3, 11)")
+    p.add_argument("--out", default="out/yaw", help="output folder")
+    p.set_defaults(func=_yaw_study)
 
     p = sub.add_parser("bench", help="benchmark the hot paths")
     p.add_argument("--repeats", type=int, default=5)

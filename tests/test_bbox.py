@@ -21,7 +21,8 @@ def box_corners(center, dims, yaw):
 
 def grid_sheet(dims, yaw=0.0, center=(0.0, 0.0), n=(7, 11)):
     """Flat grid of points (M, 3) and its 4 corner 'grippers' (4, 2)."""
-    xs, ys = np.linspace(-dims[0] / 2, dims[0] / 2, n[0]), np.linspace(-dims[1] / 2, dims[1] / 2, n[1])
+    xs = np.linspace(-dims[0] / 2, dims[0] / 2, n[0])
+    ys = np.linspace(-dims[1] / 2, dims[1] / 2, n[1])
     gx, gy = np.meshgrid(xs, ys)
     local = np.c_[gx.ravel(), gy.ravel()]
     xy = local @ rotation_2d(yaw).T + center

@@ -129,7 +129,7 @@ def observability_study(settings: StudySettings, progress: bool = True) -> dict[
     root = np.random.default_rng(settings.seed)
     seeds = root.integers(0, 2**32, size=len(settings.configurations))
     result: dict[str, Any] = {"settings": asdict(settings), "configurations": {}}
-    for number, cfg_seed in zip(settings.configurations, seeds):
+    for number, cfg_seed in zip(settings.configurations, seeds, strict=True):
         rng = np.random.default_rng(int(cfg_seed))
         sheet, grasp = paper_configuration(number)
         pool = candidate_pool(settings.pool_size, rng)

@@ -141,7 +141,7 @@ def initial_yaw(
 
 
 def principal_direction(points: NDArray[np.float64]) -> NDArray[np.float64]:
-    """phi of Definition 2: ``atan2(V_21, V_11)`` of the SVD of the centred points.
+    """Phi of Definition 2: ``atan2(V_21, V_11)`` of the SVD of the centred points.
 
     Args:
         points: ``(B, M, 3)``.

@@ -24,7 +24,8 @@ def paper_configuration(number: int) -> tuple[SheetConfig, GraspLayout]:
     middle of one 3 m side); 4. as 1 with 200 N/m springs.
     """
     if number not in CONFIGURATION_NAMES:
-        raise ValueError(f"configuration must be one of {sorted(CONFIGURATION_NAMES)}, got {number!r}")
+        allowed = sorted(CONFIGURATION_NAMES)
+        raise ValueError(f"configuration must be one of {allowed}, got {number!r}")
     sheet = replace(PAPER_SHEET, stiffness=200.0) if number == 4 else PAPER_SHEET
     layout = {1: GraspLayout.corners, 2: GraspLayout.paper_three, 3: GraspLayout.paper_five,
               4: GraspLayout.corners}[number](sheet)

@@ -106,7 +106,7 @@ class DBBModel:
         return J_ext
 
     def predict(self, inputs: NDArray[np.float64]) -> NDArray[np.float64]:
-        """``[d_x'', d_y'', d_z'', theta'']`` for inputs ``(..., 3)`` (eq. 4), shape ``(..., 4)``."""
+        """Eq. (4): ``[d_x'', d_y'', d_z'', theta'']`` ``(..., 4)`` for inputs ``(..., 3)``."""
         return np.asarray(inputs, dtype=np.float64) @ self.interaction_matrix.T
 
     def to_list(self) -> list[list[float]]:

@@ -148,7 +148,7 @@ def regressor_matrix(inputs: NDArray[np.float64]) -> NDArray[np.float64]:
 
 
 def measurement_vector(responses: NDArray[np.float64]) -> NDArray[np.float64]:
-    """b of eq. (14): ``[dx''_1..dx''_S, dy''_1.., dz''_1.., theta''_1..]``, ``(4S,)``."""
+    """B of eq. (14): ``[dx''_1..dx''_S, dy''_1.., dz''_1.., theta''_1..]``, ``(4S,)``."""
     Y = check.finite_array("responses", responses, (None, 4))
     return Y.T.reshape(-1)
 
@@ -175,7 +175,7 @@ def least_squares(inputs: NDArray[np.float64], responses: NDArray[np.float64]) -
     if X.shape[0] < 3:
         raise ValueError(f"inputs needs S >= 3 measurements, got S = {X.shape[0]}")
     k, *_ = np.linalg.lstsq(regressor_matrix(X), measurement_vector(Y), rcond=None)
-    return DBBModel(parameters_to_matrix(k))
+    return DBBModel(parameters_to_matrix(np.asarray(k, dtype=np.float64)))
 
 
 def model_mse(

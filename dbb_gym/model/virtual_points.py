@@ -31,9 +31,10 @@ def choose_lattice(count: int, dims: tuple[float, float, float]) -> tuple[int, i
     """
     count = check.integer_at_least("count", count, 8)
     d = np.array([check.positive(f"dims[{i}]", v) for i, v in enumerate(dims)])
-    best: tuple[float, float, tuple[int, int, int]] | None = None
+    best: tuple[int, float, tuple[int, int, int]] | None = None
     top = int(np.ceil(np.sqrt(count))) + 3
-    for lattice in itertools.product(range(2, top), repeat=3):
+    for a, b, c in itertools.product(range(2, top), repeat=3):
+        lattice = (a, b, c)
         miss = abs(lattice_count(lattice) - count)
         if best is not None and miss > best[0]:
             continue

@@ -132,8 +132,7 @@ class GraspLayout:
 
     @classmethod
     def paper_three(cls, config: SheetConfig) -> GraspLayout:
-        """Paper configuration 2: the two corners of one long (y) side and the middle node
-        of the opposite long side."""
+        """Paper configuration 2: two corners of one long side, middle of the other."""
         nx, ny = config.grid
         idx = config.node_index
         return cls((idx(0, 0), idx(nx - 1, (ny - 1) // 2), idx(0, ny - 1)), "three")
@@ -186,6 +185,7 @@ class SheetTopology:
 
     @classmethod
     def build(cls, config: SheetConfig) -> SheetTopology:
+        """Structural (+ shear, + bending) springs of the grid of ``config``."""
         nx, ny = config.grid
         idx = np.arange(nx * ny).reshape(ny, nx)  # idx[iy, ix]
         pairs: list[tuple[NDArray[np.intp], NDArray[np.intp], float]] = []
@@ -207,18 +207,22 @@ class SheetTopology:
         rest_length = np.linalg.norm(rest[second] - rest[first], axis=1)
         s = first.size
         incidence = sp.csr_matrix(
-            (np.r_[np.ones(s), -np.ones(s)], (np.r_[first, second], np.r_[np.arange(s), np.arange(s)])),
+            (np.r_[np.ones(s), -np.ones(s)],
+             (np.r_[first, second], np.r_[np.arange(s), np.arange(s)])),
             shape=(nx * ny, s),
         )
         return cls(first, second, rest_length, stiffness, damping, incidence)
 
     def laplacian_max_eigenvalue(self, weights: NDArray[np.float64], num_nodes: int) -> float:
-        """Largest eigenvalue of the weighted graph Laplacian (an upper bound of the 3-D
-        stiffness or damping matrix's, for any configuration of the sheet)."""
+        """Largest eigenvalue of the weighted graph Laplacian.
+
+        It bounds the largest eigenvalue of the 3-D stiffness (or damping) matrix in any
+        configuration of the sheet; Gershgorin's bound is used above 600 nodes.
+        """
         lap = self.incidence @ sp.diags(weights) @ self.incidence.T
         if num_nodes <= 600:
             return float(np.linalg.eigvalsh(lap.toarray())[-1])
-        return float(np.max(2.0 * np.asarray(abs(lap).sum(axis=1)).ravel()) / 2.0)
+        return float(np.max(np.asarray(abs(lap).sum(axis=1))))  # Gershgorin
 
 
 def stable_substep(config: SheetConfig, topology: SheetTopology) -> float:
@@ -273,7 +277,8 @@ class SheetSim:
         self.control_dt = check.positive("control_dt", control_dt)
         self.max_speed = check.positive("max_speed", max_speed)
         self.topology = SheetTopology.build(config)
-        self.num_substeps = max(1, math.ceil(self.control_dt / stable_substep(config, self.topology)))
+        h_stable = stable_substep(config, self.topology)
+        self.num_substeps = max(1, math.ceil(self.control_dt / h_stable))
         self.substep = self.control_dt / self.num_substeps
         self._grasp_nodes = np.asarray(grasp.nodes, dtype=np.intp)
         n, b, g = config.num_nodes, self.num_envs, grasp.num_grippers
@@ -320,8 +325,10 @@ class SheetSim:
 
     @property
     def grasp_forces(self) -> NDArray[np.float64]:
-        """Force (N) each gripper applies to hold its node against springs and gravity at
-        the last substep (inertia of the node excluded), view of shape ``(B, N, 3)``."""
+        """Force (N) each gripper applies to its node, view of shape ``(B, N, 3)``.
+
+        Balances the springs and gravity at the last substep (the node's inertia excluded).
+        """
         return self._grasp_force.swapaxes(0, 1)
 
     def get_state(self) -> dict[str, NDArray[np.float64]]:
@@ -451,7 +458,6 @@ def settled_rest_state(config: SheetConfig, grasp: GraspLayout) -> NDArray[np.fl
     critically-damped settle that does not change the equilibrium) until every node is
     slower than 1e-5 m/s, or 60 s of simulated time. Cached per (config, grasp).
     """
-
     settle_cfg = replace(config, air_drag=max(config.air_drag, 20.0 * config.nodal_mass))
     sim = SheetSim(settle_cfg, grasp, num_envs=1, initial_state="flat")
     zero = np.zeros((1, grasp.num_grippers, 2))

@@ -1,0 +1,31 @@
+# Shortcuts for the README's commands.
+VENV ?= .venv
+PY := $(VENV)/bin/python
+
+.PHONY: setup main test lint typecheck bench figures
+
+setup:
+	python3 -m venv $(VENV)
+	$(PY) -m pip install --upgrade pip
+	$(PY) -m pip install torch==2.13.0
+	$(PY) -m pip install -e ".[all]"
+
+main: setup
+	$(VENV)/bin/dbb-gym identify --configuration 1 --samples 7 --json out/identify.json
+	$(VENV)/bin/dbb-gym observability --configurations 1 --out out/observability
+
+test:
+	$(PY) -m pytest
+
+lint:
+	$(VENV)/bin/ruff check dbb_gym tests agents
+
+typecheck:
+	$(VENV)/bin/mypy
+
+bench:
+	$(VENV)/bin/dbb-gym bench
+
+figures:
+	$(VENV)/bin/dbb-gym observability --out docs/observability
+	$(VENV)/bin/dbb-gym yaw-study --out docs/yaw
