@@ -1,0 +1,106 @@
+"""Nominal controllers, eqs. (15)-(18) of the paper (DESIGN.md section 6).
+
+``G'' = -k1d e_d - k2d d'`` (x, y components), ``phi'' = -k1r e_theta - k2r theta'``
+with e_theta wrapped to (-pi, pi], and ``c_t''^BB = R^T (-k1t e_c - k2t c')`` (horizontal
+components; the target's z is ignored, eq. 1). Stacked as u_n (eq. 18).
+"""
+
+from __future__ import annotations
+
+from dataclasses import asdict, dataclass
+from typing import Any
+
+import numpy as np
+from numpy.typing import NDArray
+
+from dbb_gym import _validation as check
+from dbb_gym.model.bbox import DBBState
+from dbb_gym.model.dbb import rotation_2d, wrap_angle
+
+
+@dataclass(frozen=True)
+class NominalGains:
+    """Positive gains of eqs. (15)-(17)."""
+
+    k1d: float = 0.4
+    k2d: float = 1.0
+    k1r: float = 1.0
+    k2r: float = 2.5
+    k1t: float = 0.01
+    k2t: float = 0.3
+
+    def __post_init__(self) -> None:
+        for name, value in asdict(self).items():
+            check.positive(name, value)
+
+    @classmethod
+    def preset(cls, name: str) -> NominalGains:
+        """The paper's gains: ``"static"`` (V-B), ``"dynamic"`` (V-C), ``"realistic"`` (V-D)."""
+        if name not in GAIN_PRESETS:
+            raise ValueError(f"gain preset must be one of {sorted(GAIN_PRESETS)}, got {name!r}")
+        return GAIN_PRESETS[name]
+
+    def to_dict(self) -> dict[str, Any]:
+        """Plain-dict form."""
+        return asdict(self)
+
+
+GAIN_PRESETS = {
+    "static": NominalGains(0.4, 1.0, 1.0, 2.5, 0.01, 0.3),
+    "dynamic": NominalGains(1.0, 2.0, 1.5, 3.0, 0.01, 0.3),
+    "realistic": NominalGains(0.02, 0.5, 0.01, 0.3, 0.0005, 0.06),
+}
+
+
+@dataclass(frozen=True)
+class Target:
+    """Target configuration of the bounding box (eqs. 1-3).
+
+    Attributes:
+        position: ``(2,)`` planar target of the centroid c_t (m).
+        dims: ``(3,)`` target dimensions d_t (m); only d_x and d_y are steered.
+        yaw: target yaw theta_t (rad).
+    """
+
+    position: tuple[float, float]
+    dims: tuple[float, float, float]
+    yaw: float = 0.0
+
+    def __post_init__(self) -> None:
+        object.__setattr__(self, "position",
+                           tuple(check.finite_array("target.position", self.position, (2,))))
+        dims = check.finite_array("target.dims", self.dims, (3,))
+        if np.any(dims <= 0):
+            raise ValueError(f"target.dims must be > 0, got {dims.tolist()}")
+        object.__setattr__(self, "dims", tuple(dims))
+        object.__setattr__(self, "yaw", float(check.finite_array("target.yaw", self.yaw, ())))
+
+
+def errors(state: DBBState, target: Target) -> tuple[NDArray[np.float64], ...]:
+    """e_c (B, 2), e_d (B, 3) and e_theta (B,) of eqs. (1)-(3), e_theta wrapped."""
+    e_c = state.center[:, :2] - np.asarray(target.position)
+    e_d = state.dims - np.asarray(target.dims)
+    e_theta = wrap_angle(state.yaw - target.yaw)
+    return e_c, e_d, e_theta
+
+
+class NominalController:
+    """u_n of eq. (18) from the DBB state and the target.
+
+    Args:
+        gains: the PD gains (e.g. ``NominalGains.preset("static")``).
+    """
+
+    def __init__(self, gains: NominalGains | None = None) -> None:
+        self.gains = gains or NominalGains()
+
+    def __call__(self, state: DBBState, target: Target) -> NDArray[np.float64]:
+        """``(B, 5)`` nominal control ``[G_x'', G_y'', phi'', c_tx''^BB, c_ty''^BB]``."""
+        g = self.gains
+        e_c, e_d, e_theta = errors(state, target)
+        u = np.empty((state.yaw.shape[0], 5))
+        u[:, 0:2] = -g.k1d * e_d[:, :2] - g.k2d * state.dims_rate[:, :2]  # eq. (15)
+        u[:, 2] = -g.k1r * e_theta - g.k2r * state.yaw_rate  # eq. (16)
+        world = -g.k1t * e_c - g.k2t * state.center_rate[:, :2]
+        u[:, 3:5] = np.einsum("bji,bj->bi", rotation_2d(state.yaw), world)  # eq. (17): R^T
+        return u

@@ -1,0 +1,408 @@
+"""The CBF-QP safety filter, Section IV-C of the paper (eqs. 31, 34, 35).
+
+``min sum_i k_wi (u_i - u_ni)^2`` subject to the CBF rows of every sensed obstacle and
+virtual point (eq. 25, :mod:`dbb_gym.safety.cbf`), the stretch and speed limits
+(eqs. 34-35) and ``|u|_inf <= alpha``; solved with OSQP.
+
+Departures from the paper, each for a reason (DESIGN.md section 8):
+
+* Eq. (34)/(35) bound the world velocity of the centroid with the BB-frame input; here
+  the rows bound ``c' + dt R [u4, u5]`` (c' is a world velocity).
+* Every CBF row is normalised by the norm of its gradient; rows that no input in the box
+  ``|u|_inf <= alpha`` can make active are pruned (exact: ``alpha |a|_1 <= b``).
+* Screening: the QP holds a fixed working set of ``working_set`` CBF rows (the most
+  violated at u_n); after each solve all rows are checked and violated ones swapped in,
+  until the solution satisfies every row. The result is the QP over all rows, with a
+  workspace of fixed size that is set up once, updated and warm-started.
+* Infeasibility is handled, never raised: if the hard QP has no solution (or a row with
+  zero gradient is violated, e.g. at rest inside D), a relaxed QP adds two slacks (one
+  shared by the CBF rows, one by the limit rows) with a heavy quadratic and linear
+  penalty; if that fails too, a braking input (decelerating c, d and theta) is returned.
+  No solution whose OSQP status is not "solved" is ever applied.
+
+Each call reports, per environment, a :class:`FilterResult`:
+``status`` ("optimal" | "relaxed" | "fallback"), ``slack`` (largest slack used, in
+normalised row units), ``correction`` (``|u_safe - u_nominal|_2``), ``active`` (CBF and
+limit rows active at the solution) and ``solve_time`` (s, row assembly and solves).
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import asdict, dataclass, field
+from typing import Any
+
+import numpy as np
+import osqp
+import scipy.sparse as sp
+from numpy.typing import NDArray
+
+from dbb_gym import _validation as check
+from dbb_gym.model.bbox import DBBState
+from dbb_gym.model.dbb import DBBModel, rotation_2d
+from dbb_gym.model.virtual_points import face_points
+from dbb_gym.safety.cbf import CBF_FORMS, ClassK, cbf_rows
+
+STATUSES = ("optimal", "relaxed", "fallback")
+_FEASIBILITY_TOL = 1e-5  # accepted row violation after a solve (normalised units)
+_ACTIVE_TOL = 1e-4  # a row within this of its bound counts as active
+
+
+@dataclass(frozen=True)
+class SafetyLimits:
+    """Limits of eqs. (34)-(35).
+
+    Attributes:
+        dims_max: ``(3,)`` d^max (m). dims_min: ``(3,)`` d^min (m).
+        yaw_rate_max: theta'^max = -theta'^min (rad/s).
+        center_speed_max: c'^max = -c'^min per horizontal world axis (m/s).
+    """
+
+    dims_max: tuple[float, float, float] = (4.0, 6.0, 1.5)
+    dims_min: tuple[float, float, float] = (0.5, 1.0, 0.1)
+    yaw_rate_max: float = np.pi
+    center_speed_max: float = 0.5
+
+    def __post_init__(self) -> None:
+        hi = check.finite_array("limits.dims_max", self.dims_max, (3,))
+        lo = check.finite_array("limits.dims_min", self.dims_min, (3,))
+        if np.any(lo <= 0) or np.any(hi <= lo):
+            raise ValueError(f"limits need 0 < dims_min < dims_max, got dims_min = "
+                             f"{lo.tolist()}, dims_max = {hi.tolist()}")
+        object.__setattr__(self, "dims_max", tuple(hi.tolist()))
+        object.__setattr__(self, "dims_min", tuple(lo.tolist()))
+        check.positive("limits.yaw_rate_max", self.yaw_rate_max)
+        check.positive("limits.center_speed_max", self.center_speed_max)
+
+
+@dataclass(frozen=True)
+class FilterConfig:
+    """Parameters of the CBF-QP (paper V-B values by default).
+
+    Attributes:
+        alpha: alpha_l, braking deceleration of the CBF and bound of |u|_inf (m/s^2).
+        class_k: epsilon of eq. (25).
+        weights: ``(5,)`` k_w of eq. (31), positive, summing to 1.
+        limits: the limits of eqs. (34)-(35).
+        num_points: number L of virtual points (nearest lattice count is used).
+        box_dims: nominal box dimensions that set the lattice of virtual points (m).
+        form: CBF derivative, ``"exact"`` or ``"paper"`` (:mod:`dbb_gym.safety.cbf`).
+        limit_horizon: dt of eqs. (34)-(35) (s); ``None``: the control period.
+        working_set: CBF rows held in the QP at once (screening).
+        slack_penalty: weight of the slacks in the relaxed QP.
+    """
+
+    alpha: float = 10.0
+    class_k: ClassK = field(default_factory=ClassK)
+    weights: tuple[float, float, float, float, float] = (0.2, 0.2, 0.1, 0.25, 0.25)
+    limits: SafetyLimits = field(default_factory=SafetyLimits)
+    num_points: int = 488
+    box_dims: tuple[float, float, float] = (2.0, 3.0, 1.0)
+    form: str = "exact"
+    limit_horizon: float | None = None
+    working_set: int = 32
+    slack_penalty: float = 1e3
+
+    def __post_init__(self) -> None:
+        check.positive("alpha", self.alpha)
+        w = check.finite_array("weights", self.weights, (5,))
+        if np.any(w <= 0) or abs(w.sum() - 1.0) > 1e-6:
+            raise ValueError(f"weights must be > 0 and sum to 1, got {w.tolist()}")
+        object.__setattr__(self, "weights", tuple(w.tolist()))
+        check.integer_at_least("num_points", self.num_points, 8)
+        check.integer_at_least("working_set", self.working_set, 1)
+        check.positive("slack_penalty", self.slack_penalty)
+        if self.form not in CBF_FORMS:
+            raise ValueError(f"form must be one of {CBF_FORMS}, got {self.form!r}")
+        if self.limit_horizon is not None:
+            check.positive("limit_horizon", self.limit_horizon)
+
+
+@dataclass(frozen=True)
+class FilterResult:
+    """What the filter did on one step of one environment (see the module docstring)."""
+
+    status: str
+    slack: float
+    correction: float
+    active: int
+    solve_time: float
+
+    def to_dict(self) -> dict[str, Any]:
+        """The ``info["cbf"]`` form."""
+        return asdict(self)
+
+
+def _dense_csc(A: NDArray[np.float64]) -> sp.csc_matrix:
+    """CSC matrix that stores every entry, zeros included (a fixed OSQP pattern)."""
+    m, n = A.shape
+    return sp.csc_matrix((A.ravel(order="F"), np.tile(np.arange(m), n),
+                          np.arange(0, m * n + 1, m)), shape=(m, n))
+
+
+class _Workspace:
+    """An OSQP problem of fixed size, set up once and updated each solve."""
+
+    def __init__(self, p_diag: NDArray[np.float64], num_rows: int) -> None:
+        n = p_diag.size
+        self.A = np.zeros((num_rows, n))
+        self.A[np.arange(num_rows), np.arange(num_rows) % n] = 1.0  # representative values
+        self.solver = osqp.OSQP()
+        self.solver.setup(
+            P=sp.triu(sp.diags(p_diag), format="csc"), q=np.zeros(n), A=_dense_csc(self.A),
+            l=np.full(num_rows, -np.inf), u=np.full(num_rows, np.inf), verbose=False,
+            eps_abs=1e-8, eps_rel=1e-8, polishing=True, warm_starting=True, max_iter=4000,
+        )
+
+    def solve(self, q: NDArray[np.float64], A: NDArray[np.float64], lo: NDArray[np.float64],
+              hi: NDArray[np.float64]) -> NDArray[np.float64] | None:
+        self.solver.update(q=q, Ax=A.ravel(order="F"), l=lo, u=hi)
+        result = self.solver.solve(raise_error=False)
+        if result.info.status_val != osqp.SolverStatus.OSQP_SOLVED:
+            return None
+        return np.asarray(result.x, dtype=np.float64)
+
+
+class CBFQPFilter:
+    """Safety filter: the closest input to u_n that satisfies the CBF and limit rows.
+
+    Usable without any environment: give it the DBB state, the obstacles, u_n and the
+    control period. One OSQP workspace pair is kept per batch entry (warm starts follow
+    each environment).
+
+    Args:
+        model: identified DBB model (J).
+        config: filter parameters.
+    """
+
+    def __init__(self, model: DBBModel, config: FilterConfig | None = None) -> None:
+        self.model = model
+        self.config = config or FilterConfig()
+        self.points = face_points(self.config.num_points, self.config.box_dims)
+        self._workspaces: list[tuple[_Workspace, _Workspace]] = []
+        J_ext = model.extended_matrix
+        self._limit_matrix = np.zeros((6, 5))
+        self._limit_matrix[:4] = J_ext[:4]  # d'' (3 rows), theta'' (1 row)
+
+    @property
+    def num_points(self) -> int:
+        """Number L of virtual points."""
+        return int(self.points.shape[0])
+
+    def _workspace(self, k: int) -> tuple[_Workspace, _Workspace]:
+        cfg = self.config
+        while len(self._workspaces) <= k:
+            w = 2.0 * np.asarray(cfg.weights)
+            rows = cfg.working_set + 6 + 5
+            hard = _Workspace(w, rows)
+            relaxed = _Workspace(np.r_[w, cfg.slack_penalty, cfg.slack_penalty],
+                                 cfg.working_set + 12 + 5 + 2)
+            self._workspaces.append((hard, relaxed))
+        return self._workspaces[k]
+
+    def __getstate__(self) -> dict[str, Any]:
+        state = self.__dict__.copy()
+        state["_workspaces"] = []  # OSQP workspaces do not pickle; rebuilt on demand
+        return state
+
+    # ------------------------------------------------------------------ public API
+    def __call__(
+        self,
+        state: DBBState,
+        obstacle_positions: NDArray[np.float64],
+        obstacle_velocities: NDArray[np.float64],
+        safety_distances: NDArray[np.float64],
+        u_nominal: NDArray[np.float64],
+        dt: float,
+        sensed: NDArray[np.bool_] | None = None,
+    ) -> tuple[NDArray[np.float64], list[FilterResult]]:
+        """Filter a batch of nominal inputs.
+
+        Args:
+            state: ``DBBState`` of B boxes.
+            obstacle_positions: ``(B, K, 3)`` centres q_j (m).
+            obstacle_velocities: ``(B, K, 3)`` velocities (m/s).
+            safety_distances: ``(K,)`` or ``(B, K)`` D_j (m).
+            u_nominal: ``(B, 5)`` nominal inputs (eq. 18).
+            dt: control period (s); the default horizon of eqs. (34)-(35).
+            sensed: ``(B, K)`` obstacles within the sensing range (default: all).
+
+        Returns:
+            ``(u_safe (B, 5), results)`` with one :class:`FilterResult` per environment.
+        """
+        b = state.yaw.shape[0]
+        u_n = check.finite_array("u_nominal", u_nominal, (b, 5))
+        q = check.finite_array("obstacle_positions", obstacle_positions, (b, None, 3))
+        k = q.shape[1]
+        qd = check.finite_array("obstacle_velocities", obstacle_velocities, (b, k, 3))
+        D = np.broadcast_to(check.finite_array("safety_distances", safety_distances), (b, k))
+        mask = np.ones((b, k), bool) if sensed is None else np.asarray(sensed, bool)
+        dt = check.positive("dt", dt)
+        u_out = np.empty((b, 5))
+        results = []
+        for e in range(b):
+            sel = mask[e]
+            u_out[e], res = self.solve(
+                state.center[e], state.dims[e], float(state.yaw[e]), state.center_rate[e],
+                state.dims_rate[e], float(state.yaw_rate[e]), q[e, sel], qd[e, sel], D[e, sel],
+                u_n[e], dt, env_index=e,
+            )
+            results.append(res)
+        return u_out, results
+
+    def constraint_rows(
+        self, center: NDArray[np.float64], dims: NDArray[np.float64], yaw: float,
+        center_rate: NDArray[np.float64], dims_rate: NDArray[np.float64], yaw_rate: float,
+        q: NDArray[np.float64], qd: NDArray[np.float64], D: NDArray[np.float64],
+    ) -> tuple[NDArray[np.float64], NDArray[np.float64], NDArray[np.float64]]:
+        """CBF rows as ``a u <= b`` for one box: ``(a (R, 5), b (R,), h (R,))``, unnormalised."""
+        if q.shape[0] == 0:
+            return np.zeros((0, 5)), np.zeros(0), np.zeros(0)
+        rows = cbf_rows(center, dims, yaw, center_rate, dims_rate, yaw_rate, self.points,
+                        self.model, q, qd, D, self.config.alpha, self.config.form)
+        return -rows.lg, rows.lf + self.config.class_k(rows.h), rows.h
+
+    def limit_rows(
+        self, dims: NDArray[np.float64], yaw: float, center_rate: NDArray[np.float64],
+        dims_rate: NDArray[np.float64], yaw_rate: float, dt: float,
+    ) -> tuple[NDArray[np.float64], NDArray[np.float64], NDArray[np.float64]]:
+        """Rows of eqs. (34)-(35), ``lo <= A u <= hi``, with the frame fix for c'."""
+        lim, h = self.config.limits, self.config.limit_horizon or dt
+        A = self._limit_matrix.copy()
+        A[4:, 3:] = rotation_2d(yaw)  # world c'' = R [u4, u5]
+        d, dd = np.asarray(dims), np.asarray(dims_rate)
+        lo = np.r_[2.0 * ((np.asarray(lim.dims_min) - d) / h**2 - dd / h),
+                   (-lim.yaw_rate_max - yaw_rate) / h,
+                   (-lim.center_speed_max - np.asarray(center_rate)[:2]) / h]
+        hi = np.r_[2.0 * ((np.asarray(lim.dims_max) - d) / h**2 - dd / h),
+                   (lim.yaw_rate_max - yaw_rate) / h,
+                   (lim.center_speed_max - np.asarray(center_rate)[:2]) / h]
+        return A, lo, hi
+
+    def braking_input(
+        self, yaw: float, center_rate: NDArray[np.float64], dims_rate: NDArray[np.float64],
+        yaw_rate: float, dt: float,
+    ) -> NDArray[np.float64]:
+        """Fallback: decelerate d_x, d_y, theta and c to rest within the horizon, |u| <= alpha."""
+        h, J = self.config.limit_horizon or dt, self.model.interaction_matrix
+        u = np.empty(5)
+        u[0:2] = -np.asarray(dims_rate)[:2] / h
+        u[2] = -yaw_rate / (h * J[3, 2]) if abs(J[3, 2]) > 1e-6 else -yaw_rate / h
+        u[3:5] = rotation_2d(yaw).T @ (-np.asarray(center_rate)[:2] / h)
+        return np.clip(u, -self.config.alpha, self.config.alpha)
+
+    def solve(
+        self, center: NDArray[np.float64], dims: NDArray[np.float64], yaw: float,
+        center_rate: NDArray[np.float64], dims_rate: NDArray[np.float64], yaw_rate: float,
+        q: NDArray[np.float64], qd: NDArray[np.float64], D: NDArray[np.float64],
+        u_nominal: NDArray[np.float64], dt: float, env_index: int = 0,
+    ) -> tuple[NDArray[np.float64], FilterResult]:
+        """Filter one nominal input (see :meth:`__call__`); ``q``, ``qd``, ``D`` hold only the
+        sensed obstacles."""
+        start = time.perf_counter()
+        cfg = self.config
+        a, b, _ = self.constraint_rows(center, dims, yaw, center_rate, dims_rate, yaw_rate,
+                                       q, qd, D)
+        norm = np.linalg.norm(a, axis=1)
+        flat = norm < 1e-9
+        stuck = float(np.max(-b[flat], initial=0.0))  # violated rows no input can change
+        a, b = a[~flat] / norm[~flat, None], b[~flat] / norm[~flat]
+        reachable = cfg.alpha * np.abs(a).sum(axis=1) > b  # prune rows inactive on the box
+        a, b = a[reachable], b[reachable]
+        A_lim, lo, hi = self.limit_rows(dims, yaw, center_rate, dims_rate, yaw_rate, dt)
+        hard, relaxed = self._workspace(env_index)
+        u: NDArray[np.float64] | None = None
+        if stuck <= _FEASIBILITY_TOL:
+            if self._feasible(u_nominal, a, b, A_lim, lo, hi):
+                u = np.array(u_nominal, dtype=np.float64)  # zero cost: u_n is the optimum
+            else:
+                u = self._screened(hard, a, b, A_lim, lo, hi, u_nominal, relax=False)
+        status, slack = "optimal", 0.0
+        if u is None:
+            status = "relaxed"
+            x = self._screened(relaxed, a, b, A_lim, lo, hi, u_nominal, relax=True)
+            if x is None:
+                status = "fallback"
+                u = self.braking_input(yaw, center_rate, dims_rate, yaw_rate, dt)
+            else:
+                u, slack = x[:5], max(float(np.max(x[5:], initial=0.0)), stuck)
+        active = int(np.sum(a @ u >= b - _ACTIVE_TOL))
+        lim_val = A_lim @ u
+        active += int(np.sum((lim_val <= lo + _ACTIVE_TOL) | (lim_val >= hi - _ACTIVE_TOL)))
+        result = FilterResult(status, slack, float(np.linalg.norm(u - u_nominal)), active,
+                              time.perf_counter() - start)
+        return u, result
+
+    # ------------------------------------------------------------------ internals
+    def _feasible(self, u: NDArray[np.float64], a: NDArray[np.float64], b: NDArray[np.float64],
+                  A_lim: NDArray[np.float64], lo: NDArray[np.float64],
+                  hi: NDArray[np.float64]) -> bool:
+        """True if u satisfies every CBF, limit and box row."""
+        lim_val = A_lim @ u
+        return bool(np.all(np.abs(u) <= self.config.alpha) and np.all(a @ u <= b)
+                    and np.all(lim_val >= lo) and np.all(lim_val <= hi))
+
+    def _screened(
+        self, ws: _Workspace, a: NDArray[np.float64], b: NDArray[np.float64],
+        A_lim: NDArray[np.float64], lo: NDArray[np.float64], hi: NDArray[np.float64],
+        u_nominal: NDArray[np.float64], relax: bool, max_rounds: int = 8,
+    ) -> NDArray[np.float64] | None:
+        """Solve the QP over all rows with a fixed working set of CBF rows (screening)."""
+        cfg = self.config
+        K, alpha = cfg.working_set, cfg.alpha
+        n = 7 if relax else 5
+        w = 2.0 * np.asarray(cfg.weights)
+        q = np.zeros(n)
+        q[:5] = -w * u_nominal
+        if relax:
+            q[5:] = cfg.slack_penalty
+        working = np.argsort(b - a @ u_nominal)[:K]  # most violated (or nearest) first
+        for _ in range(max_rounds):
+            A, low, high = self._assemble(a[working], b[working], A_lim, lo, hi, n, K, alpha)
+            x = ws.solve(q, A, low, high)
+            if x is None:
+                return None
+            u, slack_c = x[:5], (x[5] if relax else 0.0)
+            if np.any(np.abs(u) > alpha + _FEASIBILITY_TOL):
+                return None
+            if not relax:
+                lim_val = A_lim @ u
+                tol = _FEASIBILITY_TOL
+                if np.any(lim_val < lo - tol) or np.any(lim_val > hi + tol):
+                    return None
+            violation = a @ u - b - slack_c
+            if not np.any(violation > _FEASIBILITY_TOL):
+                return x
+            keep = working[violation[working] > -_ACTIVE_TOL]
+            order = np.argsort(-violation)
+            fresh = order[~np.isin(order, keep)]
+            working = np.r_[keep, fresh][:K]
+        return None
+
+    @staticmethod
+    def _assemble(
+        a: NDArray[np.float64], b: NDArray[np.float64], A_lim: NDArray[np.float64],
+        lo: NDArray[np.float64], hi: NDArray[np.float64], n: int, K: int, alpha: float,
+    ) -> tuple[NDArray[np.float64], NDArray[np.float64], NDArray[np.float64]]:
+        """Constraint matrix and bounds of the hard (n = 5) or relaxed (n = 7) QP."""
+        relax = n == 7
+        m = K + (12 if relax else 6) + 5 + (2 if relax else 0)
+        A = np.zeros((m, n))
+        low, high = np.full(m, -np.inf), np.full(m, np.inf)
+        r = a.shape[0]
+        A[:r, :5] = a
+        high[:r] = b
+        if relax:
+            A[:r, 5] = -1.0
+            A[K:K + 6, :5], A[K:K + 6, 6], low[K:K + 6] = A_lim, 1.0, lo
+            A[K + 6:K + 12, :5], A[K + 6:K + 12, 6], high[K + 6:K + 12] = A_lim, -1.0, hi
+            row = K + 12
+        else:
+            A[K:K + 6, :5], low[K:K + 6], high[K:K + 6] = A_lim, lo, hi
+            row = K + 6
+        A[row:row + 5, :5] = np.eye(5)
+        low[row:row + 5], high[row:row + 5] = -alpha, alpha
+        if relax:
+            A[row + 5, 5] = A[row + 6, 6] = 1.0
+            low[row + 5:row + 7] = 0.0
+        return A, low, high
