@@ -110,7 +110,7 @@ def cbf_rows(
     alpha: float,
     form: str = "exact",
 ) -> CBFRows:
-    """h and ``h' = lf + lg u`` for every (virtual point, obstacle) pair. Eqs. (19)-(26).
+    """CBF value h and ``h' = lf + lg u`` for every (point, obstacle) pair. Eqs. (19)-(26).
 
     Inertial quantities as in the module docstring, expressed in the BB axes (a rotation
     of the world frame, so distances and projections are unchanged): with ``Ds = diag(d) s``

@@ -297,8 +297,10 @@ class CBFQPFilter:
         q: NDArray[np.float64], qd: NDArray[np.float64], D: NDArray[np.float64],
         u_nominal: NDArray[np.float64], dt: float, env_index: int = 0,
     ) -> tuple[NDArray[np.float64], FilterResult]:
-        """Filter one nominal input (see :meth:`__call__`); ``q``, ``qd``, ``D`` hold only the
-        sensed obstacles."""
+        """Filter one nominal input (see :meth:`__call__`).
+
+        ``q``, ``qd`` and ``D`` hold the sensed obstacles only.
+        """
         start = time.perf_counter()
         cfg = self.config
         a, b, _ = self.constraint_rows(center, dims, yaw, center_rate, dims_rate, yaw_rate,
