@@ -29,6 +29,7 @@ from dbb_gym.model.identification import (
     INDEX_NAMES,
     MeasurementProtocol,
     candidate_pool,
+    identify_model,
     least_squares,
     maximize_index,
     measure_responses,
@@ -58,11 +59,9 @@ def identify(
     protocol = protocol or MeasurementProtocol()
     sheet, grasp = paper_configuration(configuration)
     rng = np.random.default_rng(seed)
-    pool = candidate_pool(pool_size, rng)
-    design = maximize_index(pool, samples, index, rng, tolerance)
-    inputs = pool[design.rows]
-    responses = measure_responses(sheet, grasp, inputs, protocol)
-    model = least_squares(inputs, responses)
+    found = identify_model(sheet, grasp, samples, index, rng, pool_size, tolerance=tolerance,
+                           protocol=protocol)
+    model, inputs, responses, design = found.model, found.inputs, found.responses, found.design
     record: dict[str, Any] = {
         "J": model.to_list(),
         "indices": observability_indices(inputs),

@@ -68,11 +68,11 @@ class Target:
 
     def __post_init__(self) -> None:
         object.__setattr__(self, "position",
-                           tuple(check.finite_array("target.position", self.position, (2,))))
+                           tuple(check.finite_array("target.position", self.position, (2,)).tolist()))
         dims = check.finite_array("target.dims", self.dims, (3,))
         if np.any(dims <= 0):
             raise ValueError(f"target.dims must be > 0, got {dims.tolist()}")
-        object.__setattr__(self, "dims", tuple(dims))
+        object.__setattr__(self, "dims", tuple(dims.tolist()))
         object.__setattr__(self, "yaw", float(check.finite_array("target.yaw", self.yaw, ())))
 
 

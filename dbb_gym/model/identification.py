@@ -323,3 +323,47 @@ def maximize_index(
         if gain <= tolerance:
             break
     return ExperimentDesign(rows=rows, value=value, history=history)
+
+
+# ---------------------------------------------------------------------------- pipeline
+@dataclass(frozen=True)
+class Identification:
+    """Result of :func:`identify_model`.
+
+    Attributes:
+        model: the fitted DBB model.
+        inputs: ``(S, 3)`` the design's inputs. responses: ``(S, 4)`` their measurements.
+        design: the Algorithm 1 run that chose the inputs.
+    """
+
+    model: DBBModel
+    inputs: NDArray[np.float64]
+    responses: NDArray[np.float64]
+    design: ExperimentDesign
+
+
+def identify_model(
+    config: SheetConfig,
+    grasp: GraspLayout,
+    samples: int = 7,
+    index: str = "O1",
+    rng: np.random.Generator | None = None,
+    pool_size: int = 2500,
+    deformation_max: float | None = None,
+    rotation_max: float = 0.3,
+    tolerance: float = 1e-3,
+    protocol: MeasurementProtocol | None = None,
+) -> Identification:
+    """The paper's identification: choose S inputs maximising ``index`` over a random pool
+    (Algorithm 1), measure only those S in the simulator, fit J (eq. 12).
+
+    ``deformation_max`` defaults to 0.2 x the sheet's shorter side per s^2 (0.4 m/s^2 for
+    the 2 x 3 m sheet), so that a 1 s window deforms any sheet by the same fraction.
+    """
+    rng = rng if rng is not None else np.random.default_rng(0)
+    g_max = 0.2 * min(config.size) if deformation_max is None else deformation_max
+    pool = candidate_pool(pool_size, rng, g_max, rotation_max)
+    design = maximize_index(pool, samples, index, rng, tolerance)
+    inputs = pool[design.rows]
+    responses = measure_responses(config, grasp, inputs, protocol)
+    return Identification(least_squares(inputs, responses), inputs, responses, design)

@@ -80,7 +80,10 @@ class FilterConfig:
     """Parameters of the CBF-QP (paper V-B values by default).
 
     Attributes:
-        alpha: alpha_l, braking deceleration of the CBF and bound of |u|_inf (m/s^2).
+        alpha: alpha_l, bound of |u|_inf (m/s^2) and, unless ``braking`` is set, the
+            braking deceleration of the CBF (eq. 24).
+        braking: braking deceleration of the CBF when it should differ from the input
+            bound (m/s^2); ``None``: ``alpha`` (the paper uses one alpha_l for both).
         class_k: epsilon of eq. (25).
         weights: ``(5,)`` k_w of eq. (31), positive, summing to 1.
         limits: the limits of eqs. (34)-(35).
@@ -93,6 +96,7 @@ class FilterConfig:
     """
 
     alpha: float = 10.0
+    braking: float | None = None
     class_k: ClassK = field(default_factory=ClassK)
     weights: tuple[float, float, float, float, float] = (0.2, 0.2, 0.1, 0.25, 0.25)
     limits: SafetyLimits = field(default_factory=SafetyLimits)
@@ -105,6 +109,8 @@ class FilterConfig:
 
     def __post_init__(self) -> None:
         check.positive("alpha", self.alpha)
+        if self.braking is not None:
+            check.positive("braking", self.braking)
         w = check.finite_array("weights", self.weights, (5,))
         if np.any(w <= 0) or abs(w.sum() - 1.0) > 1e-6:
             raise ValueError(f"weights must be > 0 and sum to 1, got {w.tolist()}")
@@ -259,7 +265,8 @@ class CBFQPFilter:
         if q.shape[0] == 0:
             return np.zeros((0, 5)), np.zeros(0), np.zeros(0)
         rows = cbf_rows(center, dims, yaw, center_rate, dims_rate, yaw_rate, self.points,
-                        self.model, q, qd, D, self.config.alpha, self.config.form)
+                        self.model, q, qd, D, self.config.braking or self.config.alpha,
+                        self.config.form)
         return -rows.lg, rows.lf + self.config.class_k(rows.h), rows.h
 
     def limit_rows(

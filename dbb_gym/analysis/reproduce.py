@@ -1,0 +1,261 @@
+"""``dbb-gym reproduce``: the paper's method on the Section V scenarios (Figs. 4-8).
+
+The method: J identified with an O1-maximising design of S = 7 inputs (Section V-A), the
+nominal controllers (eqs. 15-18) and, unless ``shield=False``, the CBF-QP (eqs. 31-35).
+:func:`run_scenario` returns a :class:`RunLog` of the whole closed loop; :func:`metrics`
+and :func:`plot_run` turn it into ``metrics.json`` and figures.
+"""
+
+from __future__ import annotations
+
+import json
+from collections import Counter
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+from numpy.typing import NDArray
+
+from dbb_gym.control.nominal import NominalController, errors
+from dbb_gym.model.dbb import DBBModel
+from dbb_gym.model.identification import identify_model
+from dbb_gym.safety.filter import CBFQPFilter
+from dbb_gym.scenarios import Scenario
+from dbb_gym.transport import TransportCore
+
+
+@dataclass
+class RunLog:
+    """Time series of one closed-loop run (index k: after k control steps)."""
+
+    scenario: Scenario
+    shield: bool
+    model: DBBModel
+    time: list[float] = field(default_factory=list)
+    center: list[NDArray[np.float64]] = field(default_factory=list)
+    dims: list[NDArray[np.float64]] = field(default_factory=list)
+    yaw: list[float] = field(default_factory=list)
+    center_rate: list[NDArray[np.float64]] = field(default_factory=list)
+    dims_rate: list[NDArray[np.float64]] = field(default_factory=list)
+    yaw_rate: list[float] = field(default_factory=list)
+    clearance: list[float] = field(default_factory=list)
+    sensed_clearance: list[float] = field(default_factory=list)
+    grippers: list[NDArray[np.float64]] = field(default_factory=list)
+    obstacles: list[NDArray[np.float64]] = field(default_factory=list)
+    u_nominal: list[NDArray[np.float64]] = field(default_factory=list)
+    u: list[NDArray[np.float64]] = field(default_factory=list)
+    status: list[str] = field(default_factory=list)
+    solve_time: list[float] = field(default_factory=list)
+    snapshots: list[tuple[float, NDArray[np.float64]]] = field(default_factory=list)
+    diverged: bool = False
+
+    def array(self, name: str) -> NDArray[np.float64]:
+        """A logged series as an array."""
+        return np.asarray(getattr(self, name), dtype=np.float64)
+
+
+def run_scenario(
+    scenario: Scenario,
+    shield: bool = True,
+    model: DBBModel | None = None,
+    snapshot_every: float = 10.0,
+    progress: bool = False,
+) -> RunLog:
+    """Run the paper's method on one scenario (see the module docstring)."""
+    if model is None:
+        model = identify_model(scenario.sheet, scenario.grasp_layout(),
+                               scenario.identification_samples,
+                               rng=np.random.default_rng(scenario.seed)).model
+    core = TransportCore(scenario, num_envs=1, seed=scenario.seed)
+    controller = NominalController(scenario.gains)
+    shield_filter = CBFQPFilter(model, scenario.filter) if shield else None
+    log = RunLog(scenario, shield, model)
+    every = max(1, int(round(snapshot_every / scenario.control_dt)))
+    steps = range(scenario.num_steps)
+    if progress:
+        from tqdm.auto import tqdm
+
+        steps = tqdm(steps, desc=f"{scenario.name}{' + shield' if shield else ''}", unit="step")
+
+    def record(state: Any, status: str, solve_time: float, u_n: Any, u: Any) -> None:
+        pos, _, sensed = core.obstacle_states()
+        log.time.append(float(core.time[0]))
+        log.center.append(state.center[0].copy())
+        log.dims.append(state.dims[0].copy())
+        log.yaw.append(float(state.yaw[0]))
+        log.center_rate.append(state.center_rate[0].copy())
+        log.dims_rate.append(state.dims_rate[0].copy())
+        log.yaw_rate.append(float(state.yaw_rate[0]))
+        gap = core.clearance()[0]
+        log.clearance.append(float(gap))
+        log.sensed_clearance.append(float(gap) if sensed[0].any() else np.nan)
+        log.grippers.append(core.sim.gripper_positions[0].copy())
+        log.obstacles.append(pos[0].copy())
+        log.u_nominal.append(np.asarray(u_n).copy())
+        log.u.append(np.asarray(u).copy())
+        log.status.append(status)
+        log.solve_time.append(solve_time)
+        if len(log.time) % every == 1 or every == 1:
+            log.snapshots.append((float(core.time[0]), core.sim.nodes[0].copy()))
+
+    state = core.state
+    record(state, "none", 0.0, np.zeros(5), np.zeros(5))
+    for _ in steps:
+        u_n = controller(state, scenario.target)
+        if shield_filter is not None:
+            pos, vel, sensed = core.obstacle_states()
+            u, (res,) = shield_filter(state, pos, vel, core.safety_distances, u_n,
+                                      scenario.control_dt, sensed)
+            status, solve_time = res.status, res.solve_time
+        else:
+            u, status, solve_time = u_n, "none", 0.0
+        state = core.step(u)
+        record(state, status, solve_time, u_n[0], u[0])
+        if core.sim.diverged[0]:
+            log.diverged = True
+            break
+    log.snapshots.append((float(core.time[0]), core.sim.nodes[0].copy()))
+    return log
+
+
+def metrics(log: RunLog) -> dict[str, Any]:
+    """The ``metrics.json`` record of a run."""
+    sc = log.scenario
+    target = sc.target
+    center, dims, yaw = log.array("center"), log.array("dims"), log.array("yaw")
+    lim = sc.filter.limits
+    e_c = np.linalg.norm(center[-1, :2] - np.asarray(target.position))
+    e_d = np.abs(dims[-1] - np.asarray(target.dims))
+    e_theta = float(np.abs(np.angle(np.exp(1j * (yaw[-1] - target.yaw)))))
+    solve = np.asarray([t for t, s in zip(log.solve_time, log.status, strict=True)
+                        if s != "none"])
+    clearance = log.array("clearance")
+    rates = {"center": log.array("center_rate")[:, :2], "yaw": log.array("yaw_rate")}
+    overshoot = {
+        "dims_above_max": float(np.max(dims - np.asarray(lim.dims_max), initial=-np.inf)),
+        "dims_below_min": float(np.max(np.asarray(lim.dims_min) - dims, initial=-np.inf)),
+        "yaw_rate_above_max": float(np.max(np.abs(rates["yaw"])) - lim.yaw_rate_max),
+        "center_speed_above_max": float(np.max(np.abs(rates["center"])) - lim.center_speed_max),
+    }
+    finite = np.isfinite(clearance)
+    return {
+        "scenario": sc.name,
+        "shield": log.shield,
+        "min_clearance": float(np.min(clearance[finite])) if finite.any() else None,
+        "collided": bool(np.any(clearance[finite] < 0.0)),
+        "final_errors": {
+            "center": float(e_c),
+            "dims": float(np.max(e_d[:2])),
+            "yaw": e_theta,
+            "dz": float(e_d[2]),
+        },
+        "steps": len(log.time) - 1,
+        "sim_time": float(log.time[-1]),
+        "diverged": log.diverged,
+        "qp_time_median": float(np.median(solve)) if solve.size else None,
+        "qp_time_p99": float(np.percentile(solve, 99)) if solve.size else None,
+        "qp_status_counts": dict(Counter(s for s in log.status[1:] if s != "none")),
+        "limit_overshoot": overshoot,
+        "model_J": log.model.to_list(),
+    }
+
+
+def plot_run(log: RunLog, out_dir: Path) -> list[Path]:
+    """Figures like the paper's Figs. 4-8: top and side views, clearance, errors."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    from matplotlib.patches import Circle, Polygon
+
+    from dbb_gym.model.dbb import rotation_2d
+
+    sc = log.scenario
+    center, dims, yaw = log.array("center"), log.array("dims"), log.array("yaw")
+    grippers = log.array("grippers")
+    obstacles = log.array("obstacles")
+    t = log.array("time")
+    paths = []
+
+    fig, (top, side) = plt.subplots(2, 1, figsize=(10, 8.5), gridspec_kw={"height_ratios": [2, 1]})
+    start, goal = np.asarray(sc.start_position), np.asarray(sc.target.position)
+    top.plot([start[0], goal[0]], [start[1], goal[1]], "g--", lw=1, label="straight route")
+    for k in range(grippers.shape[1]):
+        top.plot(grippers[:, k, 0], grippers[:, k, 1], color="tab:orange", lw=0.8,
+                 label="gripper paths" if k == 0 else None)
+    for snap_t, nodes in log.snapshots:
+        k = int(np.argmin(np.abs(t - snap_t)))
+        corners = np.array([[-1, -1], [1, -1], [1, 1], [-1, 1]]) * dims[k, :2] / 2
+        poly = corners @ rotation_2d(yaw[k]).T + center[k, :2]
+        top.add_patch(Polygon(poly, closed=True, fill=False, ec="tab:blue", lw=0.8))
+        top.plot(nodes[:, 0], nodes[:, 1], ".", ms=1.5, color="tab:blue", alpha=0.5)
+        side.plot(nodes[:, 0], nodes[:, 2], ".", ms=1.5, color="tab:blue", alpha=0.5)
+        side.add_patch(plt.Rectangle((center[k, 0] - dims[k, 0] / 2, center[k, 2] - dims[k, 2] / 2),
+                                     dims[k, 0], dims[k, 2], fill=False, ec="tab:blue", lw=0.6))
+    for j, obstacle in enumerate(sc.obstacles):
+        traj = obstacles[:, j]
+        if not obstacle.is_static:
+            top.plot(traj[:, 0], traj[:, 1], ":", color="saddlebrown", lw=1)
+        for k in ([0, len(t) // 2, len(t) - 1] if not obstacle.is_static else [0]):
+            top.add_patch(Circle(traj[k, :2], obstacle.radius, color="saddlebrown", alpha=0.6))
+            top.add_patch(Circle(traj[k, :2], obstacle.safety_distance, fill=False,
+                                 ec="saddlebrown", ls="--", lw=0.8))
+            side.add_patch(Circle(traj[k, [0, 2]], obstacle.radius, color="saddlebrown",
+                                  alpha=0.6))
+    k_mid = len(t) // 3
+    top.add_patch(Circle(center[k_mid, :2], sc.sensing_range, fill=False, ec="tab:orange",
+                         ls="-.", lw=0.8, label="sensing range (t = %.0f s)" % t[k_mid]))
+    top.set_aspect("equal")
+    top.autoscale_view()
+    top.set_xlabel("x (m)")
+    top.set_ylabel("y (m)")
+    top.legend(fontsize=8, loc="upper left")
+    mode = "nominal + CBF-QP" if log.shield else "nominal only"
+    top.set_title(f"{sc.name}: {mode}, bounding boxes every snapshot")
+    side.set_aspect("equal")
+    side.autoscale_view()
+    side.set_xlabel("x (m)")
+    side.set_ylabel("z (m)")
+    side.set_title("side view")
+    fig.tight_layout()
+    paths.append(out_dir / "views.png")
+    fig.savefig(paths[-1], dpi=110)
+    plt.close(fig)
+
+    fig, (ax1, ax2) = plt.subplots(2, 1, figsize=(9, 6.5), sharex=True)
+    ax1.plot(t, log.array("sensed_clearance"), color="tab:blue")
+    ax1.axhline(0.0, color="k", lw=0.8)
+    ax1.set_ylabel("min node-obstacle\nclearance (m)")
+    ax1.set_title("minimum distance of the mesh nodes to the nearest sensed obstacle, minus radius")
+    from types import SimpleNamespace
+
+    state = SimpleNamespace(center=center, dims=dims, yaw=yaw)
+    e_c, e_d, e_theta = errors(state, sc.target)  # type: ignore[arg-type]
+    ax2.plot(t, 0.1 * e_c[:, 0], label="0.1 e_cx (m)")
+    ax2.plot(t, 0.1 * e_c[:, 1], label="0.1 e_cy (m)")
+    ax2.plot(t, e_d[:, 0], label="e_dx (m)")
+    ax2.plot(t, e_d[:, 1], label="e_dy (m)")
+    ax2.plot(t, e_d[:, 2], ":", label="e_dz (m, not steered)")
+    ax2.plot(t, e_theta, label="e_theta (rad)")
+    ax2.axhline(0.0, color="k", lw=0.8)
+    ax2.set_xlabel("time (s)")
+    ax2.set_ylabel("errors")
+    ax2.legend(fontsize=8, ncol=3)
+    fig.tight_layout()
+    paths.append(out_dir / "clearance_errors.png")
+    fig.savefig(paths[-1], dpi=110)
+    plt.close(fig)
+    return paths
+
+
+def reproduce(name: str, out_dir: Path, shield: bool = True, progress: bool = True) -> dict[str, Any]:
+    """Run a preset and write ``metrics.json`` and the figures into ``out_dir``."""
+    from dbb_gym.scenarios import preset
+
+    out_dir.mkdir(parents=True, exist_ok=True)
+    log = run_scenario(preset(name), shield=shield, progress=progress)
+    record = metrics(log)
+    (out_dir / "metrics.json").write_text(json.dumps(record, indent=2))
+    record["figures"] = [str(p) for p in plot_run(log, out_dir)]
+    return record

@@ -1,0 +1,187 @@
+"""The closed-loop plant of a transport task, batched: what every controller talks to.
+
+:class:`TransportCore` wires the simulator (:mod:`dbb_gym.sim`), the measured bounding
+box (:mod:`dbb_gym.model.bbox`), the obstacles and the robots' model together. Its input
+is the paper's control vector u (eq. 18); it turns u into gripper accelerations with
+eq. (9) and, for unicycle robots (Section V-D, DESIGN.md section 9), into saturated
+velocities through the look-ahead-point diffeomorphism. It knows nothing of Gymnasium:
+the environments and the ``reproduce`` command are thin layers over it.
+
+Measurements: the robots' (grippers') measured positions carry uniform planar noise of
+amplitude ``robot.position_noise`` (Section V-D: "random noise in the position of the
+robots"); the sheet's points are measured exactly. The rates of the DBB state are the backward differences of
+eqs. (6), (8), optionally low-pass filtered with time constant ``rate_time_constant``.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+from numpy.typing import NDArray
+
+from dbb_gym.model.bbox import BoundingBoxTracker, DBBState
+from dbb_gym.model.dbb import gripper_accelerations, rotation_2d
+from dbb_gym.scenarios import Scenario
+from dbb_gym.sim.obstacles import ObstacleField, clearance
+from dbb_gym.sim.sheet import SheetSim
+
+
+class TransportCore:
+    """B copies of one scenario's plant, stepped at once.
+
+    Args:
+        scenario: the task.
+        num_envs: batch size B.
+        seed: seed of the measurement noise.
+    """
+
+    def __init__(self, scenario: Scenario, num_envs: int = 1, seed: int | None = None) -> None:
+        self.scenario = scenario
+        self.num_envs = num_envs
+        self.dt = scenario.control_dt
+        self.grasp = scenario.grasp_layout()
+        self.sim = SheetSim(scenario.sheet, self.grasp, num_envs=num_envs, control_dt=self.dt)
+        self.obstacles = ObstacleField(scenario.obstacles, scenario.sensing_range)
+        self.radii = self.obstacles.radii
+        self.safety_distances = self.obstacles.safety_distances
+        self.tracker = BoundingBoxTracker(scenario.yaw_method, nominal_dims=scenario.sheet.size,
+                                          reference_yaw=scenario.start_yaw)
+        self.rng = np.random.default_rng(seed)
+        n = self.grasp.num_grippers
+        self.heading = np.zeros((num_envs, n))  # unicycle headings psi (rad)
+        self._grippers_measured = np.zeros((num_envs, n, 2))
+        self._state: DBBState | None = None
+        self.reset()
+
+    # ---------------------------------------------------------------- measurements
+    def _noisy(self, x: NDArray[np.float64]) -> NDArray[np.float64]:
+        amp = self.scenario.robot.position_noise
+        if amp == 0.0:
+            return np.asarray(x)
+        return np.asarray(x) + self.rng.uniform(-amp, amp, size=x.shape)
+
+    def _measure(self) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
+        return np.asarray(self.sim.nodes), self._noisy(self.sim.gripper_positions)
+
+    @property
+    def state(self) -> DBBState:
+        """The measured DBB state the controllers use."""
+        assert self._state is not None
+        return self._state
+
+    @property
+    def time(self) -> NDArray[np.float64]:
+        """``(B,)`` time since reset (s)."""
+        return self.sim.time
+
+    def obstacle_states(self) -> tuple[NDArray[np.float64], NDArray[np.float64], NDArray[np.bool_]]:
+        """Obstacle centres, velocities ``(B, K, 3)`` and the sensed mask ``(B, K)``."""
+        pos, vel = self.obstacles.states(self.sim.time)
+        sensed = self.obstacles.sensed(pos, self.sim.gripper_positions,
+                                       self.scenario.sheet.gripper_height)
+        return pos, vel, sensed
+
+    def clearance(self) -> NDArray[np.float64]:
+        """``(B,)`` min over nodes and obstacles of ``|node - q| - rho`` (m; true positions)."""
+        pos, _ = self.obstacles.states(self.sim.time)
+        return clearance(self.sim.nodes, pos, self.radii)
+
+    # ---------------------------------------------------------------- reset / step
+    def reset(self, env_mask: NDArray[np.bool_] | None = None) -> DBBState:
+        """Put the selected environments back to the scenario's start, at rest."""
+        b = self.num_envs
+        mask = np.ones(b, bool) if env_mask is None else np.asarray(env_mask, bool)
+        sc = self.scenario
+        self.sim.reset(np.tile(sc.start_position, (b, 1)), np.full(b, sc.start_yaw), mask)
+        # Unicycles start facing the sheet's x axis.
+        self.heading[mask] = sc.start_yaw
+        nodes, grippers = self._measure()
+        if mask.all():
+            self._grippers_measured = grippers
+        else:
+            self._grippers_measured[mask] = grippers[mask]
+        state = self.tracker.reset(nodes, grippers, env_mask=mask)
+        self._state = state
+        return state
+
+    def step(self, u: NDArray[np.float64]) -> DBBState:
+        """Apply u ``(B, 5)`` for one control period; returns the new measured state."""
+        state = self.state
+        acc = gripper_accelerations(self._grippers_measured, self.sim.gripper_velocities, state.center,
+                                    state.center_rate, state.yaw, state.yaw_rate, u)
+        if self.scenario.robot.kind == "unicycle":
+            acc = self._unicycle(acc)
+        self.sim.step(acc)
+        nodes, grippers = self._measure()
+        self._grippers_measured = grippers
+        raw = self.tracker.update(nodes, grippers, self.dt)
+        self._state = self._rates(raw, state, grippers)
+        return self._state
+
+    def _rates(self, raw: DBBState, previous: DBBState,
+               grippers: NDArray[np.float64]) -> DBBState:
+        """Apply the scenario's rate source and low-pass filter to the raw differences."""
+        sc = self.scenario
+        center_rate, dims_rate, yaw_rate = raw.center_rate, raw.dims_rate, raw.yaw_rate
+        if sc.rate_source == "grasp":
+            center_rate, dims_rate = center_rate.copy(), dims_rate.copy()
+            center_rate[:, :2], dims_rate[:, :2], yaw_rate = grasp_rates(
+                grippers[..., :2], self.sim.gripper_velocities, raw.center, raw.yaw)
+        tau = sc.rate_time_constant
+        if tau == 0.0:
+            return DBBState(raw.center, raw.dims, raw.yaw, center_rate, dims_rate, yaw_rate)
+        k = self.dt / (tau + self.dt)
+        return DBBState(
+            raw.center, raw.dims, raw.yaw,
+            previous.center_rate + k * (center_rate - previous.center_rate),
+            previous.dims_rate + k * (dims_rate - previous.dims_rate),
+            previous.yaw_rate + k * (yaw_rate - previous.yaw_rate),
+        )
+
+    def _unicycle(self, acc: NDArray[np.float64]) -> NDArray[np.float64]:
+        """Realise the accelerations with unicycles (DESIGN.md section 9).
+
+        The commanded velocity of each gripper is its current velocity plus ``acc dt``; the
+        look-ahead point at distance l (the gripper) maps it to ``(v, omega)``:
+        ``v = [cos psi, sin psi] . v_d``, ``omega = [-sin psi, cos psi] . v_d / l``; v is
+        saturated at ``max_speed``. The point's resulting velocity is what the simulator
+        integrates (as a constant acceleration over the period); integrating from the
+        achieved velocity, not the commanded one, avoids wind-up under saturation.
+        """
+        robot = self.scenario.robot
+        v_des = self.sim.gripper_velocities + acc * self.dt
+        c, s = np.cos(self.heading), np.sin(self.heading)
+        v = np.clip(c * v_des[..., 0] + s * v_des[..., 1], -robot.max_speed, robot.max_speed)
+        omega = (-s * v_des[..., 0] + c * v_des[..., 1]) / robot.lookahead
+        l_omega = robot.lookahead * omega
+        v_point = np.stack([v * c - l_omega * s, v * s + l_omega * c], axis=-1)
+        self.heading = self.heading + omega * self.dt
+        return (v_point - self.sim.gripper_velocities) / self.dt
+
+
+def grasp_rates(
+    positions: NDArray[np.float64], velocities: NDArray[np.float64], center: NDArray[np.float64],
+    yaw: NDArray[np.float64], tolerance: float = 1e-3,
+) -> tuple[NDArray[np.float64], NDArray[np.float64], NDArray[np.float64]]:
+    """c'_xy ``(B, 2)``, d'_xy ``(B, 2)`` and theta' ``(B,)`` from the robots' own motion.
+
+    theta' is the least-squares angular velocity of the grippers about their centroid
+    p_g, ``sum (r_i x v_i) / sum |r_i|^2`` (r_i, v_i relative to p_g and its velocity v_g);
+    ``c' = v_g + theta' x (c - p_g)``; d'_x (d'_y) is the velocity, relative to the
+    rotating BB frame, of the grippers at the largest BB x (y) coordinate minus that of
+    the grippers at the smallest (those within ``tolerance`` m of the extreme averaged).
+    """
+    R = rotation_2d(yaw)
+    p_g, v_g = positions.mean(axis=1), velocities.mean(axis=1)
+    r, v = positions - p_g[:, None], velocities - v_g[:, None]
+    yaw_rate = (np.sum(r[..., 0] * v[..., 1] - r[..., 1] * v[..., 0], axis=1)
+                / np.sum(r * r, axis=(1, 2)))
+    arm = center[:, :2] - p_g
+    center_rate = v_g + yaw_rate[:, None] * np.stack([-arm[:, 1], arm[:, 0]], axis=1)
+    p_bb = np.einsum("bji,bnj->bni", R, positions - center[:, None, :2])
+    v_bb = np.einsum("bji,bnj->bni", R, velocities - center_rate[:, None])
+    v_bb -= yaw_rate[:, None, None] * np.stack([-p_bb[..., 1], p_bb[..., 0]], axis=-1)
+    hi = p_bb >= p_bb.max(axis=1, keepdims=True) - tolerance
+    lo = p_bb <= p_bb.min(axis=1, keepdims=True) + tolerance
+    dims_rate = (np.sum(v_bb * hi, axis=1) / hi.sum(axis=1)
+                 - np.sum(v_bb * lo, axis=1) / lo.sum(axis=1))
+    return center_rate, dims_rate, yaw_rate
