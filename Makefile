@@ -1,14 +1,15 @@
 # Shortcuts for the README's commands.
 VENV ?= .venv
+PIP_QUIET ?=
 PY := $(VENV)/bin/python
 
 .PHONY: setup main test lint typecheck bench figures
 
 setup:
 	python3 -m venv $(VENV)
-	$(PY) -m pip install --upgrade pip
-	$(PY) -m pip install torch==2.13.0
-	$(PY) -m pip install -e ".[all]"
+	$(PY) -m pip install $(PIP_QUIET) --upgrade pip
+	$(PY) -m pip install $(PIP_QUIET) torch==2.13.0
+	$(PY) -m pip install $(PIP_QUIET) -e ".[all]"
 
 main: setup
 	$(VENV)/bin/dbb-gym identify --configuration 1 --samples 7 --json out/identify.json
@@ -29,3 +30,8 @@ bench:
 figures:
 	$(VENV)/bin/dbb-gym observability --out docs/observability
 	$(VENV)/bin/dbb-gym yaw-study --out docs/yaw
+	for s in static dynamic realistic; do \
+		$(VENV)/bin/dbb-gym reproduce $$s --out docs/reproduce/$$s --quiet; \
+		$(VENV)/bin/dbb-gym reproduce $$s --out docs/reproduce/$$s-no-shield --no-shield --quiet; \
+	done
+	$(VENV)/bin/dbb-gym bench --json docs/bench.json

@@ -53,9 +53,44 @@ def physics_step_rates(
     return rows
 
 
+def qp_times(duration: float = 150.0) -> list[dict[str, Any]]:
+    """CBF-QP filter time per step along the shielded ``static`` run (L = 488, J = 3).
+
+    Rows: every step with at least one obstacle sensed (all 488 x J rows assembled and
+    checked), and the subset where u_n violated a row so OSQP was solved. Times include
+    assembling the rows.
+    """
+    from dbb_gym.analysis.reproduce import run_scenario
+    from dbb_gym.scenarios import preset
+
+    sc = preset("static").replace(duration=duration)
+    log = run_scenario(sc)
+    pos = log.array("obstacles")  # (T, K, 3)
+    grippers = log.array("grippers")
+    gaps = np.linalg.norm(pos[:, :, None, :2] - grippers[:, None, :, :], axis=-1).min(axis=2)
+    sensed = (gaps - np.array([o.radius for o in sc.obstacles]) <= sc.sensing_range).any(axis=1)
+    times = log.array("solve_time")[1:]
+    corrected = np.linalg.norm(log.array("u")[1:] - log.array("u_nominal")[1:], axis=1) > 1e-12
+    rows = []
+    for label, sel in (("steps with obstacles sensed", sensed[:-1]),
+                       ("steps where OSQP solved", sensed[:-1] & corrected)):
+        t = times[sel]
+        rows.append({"benchmark": f"CBF-QP, L = 488, J = 3: {label}", "batch": 1,
+                     "steps": int(sel.sum()),
+                     "median_ms": float(np.median(t) * 1e3) if t.size else float("nan"),
+                     "p99_ms": float(np.percentile(t, 99) * 1e3) if t.size else float("nan")})
+    return rows
+
+
 def run_benchmarks(repeats: int = 5) -> list[dict[str, Any]]:
     """All benchmarks, as rows of a table."""
-    return physics_step_rates(repeats=repeats)
+    return physics_step_rates(repeats=repeats) + qp_times()
+
+
+def _cell(value: Any) -> str:
+    if isinstance(value, float):
+        return f"{value:,.0f}" if abs(value) >= 100 else f"{value:.3f}"
+    return str(value)
 
 
 def format_rows(rows: list[dict[str, Any]]) -> str:
@@ -63,7 +98,6 @@ def format_rows(rows: list[dict[str, Any]]) -> str:
     keys = list(dict.fromkeys(k for row in rows for k in row))
     lines = ["| " + " | ".join(keys) + " |", "|" + "---|" * len(keys)]
     for row in rows:
-        cells = [f"{row[k]:,.0f}" if isinstance(row.get(k), float) else str(row.get(k, ""))
-                 for k in keys]
+        cells = [_cell(row.get(k, "")) for k in keys]
         lines.append("| " + " | ".join(cells) + " |")
     return "\n".join(lines)

@@ -4,6 +4,7 @@ Subcommands:
 
 ``identify``       identify the DBB model of one Section V-A configuration (JSON + summary)
 ``observability``  reproduce Figures 2 and 3 of Section V-A (PNG + data)
+``reproduce``      the paper's method on a Section V scenario (metrics.json + figures)
 ``yaw-study``      compare the bounding-box yaw estimators on the simulated sheet
 ``bench``          speed of the hot paths (medians)
 """
@@ -50,6 +51,24 @@ def _observability(args: argparse.Namespace) -> int:
     print(summarize_study(result))
     for path in paths:
         print(f"wrote {path}")
+    return 0
+
+
+def _reproduce(args: argparse.Namespace) -> int:
+    from dbb_gym.analysis.reproduce import reproduce
+
+    record = reproduce(args.scenario, Path(args.out), shield=not args.no_shield,
+                       progress=not args.quiet)
+    errors = record["final_errors"]
+    print(f"{args.scenario} ({'nominal only' if args.no_shield else 'nominal + CBF-QP'}): "
+          f"min clearance {record['min_clearance']:+.3f} m, collided {record['collided']}, "
+          f"diverged {record['diverged']}")
+    print(f"final errors: centre {errors['center']:.3f} m, dims {errors['dims']:.3f} m, "
+          f"yaw {errors['yaw']:.4f} rad, dz {errors['dz']:.3f} m (not steered)")
+    if record["qp_time_median"] is not None:
+        print(f"QP time median {1e3 * record['qp_time_median']:.3f} ms, p99 "
+              f"{1e3 * record['qp_time_p99']:.3f} ms; statuses {record['qp_status_counts']}")
+    print(f"wrote {args.out}/metrics.json and " + ", ".join(record["figures"]))
     return 0
 
 
@@ -107,6 +126,13 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--quiet", action="store_true", help="no progress bars")
     p.set_defaults(func=_observability)
+
+    p = sub.add_parser("reproduce", help="run the paper's method on a Section V scenario")
+    p.add_argument("scenario", choices=("static", "dynamic", "realistic"))
+    p.add_argument("--out", required=True, help="output folder")
+    p.add_argument("--no-shield", action="store_true", help="nominal controllers alone")
+    p.add_argument("--quiet", action="store_true", help="no progress bar")
+    p.set_defaults(func=_reproduce)
 
     p = sub.add_parser("yaw-study", help="compare the yaw estimators (DESIGN.md 3, 11)")
     p.add_argument("--out", default="out/yaw", help="output folder")

@@ -239,7 +239,7 @@ def _static() -> Scenario:
         ),
         sensing_range=4.0,
         gains=GAIN_PRESETS["static"],
-        filter=FilterConfig(alpha=10.0, class_k=ClassK("linear", 0.5)),
+        filter=FilterConfig(alpha=10.0, class_k=ClassK("linear", 0.5), limit_horizon=0.5),
         rate_source="grasp",
         duration=300.0,
     )
@@ -261,7 +261,7 @@ def _dynamic() -> Scenario:
             Obstacle((9.6, 4.6, 1.2), radius=0.40, safety_distance=0.65),
         ),
         gains=GAIN_PRESETS["dynamic"],
-        filter=FilterConfig(alpha=15.0, class_k=ClassK("linear", 0.5)),
+        filter=FilterConfig(alpha=15.0, class_k=ClassK("linear", 0.5), limit_horizon=0.5),
         rate_source="grasp",
         duration=300.0,
     )

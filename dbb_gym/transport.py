@@ -9,8 +9,9 @@ the environments and the ``reproduce`` command are thin layers over it.
 
 Measurements: the robots' (grippers') measured positions carry uniform planar noise of
 amplitude ``robot.position_noise`` (Section V-D: "random noise in the position of the
-robots"); the sheet's points are measured exactly. The rates of the DBB state are the backward differences of
-eqs. (6), (8), optionally low-pass filtered with time constant ``rate_time_constant``.
+robots"); the sheet's points are measured exactly. The rates of the DBB state are the
+backward differences of eqs. (6), (8) or the robots' own rates (``rate_source``),
+optionally low-pass filtered with time constant ``rate_time_constant``.
 """
 
 from __future__ import annotations
@@ -106,8 +107,9 @@ class TransportCore:
     def step(self, u: NDArray[np.float64]) -> DBBState:
         """Apply u ``(B, 5)`` for one control period; returns the new measured state."""
         state = self.state
-        acc = gripper_accelerations(self._grippers_measured, self.sim.gripper_velocities, state.center,
-                                    state.center_rate, state.yaw, state.yaw_rate, u)
+        acc = gripper_accelerations(self._grippers_measured, self.sim.gripper_velocities,
+                                    state.center, state.center_rate, state.yaw,
+                                    state.yaw_rate, u)
         if self.scenario.robot.kind == "unicycle":
             acc = self._unicycle(acc)
         self.sim.step(acc)

@@ -59,10 +59,14 @@ def run_scenario(
     scenario: Scenario,
     shield: bool = True,
     model: DBBModel | None = None,
-    snapshot_every: float = 10.0,
+    snapshot_every: float | None = None,
     progress: bool = False,
 ) -> RunLog:
-    """Run the paper's method on one scenario (see the module docstring)."""
+    """Run the paper's method on one scenario (see the module docstring).
+
+    ``snapshot_every`` (s) sets how often the mesh is stored for the figures (default: a
+    twelfth of the duration).
+    """
     if model is None:
         model = identify_model(scenario.sheet, scenario.grasp_layout(),
                                scenario.identification_samples,
@@ -71,6 +75,7 @@ def run_scenario(
     controller = NominalController(scenario.gains)
     shield_filter = CBFQPFilter(model, scenario.filter) if shield else None
     log = RunLog(scenario, shield, model)
+    snapshot_every = snapshot_every or scenario.duration / 12
     every = max(1, int(round(snapshot_every / scenario.control_dt)))
     steps = range(scenario.num_steps)
     if progress:
@@ -137,9 +142,14 @@ def metrics(log: RunLog) -> dict[str, Any]:
         "dims_below_min": float(np.max(np.asarray(lim.dims_min) - dims, initial=-np.inf)),
         "yaw_rate_above_max": float(np.max(np.abs(rates["yaw"])) - lim.yaw_rate_max),
         "center_speed_above_max": float(np.max(np.abs(rates["center"])) - lim.center_speed_max),
+        # The same bound on the mesh box's own finite-difference speed (includes swing).
+        "mesh_center_speed_above_max": float(
+            np.max(np.abs(np.diff(center[:, :2], axis=0))) / sc.control_dt
+            - lim.center_speed_max),
     }
     finite = np.isfinite(clearance)
     return {
+        "longest_stall": longest_stall(log),
         "scenario": sc.name,
         "shield": log.shield,
         "min_clearance": float(np.min(clearance[finite])) if finite.any() else None,
@@ -159,6 +169,32 @@ def metrics(log: RunLog) -> dict[str, Any]:
         "limit_overshoot": overshoot,
         "model_J": log.model.to_list(),
     }
+
+
+def longest_stall(log: RunLog, window: float = 10.0, distance: float = 0.025,
+                  far: float = 0.25) -> float:
+    """Longest time (s) the box stayed put away from its target: a CBF-QP deadlock.
+
+    A step counts as stalled when, over the preceding ``window`` seconds, the centre moved
+    less than ``distance`` and was still more than ``far`` from the target, both in units
+    of the sheet's shorter side (0.05 m and 0.5 m for the 2 x 3 m sheet; DESIGN.md
+    section 11). Reported, not resolved: the paper does not discuss it.
+    """
+    sc = log.scenario
+    side = min(sc.sheet.size)
+    distance, far = distance * side, far * side
+    center = log.array("center")[:, :2]
+    lag = int(round(window / sc.control_dt))
+    if center.shape[0] <= lag:
+        return 0.0
+    moved = np.linalg.norm(center[lag:] - center[:-lag], axis=1)
+    away = np.linalg.norm(center[lag:] - np.asarray(sc.target.position), axis=1) > far
+    stalled = (moved < distance) & away
+    best = run = 0
+    for flag in stalled:
+        run = run + 1 if flag else 0
+        best = max(best, run)
+    return float(best * sc.control_dt + (window if best else 0.0))
 
 
 def plot_run(log: RunLog, out_dir: Path) -> list[Path]:
@@ -198,23 +234,30 @@ def plot_run(log: RunLog, out_dir: Path) -> list[Path]:
         if not obstacle.is_static:
             top.plot(traj[:, 0], traj[:, 1], ":", color="saddlebrown", lw=1)
         for k in ([0, len(t) // 2, len(t) - 1] if not obstacle.is_static else [0]):
-            top.add_patch(Circle(traj[k, :2], obstacle.radius, color="saddlebrown", alpha=0.6))
-            top.add_patch(Circle(traj[k, :2], obstacle.safety_distance, fill=False,
-                                 ec="saddlebrown", ls="--", lw=0.8))
-            side.add_patch(Circle(traj[k, [0, 2]], obstacle.radius, color="saddlebrown",
-                                  alpha=0.6))
+            xy, xz = (float(traj[k, 0]), float(traj[k, 1])), (float(traj[k, 0]), float(traj[k, 2]))
+            top.add_patch(Circle(xy, obstacle.radius, color="saddlebrown", alpha=0.6))
+            top.add_patch(Circle(xy, obstacle.safety_distance, fill=False, ec="saddlebrown",
+                                 ls="--", lw=0.8))
+            side.add_patch(Circle(xz, obstacle.radius, color="saddlebrown", alpha=0.6))
     k_mid = len(t) // 3
-    top.add_patch(Circle(center[k_mid, :2], sc.sensing_range, fill=False, ec="tab:orange",
-                         ls="-.", lw=0.8, label="sensing range (t = %.0f s)" % t[k_mid]))
+    top.add_patch(Circle((float(center[k_mid, 0]), float(center[k_mid, 1])), sc.sensing_range,
+                         fill=False, ec="tab:orange", ls="-.", lw=0.8,
+                         label=f"sensing range (t = {t[k_mid]:.0f} s)"))
     top.set_aspect("equal")
-    top.autoscale_view()
+    pts = np.concatenate([grippers.reshape(-1, 2), obstacles[..., :2].reshape(-1, 2),
+                          center[:, :2]])
+    lo, hi = pts.min(axis=0), pts.max(axis=0)
+    pad = 0.15 * float(np.max(hi - lo)) + 0.1
+    top.set_xlim(lo[0] - pad, hi[0] + pad)
+    top.set_ylim(lo[1] - pad, hi[1] + pad)
     top.set_xlabel("x (m)")
     top.set_ylabel("y (m)")
     top.legend(fontsize=8, loc="upper left")
     mode = "nominal + CBF-QP" if log.shield else "nominal only"
     top.set_title(f"{sc.name}: {mode}, bounding boxes every snapshot")
     side.set_aspect("equal")
-    side.autoscale_view()
+    side.set_xlim(lo[0] - pad, hi[0] + pad)
+    side.set_ylim(0.0, sc.sheet.gripper_height + 0.1 * pad)
     side.set_xlabel("x (m)")
     side.set_ylabel("z (m)")
     side.set_title("side view")
@@ -249,7 +292,9 @@ def plot_run(log: RunLog, out_dir: Path) -> list[Path]:
     return paths
 
 
-def reproduce(name: str, out_dir: Path, shield: bool = True, progress: bool = True) -> dict[str, Any]:
+def reproduce(
+    name: str, out_dir: Path, shield: bool = True, progress: bool = True
+) -> dict[str, Any]:
     """Run a preset and write ``metrics.json`` and the figures into ``out_dir``."""
     from dbb_gym.scenarios import preset
 

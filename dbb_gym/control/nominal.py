@@ -67,8 +67,8 @@ class Target:
     yaw: float = 0.0
 
     def __post_init__(self) -> None:
-        object.__setattr__(self, "position",
-                           tuple(check.finite_array("target.position", self.position, (2,)).tolist()))
+        position = check.finite_array("target.position", self.position, (2,))
+        object.__setattr__(self, "position", tuple(position.tolist()))
         dims = check.finite_array("target.dims", self.dims, (3,))
         if np.any(dims <= 0):
             raise ValueError(f"target.dims must be > 0, got {dims.tolist()}")

@@ -354,8 +354,10 @@ def identify_model(
     tolerance: float = 1e-3,
     protocol: MeasurementProtocol | None = None,
 ) -> Identification:
-    """The paper's identification: choose S inputs maximising ``index`` over a random pool
-    (Algorithm 1), measure only those S in the simulator, fit J (eq. 12).
+    """The paper's identification of J from an index-maximising design of S inputs.
+
+    Choose S inputs maximising ``index`` over a random pool (Algorithm 1), measure only
+    those S in the simulator, fit J by least squares (eq. 12).
 
     ``deformation_max`` defaults to 0.2 x the sheet's shorter side per s^2 (0.4 m/s^2 for
     the 2 x 3 m sheet), so that a 1 s window deforms any sheet by the same fraction.

@@ -15,15 +15,17 @@ Departures from the paper, each for a reason (DESIGN.md section 8):
   until the solution satisfies every row. The result is the QP over all rows, with a
   workspace of fixed size that is set up once, updated and warm-started.
 * Infeasibility is handled, never raised: if the hard QP has no solution (or a row with
-  zero gradient is violated, e.g. at rest inside D), a relaxed QP adds two slacks (one
-  shared by the CBF rows, one by the limit rows) with a heavy quadratic and linear
-  penalty; if that fails too, a braking input (decelerating c, d and theta) is returned.
-  No solution whose OSQP status is not "solved" is ever applied.
+  zero gradient is violated, e.g. at rest inside D), a relaxed QP adds two slacks, one
+  shared by the CBF rows (in the units of the unnormalised rows, h') and one by the limit
+  rows, with a squared penalty ``slack_penalty``; if that fails too, a braking input
+  (decelerating c, d and theta) is returned. No solution whose OSQP status is not
+  "solved" is ever applied.
 
-Each call reports, per environment, a :class:`FilterResult`:
-``status`` ("optimal" | "relaxed" | "fallback"), ``slack`` (largest slack used, in
-normalised row units), ``correction`` (``|u_safe - u_nominal|_2``), ``active`` (CBF and
-limit rows active at the solution) and ``solve_time`` (s, row assembly and solves).
+Each call reports, per environment, a :class:`FilterResult`: ``status`` ("optimal" |
+"relaxed" | "fallback"), ``slack`` (largest slack used: h' units for the CBF rows, the
+row's own units, m/s^2 or rad/s^2, for the limit rows), ``correction``
+(``|u_safe - u_nominal|_2``), ``active`` (CBF and limit rows active at the solution) and
+``solve_time`` (s, row assembly and solves).
 """
 
 from __future__ import annotations
@@ -92,7 +94,7 @@ class FilterConfig:
         form: CBF derivative, ``"exact"`` or ``"paper"`` (:mod:`dbb_gym.safety.cbf`).
         limit_horizon: dt of eqs. (34)-(35) (s); ``None``: the control period.
         working_set: CBF rows held in the QP at once (screening).
-        slack_penalty: weight of the slacks in the relaxed QP.
+        slack_penalty: weight rho of the squared slacks in the relaxed QP.
     """
 
     alpha: float = 10.0
@@ -105,7 +107,7 @@ class FilterConfig:
     form: str = "exact"
     limit_horizon: float | None = None
     working_set: int = 32
-    slack_penalty: float = 1e3
+    slack_penalty: float = 100.0
 
     def __post_init__(self) -> None:
         check.positive("alpha", self.alpha)
@@ -189,6 +191,8 @@ class CBFQPFilter:
         J_ext = model.extended_matrix
         self._limit_matrix = np.zeros((6, 5))
         self._limit_matrix[:4] = J_ext[:4]  # d'' (3 rows), theta'' (1 row)
+        self._dims_min_scaled = 2.0 * np.asarray(self.config.limits.dims_min)
+        self._dims_max_scaled = 2.0 * np.asarray(self.config.limits.dims_max)
 
     @property
     def num_points(self) -> int:
@@ -276,14 +280,15 @@ class CBFQPFilter:
         """Rows of eqs. (34)-(35), ``lo <= A u <= hi``, with the frame fix for c'."""
         lim, h = self.config.limits, self.config.limit_horizon or dt
         A = self._limit_matrix.copy()
-        A[4:, 3:] = rotation_2d(yaw)  # world c'' = R [u4, u5]
-        d, dd = np.asarray(dims), np.asarray(dims_rate)
-        lo = np.r_[2.0 * ((np.asarray(lim.dims_min) - d) / h**2 - dd / h),
-                   (-lim.yaw_rate_max - yaw_rate) / h,
-                   (-lim.center_speed_max - np.asarray(center_rate)[:2]) / h]
-        hi = np.r_[2.0 * ((np.asarray(lim.dims_max) - d) / h**2 - dd / h),
-                   (lim.yaw_rate_max - yaw_rate) / h,
-                   (lim.center_speed_max - np.asarray(center_rate)[:2]) / h]
+        c, s = np.cos(yaw), np.sin(yaw)
+        A[4, 3], A[4, 4], A[5, 3], A[5, 4] = c, -s, s, c  # world c'' = R [u4, u5]
+        lo, hi = np.empty(6), np.empty(6)
+        drift = 2.0 * (np.asarray(dims) / h**2 + np.asarray(dims_rate) / h)
+        lo[:3] = self._dims_min_scaled / h**2 - drift
+        hi[:3] = self._dims_max_scaled / h**2 - drift
+        lo[3], hi[3] = (-lim.yaw_rate_max - yaw_rate) / h, (lim.yaw_rate_max - yaw_rate) / h
+        speed = np.asarray(center_rate)[:2]
+        lo[4:], hi[4:] = (-lim.center_speed_max - speed) / h, (lim.center_speed_max - speed) / h
         return A, lo, hi
 
     def braking_input(
@@ -312,12 +317,13 @@ class CBFQPFilter:
         cfg = self.config
         a, b, _ = self.constraint_rows(center, dims, yaw, center_rate, dims_rate, yaw_rate,
                                        q, qd, D)
-        norm = np.linalg.norm(a, axis=1)
+        norm = np.sqrt(np.einsum("ij,ij->i", a, a))
         flat = norm < 1e-9
         stuck = float(np.max(-b[flat], initial=0.0))  # violated rows no input can change
-        a, b = a[~flat] / norm[~flat, None], b[~flat] / norm[~flat]
+        norm = norm[~flat]
+        a, b = a[~flat] / norm[:, None], b[~flat] / norm
         reachable = cfg.alpha * np.abs(a).sum(axis=1) > b  # prune rows inactive on the box
-        a, b = a[reachable], b[reachable]
+        a, b, norm = a[reachable], b[reachable], norm[reachable]
         A_lim, lo, hi = self.limit_rows(dims, yaw, center_rate, dims_rate, yaw_rate, dt)
         hard, relaxed = self._workspace(env_index)
         u: NDArray[np.float64] | None = None
@@ -325,11 +331,11 @@ class CBFQPFilter:
             if self._feasible(u_nominal, a, b, A_lim, lo, hi):
                 u = np.array(u_nominal, dtype=np.float64)  # zero cost: u_n is the optimum
             else:
-                u = self._screened(hard, a, b, A_lim, lo, hi, u_nominal, relax=False)
+                u = self._screened(hard, a, b, norm, A_lim, lo, hi, u_nominal, relax=False)
         status, slack = "optimal", 0.0
         if u is None:
             status = "relaxed"
-            x = self._screened(relaxed, a, b, A_lim, lo, hi, u_nominal, relax=True)
+            x = self._screened(relaxed, a, b, norm, A_lim, lo, hi, u_nominal, relax=True)
             if x is None:
                 status = "fallback"
                 u = self.braking_input(yaw, center_rate, dims_rate, yaw_rate, dt)
@@ -353,25 +359,33 @@ class CBFQPFilter:
 
     def _screened(
         self, ws: _Workspace, a: NDArray[np.float64], b: NDArray[np.float64],
-        A_lim: NDArray[np.float64], lo: NDArray[np.float64], hi: NDArray[np.float64],
-        u_nominal: NDArray[np.float64], relax: bool, max_rounds: int = 8,
+        norm: NDArray[np.float64], A_lim: NDArray[np.float64], lo: NDArray[np.float64],
+        hi: NDArray[np.float64], u_nominal: NDArray[np.float64], relax: bool,
+        max_rounds: int = 8,
     ) -> NDArray[np.float64] | None:
-        """Solve the QP over all rows with a fixed working set of CBF rows (screening)."""
+        """Solve the QP over all rows with a fixed working set of CBF rows (screening).
+
+        ``a``, ``b`` are the normalised CBF rows and ``norm`` their original gradient norms.
+        In the relaxed QP the CBF slack enters each normalised row as ``slack / norm``,
+        i.e. in the units of the unnormalised row (h'): a row that no reasonable input
+        can fix (nearly flat, as at rest inside D) is then relaxed cheaply instead of
+        driving u to the corners of the box.
+        """
         cfg = self.config
         K, alpha = cfg.working_set, cfg.alpha
         n = 7 if relax else 5
         w = 2.0 * np.asarray(cfg.weights)
         q = np.zeros(n)
         q[:5] = -w * u_nominal
-        if relax:
-            q[5:] = cfg.slack_penalty
         working = np.argsort(b - a @ u_nominal)[:K]  # most violated (or nearest) first
         for _ in range(max_rounds):
-            A, low, high = self._assemble(a[working], b[working], A_lim, lo, hi, n, K, alpha)
+            A, low, high = self._assemble(a[working], b[working], norm[working], A_lim, lo, hi,
+                                          n, K, alpha)
             x = ws.solve(q, A, low, high)
             if x is None:
                 return None
-            u, slack_c = x[:5], (x[5] if relax else 0.0)
+            u = x[:5]
+            slack_c = x[5] / norm if relax else 0.0
             if np.any(np.abs(u) > alpha + _FEASIBILITY_TOL):
                 return None
             if not relax:
@@ -390,8 +404,9 @@ class CBFQPFilter:
 
     @staticmethod
     def _assemble(
-        a: NDArray[np.float64], b: NDArray[np.float64], A_lim: NDArray[np.float64],
-        lo: NDArray[np.float64], hi: NDArray[np.float64], n: int, K: int, alpha: float,
+        a: NDArray[np.float64], b: NDArray[np.float64], norm: NDArray[np.float64],
+        A_lim: NDArray[np.float64], lo: NDArray[np.float64], hi: NDArray[np.float64],
+        n: int, K: int, alpha: float,
     ) -> tuple[NDArray[np.float64], NDArray[np.float64], NDArray[np.float64]]:
         """Constraint matrix and bounds of the hard (n = 5) or relaxed (n = 7) QP."""
         relax = n == 7
@@ -402,7 +417,7 @@ class CBFQPFilter:
         A[:r, :5] = a
         high[:r] = b
         if relax:
-            A[:r, 5] = -1.0
+            A[:r, 5] = -1.0 / norm
             A[K:K + 6, :5], A[K:K + 6, 6], low[K:K + 6] = A_lim, 1.0, lo
             A[K + 6:K + 12, :5], A[K + 6:K + 12, 6], high[K + 6:K + 12] = A_lim, -1.0, hi
             row = K + 12

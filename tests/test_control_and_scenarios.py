@@ -1,0 +1,109 @@
+import json
+import pickle
+
+import numpy as np
+import pytest
+
+from dbb_gym.control.nominal import NominalController, NominalGains, Target
+from dbb_gym.model.bbox import DBBState
+from dbb_gym.model.dbb import rotation_2d
+from dbb_gym.scenarios import PRESET_NAMES, preset, scenario_from_dict
+from dbb_gym.transport import TransportCore, grasp_rates
+
+
+def test_nominal_controller_worked_value():
+    """Eqs. (15)-(17) by hand for one state."""
+    g = NominalGains(k1d=0.4, k2d=1.0, k1r=1.0, k2r=2.5, k1t=0.01, k2t=0.3)
+    yaw = 0.5
+    state = DBBState(center=np.array([[1.0, 2.0, 1.2]]), dims=np.array([[2.2, 2.9, 0.9]]),
+                     yaw=np.array([yaw]), center_rate=np.array([[0.1, -0.2, 0.0]]),
+                     dims_rate=np.array([[0.05, 0.0, 0.3]]), yaw_rate=np.array([0.1]))
+    target = Target(position=(12.0, 5.0), dims=(2.0, 3.0, 0.95), yaw=-np.pi + 0.1)
+    u = NominalController(g)(state, target)[0]
+    assert u[0] == pytest.approx(-0.4 * 0.2 - 1.0 * 0.05)
+    assert u[1] == pytest.approx(-0.4 * -0.1)
+    e_theta = yaw - (-np.pi + 0.1) - 2 * np.pi  # wrapped to (-pi, pi]
+    assert u[2] == pytest.approx(-1.0 * e_theta - 2.5 * 0.1)
+    world = -0.01 * np.array([-11.0, -3.0]) - 0.3 * np.array([0.1, -0.2])
+    np.testing.assert_allclose(u[3:], rotation_2d(yaw).T @ world)
+
+
+def test_gain_presets_are_the_papers():
+    assert NominalGains.preset("dynamic") == NominalGains(1.0, 2.0, 1.5, 3.0, 0.01, 0.3)
+    assert NominalGains.preset("realistic").k1t == 0.0005
+    with pytest.raises(ValueError, match="k2r must be a finite number > 0"):
+        NominalGains(k2r=0.0)
+
+
+def test_grasp_rates_of_a_rigid_motion(rng):
+    body = rng.uniform(-1, 1, (5, 2))
+    yaw, w, v, c = 0.3, 0.4, np.array([0.2, -0.1]), np.array([1.0, 2.0])
+    R = rotation_2d(yaw)
+    pos = c + body @ R.T
+    vel = v + w * (pos - c) @ np.array([[0, 1], [-1, 0]])  # v + w x (p - c)
+    center_rate, dims_rate, yaw_rate = grasp_rates(pos[None], vel[None], np.r_[c, 1.0][None],
+                                                   np.array([yaw]))
+    np.testing.assert_allclose(yaw_rate, [w])
+    np.testing.assert_allclose(center_rate[0], v, atol=1e-12)
+    np.testing.assert_allclose(dims_rate[0], 0.0, atol=1e-12)
+
+
+def test_unicycles_realise_unsaturated_accelerations():
+    sc = preset("realistic").replace(robot=preset("realistic").robot.__class__(
+        kind="unicycle", lookahead=0.05, max_speed=10.0, position_noise=0.0))
+    core = TransportCore(sc)
+    ref = TransportCore(sc.replace(robot=sc.robot.__class__()))
+    u = np.array([[0.01, -0.01, 0.02, 0.01, 0.005]])
+    for _ in range(20):
+        core.step(u)
+        ref.step(u)
+    np.testing.assert_allclose(core.sim.gripper_positions, ref.sim.gripper_positions, atol=1e-9)
+
+
+def test_unicycle_speed_saturation():
+    sc = preset("realistic")
+    core = TransportCore(sc.replace(robot=sc.robot.__class__(kind="unicycle", max_speed=0.05)))
+    for _ in range(100):
+        core.step(np.array([[0.0, 0.0, 0.0, 0.5, 0.0]]))  # asks for 0.5 m/s^2 forwards
+    speed = np.linalg.norm(core.sim.gripper_velocities, axis=-1)
+    assert speed.max() <= 0.05 * 1.2  # v saturated; the look-ahead term adds a little
+
+
+@pytest.mark.parametrize("name", PRESET_NAMES)
+def test_presets_round_trip_their_dict_form(name):
+    scenario = preset(name)
+    data = json.loads(json.dumps(scenario.to_dict()))
+    assert scenario_from_dict(data) == scenario
+    assert pickle.loads(pickle.dumps(scenario)) == scenario
+
+
+def test_dict_form_overrides_a_base_and_rejects_bad_keys():
+    sc = scenario_from_dict({"base": "static", "target": {"yaw": 0.3},
+                             "obstacles": [{"position": [5, 2, 1], "radius": 0.3,
+                                            "safety_distance": 0.6,
+                                            "velocity": [0.1, 0, 0]}]})
+    assert sc.target.yaw == 0.3 and sc.target.position == (12.0, 5.0)
+    assert len(sc.obstacles) == 1 and sc.obstacles[0].velocity == (0.1, 0.0, 0.0)
+    with pytest.raises(ValueError, match=r"unknown key\(s\) in scenario: \['colour'\]"):
+        scenario_from_dict({"base": "static", "colour": "red"})
+    with pytest.raises(ValueError, match=r"unknown key\(s\) in scenario.obstacles\[0\]"):
+        scenario_from_dict({"base": "static", "obstacles": [{"pos": [0, 0, 0]}]})
+    with pytest.raises(ValueError, match="radius must be a finite number > 0"):
+        scenario_from_dict({"base": "static", "obstacles": [
+            {"position": [0, 0, 0], "radius": -1, "safety_distance": 1}]})
+    with pytest.raises(ValueError, match="scenario preset must be one of"):
+        scenario_from_dict({"base": "nowhere"})
+    with pytest.raises(ValueError, match="rate_source"):
+        preset("static").replace(rate_source="magic")
+
+
+def test_static_route_is_blocked():
+    """The straight route from start to target passes through every static obstacle's D."""
+    sc = preset("static")
+    a, b = np.asarray(sc.start_position), np.asarray(sc.target.position)
+    direction = (b - a) / np.linalg.norm(b - a)
+    half_width = 1.0  # the 2 m side leads
+    for obstacle in sc.obstacles:
+        q = np.asarray(obstacle.position[:2]) - a
+        offset = abs(q[0] * direction[1] - q[1] * direction[0])
+        assert offset < half_width + obstacle.safety_distance
