@@ -1,15 +1,15 @@
 # Shortcuts for the README's commands.
 VENV ?= .venv
-PIP_QUIET ?=
+PIPFLAGS ?=
 PY := $(VENV)/bin/python
 
 .PHONY: setup main test lint typecheck bench figures
 
 setup:
 	python3 -m venv $(VENV)
-	$(PY) -m pip install $(PIP_QUIET) --upgrade pip
-	$(PY) -m pip install $(PIP_QUIET) torch==2.13.0
-	$(PY) -m pip install $(PIP_QUIET) -e ".[all]"
+	$(PY) -m pip install $(PIPFLAGS) --upgrade pip
+	$(PY) -m pip install $(PIPFLAGS) torch==2.13.0
+	$(PY) -m pip install $(PIPFLAGS) -e ".[all]"
 
 main: setup
 	$(VENV)/bin/dbb-gym identify --configuration 1 --samples 7 --json out/identify.json
