@@ -22,46 +22,65 @@ from numpy.typing import NDArray
 from dbb_gym.model.bbox import BoundingBoxTracker, DBBState
 from dbb_gym.model.dbb import gripper_accelerations, rotation_2d
 from dbb_gym.scenarios import Scenario
-from dbb_gym.sim.obstacles import ObstacleField, clearance
+from dbb_gym.control.nominal import TargetBatch
+from dbb_gym.sim.obstacles import ObstacleBatch, clearance
 from dbb_gym.sim.sheet import SheetSim
 
 
 class TransportCore:
-    """B copies of one scenario's plant, stepped at once.
+    """B transport tasks on one kind of sheet, stepped at once.
+
+    Every environment may have its own start pose, target and obstacles (the
+    ``scenarios`` given to :meth:`reset`); the sheet, grasp layout, robots, rates and
+    control period are those of the template scenario and shared by all.
 
     Args:
-        scenario: the task.
+        scenario: the template task (and every environment's task until reset otherwise).
         num_envs: batch size B.
-        seed: seed of the measurement noise.
+        seed: seed of the measurement noise; environment i uses ``seed + i`` (an int), so a
+            batch draws the same noise as B single cores seeded ``seed + i``.
+        max_obstacles: obstacle slots per environment (default: the template's count).
     """
 
-    def __init__(self, scenario: Scenario, num_envs: int = 1, seed: int | None = None) -> None:
+    def __init__(self, scenario: Scenario, num_envs: int = 1, seed: int | None = None,
+                 max_obstacles: int | None = None) -> None:
         self.scenario = scenario
         self.num_envs = num_envs
         self.dt = scenario.control_dt
         self.grasp = scenario.grasp_layout()
         self.sim = SheetSim(scenario.sheet, self.grasp, num_envs=num_envs, control_dt=self.dt)
-        self.obstacles = ObstacleField(scenario.obstacles, scenario.sensing_range)
-        self.radii = self.obstacles.radii
-        self.safety_distances = self.obstacles.safety_distances
+        k = len(scenario.obstacles) if max_obstacles is None else max_obstacles
+        self.obstacles = ObstacleBatch(num_envs, k, scenario.sensing_range)
+        self.scenarios = [scenario] * num_envs
+        self.targets = TargetBatch.of([scenario.target] * num_envs)
         self.tracker = BoundingBoxTracker(scenario.yaw_method, nominal_dims=scenario.sheet.size,
-                                          reference_yaw=scenario.start_yaw)
-        self.rng = np.random.default_rng(seed)
+                                          reference_yaw=np.full(num_envs, scenario.start_yaw))
+        self.rngs = [np.random.default_rng(None if seed is None else seed + i)
+                     for i in range(num_envs)]
         n = self.grasp.num_grippers
         self.heading = np.zeros((num_envs, n))  # unicycle headings psi (rad)
         self._grippers_measured = np.zeros((num_envs, n, 2))
         self._state: DBBState | None = None
         self.reset()
 
-    # ---------------------------------------------------------------- measurements
-    def _noisy(self, x: NDArray[np.float64]) -> NDArray[np.float64]:
-        amp = self.scenario.robot.position_noise
-        if amp == 0.0:
-            return np.asarray(x)
-        return np.asarray(x) + self.rng.uniform(-amp, amp, size=x.shape)
+    @property
+    def radii(self) -> NDArray[np.float64]:
+        """``(B, K)`` obstacle radii (m)."""
+        return self.obstacles.radii
 
-    def _measure(self) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
-        return np.asarray(self.sim.nodes), self._noisy(self.sim.gripper_positions)
+    @property
+    def safety_distances(self) -> NDArray[np.float64]:
+        """``(B, K)`` safety distances D_j (m)."""
+        return self.obstacles.safety_distances
+
+    # ---------------------------------------------------------------- measurements
+    def _noisy(self, x: NDArray[np.float64], mask: NDArray[np.bool_]) -> NDArray[np.float64]:
+        amp = self.scenario.robot.position_noise
+        x = np.array(x)
+        if amp > 0.0:
+            for i in np.flatnonzero(mask):
+                x[i] += self.rngs[i].uniform(-amp, amp, size=x[i].shape)
+        return x
 
     @property
     def state(self) -> DBBState:
@@ -87,36 +106,71 @@ class TransportCore:
         return clearance(self.sim.nodes, pos, self.radii)
 
     # ---------------------------------------------------------------- reset / step
-    def reset(self, env_mask: NDArray[np.bool_] | None = None) -> DBBState:
-        """Put the selected environments back to the scenario's start, at rest."""
+    def reset(self, env_mask: NDArray[np.bool_] | None = None,
+              scenarios: list[Scenario] | None = None) -> DBBState:
+        """Restart the selected environments at rest, optionally with new tasks.
+
+        Args:
+            env_mask: ``(B,)`` environments to reset (default all).
+            scenarios: one task per selected environment (same sheet, grasp, robots and
+                control period as the template); default: keep each one's task.
+        """
         b = self.num_envs
         mask = np.ones(b, bool) if env_mask is None else np.asarray(env_mask, bool)
-        sc = self.scenario
-        self.sim.reset(np.tile(sc.start_position, (b, 1)), np.full(b, sc.start_yaw), mask)
-        # Unicycles start facing the sheet's x axis.
-        self.heading[mask] = sc.start_yaw
-        nodes, grippers = self._measure()
-        if mask.all():
-            self._grippers_measured = grippers
-        else:
-            self._grippers_measured[mask] = grippers[mask]
-        state = self.tracker.reset(nodes, grippers, env_mask=mask)
-        self._state = state
-        return state
+        chosen = np.flatnonzero(mask)
+        if scenarios is not None:
+            if len(scenarios) != chosen.size:
+                raise ValueError(f"scenarios: need {chosen.size} (one per reset env), "
+                                 f"got {len(scenarios)}")
+            for i, sc in zip(chosen, scenarios, strict=True):
+                self._check_compatible(sc)
+                self.scenarios[i] = sc
+        for i in chosen:
+            sc = self.scenarios[i]
+            self.obstacles.assign(int(i), sc.obstacles)
+            self.targets.position[i] = sc.target.position
+            self.targets.dims[i] = sc.target.dims
+            self.targets.yaw[i] = sc.target.yaw
+        positions = np.array([sc.start_position for sc in self.scenarios])
+        yaws = np.array([sc.start_yaw for sc in self.scenarios])
+        self.sim.reset(positions, yaws, mask)
+        self.heading[mask] = yaws[mask, None]  # unicycles start facing the sheet's x axis
+        self.tracker.reference_yaw = yaws
+        grippers = self._noisy(self.sim.gripper_positions, mask)
+        self._grippers_measured[mask] = grippers[mask]
+        self._state = self.tracker.reset(self.sim.nodes, self._grippers_measured, env_mask=mask)
+        return self._state
+
+    def _check_compatible(self, sc: Scenario) -> None:
+        t = self.scenario
+        for name in ("sheet", "grasp", "robot", "control_dt", "yaw_method", "rate_source",
+                     "rate_time_constant", "sensing_range"):
+            if getattr(sc, name) != getattr(t, name):
+                raise ValueError(f"scenario.{name} must equal the batch's ({getattr(t, name)!r}) "
+                                 f"to share one simulator, got {getattr(sc, name)!r}")
+
+    def gripper_accelerations(self, u: NDArray[np.float64]) -> NDArray[np.float64]:
+        """Eq. (9): ``(B, N, 2)`` gripper accelerations for u ``(B, 5)`` at the current state."""
+        state = self.state
+        return gripper_accelerations(self._grippers_measured, self.sim.gripper_velocities,
+                                     state.center, state.center_rate, state.yaw,
+                                     state.yaw_rate, u)
 
     def step(self, u: NDArray[np.float64]) -> DBBState:
         """Apply u ``(B, 5)`` for one control period; returns the new measured state."""
+        return self.step_grippers(self.gripper_accelerations(u))
+
+    def step_grippers(self, accelerations: NDArray[np.float64]) -> DBBState:
+        """Apply planar gripper accelerations ``(B, N, 2)`` for one control period."""
         state = self.state
-        acc = gripper_accelerations(self._grippers_measured, self.sim.gripper_velocities,
-                                    state.center, state.center_rate, state.yaw,
-                                    state.yaw_rate, u)
+        acc = np.asarray(accelerations, dtype=np.float64)
         if self.scenario.robot.kind == "unicycle":
             acc = self._unicycle(acc)
         self.sim.step(acc)
-        nodes, grippers = self._measure()
-        self._grippers_measured = grippers
-        raw = self.tracker.update(nodes, grippers, self.dt)
-        self._state = self._rates(raw, state, grippers)
+        everyone = np.ones(self.num_envs, bool)
+        self._grippers_measured = self._noisy(self.sim.gripper_positions, everyone)
+        raw = self.tracker.update(self.sim.nodes, self._grippers_measured, self.dt)
+        self._state = self._rates(raw, state, self._grippers_measured)
         return self._state
 
     def _rates(self, raw: DBBState, previous: DBBState,

@@ -76,7 +76,26 @@ class Target:
         object.__setattr__(self, "yaw", float(check.finite_array("target.yaw", self.yaw, ())))
 
 
-def errors(state: DBBState, target: Target) -> tuple[NDArray[np.float64], ...]:
+@dataclass(frozen=True)
+class TargetBatch:
+    """One target per environment (same fields as :class:`Target`, batched).
+
+    Attributes:
+        position: ``(B, 2)`` (m). dims: ``(B, 3)`` (m). yaw: ``(B,)`` (rad).
+    """
+
+    position: NDArray[np.float64]
+    dims: NDArray[np.float64]
+    yaw: NDArray[np.float64]
+
+    @classmethod
+    def of(cls, targets: list[Target]) -> TargetBatch:
+        """Stack single targets."""
+        return cls(np.array([t.position for t in targets]), np.array([t.dims for t in targets]),
+                   np.array([t.yaw for t in targets]))
+
+
+def errors(state: DBBState, target: Target | TargetBatch) -> tuple[NDArray[np.float64], ...]:
     """e_c (B, 2), e_d (B, 3) and e_theta (B,) of eqs. (1)-(3), e_theta wrapped."""
     e_c = state.center[:, :2] - np.asarray(target.position)
     e_d = state.dims - np.asarray(target.dims)
@@ -94,7 +113,7 @@ class NominalController:
     def __init__(self, gains: NominalGains | None = None) -> None:
         self.gains = gains or NominalGains()
 
-    def __call__(self, state: DBBState, target: Target) -> NDArray[np.float64]:
+    def __call__(self, state: DBBState, target: Target | TargetBatch) -> NDArray[np.float64]:
         """``(B, 5)`` nominal control ``[G_x'', G_y'', phi'', c_tx''^BB, c_ty''^BB]``."""
         g = self.gains
         e_c, e_d, e_theta = errors(state, target)

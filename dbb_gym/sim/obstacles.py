@@ -160,10 +160,86 @@ def clearance(
     Args:
         nodes: ``(B, n, 3)`` mesh nodes.
         centers: ``(B, K, 3)`` obstacle centres.
-        radii: ``(K,)`` obstacle radii.
+        radii: ``(K,)`` or ``(B, K)`` obstacle radii.
     """
     if centers.shape[-2] == 0:
         return np.full(nodes.shape[0], np.inf)
+    radii = np.asarray(radii)
     diff = nodes[:, :, None, :] - centers[:, None, :, :]
-    dist = np.sqrt(np.einsum("bnkd,bnkd->bnk", diff, diff)) - np.asarray(radii)
+    dist = np.sqrt(np.einsum("bnkd,bnkd->bnk", diff, diff))
+    dist -= radii[:, None, :] if radii.ndim == 2 else radii
     return dist.min(axis=(1, 2))
+
+
+#: Position of the placeholder in unused obstacle slots: far away, never sensed.
+FAR_AWAY = 1e6
+
+
+class ObstacleBatch:
+    """Per-environment obstacle sets in fixed-size slots, for batched environments.
+
+    Each of the B environments holds up to ``max_obstacles`` obstacles; unused slots hold
+    a placeholder far away (``FAR_AWAY``) that is never sensed and never the nearest.
+    Constant-velocity obstacles are evaluated with array arithmetic; waypoint obstacles
+    are grouped by identity so that an obstacle shared by many environments (a preset) is
+    evaluated once per step for all of them.
+
+    Args:
+        num_envs: B.
+        max_obstacles: K, slots per environment.
+        sensing_range: R (m).
+    """
+
+    def __init__(self, num_envs: int, max_obstacles: int, sensing_range: float) -> None:
+        self.num_envs = check.integer_at_least("num_envs", num_envs, 1)
+        self.max_obstacles = check.integer_at_least("max_obstacles", max_obstacles, 0)
+        self.sensing_range = check.positive("sensing_range", sensing_range)
+        b, k = num_envs, max_obstacles
+        self.start = np.full((b, k, 3), FAR_AWAY)
+        self.velocity = np.zeros((b, k, 3))
+        self.radii = np.full((b, k), 1e-3)
+        self.safety_distances = np.full((b, k), 2e-3)
+        self.valid = np.zeros((b, k), dtype=bool)
+        self._patrols: dict[Obstacle, list[tuple[int, int]]] = {}
+
+    def assign(self, env: int, obstacles: tuple[Obstacle, ...]) -> None:
+        """Put ``obstacles`` in environment ``env``'s slots (the rest become placeholders)."""
+        if len(obstacles) > self.max_obstacles:
+            raise ValueError(f"obstacles: environment {env} has {len(obstacles)}, at most "
+                             f"{self.max_obstacles} fit (max_obstacles)")
+        for slots in self._patrols.values():
+            slots[:] = [s for s in slots if s[0] != env]
+        self.start[env], self.velocity[env] = FAR_AWAY, 0.0
+        self.radii[env], self.safety_distances[env], self.valid[env] = 1e-3, 2e-3, False
+        for j, obstacle in enumerate(obstacles):
+            self.start[env, j] = obstacle.position
+            self.velocity[env, j] = 0.0 if obstacle.waypoints else obstacle.velocity
+            self.radii[env, j] = obstacle.radius
+            self.safety_distances[env, j] = obstacle.safety_distance
+            self.valid[env, j] = True
+            if obstacle.waypoints:
+                self._patrols.setdefault(obstacle, []).append((env, j))
+
+    def states(self, t: NDArray[np.float64]) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
+        """Centres and velocities ``(B, K, 3)`` at the environments' times ``t`` ``(B,)``."""
+        pos = self.start + self.velocity * np.asarray(t)[:, None, None]
+        vel = self.velocity.copy()
+        for obstacle, slots in self._patrols.items():
+            if not slots:
+                continue
+            envs, js = np.array(slots).T
+            p, v = obstacle.state_at(np.asarray(t)[envs])
+            pos[envs, js], vel[envs, js] = p, v
+        return pos, vel
+
+    def sensed(
+        self, centers: NDArray[np.float64], gripper_positions: NDArray[np.float64],
+        gripper_height: float,
+    ) -> NDArray[np.bool_]:
+        """``(B, K)`` obstacles within the sensing range of any gripper (placeholders never)."""
+        if self.max_obstacles == 0:
+            return np.zeros((self.num_envs, 0), dtype=bool)
+        g = np.concatenate(
+            [gripper_positions, np.full(gripper_positions.shape[:-1] + (1,), gripper_height)], -1)
+        dist = np.linalg.norm(centers[:, :, None, :] - g[:, None, :, :], axis=-1)  # (B, K, N)
+        return self.valid & (dist.min(axis=-1) - self.radii <= self.sensing_range)
