@@ -19,10 +19,10 @@ from __future__ import annotations
 import numpy as np
 from numpy.typing import NDArray
 
+from dbb_gym.control.nominal import TargetBatch
 from dbb_gym.model.bbox import BoundingBoxTracker, DBBState
 from dbb_gym.model.dbb import gripper_accelerations, rotation_2d
 from dbb_gym.scenarios import Scenario
-from dbb_gym.control.nominal import TargetBatch
 from dbb_gym.sim.obstacles import ObstacleBatch, clearance
 from dbb_gym.sim.sheet import SheetSim
 
