@@ -2,7 +2,23 @@
 
 Reference implementation of "Multirobot transport of deformable objects with collision
 avoidance" (deformable bounding box model, identification, nominal controllers and
-CBF-QP safety filter) on a simulated mass-spring-damper sheet.
+CBF-QP safety filter) on a simulated mass-spring-damper sheet. Importing the package
+registers ``dbb_gym/DeformableTransport-v0``.
 """
 
+from gymnasium.envs.registration import register, registry
+
 __version__ = "0.1.0"
+
+ENV_ID = "dbb_gym/DeformableTransport-v0"
+
+if ENV_ID not in registry:
+    register(
+        id=ENV_ID,
+        entry_point="dbb_gym.envs.transport_env:DeformableTransportEnv",
+        vector_entry_point="dbb_gym.envs.vector_env:DeformableTransportVectorEnv",
+        # Episodes end at the scenario's own duration (truncation inside the env);
+        # pass max_episode_steps to gym.make for shorter ones.
+        max_episode_steps=None,
+        disable_env_checker=False,
+    )

@@ -86,6 +86,8 @@ class FilterConfig:
             braking deceleration of the CBF (eq. 24).
         braking: braking deceleration of the CBF when it should differ from the input
             bound (m/s^2); ``None``: ``alpha`` (the paper uses one alpha_l for both).
+        input_bound: ``(5,)`` per-component bound on |u_i| replacing ``alpha`` in the box
+            constraint (the environments' action scales); ``None``: alpha for all.
         class_k: epsilon of eq. (25).
         weights: ``(5,)`` k_w of eq. (31), positive, summing to 1.
         limits: the limits of eqs. (34)-(35).
@@ -99,6 +101,7 @@ class FilterConfig:
 
     alpha: float = 10.0
     braking: float | None = None
+    input_bound: tuple[float, float, float, float, float] | None = None
     class_k: ClassK = field(default_factory=ClassK)
     weights: tuple[float, float, float, float, float] = (0.2, 0.2, 0.1, 0.25, 0.25)
     limits: SafetyLimits = field(default_factory=SafetyLimits)
@@ -113,6 +116,11 @@ class FilterConfig:
         check.positive("alpha", self.alpha)
         if self.braking is not None:
             check.positive("braking", self.braking)
+        if self.input_bound is not None:
+            bound = check.finite_array("input_bound", self.input_bound, (5,))
+            if np.any(bound <= 0):
+                raise ValueError(f"input_bound must be > 0, got {bound.tolist()}")
+            object.__setattr__(self, "input_bound", tuple(bound.tolist()))
         w = check.finite_array("weights", self.weights, (5,))
         if np.any(w <= 0) or abs(w.sum() - 1.0) > 1e-6:
             raise ValueError(f"weights must be > 0 and sum to 1, got {w.tolist()}")
@@ -191,6 +199,8 @@ class CBFQPFilter:
         J_ext = model.extended_matrix
         self._limit_matrix = np.zeros((6, 5))
         self._limit_matrix[:4] = J_ext[:4]  # d'' (3 rows), theta'' (1 row)
+        cfg = self.config
+        self._bound = np.asarray(cfg.input_bound if cfg.input_bound else (cfg.alpha,) * 5)
         self._dims_min_scaled = 2.0 * np.asarray(self.config.limits.dims_min)
         self._dims_max_scaled = 2.0 * np.asarray(self.config.limits.dims_max)
 
@@ -301,7 +311,7 @@ class CBFQPFilter:
         u[0:2] = -np.asarray(dims_rate)[:2] / h
         u[2] = -yaw_rate / (h * J[3, 2]) if abs(J[3, 2]) > 1e-6 else -yaw_rate / h
         u[3:5] = rotation_2d(yaw).T @ (-np.asarray(center_rate)[:2] / h)
-        return np.clip(u, -self.config.alpha, self.config.alpha)
+        return np.clip(u, -self._bound, self._bound)
 
     def solve(
         self, center: NDArray[np.float64], dims: NDArray[np.float64], yaw: float,
@@ -322,7 +332,7 @@ class CBFQPFilter:
         stuck = float(np.max(-b[flat], initial=0.0))  # violated rows no input can change
         norm = norm[~flat]
         a, b = a[~flat] / norm[:, None], b[~flat] / norm
-        reachable = cfg.alpha * np.abs(a).sum(axis=1) > b  # prune rows inactive on the box
+        reachable = np.abs(a) @ self._bound > b  # prune rows inactive on the box
         a, b, norm = a[reachable], b[reachable], norm[reachable]
         A_lim, lo, hi = self.limit_rows(dims, yaw, center_rate, dims_rate, yaw_rate, dt)
         hard, relaxed = self._workspace(env_index)
@@ -354,7 +364,7 @@ class CBFQPFilter:
                   hi: NDArray[np.float64]) -> bool:
         """True if u satisfies every CBF, limit and box row."""
         lim_val = A_lim @ u
-        return bool(np.all(np.abs(u) <= self.config.alpha) and np.all(a @ u <= b)
+        return bool(np.all(np.abs(u) <= self._bound) and np.all(a @ u <= b)
                     and np.all(lim_val >= lo) and np.all(lim_val <= hi))
 
     def _screened(
@@ -372,7 +382,7 @@ class CBFQPFilter:
         driving u to the corners of the box.
         """
         cfg = self.config
-        K, alpha = cfg.working_set, cfg.alpha
+        K, bound = cfg.working_set, self._bound
         n = 7 if relax else 5
         w = 2.0 * np.asarray(cfg.weights)
         q = np.zeros(n)
@@ -380,13 +390,13 @@ class CBFQPFilter:
         working = np.argsort(b - a @ u_nominal)[:K]  # most violated (or nearest) first
         for _ in range(max_rounds):
             A, low, high = self._assemble(a[working], b[working], norm[working], A_lim, lo, hi,
-                                          n, K, alpha)
+                                          n, K, bound)
             x = ws.solve(q, A, low, high)
             if x is None:
                 return None
             u = x[:5]
             slack_c = x[5] / norm if relax else 0.0
-            if np.any(np.abs(u) > alpha + _FEASIBILITY_TOL):
+            if np.any(np.abs(u) > bound + _FEASIBILITY_TOL):
                 return None
             if not relax:
                 lim_val = A_lim @ u
@@ -406,7 +416,7 @@ class CBFQPFilter:
     def _assemble(
         a: NDArray[np.float64], b: NDArray[np.float64], norm: NDArray[np.float64],
         A_lim: NDArray[np.float64], lo: NDArray[np.float64], hi: NDArray[np.float64],
-        n: int, K: int, alpha: float,
+        n: int, K: int, bound: NDArray[np.float64],
     ) -> tuple[NDArray[np.float64], NDArray[np.float64], NDArray[np.float64]]:
         """Constraint matrix and bounds of the hard (n = 5) or relaxed (n = 7) QP."""
         relax = n == 7
@@ -425,7 +435,7 @@ class CBFQPFilter:
             A[K:K + 6, :5], low[K:K + 6], high[K:K + 6] = A_lim, lo, hi
             row = K + 6
         A[row:row + 5, :5] = np.eye(5)
-        low[row:row + 5], high[row:row + 5] = -alpha, alpha
+        low[row:row + 5], high[row:row + 5] = -bound, bound
         if relax:
             A[row + 5, 5] = A[row + 6, 6] = 1.0
             low[row + 5:row + 7] = 0.0

@@ -1,0 +1,202 @@
+"""``dbb_gym/DeformableTransport-v0``: carry a deformable sheet to a target configuration."""
+
+from __future__ import annotations
+
+from typing import Any
+
+import gymnasium as gym
+import numpy as np
+from gymnasium import spaces
+from numpy.typing import NDArray
+
+from dbb_gym.envs.task import OBS_LIMIT, RewardWeights, TaskBatch
+
+
+class DeformableTransportEnv(gym.Env):
+    """Multirobot transport of a deformable sheet with obstacle avoidance.
+
+    ## Description
+
+    N robots hold a mass-spring-damper sheet (the paper's 2 x 3 m, 77-node sheet in the
+    ``static``, ``dynamic`` and ``random`` scenarios; a 0.40 x 0.55 m cloth on unicycles in
+    ``realistic``) and must bring its ground-parallel bounding box to a target position,
+    dimensions and yaw without any mesh node entering an obstacle. The paper's method is
+    ``NominalPolicy`` + ``CBFSafetyFilter``.
+
+    ## Action Space
+
+    ``Box(-1, 1, float32)``; values outside are clipped, NaN/inf, a wrong shape or a
+    non-floating dtype raise ``ValueError``. One unit is ``action_scale`` (default
+    ``min(alpha, 1)``: 1 m/s^2 for the 2 x 3 m sheet, 0.05 for the cloth).
+
+    * ``action_mode="dbb"``, shape (5,): u = [G_x'', G_y'', phi'', c_tx''^BB, c_ty''^BB] of
+      eq. (18) (m/s^2, rad/s^2), turned into gripper accelerations by eq. (9).
+    * ``action_mode="grippers"``, shape (2N,): planar acceleration of each gripper in the
+      world frame, ``[a_0x, a_0y, a_1x, ...]``, one unit being ``action_scale (1.5 + r)``
+      m/s^2 (r: largest gripper distance from the grasp centroid; 3.3 m/s^2 for the sheet)
+      so that the shield's safe gripper actions always fit.
+
+    ## Observation Space
+
+    ``Box(-100, 100, (19 + 4N + 9K,), float32)`` (K = ``num_obstacles``, default 4);
+    L = the sheet's longer side, V = the speed limit c'^max, W = theta'^max, R = sensing
+    range; "BB axes" are the bounding box's (rotated by -theta). ``observation_mode="dict"``
+    gives the same numbers as ``{"box", "grippers", "obstacles"}``.
+
+    | index | quantity | scaling |
+    |---|---|---|
+    | 0-1 | e_c = c - c_t in BB axes | / L |
+    | 2-4 | e_d = d - d_t | / L |
+    | 5-6 | sin e_theta, cos e_theta | |
+    | 7-9 | d | / L |
+    | 10-11 | sin theta, cos theta | |
+    | 12-13 | c' in BB axes | / V |
+    | 14-16 | d' | / V |
+    | 17 | theta' | / W |
+    | 18 | elapsed fraction of the episode | |
+    | 19 + 4i ... | gripper i: position relative to c in BB axes (2) / L, velocity in BB axes (2) / V | |
+    | 19 + 4N + 9k ... | k-th nearest sensed obstacle: q - c (x, y in BB axes, z) / R, q' - c' (BB axes) / V, radius / L, safety distance / L, valid (1; all 0 for an empty slot) | |
+
+    The rates are those the controller uses (``Scenario.rate_source``).
+
+    ## Rewards
+
+    ``reward = reward_progress + reward_collision + reward_action + reward_success``,
+    each also in ``info``: progress ``10 (Phi_prev - Phi)`` with
+    ``Phi = (|e_c| + |e_d,xy|) / L + |e_theta| / pi``; collision ``-1`` on a step with
+    ``cost = 1``; action ``-0.01 mean(a^2)``; success ``+10`` on the step that succeeds.
+    Weights: ``reward_weights``.
+
+    ## Starting State
+
+    The sheet hangs at rest (settled) at the scenario's start pose; ``random`` draws start
+    yaw, target, obstacles (static and constant-velocity) from the environment's seeded
+    generator (``difficulty``).
+
+    ## Episode End
+
+    Terminated on success (``|e_c|``, ``max |e_d,xy|``, ``|e_theta|`` within
+    ``success_tolerance`` for ``hold_time`` s) and, if ``terminate_on_collision``, on a
+    step with cost 1. Truncated at the scenario's duration, or when the simulation
+    diverges (``info["sim_diverged"] = True``).
+
+    ## Info
+
+    ``cost`` (1.0 if any mesh node is inside an obstacle, the safe-RL convention),
+    ``min_clearance`` (m), ``is_success``, ``errors = {"center", "dims", "yaw"}``,
+    ``reward_<term>``, ``sim_diverged``, ``time`` (s); ``cbf`` when shielded.
+
+    ## Arguments
+
+    ``scenario`` (``"static"``, ``"dynamic"``, ``"realistic"``, ``"random"``, a
+    :class:`~dbb_gym.scenarios.Scenario`, a
+    :class:`~dbb_gym.envs.generator.RandomScenarioGenerator` or a dict form),
+    ``action_mode``, ``render_mode`` (``"rgb_array"``, ``"human"``), ``control_dt`` (s),
+    ``observation_mode`` (``"flat"``, ``"dict"``), ``num_obstacles``, ``action_scale``,
+    ``success_tolerance``, ``hold_time``, ``terminate_on_collision``, ``reward_weights``.
+
+    ## Version History
+
+    * v0: initial version.
+    """
+
+    metadata = {"render_modes": ["human", "rgb_array"], "render_fps": 20}
+
+    def __init__(
+        self,
+        scenario: Any = "static",
+        action_mode: str = "dbb",
+        render_mode: str | None = None,
+        control_dt: float | None = None,
+        observation_mode: str = "flat",
+        num_obstacles: int = 4,
+        action_scale: float | None = None,
+        success_tolerance: tuple[float, float, float] | None = None,
+        hold_time: float = 1.0,
+        terminate_on_collision: bool = False,
+        reward_weights: RewardWeights | dict[str, float] | None = None,
+    ) -> None:
+        if render_mode is not None and render_mode not in self.metadata["render_modes"]:
+            raise ValueError(f"render_mode must be one of {self.metadata['render_modes']} or "
+                             f"None, got {render_mode!r}")
+        if observation_mode not in ("flat", "dict"):
+            raise ValueError(f"observation_mode must be 'flat' or 'dict', got {observation_mode!r}")
+        if isinstance(reward_weights, dict):
+            reward_weights = RewardWeights(**reward_weights)
+        self.task = TaskBatch(scenario, 1, action_mode, control_dt, num_obstacles,
+                              action_scale=action_scale, success_tolerance=success_tolerance,
+                              hold_time=hold_time, terminate_on_collision=terminate_on_collision,
+                              reward=reward_weights)
+        self.render_mode = render_mode
+        self.observation_mode = observation_mode
+        self.action_space = spaces.Box(-1.0, 1.0, (self.task.action_dim,), np.float32)
+        self.observation_space = observation_space(self.task, observation_mode)
+        self.metadata = {**self.metadata, "render_fps": int(round(1.0 / self.task.core.dt))}
+        self._renderer: Any = None
+
+    # ---------------------------------------------------------------- API
+    @property
+    def scenario(self) -> Any:
+        """The current episode's scenario."""
+        return self.task.core.scenarios[0]
+
+    @property
+    def model(self) -> Any:
+        """The identified DBB model (J) of this sheet."""
+        return self.task.model
+
+    def reset(self, *, seed: int | None = None, options: dict[str, Any] | None = None
+              ) -> tuple[Any, dict[str, Any]]:
+        super().reset(seed=seed)
+        self.task.reset(np.ones(1, bool), [self.np_random])
+        if self.render_mode == "human":
+            self.render()
+        return self._observation(), self.task.info(0, after_step=False)
+
+    def step(self, action: Any) -> tuple[Any, float, bool, bool, dict[str, Any]]:
+        actions = self.task.check_actions(action)
+        reward, terminated, truncated = self.task.step(actions)
+        if self.render_mode == "human":
+            self.render()
+        return (self._observation(), float(reward[0]), bool(terminated[0]), bool(truncated[0]),
+                self.task.info(0))
+
+    def render(self) -> NDArray[np.uint8] | None:
+        if self.render_mode is None:
+            gym.logger.warn("render() called without a render_mode")
+            return None
+        from dbb_gym.envs.rendering import Renderer
+
+        if self._renderer is None:
+            self._renderer = Renderer()
+        frame = self._renderer.frame(self.task)
+        if self.render_mode == "human":
+            self._renderer.show(frame)
+            return None
+        return frame
+
+    def close(self) -> None:
+        if self._renderer is not None:
+            self._renderer.close()
+            self._renderer = None
+
+    def __getstate__(self) -> dict[str, Any]:
+        state = self.__dict__.copy()
+        state["_renderer"] = None  # matplotlib figures are rebuilt on demand
+        return state
+
+    def _observation(self) -> Any:
+        if self.observation_mode == "dict":
+            parts = self.task.observation_parts()
+            return {k: np.clip(v[0], -OBS_LIMIT, OBS_LIMIT) for k, v in parts.items()}
+        return self.task.observation()[0]
+
+
+def observation_space(task: TaskBatch, mode: str) -> spaces.Space[Any]:
+    """The single-environment observation space of a task."""
+    if mode == "dict":
+        sizes = {"box": 19, "grippers": 4 * task.num_grippers,
+                 "obstacles": 9 * task.num_obstacles}
+        return spaces.Dict({k: spaces.Box(-OBS_LIMIT, OBS_LIMIT, (n,), np.float32)
+                            for k, n in sizes.items()})
+    return spaces.Box(-OBS_LIMIT, OBS_LIMIT, (task.observation_dim,), np.float32)
