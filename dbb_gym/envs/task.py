@@ -284,26 +284,30 @@ class TaskBatch:
         return (np.linalg.norm(e_c, axis=1) + np.linalg.norm(e_d[:, :2], axis=1)) / self.length \
             + np.abs(e_theta) / np.pi
 
-    def info(self, i: int, after_step: bool = True) -> dict[str, Any]:
-        """The ``info`` dict of environment i (keys in the environment's docstring)."""
+    def infos(self, after_step: bool = True) -> dict[str, Any]:
+        """Every environment's ``info`` as a dict of ``(B,)`` arrays (keys in the env docs)."""
         e_c, e_d, e_theta = self.errors()
+        clearance = self.core.clearance()
         out: dict[str, Any] = {
-            "min_clearance": float(self.core.clearance()[i]),
-            "errors": {"center": float(e_c[i]), "dims": float(e_d[i]),
-                       "yaw": float(abs(e_theta[i]))},
-            "time": float(self.core.time[i]),
+            "min_clearance": clearance,
+            "errors": {"center": e_c, "dims": e_d, "yaw": np.abs(e_theta)},
+            "time": self.core.time.copy(),
         }
         if after_step:
             last = self.last
-            out.update({k: float(last[k][i]) for k in ("reward_progress", "reward_collision",
-                                                        "reward_action", "reward_success",
-                                                        "cost")})
-            out["is_success"] = bool(last["is_success"][i])
-            out["sim_diverged"] = bool(last["diverged"][i])
+            out.update({k: last[k] for k in ("reward_progress", "reward_collision",
+                                              "reward_action", "reward_success", "cost")})
+            out["is_success"] = last["is_success"]
+            out["sim_diverged"] = last["diverged"]
         else:
-            out.update({"cost": float(self.core.clearance()[i] < 0.0), "is_success": False,
-                        "sim_diverged": False})
+            b = self.num_envs
+            out.update({"cost": (clearance < 0.0).astype(np.float64),
+                        "is_success": np.zeros(b, bool), "sim_diverged": np.zeros(b, bool)})
         return out
+
+    def info(self, i: int, after_step: bool = True) -> dict[str, Any]:
+        """Environment i's ``info`` dict (plain Python numbers)."""
+        return select(self.infos(after_step), i)
 
     # ---------------------------------------------------------------- observation
     def observation_parts(self) -> dict[str, NDArray[np.float32]]:
@@ -333,12 +337,15 @@ class TaskBatch:
             core.radii[..., None] / L, core.safety_distances[..., None] / L,
             np.ones_like(core.radii)[..., None],
         ], axis=2)
-        obstacles = np.zeros((b, self.num_obstacles, OBSTACLE_FEATURES))
+        k = self.num_obstacles
         distance = np.where(sensed, np.linalg.norm(rel, axis=2), np.inf)
-        order = np.argsort(distance, axis=1)[:, :self.num_obstacles]
-        for i in range(b):
-            rows = [j for j in order[i] if sensed[i, j]]
-            obstacles[i, :len(rows)] = feats[i, rows]
+        if distance.shape[1] < k:  # fewer slots than observed obstacles: pad
+            pad = k - distance.shape[1]
+            distance = np.pad(distance, ((0, 0), (0, pad)), constant_values=np.inf)
+            feats = np.pad(feats, ((0, 0), (0, pad), (0, 0)))
+        order = np.argsort(distance, axis=1)[:, :k]
+        obstacles = np.take_along_axis(feats, order[..., None], axis=1)
+        obstacles[~np.isfinite(np.take_along_axis(distance, order, axis=1))] = 0.0
         return {"box": box.astype(np.float32), "grippers": grippers.astype(np.float32),
                 "obstacles": obstacles.reshape(b, -1).astype(np.float32)}
 
@@ -351,3 +358,15 @@ class TaskBatch:
 
 OBS_LIMIT = 100.0
 
+
+
+def select(infos: dict[str, Any], i: int) -> dict[str, Any]:
+    """Entry i of a dict of arrays (nested dicts too), as plain Python values."""
+    out: dict[str, Any] = {}
+    for key, value in infos.items():
+        if isinstance(value, dict):
+            out[key] = select(value, i)
+        else:
+            item = np.asarray(value)[i]
+            out[key] = item.item() if item.ndim == 0 else item
+    return out
