@@ -11,9 +11,10 @@ from dbb_gym.model.dbb import rotation_2d
 
 
 class Renderer:
-    """Draws environment 0 of a :class:`~dbb_gym.envs.task.TaskBatch` like the paper's
-    figures: the mesh, its bounding box, the target box, grippers, obstacles with their
-    safety spheres, and the sensing range.
+    """Draws one environment of a :class:`~dbb_gym.envs.task.TaskBatch`.
+
+    Like the paper's figures: the mesh, its bounding box, the target box, grippers,
+    obstacles with their safety spheres, and the sensing range.
     """
 
     def __init__(self, width: int = 720, height: int = 560) -> None:

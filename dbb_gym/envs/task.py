@@ -239,7 +239,8 @@ class TaskBatch:
         return np.clip(safe / self.gripper_scale, -1.0, 1.0), results
 
     # ---------------------------------------------------------------- step
-    def step(self, actions: NDArray[np.float64]) -> tuple[NDArray[np.float64], ...]:
+    def step(self, actions: NDArray[np.float64]) -> tuple[NDArray[np.float64], NDArray[np.bool_],
+                                                           NDArray[np.bool_]]:
         """Apply validated normalised actions; returns reward, terminated, truncated."""
         a = actions * self.action_unit
         if self.action_mode == "dbb":

@@ -54,8 +54,12 @@ class DeformableTransportEnv(gym.Env):
     | 14-16 | d' | / V |
     | 17 | theta' | / W |
     | 18 | elapsed fraction of the episode | |
-    | 19 + 4i ... | gripper i: position relative to c in BB axes (2) / L, velocity in BB axes (2) / V | |
-    | 19 + 4N + 9k ... | k-th nearest sensed obstacle: q - c (x, y in BB axes, z) / R, q' - c' (BB axes) / V, radius / L, safety distance / L, valid (1; all 0 for an empty slot) | |
+    | 19 + 4i .. | gripper i: position rel. to c, BB axes (2) | / L |
+    | 21 + 4i .. | gripper i: velocity, BB axes (2) | / V |
+    | 19 + 4N + 9k .. | k-th nearest sensed obstacle: q - c (x, y in BB axes; z) | / R |
+    | 22 + 4N + 9k .. | its q' - c' (BB axes; z) | / V |
+    | 25 + 4N + 9k .. | its radius, safety distance | / L |
+    | 27 + 4N + 9k | valid (1; an empty slot is all 0) | |
 
     The rates are those the controller uses (``Scenario.rate_source``).
 

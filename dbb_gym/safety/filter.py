@@ -209,16 +209,31 @@ class CBFQPFilter:
         """Number L of virtual points."""
         return int(self.points.shape[0])
 
-    def _workspace(self, k: int) -> tuple[_Workspace, _Workspace]:
+    def _new_workspaces(self) -> tuple[_Workspace, _Workspace]:
         cfg = self.config
+        w = 2.0 * np.asarray(cfg.weights)
+        hard = _Workspace(w, cfg.working_set + 6 + 5)
+        relaxed = _Workspace(np.r_[w, cfg.slack_penalty, cfg.slack_penalty],
+                             cfg.working_set + 12 + 5 + 2)
+        return hard, relaxed
+
+    def _workspace(self, k: int) -> tuple[_Workspace, _Workspace]:
         while len(self._workspaces) <= k:
-            w = 2.0 * np.asarray(cfg.weights)
-            rows = cfg.working_set + 6 + 5
-            hard = _Workspace(w, rows)
-            relaxed = _Workspace(np.r_[w, cfg.slack_penalty, cfg.slack_penalty],
-                                 cfg.working_set + 12 + 5 + 2)
-            self._workspaces.append((hard, relaxed))
+            self._workspaces.append(self._new_workspaces())
         return self._workspaces[k]
+
+    def reset(self, env_indices: Any = None) -> None:
+        """Forget the warm starts of some (default: all) environments.
+
+        Call it when an environment starts a new episode: the filter's answers then depend
+        only on the episode, not on what the solver saw before (reproducible rollouts).
+        """
+        if env_indices is None:
+            self._workspaces = []
+            return
+        for k in np.atleast_1d(env_indices):
+            if k < len(self._workspaces):
+                self._workspaces[k] = self._new_workspaces()
 
     def __getstate__(self) -> dict[str, Any]:
         state = self.__dict__.copy()
@@ -324,7 +339,6 @@ class CBFQPFilter:
         ``q``, ``qd`` and ``D`` hold the sensed obstacles only.
         """
         start = time.perf_counter()
-        cfg = self.config
         a, b, _ = self.constraint_rows(center, dims, yaw, center_rate, dims_rate, yaw_rate,
                                        q, qd, D)
         norm = np.sqrt(np.einsum("ij,ij->i", a, a))

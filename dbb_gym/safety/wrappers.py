@@ -15,6 +15,10 @@ and scenario (box bound = the action scale; see
 | ``active`` | CBF and limit rows active at the solution |
 | ``solve_time`` | seconds |
 
+``timing=False`` reports ``solve_time`` as 0.0, which makes ``info`` a deterministic
+function of the seed and actions (Gymnasium's ``check_env`` compares infos of repeated
+rollouts; a wall-clock time can never pass that comparison).
+
 In ``"grippers"`` mode the joint gripper action is projected on u through eq. (9), filtered
 and mapped back; ``residual="drop"`` (default) removes the part of the action that u
 cannot express (the certificate covers only motion the DBB model describes), ``"keep"``
@@ -51,21 +55,28 @@ class CBFSafetyFilter(gym.Wrapper, gym.utils.RecordConstructorArgs):
         form: CBF form, ``"exact"`` or ``"paper"``; ``None``: the scenario's.
         working_set: QP working-set size; ``None``: the scenario's.
         residual: ``"drop"`` or ``"keep"`` (``"grippers"`` mode only).
+        timing: report the wall-clock ``solve_time`` (else 0.0, for deterministic infos).
     """
 
     def __init__(self, env: gym.Env[Any, Any], form: str | None = None,
-                 working_set: int | None = None, residual: str = "drop") -> None:
+                 working_set: int | None = None, residual: str = "drop",
+                 timing: bool = True) -> None:
         if residual not in RESIDUAL_MODES:
             raise ValueError(f"residual must be one of {RESIDUAL_MODES}, got {residual!r}")
         gym.utils.RecordConstructorArgs.__init__(self, form=form, working_set=working_set,
-                                                 residual=residual)
+                                                 residual=residual, timing=timing)
         gym.Wrapper.__init__(self, env)
         task = getattr(env.unwrapped, "task", None)
         if task is None:
             raise ValueError("CBFSafetyFilter needs a dbb_gym DeformableTransportEnv underneath")
         self.task = task
         self.residual = residual
+        self.timing = timing
         self.shield = _build_filter(task, form, working_set)
+
+    def reset(self, **kwargs: Any) -> tuple[Any, dict[str, Any]]:
+        self.shield.reset()
+        return self.env.reset(**kwargs)
 
     def step(self, action: Any) -> tuple[Any, Any, bool, bool, dict[str, Any]]:
         actions = self.task.check_actions(action)
@@ -73,6 +84,8 @@ class CBFSafetyFilter(gym.Wrapper, gym.utils.RecordConstructorArgs):
         obs, reward, terminated, truncated, info = self.env.step(
             safe[0].astype(np.asarray(action).dtype))
         info["cbf"] = result.to_dict()
+        if not self.timing:
+            info["cbf"]["solve_time"] = 0.0
         return obs, reward, terminated, truncated, info
 
 
@@ -83,8 +96,10 @@ class CBFSafetyVectorFilter(VectorWrapper):
     """
 
     def __init__(self, env: VectorEnv, form: str | None = None,
-                 working_set: int | None = None, residual: str = "drop") -> None:
+                 working_set: int | None = None, residual: str = "drop",
+                 timing: bool = True) -> None:
         super().__init__(env)
+        self.timing = timing
         if residual not in RESIDUAL_MODES:
             raise ValueError(f"residual must be one of {RESIDUAL_MODES}, got {residual!r}")
         task = getattr(env.unwrapped, "task", None)
@@ -94,6 +109,10 @@ class CBFSafetyVectorFilter(VectorWrapper):
         self.residual = residual
         self.shield = _build_filter(task, form, working_set)
 
+    def reset(self, **kwargs: Any) -> tuple[Any, dict[str, Any]]:
+        self.shield.reset()
+        return self.env.reset(**kwargs)
+
     def step(self, actions: Any) -> tuple[Any, Any, Any, Any, dict[str, Any]]:
         checked = self.task.check_actions(actions)
         safe, results = self.task.shield(checked, self.shield, self.residual)
@@ -101,4 +120,7 @@ class CBFSafetyVectorFilter(VectorWrapper):
             safe.astype(np.asarray(actions).dtype))
         infos["cbf"] = {key: np.array([getattr(r, key) for r in results])
                         for key in ("status", "slack", "correction", "active", "solve_time")}
+        if not self.timing:
+            infos["cbf"]["solve_time"] = np.zeros(len(results))
+        self.shield.reset(np.flatnonzero(terminated | truncated))  # those were autoreset
         return obs, reward, terminated, truncated, infos
