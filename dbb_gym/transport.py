@@ -40,10 +40,13 @@ class TransportCore:
         seed: seed of the measurement noise; environment i uses ``seed + i`` (an int), so a
             batch draws the same noise as B single cores seeded ``seed + i``.
         max_obstacles: obstacle slots per environment (default: the template's count).
+        formation_gain: stiffness k (1/s^2) of the robots' formation keeping, 0 = off (the
+            paper). See :meth:`formation_correction`.
     """
 
     def __init__(self, scenario: Scenario, num_envs: int = 1, seed: int | None = None,
-                 max_obstacles: int | None = None) -> None:
+                 max_obstacles: int | None = None, formation_gain: float = 0.0) -> None:
+        self.formation_gain = float(formation_gain)
         self.scenario = scenario
         self.num_envs = num_envs
         self.dt = scenario.control_dt
@@ -58,6 +61,8 @@ class TransportCore:
         self.rngs = [np.random.default_rng(None if seed is None else seed + i)
                      for i in range(num_envs)]
         n = self.grasp.num_grippers
+        rest = scenario.sheet.rest_positions()[list(self.grasp.nodes), :2]
+        self._layout = rest - rest.mean(axis=0)
         self.heading = np.zeros((num_envs, n))  # unicycle headings psi (rad)
         self._grippers_measured = np.zeros((num_envs, n, 2))
         self._state: DBBState | None = None
@@ -150,11 +155,48 @@ class TransportCore:
                                  f"to share one simulator, got {getattr(sc, name)!r}")
 
     def gripper_accelerations(self, u: NDArray[np.float64]) -> NDArray[np.float64]:
-        """Eq. (9): ``(B, N, 2)`` gripper accelerations for u ``(B, 5)`` at the current state."""
+        """Eq. (9): ``(B, N, 2)`` gripper accelerations for u ``(B, 5)`` at the current state.
+
+        With ``formation_gain > 0`` the robots' formation keeping is added.
+        """
         state = self.state
-        return gripper_accelerations(self._grippers_measured, self.sim.gripper_velocities,
-                                     state.center, state.center_rate, state.yaw,
-                                     state.yaw_rate, u)
+        acc = gripper_accelerations(self._grippers_measured, self.sim.gripper_velocities,
+                                    state.center, state.center_rate, state.yaw,
+                                    state.yaw_rate, u)
+        if self.formation_gain > 0.0:
+            acc = acc + self.formation_correction()
+        return acc
+
+    def formation_correction(self) -> NDArray[np.float64]:
+        """Accelerations ``(B, N, 2)`` that damp the grasp polygon's shape error.
+
+        The DBB model moves the grippers as a box that translates, turns and stretches
+        along its axes; it can neither express nor observe the rest of the polygon's
+        motion (shear, for four grippers), which an arbitrary policy drives freely until the
+        polygon collapses. Per BB axis, the grippers' coordinates are fitted by least
+        squares as ``t + sigma s_i`` (s_i: each gripper's coordinate in the rest layout);
+        what the fit leaves, e, and the same residual of the velocities, e', are fed back:
+        ``R (-k e - 2 sqrt(k) e')``. The correction is orthogonal to the box's own modes,
+        so it does not fight u. Not in the paper (its robots keep their formation).
+        """
+        st, k = self.state, self.formation_gain
+        R = rotation_2d(st.yaw)
+        rel = self._grippers_measured - st.center[:, None, :2]
+        p_bb = np.einsum("bji,bnj->bni", R, rel)
+        v_bb = np.einsum("bji,bnj->bni", R, self.sim.gripper_velocities - st.center_rate[:, None, :2])
+        v_bb -= st.yaw_rate[:, None, None] * np.stack([-p_bb[..., 1], p_bb[..., 0]], -1)
+        s = self._layout  # (N, 2) rest BB coordinates of the grippers
+        basis = np.stack([np.ones_like(s), s], axis=-1)  # (N, 2 axes, 2 params)
+        def residual(x: NDArray[np.float64]) -> NDArray[np.float64]:
+            out = np.empty_like(x)
+            for axis in range(2):
+                A = basis[:, axis, :]  # (N, 2)
+                coef = np.linalg.lstsq(A, x[..., axis].T, rcond=None)[0]  # (2, B)
+                out[..., axis] = x[..., axis] - (A @ coef).T
+            return out
+        e, e_dot = residual(p_bb), residual(v_bb)
+        corr_bb = -k * e - 2.0 * np.sqrt(k) * e_dot
+        return np.einsum("bij,bnj->bni", R, corr_bb)
 
     def step(self, u: NDArray[np.float64]) -> DBBState:
         """Apply u ``(B, 5)`` for one control period; returns the new measured state."""

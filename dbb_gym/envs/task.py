@@ -86,6 +86,8 @@ class TaskBatch:
         hold_time: seconds the errors must stay within tolerance to succeed.
         terminate_on_collision: end the episode on a step with cost 1.
         reward: reward weights.
+        formation_gain: the robots' formation keeping in ``"dbb"`` mode and in the
+            shield's output (1/s^2; :meth:`TransportCore.formation_correction`).
     """
 
     def __init__(
@@ -101,6 +103,7 @@ class TaskBatch:
         hold_time: float = 1.0,
         terminate_on_collision: bool = False,
         reward: RewardWeights | None = None,
+        formation_gain: float = 1.0,
     ) -> None:
         if action_mode not in ACTION_MODES:
             raise ValueError(f"action_mode must be one of {ACTION_MODES}, got {action_mode!r}")
@@ -118,7 +121,9 @@ class TaskBatch:
         self.hold_time = float(hold_time)
         self.terminate_on_collision = bool(terminate_on_collision)
         self.weights = reward or RewardWeights()
-        self.core = TransportCore(template, num_envs, seed=0, max_obstacles=self.max_obstacles)
+        self.formation_gain = float(formation_gain)
+        self.core = TransportCore(template, num_envs, seed=0, max_obstacles=self.max_obstacles,
+                                  formation_gain=self.formation_gain)
         self.num_grippers = self.core.grasp.num_grippers
         self.length = float(max(template.sheet.size))
         self.speed = float(template.filter.limits.center_speed_max)
@@ -127,6 +132,7 @@ class TaskBatch:
                            else action_scale)
         rest = template.sheet.rest_positions()[list(self.core.grasp.nodes), :2]
         reach = float(np.max(np.linalg.norm(rest - rest.mean(axis=0), axis=1)))
+        self.reach = reach
         # A gripper action of 1 must hold what eq. (9) gives for any |u_i| <= scale, so
         # that safe (shielded) gripper actions are never clipped: |a| <= s (1.5 + reach).
         self.gripper_scale = self.scale * (1.5 + reach)
@@ -152,11 +158,20 @@ class TaskBatch:
         """The scenario's CBF-QP with the box bound set to the action scale.
 
         The CBF's braking deceleration is at most the bound, so that what the barrier
-        assumes the robots can do is within what the actions allow.
+        assumes the robots can do is within what the actions allow; the deformation rate
+        |d'_x|, |d'_y| is bounded by the speed limit c'^max (an addition to the paper's
+        limits, see :class:`~dbb_gym.safety.filter.SafetyLimits`).
         """
         cfg = self.template.filter
         braking = min(cfg.braking or cfg.alpha, self.scale)
-        return replace(cfg, input_bound=(self.scale,) * 5, braking=braking, **overrides)
+        limits = cfg.limits
+        if limits.dims_rate_max is None:
+            limits = replace(limits, dims_rate_max=limits.center_speed_max)
+        # Rotation no faster than what moves the farthest gripper at the speed limit.
+        limits = replace(limits, yaw_rate_max=min(limits.yaw_rate_max,
+                                                  limits.center_speed_max / self.reach))
+        return replace(cfg, input_bound=(self.scale,) * 5, braking=braking, limits=limits,
+                       **overrides)
 
     # ---------------------------------------------------------------- reset
     def reset(self, mask: NDArray[np.bool_], rngs: list[np.random.Generator]) -> None:
@@ -175,7 +190,8 @@ class TaskBatch:
             if sheet != self.core.scenario.sheet:
                 self.template = self.template.replace(sheet=sheet)
                 self.core = TransportCore(self.template, self.num_envs, seed=0,
-                                          max_obstacles=self.max_obstacles)
+                                          max_obstacles=self.max_obstacles,
+                                          formation_gain=self.formation_gain)
         self.core.reset(mask, scenarios)
         self._potential[mask] = self._potentials()[mask]
         self._held[mask] = 0.0

@@ -48,6 +48,7 @@ from dbb_gym.safety.cbf import CBF_FORMS, ClassK, cbf_rows
 STATUSES = ("optimal", "relaxed", "fallback")
 _FEASIBILITY_TOL = 1e-5  # accepted row violation after a solve (normalised units)
 _ACTIVE_TOL = 1e-4  # a row within this of its bound counts as active
+_LIMIT_ROWS = 8  # d'' (3), theta'' (1), world c'' (2), d''_xy for the d' bound (2)
 
 
 @dataclass(frozen=True)
@@ -58,12 +59,16 @@ class SafetyLimits:
         dims_max: ``(3,)`` d^max (m). dims_min: ``(3,)`` d^min (m).
         yaw_rate_max: theta'^max = -theta'^min (rad/s).
         center_speed_max: c'^max = -c'^min per horizontal world axis (m/s).
+        dims_rate_max: bound on |d'_x|, |d'_y| (m/s); ``None``: none (the paper). Not in
+            the paper: the environments' shield sets it so that an arbitrary (e.g. random)
+            policy cannot fold or tear the sheet faster than the box model describes.
     """
 
     dims_max: tuple[float, float, float] = (4.0, 6.0, 1.5)
     dims_min: tuple[float, float, float] = (0.5, 1.0, 0.1)
     yaw_rate_max: float = np.pi
     center_speed_max: float = 0.5
+    dims_rate_max: float | None = None
 
     def __post_init__(self) -> None:
         hi = check.finite_array("limits.dims_max", self.dims_max, (3,))
@@ -75,6 +80,8 @@ class SafetyLimits:
         object.__setattr__(self, "dims_min", tuple(lo.tolist()))
         check.positive("limits.yaw_rate_max", self.yaw_rate_max)
         check.positive("limits.center_speed_max", self.center_speed_max)
+        if self.dims_rate_max is not None:
+            check.positive("limits.dims_rate_max", self.dims_rate_max)
 
 
 @dataclass(frozen=True)
@@ -197,8 +204,9 @@ class CBFQPFilter:
         self.points = face_points(self.config.num_points, self.config.box_dims)
         self._workspaces: list[tuple[_Workspace, _Workspace]] = []
         J_ext = model.extended_matrix
-        self._limit_matrix = np.zeros((6, 5))
+        self._limit_matrix = np.zeros((_LIMIT_ROWS, 5))
         self._limit_matrix[:4] = J_ext[:4]  # d'' (3 rows), theta'' (1 row)
+        self._limit_matrix[6:8] = J_ext[:2]  # d''_x, d''_y (rate bound)
         cfg = self.config
         self._bound = np.asarray(cfg.input_bound if cfg.input_bound else (cfg.alpha,) * 5)
         self._dims_min_scaled = 2.0 * np.asarray(self.config.limits.dims_min)
@@ -212,9 +220,9 @@ class CBFQPFilter:
     def _new_workspaces(self) -> tuple[_Workspace, _Workspace]:
         cfg = self.config
         w = 2.0 * np.asarray(cfg.weights)
-        hard = _Workspace(w, cfg.working_set + 6 + 5)
+        hard = _Workspace(w, cfg.working_set + _LIMIT_ROWS + 5)
         relaxed = _Workspace(np.r_[w, cfg.slack_penalty, cfg.slack_penalty],
-                             cfg.working_set + 12 + 5 + 2)
+                             cfg.working_set + 2 * _LIMIT_ROWS + 5 + 2)
         return hard, relaxed
 
     def _workspace(self, k: int) -> tuple[_Workspace, _Workspace]:
@@ -307,13 +315,17 @@ class CBFQPFilter:
         A = self._limit_matrix.copy()
         c, s = np.cos(yaw), np.sin(yaw)
         A[4, 3], A[4, 4], A[5, 3], A[5, 4] = c, -s, s, c  # world c'' = R [u4, u5]
-        lo, hi = np.empty(6), np.empty(6)
+        lo, hi = np.full(_LIMIT_ROWS, -np.inf), np.full(_LIMIT_ROWS, np.inf)
         drift = 2.0 * (np.asarray(dims) / h**2 + np.asarray(dims_rate) / h)
         lo[:3] = self._dims_min_scaled / h**2 - drift
         hi[:3] = self._dims_max_scaled / h**2 - drift
         lo[3], hi[3] = (-lim.yaw_rate_max - yaw_rate) / h, (lim.yaw_rate_max - yaw_rate) / h
         speed = np.asarray(center_rate)[:2]
-        lo[4:], hi[4:] = (-lim.center_speed_max - speed) / h, (lim.center_speed_max - speed) / h
+        lo[4:6] = (-lim.center_speed_max - speed) / h
+        hi[4:6] = (lim.center_speed_max - speed) / h
+        if lim.dims_rate_max is not None:
+            rate = np.asarray(dims_rate)[:2]
+            lo[6:8], hi[6:8] = (-lim.dims_rate_max - rate) / h, (lim.dims_rate_max - rate) / h
         return A, lo, hi
 
     def braking_input(
@@ -433,8 +445,8 @@ class CBFQPFilter:
         n: int, K: int, bound: NDArray[np.float64],
     ) -> tuple[NDArray[np.float64], NDArray[np.float64], NDArray[np.float64]]:
         """Constraint matrix and bounds of the hard (n = 5) or relaxed (n = 7) QP."""
-        relax = n == 7
-        m = K + (12 if relax else 6) + 5 + (2 if relax else 0)
+        relax, M = n == 7, _LIMIT_ROWS
+        m = K + (2 * M if relax else M) + 5 + (2 if relax else 0)
         A = np.zeros((m, n))
         low, high = np.full(m, -np.inf), np.full(m, np.inf)
         r = a.shape[0]
@@ -442,12 +454,13 @@ class CBFQPFilter:
         high[:r] = b
         if relax:
             A[:r, 5] = -1.0 / norm
-            A[K:K + 6, :5], A[K:K + 6, 6], low[K:K + 6] = A_lim, 1.0, lo
-            A[K + 6:K + 12, :5], A[K + 6:K + 12, 6], high[K + 6:K + 12] = A_lim, -1.0, hi
-            row = K + 12
+            A[K:K + M, :5], A[K:K + M, 6], low[K:K + M] = A_lim, 1.0, lo
+            A[K + M:K + 2 * M, :5], A[K + M:K + 2 * M, 6] = A_lim, -1.0
+            high[K + M:K + 2 * M] = hi
+            row = K + 2 * M
         else:
-            A[K:K + 6, :5], low[K:K + 6], high[K:K + 6] = A_lim, lo, hi
-            row = K + 6
+            A[K:K + M, :5], low[K:K + M], high[K:K + M] = A_lim, lo, hi
+            row = K + M
         A[row:row + 5, :5] = np.eye(5)
         low[row:row + 5], high[row:row + 5] = -bound, bound
         if relax:

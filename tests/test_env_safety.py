@@ -1,0 +1,81 @@
+"""Acceptance of the shield and the nominal baseline through the Gymnasium API (~3 min)."""
+
+import gymnasium as gym
+import numpy as np
+import pytest
+
+import dbb_gym
+from dbb_gym.policies import NominalPolicy, RandomPolicy
+from dbb_gym.safety.wrappers import CBFSafetyFilter, CBFSafetyVectorFilter
+
+ENV_ID = dbb_gym.ENV_ID
+
+
+def episode_clearance(env, seed, action_seed):
+    """Min clearance over one whole episode of seeded random actions."""
+    policy = RandomPolicy(env, seed=action_seed)
+    obs, info = env.reset(seed=seed)
+    lowest = info["min_clearance"]
+    while True:
+        obs, _, terminated, truncated, info = env.step(policy.predict(obs)[0])
+        lowest = min(lowest, info["min_clearance"])
+        if terminated or truncated:
+            return lowest, info
+
+
+@pytest.mark.parametrize("mode", ["dbb", "grippers"])
+def test_random_actions_under_the_shield_never_collide_on_presets(mode):
+    unshielded = []
+    for scenario in ("static", "dynamic", "realistic"):
+        env = CBFSafetyFilter(gym.make(ENV_ID, scenario=scenario, action_mode=mode))
+        lowest, info = episode_clearance(env, seed=0, action_seed=1)
+        assert lowest >= 0.0, (scenario, lowest)
+        assert not info["sim_diverged"]
+        raw = gym.make(ENV_ID, scenario=scenario, action_mode=mode)
+        unshielded.append(episode_clearance(raw, seed=0, action_seed=1)[0])
+    assert min(unshielded) < 0.0  # the same actions without the shield collide somewhere
+
+
+def first_episode_clearance(venv, seed, action_seed):
+    """Per sub-env min clearance over its first whole episode, (B,)."""
+    rng = np.random.default_rng(action_seed)
+    _, infos = venv.reset(seed=seed)
+    lowest = np.array(infos["min_clearance"], dtype=float)
+    running = np.ones(venv.num_envs, bool)
+    while running.any():
+        a = rng.uniform(-1, 1, venv.action_space.shape).astype(np.float32)
+        _, _, terminated, truncated, infos = venv.step(a)
+        done = terminated | truncated
+        final = np.where(done, infos.get("final_info", infos)["min_clearance"],
+                         infos["min_clearance"])
+        lowest = np.where(running, np.minimum(lowest, final), lowest)
+        running &= ~done
+    return lowest
+
+
+@pytest.mark.parametrize("mode", ["dbb", "grippers"])
+def test_random_actions_under_the_shield_never_collide_on_20_random_scenarios(mode):
+    def venv():
+        return gym.make_vec(ENV_ID, num_envs=20, vectorization_mode="vector_entry_point",
+                            scenario="random", action_mode=mode)
+
+    shielded = first_episode_clearance(CBFSafetyVectorFilter(venv()), seed=100, action_seed=2)
+    assert np.all(shielded >= 0.0), shielded
+    raw = first_episode_clearance(venv(), seed=100, action_seed=2)
+    assert np.any(raw < 0.0)
+
+
+@pytest.mark.parametrize("scenario", ["static", "dynamic"])
+@pytest.mark.parametrize("mode", ["dbb", "grippers"])
+def test_nominal_policy_with_shield_reaches_the_target(scenario, mode):
+    env = CBFSafetyFilter(gym.make(ENV_ID, scenario=scenario, action_mode=mode))
+    policy = NominalPolicy(env)
+    obs, _ = env.reset(seed=0)
+    lowest = np.inf
+    while True:
+        obs, _, terminated, truncated, info = env.step(policy.predict(obs)[0])
+        lowest = min(lowest, info["min_clearance"])
+        if terminated or truncated:
+            break
+    assert terminated and info["is_success"], info["errors"]
+    assert lowest > 0.0
