@@ -82,9 +82,52 @@ def qp_times(duration: float = 150.0) -> list[dict[str, Any]]:
     return rows
 
 
+def env_step_rates(steps: int = 300, repeats: int = 3) -> list[dict[str, Any]]:
+    """Env-steps/s of ``dbb_gym/DeformableTransport-v0``, random scenario and actions.
+
+    Single env raw and shielded, native vector env raw and shielded.
+    """
+    import gymnasium as gym
+
+    import dbb_gym
+    from dbb_gym.safety.wrappers import CBFSafetyFilter, CBFSafetyVectorFilter
+
+    rows = []
+    for label, shield in (("env", False), ("env + shield", True)):
+        env = gym.make(dbb_gym.ENV_ID, scenario="random")
+        env = CBFSafetyFilter(env) if shield else env
+        env.reset(seed=0)
+        actions = np.random.default_rng(0).uniform(-1, 1, (steps, 5)).astype(np.float32)
+
+        def run(env: Any = env, actions: np.ndarray = actions) -> None:
+            for a in actions:
+                *_, terminated, truncated, _ = env.step(a)
+                if terminated or truncated:
+                    env.reset()
+
+        rows.append({"benchmark": label, "batch": 1,
+                     "env_steps_per_s": _median_rate(run, steps, repeats)})
+    for b in (64, 256):
+        for label, shield in (("vector env", False), ("vector env + shield", True)):
+            venv = gym.make_vec(dbb_gym.ENV_ID, num_envs=b, vectorization_mode="vector_entry_point",
+                                scenario="random")
+            venv = CBFSafetyVectorFilter(venv) if shield else venv
+            venv.reset(seed=0)
+            n = max(10, steps // 10)
+            acts = np.random.default_rng(0).uniform(-1, 1, (n, b, 5)).astype(np.float32)
+
+            def run_vec(venv: Any = venv, acts: np.ndarray = acts) -> None:
+                for a in acts:
+                    venv.step(a)
+
+            rows.append({"benchmark": label, "batch": b,
+                         "env_steps_per_s": _median_rate(run_vec, n * b, repeats)})
+    return rows
+
+
 def run_benchmarks(repeats: int = 5) -> list[dict[str, Any]]:
     """All benchmarks, as rows of a table."""
-    return physics_step_rates(repeats=repeats) + qp_times()
+    return physics_step_rates(repeats=repeats) + qp_times() + env_step_rates()
 
 
 def _cell(value: Any) -> str:

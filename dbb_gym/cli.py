@@ -6,6 +6,7 @@ Subcommands:
 ``observability``  reproduce Figures 2 and 3 of Section V-A (PNG + data)
 ``reproduce``      the paper's method on a Section V scenario (metrics.json + figures)
 ``yaw-study``      compare the bounding-box yaw estimators on the simulated sheet
+``gif``            a GIF of one episode of the paper's method through ``gym.make``
 ``bench``          speed of the hot paths (medians)
 """
 
@@ -15,6 +16,7 @@ import argparse
 import json
 import sys
 from pathlib import Path
+from typing import Any
 
 
 def _identify(args: argparse.Namespace) -> int:
@@ -86,6 +88,35 @@ def _yaw_study(args: argparse.Namespace) -> int:
     return 0
 
 
+def _gif(args: argparse.Namespace) -> int:
+    import gymnasium as gym
+    import imageio.v2 as imageio
+
+    import dbb_gym
+    from dbb_gym.policies import NominalPolicy
+    from dbb_gym.safety.wrappers import CBFSafetyFilter
+
+    env = gym.make(dbb_gym.ENV_ID, scenario=args.scenario, render_mode="rgb_array")
+    env = CBFSafetyFilter(env) if not args.no_shield else env
+    policy = NominalPolicy(env)
+    obs, _ = env.reset(seed=args.seed)
+    task: Any = env.unwrapped.task  # type: ignore[attr-defined]
+    every = max(1, int(round(args.every / task.core.dt)))
+    frames: list[Any] = [env.render()]
+    step = 0
+    while True:
+        obs, _, terminated, truncated, info = env.step(policy.predict(obs)[0])
+        step += 1
+        if step % every == 0 or terminated or truncated:
+            frames.append(env.render())
+        if terminated or truncated:
+            break
+    Path(args.out).parent.mkdir(parents=True, exist_ok=True)
+    imageio.mimsave(args.out, frames, duration=0.1, loop=0)
+    print(f"{len(frames)} frames, {step} steps, success {info['is_success']}: wrote {args.out}")
+    return 0
+
+
 def _bench(args: argparse.Namespace) -> int:
     from dbb_gym.bench import format_rows, run_benchmarks
 
@@ -137,6 +168,14 @@ def build_parser() -> argparse.ArgumentParser:
     p = sub.add_parser("yaw-study", help="compare the yaw estimators (DESIGN.md 3, 11)")
     p.add_argument("--out", default="out/yaw", help="output folder")
     p.set_defaults(func=_yaw_study)
+
+    p = sub.add_parser("gif", help="GIF of an episode of nominal + shield via gym.make")
+    p.add_argument("--scenario", default="dynamic")
+    p.add_argument("--out", default="docs/episode.gif")
+    p.add_argument("--every", type=float, default=4.0, help="simulated seconds per frame")
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--no-shield", action="store_true")
+    p.set_defaults(func=_gif)
 
     p = sub.add_parser("bench", help="benchmark the hot paths")
     p.add_argument("--repeats", type=int, default=5)

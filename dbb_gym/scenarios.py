@@ -23,6 +23,7 @@ from __future__ import annotations
 
 import dataclasses
 from dataclasses import dataclass, field
+from pathlib import Path
 from typing import Any
 
 import numpy as np
@@ -218,6 +219,23 @@ def scenario_from_dict(data: dict[str, Any]) -> Scenario:
                 merged[key] = value
         data = merged
     return _build(Scenario, data, "scenario")
+
+
+def load_scenario(path: str | Path) -> Scenario:
+    """A scenario from a JSON or YAML file holding its dict form (``base`` allowed)."""
+    path = Path(path)
+    text = path.read_text()
+    if path.suffix in (".yaml", ".yml"):
+        import yaml
+
+        data = yaml.safe_load(text)
+    elif path.suffix == ".json":
+        import json
+
+        data = json.loads(text)
+    else:
+        raise ValueError(f"scenario file must end in .json, .yaml or .yml, got {path.name!r}")
+    return scenario_from_dict(data)
 
 
 # ---------------------------------------------------------------- presets

@@ -183,10 +183,12 @@ class TransportCore:
         R = rotation_2d(st.yaw)
         rel = self._grippers_measured - st.center[:, None, :2]
         p_bb = np.einsum("bji,bnj->bni", R, rel)
-        v_bb = np.einsum("bji,bnj->bni", R, self.sim.gripper_velocities - st.center_rate[:, None, :2])
+        rel_v = self.sim.gripper_velocities - st.center_rate[:, None, :2]
+        v_bb = np.einsum("bji,bnj->bni", R, rel_v)
         v_bb -= st.yaw_rate[:, None, None] * np.stack([-p_bb[..., 1], p_bb[..., 0]], -1)
         s = self._layout  # (N, 2) rest BB coordinates of the grippers
         basis = np.stack([np.ones_like(s), s], axis=-1)  # (N, 2 axes, 2 params)
+
         def residual(x: NDArray[np.float64]) -> NDArray[np.float64]:
             out = np.empty_like(x)
             for axis in range(2):

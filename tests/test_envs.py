@@ -142,7 +142,7 @@ def test_bad_arguments_raise():
         gym.make(ENV_ID, scenario="nowhere")
     with pytest.raises(ValueError, match="unknown key"):
         gym.make(ENV_ID, scenario={"base": "static", "speed": 3})
-    with pytest.raises(ValueError, match="random_material needs num_envs = 1"):
+    with pytest.raises(ValueError, match="random_material and random_grasp need num_envs = 1"):
         from dbb_gym.envs.generator import RandomScenarioGenerator
 
         gym.make_vec(ENV_ID, num_envs=2, vectorization_mode="vector_entry_point",
@@ -185,3 +185,46 @@ def test_rgb_array_render():
     frame = env.render()
     assert frame.dtype == np.uint8 and frame.ndim == 3 and frame.shape[2] == 3
     assert frame.std() > 5  # not a blank picture
+
+
+def test_scenario_files_load(tmp_path):
+    path = tmp_path / "task.yaml"
+    path.write_text("base: static\ntarget:\n  position: [6.0, 2.0]\nduration: 50\n")
+    env = gym.make(ENV_ID, scenario=str(path))
+    env.reset(seed=0)
+    assert env.unwrapped.scenario.target.position == (6.0, 2.0)
+    (tmp_path / "task.json").write_text('{"base": "dynamic", "sensing_range": 3.0}')
+    assert gym.make(ENV_ID, scenario=str(tmp_path / "task.json")).unwrapped.scenario \
+        .sensing_range == 3.0
+
+
+def test_random_material_and_grasp_vary_per_episode():
+    from dbb_gym.envs.generator import RandomScenarioGenerator
+
+    gen = RandomScenarioGenerator(random_material=True, random_grasp=True)
+    env = gym.make(ENV_ID, scenario=gen)
+    seen = set()
+    for seed in range(3):
+        env.reset(seed=seed)
+        sc = env.unwrapped.scenario
+        seen.add((sc.sheet.stiffness, sc.grasp))
+        env.step(env.action_space.sample())
+    assert len(seen) == 3
+
+
+def test_nominal_policy_is_scored_by_sb3_evaluate_policy():
+    from stable_baselines3.common.evaluation import evaluate_policy
+
+    env = CBFSafetyFilter(gym.make(ENV_ID, scenario="random", max_episode_steps=50))
+    mean, std = evaluate_policy(NominalPolicy(env), env, n_eval_episodes=2, warn=False)
+    assert np.isfinite(mean) and np.isfinite(std)
+
+
+def test_human_render_mode(monkeypatch):
+    import matplotlib
+
+    matplotlib.use("Agg")
+    env = gym.make(ENV_ID, scenario="static", render_mode="human")
+    env.reset(seed=0)
+    env.step(env.action_space.sample())
+    env.close()

@@ -38,11 +38,14 @@ class RandomScenarioGenerator:
         base: preset whose sheet, gains and filter the tasks use.
         random_material: also draw stiffness in [15, 200] N/m and nodal mass within
             +-30 % (single environments only: a vector env shares one simulator).
+        random_grasp: also draw the four grasp nodes, each up to two nodes along the edges
+            from its corner (checked against Proposition 1; single environments only).
     """
 
     difficulty: float = 0.5
     base: str = "dynamic"
     random_material: bool = False
+    random_grasp: bool = False
 
     def __post_init__(self) -> None:
         check.in_range("difficulty", self.difficulty, 0.0, 1.0)
@@ -55,6 +58,18 @@ class RandomScenarioGenerator:
         if self.random_material:
             sheet = replace(sheet, stiffness=float(rng.uniform(15.0, 200.0)),
                             nodal_mass=float(sheet.nodal_mass * rng.uniform(0.7, 1.3)))
+        grasp = base.grasp
+        if self.random_grasp:
+            nx, ny = sheet.grid
+            corners = [(0, 0, 1, 1), (nx - 1, 0, -1, 1), (nx - 1, ny - 1, -1, -1),
+                       (0, ny - 1, 1, -1)]
+            nodes = []
+            for ix, iy, sx, sy in corners:
+                along_x = bool(rng.integers(2))
+                shift = int(rng.integers(0, 3))
+                jx, jy = (ix + sx * shift, iy) if along_x else (ix, iy + sy * shift)
+                nodes.append(sheet.node_index(min(max(jx, 0), nx - 1), min(max(jy, 0), ny - 1)))
+            grasp = tuple(nodes)
         rest_dims = np.array([sheet.size[0], sheet.size[1], base.target.dims[2]])
         start_yaw = float(rng.uniform(-np.pi, np.pi))
         heading = rng.uniform(-np.pi, np.pi)
@@ -75,7 +90,7 @@ class RandomScenarioGenerator:
                                half_diag + 0.1, duration, obstacles):
                     obstacles.append(candidate)
                     break
-        return replace(base, name="random", sheet=sheet, start_position=(0.0, 0.0),
+        return replace(base, name="random", sheet=sheet, grasp=grasp, start_position=(0.0, 0.0),
                        start_yaw=start_yaw, target=target, obstacles=tuple(obstacles),
                        duration=duration)
 

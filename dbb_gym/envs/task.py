@@ -44,6 +44,10 @@ def resolve_scenario(scenario: Any) -> tuple[Scenario, RandomScenarioGenerator |
     if isinstance(scenario, RandomScenarioGenerator):
         return scenario(np.random.default_rng(0)), scenario
     if isinstance(scenario, str):
+        if scenario.endswith((".json", ".yaml", ".yml")):
+            from dbb_gym.scenarios import load_scenario
+
+            return load_scenario(scenario), None
         if scenario == "random":
             generator = RandomScenarioGenerator()
             return generator(np.random.default_rng(0)), generator
@@ -110,9 +114,11 @@ class TaskBatch:
         template, self.generator = resolve_scenario(scenario)
         if control_dt is not None:
             template = template.replace(control_dt=float(control_dt))
-        if self.generator is not None and self.generator.random_material and num_envs > 1:
-            raise ValueError("random_material needs num_envs = 1: a vector env shares one "
-                             "simulated sheet")
+        varies = self.generator is not None and (self.generator.random_material
+                                                 or self.generator.random_grasp)
+        if varies and num_envs > 1:
+            raise ValueError("random_material and random_grasp need num_envs = 1: a vector env "
+                             "shares one simulated sheet")
         self.template = template
         self.num_envs = num_envs
         self.action_mode = action_mode
@@ -185,10 +191,11 @@ class TaskBatch:
                 sc = sc.replace(control_dt=self.template.control_dt)
             scenarios.append(sc)
             self.core.rngs[i] = np.random.default_rng(int(rng.integers(2**63 - 1)))
-        if self.generator is not None and self.generator.random_material:
-            sheet = scenarios[0].sheet
-            if sheet != self.core.scenario.sheet:
-                self.template = self.template.replace(sheet=sheet)
+        if self.generator is not None and (self.generator.random_material
+                                           or self.generator.random_grasp):
+            sheet, grasp = scenarios[0].sheet, scenarios[0].grasp
+            if sheet != self.core.scenario.sheet or grasp != self.core.scenario.grasp:
+                self.template = self.template.replace(sheet=sheet, grasp=grasp)
                 self.core = TransportCore(self.template, self.num_envs, seed=0,
                                           max_obstacles=self.max_obstacles,
                                           formation_gain=self.formation_gain)
