@@ -22,3 +22,10 @@ if ENV_ID not in registry:
         max_episode_steps=None,
         disable_env_checker=False,
     )
+
+
+def parallel_env(**kwargs):  # type: ignore[no-untyped-def]
+    """PettingZoo ParallelEnv of the task, one agent per gripper (see :mod:`dbb_gym.marl`)."""
+    from dbb_gym.marl import parallel_env as make
+
+    return make(**kwargs)

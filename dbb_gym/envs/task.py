@@ -352,15 +352,7 @@ class TaskBatch:
         grippers = np.concatenate([p_bb, v_bb], axis=2).reshape(b, -1)
         pos, vel, sensed = core.obstacle_states()
         rel = pos - st.center[:, None, :]
-        rel_xy = to_bb(rel[..., :2])
-        rel_v = vel - np.concatenate([st.center_rate[:, None, :2],
-                                      np.zeros((b, 1, 1))], axis=2)
-        feats = np.concatenate([
-            rel_xy / self.template.sensing_range, rel[..., 2:] / self.template.sensing_range,
-            to_bb(rel_v[..., :2]) / V, rel_v[..., 2:] / V,
-            core.radii[..., None] / L, core.safety_distances[..., None] / L,
-            np.ones_like(core.radii)[..., None],
-        ], axis=2)
+        feats = self.obstacle_features(pos, vel)
         k = self.num_obstacles
         distance = np.where(sensed, np.linalg.norm(rel, axis=2), np.inf)
         if distance.shape[1] < k:  # fewer slots than observed obstacles: pad
@@ -372,6 +364,22 @@ class TaskBatch:
         obstacles[~np.isfinite(np.take_along_axis(distance, order, axis=1))] = 0.0
         return {"box": box.astype(np.float32), "grippers": grippers.astype(np.float32),
                 "obstacles": obstacles.reshape(b, -1).astype(np.float32)}
+
+    def obstacle_features(self, pos: NDArray[np.float64], vel: NDArray[np.float64]
+                          ) -> NDArray[np.float64]:
+        """The 9 observation features of every obstacle slot, ``(B, K_slots, 9)``."""
+        core, L, V = self.core, self.length, self.speed
+        st, b = core.state, self.num_envs
+        R = rotation_2d(st.yaw)
+        rel = pos - st.center[:, None, :]
+        rel_v = vel - np.concatenate([st.center_rate[:, None, :2], np.zeros((b, 1, 1))], axis=2)
+        rng = self.template.sensing_range
+        return np.concatenate([
+            np.einsum("bji,bkj->bki", R, rel[..., :2]) / rng, rel[..., 2:] / rng,
+            np.einsum("bji,bkj->bki", R, rel_v[..., :2]) / V, rel_v[..., 2:] / V,
+            core.radii[..., None] / L, core.safety_distances[..., None] / L,
+            np.ones_like(core.radii)[..., None],
+        ], axis=2)
 
     def observation(self) -> NDArray[np.float32]:
         """Flat observation ``(B, observation_dim)``, clipped to [-OBS_LIMIT, OBS_LIMIT]."""

@@ -161,6 +161,7 @@ class SB3VecEnv(_sb3_base()):  # type: ignore[misc]
         if venv.metadata.get("autoreset_mode") != AutoresetMode.SAME_STEP:
             raise ValueError("SB3VecEnv needs a vector env with AutoresetMode.SAME_STEP")
         self.venv = venv
+        self.render_mode = getattr(venv, "render_mode", None)
         super().__init__(venv.num_envs, venv.single_observation_space,
                          venv.single_action_space)
         self._seed = seed

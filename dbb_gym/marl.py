@@ -1,0 +1,31 @@
+"""PettingZoo entry points (module-level ``env`` and ``parallel_env``, as PettingZoo's
+environment modules have them) for the one-agent-per-gripper transport task.
+
+``parallel_env(**kwargs)`` builds a
+:class:`~dbb_gym.envs.parallel_env.DeformableTransportParallelEnv`; ``env(**kwargs)`` its
+AEC version through ``pettingzoo.utils.conversions.parallel_to_aec``.
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+from pettingzoo.utils.conversions import parallel_to_aec
+
+from dbb_gym.envs.parallel_env import DeformableTransportParallelEnv, ParallelCBFSafetyFilter
+
+
+def parallel_env(shield: bool = False, shield_timing: bool = True, **kwargs: Any) -> Any:
+    """The ParallelEnv; ``shield=True`` wraps it in ParallelCBFSafetyFilter (with
+    ``timing=shield_timing``).
+    """
+    penv = DeformableTransportParallelEnv(**kwargs)
+    return ParallelCBFSafetyFilter(penv, timing=shield_timing) if shield else penv
+
+
+def env(shield: bool = False, shield_timing: bool = True, **kwargs: Any) -> Any:
+    """The AEC version of :func:`parallel_env`."""
+    return parallel_to_aec(parallel_env(shield=shield, shield_timing=shield_timing, **kwargs))
+
+
+raw_env = env

@@ -1,0 +1,138 @@
+import functools
+import pickle
+import types
+
+import gymnasium as gym
+import numpy as np
+import pytest
+from pettingzoo.test import max_cycles_test, parallel_api_test, parallel_seed_test, render_test
+
+import dbb_gym
+from dbb_gym import marl
+from dbb_gym.envs.parallel_env import ParallelCBFSafetyFilter, decentralised_nominal
+from dbb_gym.envs.shared_vec_env import SharedParameterVecEnv
+from dbb_gym.policies import NominalPolicy
+from dbb_gym.safety.wrappers import CBFSafetyFilter
+
+
+def module(shield, scenario="random"):
+    kw = {"scenario": scenario, "shield": shield, "shield_timing": False}
+    return types.SimpleNamespace(parallel_env=functools.partial(marl.parallel_env, **kw),
+                                 env=functools.partial(marl.env, **kw))
+
+
+@pytest.mark.parametrize("shield", [False, True])
+def test_pettingzoo_checkers(shield):
+    mod = module(shield)
+    parallel_api_test(mod.parallel_env(), num_cycles=40)
+    parallel_seed_test(mod.parallel_env, num_cycles=20)
+    max_cycles_test(mod)
+    render_test(lambda render_mode=None: mod.env(render_mode=render_mode))
+
+
+@pytest.mark.parametrize("scenario", ["static", "realistic"])
+def test_agents_spaces_state_and_pickling(scenario):
+    penv = dbb_gym.parallel_env(scenario=scenario, max_cycles=5)
+    n = len(penv.possible_agents)
+    assert penv.possible_agents == [f"gripper_{i}" for i in range(n)]
+    agent = penv.possible_agents[0]
+    assert penv.observation_space(agent) is penv.observation_space(agent)
+    assert penv.action_space(agent) is penv.action_space(agent)
+    obs, infos = penv.reset(seed=0)
+    assert penv.state().shape == penv.state_space.shape
+    assert set(infos[agent]) >= {"cost", "min_clearance", "errors"}
+    clone = pickle.loads(pickle.dumps(penv))
+    for _ in range(5):
+        actions = {a: penv.action_space(a).sample() for a in penv.agents}
+        out = penv.step(actions)
+        out2 = clone.step(actions)
+        np.testing.assert_array_equal(out[0][agent], out2[0][agent])
+    assert penv.agents == []  # finished agents leave
+
+
+def test_three_and_five_gripper_layouts():
+    for grasp, n in (("three", 3), ("five", 5)):
+        penv = dbb_gym.parallel_env(scenario={"base": "static", "grasp": grasp})
+        assert len(penv.possible_agents) == n
+        penv.reset(seed=0)
+        penv.step({a: np.zeros(2, np.float32) for a in penv.agents})
+
+
+def test_parallel_and_gymnasium_give_the_same_trajectory():
+    penv = dbb_gym.parallel_env(scenario="random")
+    genv = gym.make(dbb_gym.ENV_ID, scenario="random", action_mode="grippers")
+    obs, _ = penv.reset(seed=3)
+    gobs, _ = genv.reset(seed=3)
+    np.testing.assert_array_equal(penv.state(), gobs)
+    rng = np.random.default_rng(0)
+    for _ in range(100):
+        joint = rng.uniform(-1, 1, 2 * len(penv.possible_agents)).astype(np.float32)
+        obs, rewards, *_ = penv.step({a: joint[2 * i:2 * i + 2]
+                                      for i, a in enumerate(penv.possible_agents)})
+        gobs, reward, *_ = genv.step(joint)
+        np.testing.assert_array_equal(penv.state(), gobs)
+        assert rewards["gripper_0"] == reward
+
+
+def random_episode_clearance(penv, seed, action_seed):
+    rng = np.random.default_rng(action_seed)
+    _, infos = penv.reset(seed=seed)
+    lowest = infos["gripper_0"]["min_clearance"]
+    while penv.agents:
+        _, _, _, _, infos = penv.step({a: rng.uniform(-1, 1, 2).astype(np.float32)
+                                       for a in penv.agents})
+        lowest = min(lowest, infos["gripper_0"]["min_clearance"])
+    return lowest
+
+
+def test_random_joint_actions_under_the_parallel_shield_never_collide_on_presets():
+    for scenario in ("static", "dynamic", "realistic"):
+        penv = marl.parallel_env(scenario=scenario, shield=True)
+        assert random_episode_clearance(penv, seed=0, action_seed=5) >= 0.0, scenario
+
+
+@pytest.mark.slow
+def test_random_joint_actions_under_the_parallel_shield_never_collide_on_20_random():
+    shielded, raw = [], []
+    for k in range(20):
+        shielded.append(random_episode_clearance(
+            marl.parallel_env(scenario="random", shield=True), seed=200 + k, action_seed=k))
+        raw.append(random_episode_clearance(marl.parallel_env(scenario="random"),
+                                            seed=200 + k, action_seed=k))
+    assert min(shielded) >= 0.0, shielded
+    assert min(raw) < 0.0
+
+
+def test_decentralised_nominal_reproduces_the_centralised_result_on_static():
+    penv = ParallelCBFSafetyFilter(dbb_gym.parallel_env(scenario="static"))
+    central = CBFSafetyFilter(gym.make(dbb_gym.ENV_ID, scenario="static",
+                                       action_mode="grippers"))
+    policy = NominalPolicy(central)
+    obs, _ = penv.reset(seed=0)
+    cobs, _ = central.reset(seed=0)
+    agents = list(penv.possible_agents)
+    while penv.agents:
+        actions = {a: decentralised_nominal(obs[a], policy, i) for i, a in enumerate(agents)}
+        joint = policy.predict(cobs)[0]
+        np.testing.assert_allclose(np.concatenate([actions[a] for a in agents]), joint,
+                                   atol=1e-6)
+        obs, _, terms, truncs, infos = penv.step(actions)
+        cobs, _, term, trunc, cinfo = central.step(joint)
+    assert terms[agents[0]] and term
+    assert infos[agents[0]]["is_success"] and cinfo["is_success"]
+    assert infos[agents[0]]["errors"] == pytest.approx(cinfo["errors"], abs=1e-6)
+
+
+def test_shared_parameter_vec_env():
+    from stable_baselines3.common.env_checker import check_env  # noqa: F401
+
+    venv = SharedParameterVecEnv(3, seed=0, shield=True, scenario="random", hold_time=0.05)
+    obs = venv.reset()
+    n = venv.num_agents
+    assert venv.num_envs == 3 * n and obs.shape == (3 * n, venv.observation_space.shape[0])
+    np.testing.assert_array_equal(obs[0, -n:], np.eye(n)[0])  # agent identity feature
+    for _ in range(20):
+        obs, rewards, dones, infos = venv.step(np.random.uniform(-1, 1, (3 * n, 2)))
+        assert rewards.shape == (3 * n,) and len(infos) == 3 * n
+        assert np.all(rewards[:n] == rewards[0])  # team reward
+        assert "cbf" in infos[0]
