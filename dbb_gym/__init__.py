@@ -6,6 +6,8 @@ CBF-QP safety filter) on a simulated mass-spring-damper sheet. Importing the pac
 registers ``dbb_gym/DeformableTransport-v0``.
 """
 
+from typing import Any
+
 from gymnasium.envs.registration import register, registry
 
 __version__ = "0.1.0"
@@ -24,7 +26,7 @@ if ENV_ID not in registry:
     )
 
 
-def parallel_env(**kwargs):  # type: ignore[no-untyped-def]
+def parallel_env(**kwargs: Any) -> Any:
     """PettingZoo ParallelEnv of the task, one agent per gripper (see :mod:`dbb_gym.marl`)."""
     from dbb_gym.marl import parallel_env as make
 

@@ -1,5 +1,6 @@
-"""PettingZoo entry points (module-level ``env`` and ``parallel_env``, as PettingZoo's
-environment modules have them) for the one-agent-per-gripper transport task.
+"""PettingZoo entry points of the one-agent-per-gripper transport task.
+
+Module-level ``env`` and ``parallel_env``, as PettingZoo's environment modules have them.
 
 ``parallel_env(**kwargs)`` builds a
 :class:`~dbb_gym.envs.parallel_env.DeformableTransportParallelEnv`; ``env(**kwargs)`` its
@@ -16,8 +17,9 @@ from dbb_gym.envs.parallel_env import DeformableTransportParallelEnv, ParallelCB
 
 
 def parallel_env(shield: bool = False, shield_timing: bool = True, **kwargs: Any) -> Any:
-    """The ParallelEnv; ``shield=True`` wraps it in ParallelCBFSafetyFilter (with
-    ``timing=shield_timing``).
+    """The ParallelEnv; ``shield=True`` wraps it in ParallelCBFSafetyFilter.
+
+    ``shield_timing`` is the shield's ``timing`` (False: deterministic infos).
     """
     penv = DeformableTransportParallelEnv(**kwargs)
     return ParallelCBFSafetyFilter(penv, timing=shield_timing) if shield else penv

@@ -131,8 +131,9 @@ def test_shared_parameter_vec_env():
     n = venv.num_agents
     assert venv.num_envs == 3 * n and obs.shape == (3 * n, venv.observation_space.shape[0])
     np.testing.assert_array_equal(obs[0, -n:], np.eye(n)[0])  # agent identity feature
+    rng = np.random.default_rng(0)
     for _ in range(20):
-        obs, rewards, dones, infos = venv.step(np.random.uniform(-1, 1, (3 * n, 2)))
+        obs, rewards, dones, infos = venv.step(rng.uniform(-1, 1, (3 * n, 2)))
         assert rewards.shape == (3 * n,) and len(infos) == 3 * n
         assert np.all(rewards[:n] == rewards[0])  # team reward
         assert "cbf" in infos[0]

@@ -3,7 +3,7 @@
 | property | value |
 |---|---|
 | agents | ``"gripper_0"`` ... ``"gripper_{N-1}"`` (N from the scenario: 3, 4, 5, ...) |
-| action space (each) | ``Box(-1, 1, (2,), float32)``: planar acceleration (units as ``"grippers"``) |
+| action space (each) | ``Box(-1, 1, (2,), float32)``: planar acceleration (as ``"grippers"``) |
 | observation space (each) | ``Box(-100, 100, (23 + 9K [+ N],), float32)`` |
 | state space | the Gymnasium env's flat observation, ``(19 + 4N + 9K,)`` |
 | reward | the Gymnasium env's reward, shared by the team |
@@ -65,7 +65,7 @@ def agent_observations(task: TaskBatch, agent_id: bool) -> NDArray[np.float32]:
     seen = np.take_along_axis(np.broadcast_to(feats[:, None], (b, n, *feats.shape[1:])),
                               order[..., None], axis=2)
     seen[~np.isfinite(np.take_along_axis(distance, order, axis=2))] = 0.0
-    pieces = [np.broadcast_to(box[:, None, :], (b, n, BOX_FEATURES)), own,
+    pieces: list[NDArray[Any]] = [np.broadcast_to(box[:, None, :], (b, n, BOX_FEATURES)), own,
               seen.reshape(b, n, k * OBSTACLE_FEATURES)]
     if agent_id:
         pieces.append(np.broadcast_to(np.eye(n, dtype=np.float32), (b, n, n)))
@@ -73,7 +73,7 @@ def agent_observations(task: TaskBatch, agent_id: bool) -> NDArray[np.float32]:
     return np.clip(np.nan_to_num(out), -OBS_LIMIT, OBS_LIMIT).astype(np.float32)
 
 
-class DeformableTransportParallelEnv(ParallelEnv):  # type: ignore[misc]
+class DeformableTransportParallelEnv(ParallelEnv):
     """One agent per gripper (module docstring).
 
     Args:
@@ -86,8 +86,10 @@ class DeformableTransportParallelEnv(ParallelEnv):  # type: ignore[misc]
             ``reward_weights``, ``formation_gain`` as for the Gymnasium env.
     """
 
-    metadata = {"name": "dbb_gym_transport_v0", "render_modes": ["rgb_array", "human"],
-                "is_parallelizable": True, "render_fps": 20}
+    metadata: dict[str, Any] = {
+        "name": "dbb_gym_transport_v0", "render_modes": ["rgb_array", "human"],
+        "is_parallelizable": True, "render_fps": 20,
+    }
 
     def __init__(self, scenario: Any = "static", render_mode: str | None = None,
                  max_cycles: int | None = None, agent_id: bool = False,
@@ -206,7 +208,7 @@ class DeformableTransportParallelEnv(ParallelEnv):  # type: ignore[misc]
         return state
 
 
-class ParallelCBFSafetyFilter(BaseParallelWrapper):  # type: ignore[misc]
+class ParallelCBFSafetyFilter(BaseParallelWrapper):
     """Shields the joint action of a :class:`DeformableTransportParallelEnv`.
 
     The agents' accelerations form the joint gripper action, which is projected on u

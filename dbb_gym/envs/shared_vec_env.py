@@ -24,7 +24,7 @@ from dbb_gym.envs.task import BOX_FEATURES, OBS_LIMIT, OBSTACLE_FEATURES, TaskBa
 from dbb_gym.safety.wrappers import RESIDUAL_MODES, _build_filter
 
 
-class SharedParameterVecEnv(VecEnv):  # type: ignore[misc]
+class SharedParameterVecEnv(VecEnv):
     """B tasks x N agents as B N SB3 slots (module docstring).
 
     Args:
@@ -108,17 +108,17 @@ class SharedParameterVecEnv(VecEnv):  # type: ignore[misc]
         pass
 
     def get_attr(self, attr_name: str, indices: Any = None) -> list[Any]:
-        return [getattr(self, attr_name)] * len(self._get_indices(indices))
+        return [getattr(self, attr_name)] * len(list(self._get_indices(indices)))
 
     def set_attr(self, attr_name: str, value: Any, indices: Any = None) -> None:
         setattr(self, attr_name, value)
 
     def env_method(self, method_name: str, *args: Any, indices: Any = None,
                    **kwargs: Any) -> list[Any]:
-        return [getattr(self, method_name)(*args, **kwargs)] * len(self._get_indices(indices))
+        return [getattr(self, method_name)(*args, **kwargs)] * len(list(self._get_indices(indices)))
 
     def env_is_wrapped(self, wrapper_class: type, indices: Any = None) -> list[bool]:
-        return [False] * len(self._get_indices(indices))
+        return [False] * len(list(self._get_indices(indices)))
 
     def seed(self, seed: int | None = None) -> list[int | None]:
         self._seed = seed
