@@ -89,3 +89,51 @@ class RandomPolicy:
             shape = (obs.shape[0], *shape)
         low, high = -1.0, 1.0
         return self.rng.uniform(low, high, size=shape).astype(np.float32), state
+
+
+class DecentralisedNominalPolicy:
+    """Each agent applies its own share of the nominal eq. (9), from its own observation.
+
+    For PettingZoo agent observations and :class:`~dbb_gym.envs.shared_vec_env.
+    SharedParameterVecEnv` slots: u (eqs. 15-18) from the broadcast box part (indices
+    0-18), the agent's own row of eq. (9) from its own position and velocity (19-22);
+    nothing else (not even the agent's index) is needed. Reproduces the centralised
+    controller exactly.
+
+    Args:
+        env: the ParallelEnv (possibly shielded) or the SharedParameterVecEnv.
+        gains: PD gains; ``None``: the scenario's.
+    """
+
+    def __init__(self, env: Any, gains: NominalGains | None = None) -> None:
+        task = getattr(env, "task", None) or env.unwrapped.task
+        self.gains = gains or task.template.gains
+        self.num_grippers = task.num_grippers
+        self.length, self.speed = task.length, task.speed
+        self.yaw_rate_scale, self.unit = task.yaw_rate_scale, task.gripper_scale
+
+    def act(self, obs: NDArray[np.float64]) -> NDArray[np.float32]:
+        """Normalised accelerations ``(M, 2)`` for M agent observations."""
+        L, V, W = self.length, self.speed, self.yaw_rate_scale
+        u = NominalPolicy._u(self, obs)  # type: ignore[arg-type]
+        p, v = obs[:, 19:21] * L, obs[:, 21:23] * V
+        w, c_rate = obs[:, 17] * W, obs[:, 12:14] * V
+
+        def cross(s: NDArray[np.float64], x: NDArray[np.float64]) -> NDArray[np.float64]:
+            return s[:, None] * np.stack([-x[:, 1], x[:, 0]], -1)
+
+        p_dot = v - c_rate - cross(w, p)
+        a_bb = (u[:, 3:5] + cross(u[:, 2], p) - (w * w)[:, None] * p + 2.0 * cross(w, p_dot)
+                + 0.5 * u[:, 0:2] * np.sign(p))
+        sin, cos = obs[:, 10], obs[:, 11]
+        a = np.stack([cos * a_bb[:, 0] - sin * a_bb[:, 1], sin * a_bb[:, 0] + cos * a_bb[:, 1]],
+                     axis=-1)
+        return np.clip(a / self.unit, -1.0, 1.0).astype(np.float32)
+
+    def predict(self, observation: Any, state: Any = None, episode_start: Any = None,
+                deterministic: bool = True) -> tuple[NDArray[np.float32], Any]:
+        """SB3's ``predict`` for one agent observation or a batch of slots."""
+        obs = np.asarray(observation, dtype=np.float64)
+        single = obs.ndim == 1
+        action = self.act(np.atleast_2d(obs))
+        return (action[0] if single else action), state

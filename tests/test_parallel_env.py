@@ -9,9 +9,9 @@ from pettingzoo.test import max_cycles_test, parallel_api_test, parallel_seed_te
 
 import dbb_gym
 from dbb_gym import marl
-from dbb_gym.envs.parallel_env import ParallelCBFSafetyFilter, decentralised_nominal
+from dbb_gym.envs.parallel_env import ParallelCBFSafetyFilter
 from dbb_gym.envs.shared_vec_env import SharedParameterVecEnv
-from dbb_gym.policies import NominalPolicy
+from dbb_gym.policies import DecentralisedNominalPolicy, NominalPolicy
 from dbb_gym.safety.wrappers import CBFSafetyFilter
 
 
@@ -108,11 +108,12 @@ def test_decentralised_nominal_reproduces_the_centralised_result_on_static():
     central = CBFSafetyFilter(gym.make(dbb_gym.ENV_ID, scenario="static",
                                        action_mode="grippers"))
     policy = NominalPolicy(central)
+    local = DecentralisedNominalPolicy(penv)
     obs, _ = penv.reset(seed=0)
     cobs, _ = central.reset(seed=0)
     agents = list(penv.possible_agents)
     while penv.agents:
-        actions = {a: decentralised_nominal(obs[a], policy, i) for i, a in enumerate(agents)}
+        actions = {a: local.predict(obs[a])[0] for a in agents}  # each from its own obs
         joint = policy.predict(cobs)[0]
         np.testing.assert_allclose(np.concatenate([actions[a] for a in agents]), joint,
                                    atol=1e-6)
@@ -137,3 +138,5 @@ def test_shared_parameter_vec_env():
         assert rewards.shape == (3 * n,) and len(infos) == 3 * n
         assert np.all(rewards[:n] == rewards[0])  # team reward
         assert "cbf" in infos[0]
+    actions, _ = DecentralisedNominalPolicy(venv).predict(obs)
+    assert actions.shape == (3 * n, 2)

@@ -251,21 +251,5 @@ class ParallelCBFSafetyFilter(BaseParallelWrapper):
         return self.env.unwrapped.state()
 
 
-def decentralised_nominal(observation: NDArray[np.float32], policy: Any, agent: int) -> Any:
-    """An agent's own share of the nominal eq. (9) from its observation alone.
-
-    Uses the shared box part (indices 0-18) for u and the agent's own gripper (19-22).
-    """
-    obs = np.asarray(observation, dtype=np.float64)[None]
-    u = policy._u(obs)
-    n = policy.num_grippers
-    fake = np.zeros((1, BOX_FEATURES + 4 * n))
-    fake[:, :BOX_FEATURES] = obs[:, :BOX_FEATURES]
-    fake[:, BOX_FEATURES + 4 * agent:BOX_FEATURES + 4 * agent + 4] = \
-        obs[:, BOX_FEATURES:BOX_FEATURES + 4]
-    a = policy._grippers(fake, u).reshape(n, 2)[agent]
-    return np.clip(a / policy.unit, -1.0, 1.0).astype(np.float32)
-
-
 __all__ = ["DeformableTransportParallelEnv", "ParallelCBFSafetyFilter", "agent_observations",
-           "decentralised_nominal", "select"]
+           "select"]
