@@ -3,7 +3,7 @@ VENV ?= .venv
 PIPFLAGS ?=
 PY := $(VENV)/bin/python
 
-.PHONY: setup main test lint typecheck bench figures
+.PHONY: setup main test test-slow lint typecheck bench figures
 
 setup:
 	python3 -m venv $(VENV)
@@ -17,6 +17,9 @@ main: setup
 
 test:
 	$(PY) -m pytest
+
+test-slow:
+	$(PY) -m pytest -m slow
 
 lint:
 	$(VENV)/bin/ruff check dbb_gym tests agents
