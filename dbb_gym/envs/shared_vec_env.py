@@ -43,8 +43,10 @@ class SharedParameterVecEnv(VecEnv):
         kwargs = dict(kwargs)
         kwargs.pop("action_mode", None)
         weights = kwargs.pop("reward_weights", None)
+        max_steps = kwargs.pop("max_episode_steps", None)
         self.task = TaskBatch(num_envs=num_tasks, action_mode="grippers", reward=weights,
                               **kwargs)
+        self.task.max_steps = max_steps
         self.num_tasks, self.num_agents = num_tasks, self.task.num_grippers
         self.agent_id, self.residual = agent_id, residual
         self.shield = _build_filter(self.task, None, None) if shield else None

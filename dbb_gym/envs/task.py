@@ -149,6 +149,7 @@ class TaskBatch:
         self.action_dim = 5 if action_mode == "dbb" else 2 * self.num_grippers
         self.observation_dim = BOX_FEATURES + 4 * self.num_grippers + \
             OBSTACLE_FEATURES * self.num_obstacles
+        self.max_steps: int | None = None  # optional cap below the scenarios' durations
         self._potential = np.zeros(num_envs)
         self._held = np.zeros(num_envs)
         self._steps = np.zeros(num_envs, dtype=np.int64)
@@ -284,6 +285,8 @@ class TaskBatch:
         collided = self.terminate_on_collision & (cost > 0)
         terminated = (success | collided) & ~diverged
         horizon = np.array([int(round(sc.duration / self.core.dt)) for sc in self.core.scenarios])
+        if self.max_steps is not None:
+            horizon = np.minimum(horizon, self.max_steps)
         truncated = ((self._steps >= horizon) | diverged) & ~terminated
         self.last = {
             "reward_progress": progress,

@@ -35,7 +35,8 @@ class DeformableTransportVectorEnv(VectorEnv):
         num_envs: B.
         render_mode: ``"rgb_array"`` renders sub-environment 0.
         **kwargs: as :class:`~dbb_gym.envs.transport_env.DeformableTransportEnv`
-            (``observation_mode="flat"`` only).
+            (``observation_mode="flat"`` only), plus ``max_episode_steps`` (truncate
+            episodes earlier than the scenario's duration; a vector env has no TimeLimit).
     """
 
     metadata = {"render_modes": ["rgb_array"], "autoreset_mode": AutoresetMode.SAME_STEP}
@@ -47,7 +48,7 @@ class DeformableTransportVectorEnv(VectorEnv):
                  success_tolerance: tuple[float, float, float] | None = None,
                  hold_time: float = 1.0, terminate_on_collision: bool = False,
                  reward_weights: RewardWeights | dict[str, float] | None = None,
-                 observation_mode: str = "flat") -> None:
+                 observation_mode: str = "flat", max_episode_steps: int | None = None) -> None:
         if observation_mode != "flat":
             raise ValueError("the vector env supports observation_mode='flat' only")
         if isinstance(reward_weights, dict):
@@ -56,6 +57,7 @@ class DeformableTransportVectorEnv(VectorEnv):
                               action_scale=action_scale, success_tolerance=success_tolerance,
                               hold_time=hold_time, terminate_on_collision=terminate_on_collision,
                               reward=reward_weights)
+        self.task.max_steps = max_episode_steps
         self.num_envs = num_envs
         self.render_mode = render_mode
         self.single_action_space = spaces.Box(-1.0, 1.0, (self.task.action_dim,), np.float32)

@@ -1,0 +1,95 @@
+"""Train a stable-baselines3 policy on dbb_gym/DeformableTransport-v0, with or without the
+CBF shield. Reads top to bottom: arguments, environment, model, training, summary.
+
+    python agents/train.py --total-timesteps 200000 --shield --action-mode dbb
+
+Outputs in ``{out}/{run}/``: TensorBoard logs (``tb/``), checkpoints, ``model.zip`` and
+``summary.json`` (arguments, safety violations = sum of ``info["cost"]`` during training,
+shield interventions, wall time).
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from dbb_gym.training import cost_callback, parse_args, run_name, write_summary
+
+
+@dataclass
+class Args:
+    algo: str = field(default="ppo", metadata={"help": "ppo or sac"})
+    scenario: str = field(default="random", metadata={"help": "preset, 'random' or a file"})
+    action_mode: str = field(default="dbb", metadata={"help": "dbb or grippers"})
+    shield: bool = field(default=False, metadata={"help": "filter actions with the CBF-QP"})
+    difficulty: float = field(default=0.3, metadata={"help": "random scenario difficulty"})
+    num_envs: int = field(default=16, metadata={"help": "parallel environments (one batch)"})
+    total_timesteps: int = field(default=200_000, metadata={"help": "environment steps"})
+    control_dt: float = field(default=0.1, metadata={"help": "control period (s)"})
+    max_episode_seconds: float = field(default=60.0, metadata={"help": "episode cap (s)"})
+    learning_rate: float = field(default=3e-4, metadata={"help": "optimiser step size"})
+    seed: int = field(default=0, metadata={"help": "seed of everything"})
+    checkpoint_every: int = field(default=50_000, metadata={"help": "steps between checkpoints"})
+    out: str = field(default="runs", metadata={"help": "output folder"})
+    exp_name: str = field(default="train", metadata={"help": "experiment name in the run name"})
+    progress: bool = field(default=True, metadata={"help": "show a progress bar"})
+
+
+def make_env(args: Args):  # noqa: ANN201 - returns an SB3 VecEnv
+    """The wrapper stack: native vector env -> (CBF shield) -> SB3 adapter."""
+    from dbb_gym.envs.generator import RandomScenarioGenerator
+    from dbb_gym.envs.vector_env import DeformableTransportVectorEnv, SB3VecEnv
+    from dbb_gym.safety.wrappers import CBFSafetyVectorFilter
+
+    scenario = (RandomScenarioGenerator(difficulty=args.difficulty)
+                if args.scenario == "random" else args.scenario)
+    venv = DeformableTransportVectorEnv(
+        args.num_envs, scenario=scenario, action_mode=args.action_mode,
+        control_dt=args.control_dt,
+        max_episode_steps=int(round(args.max_episode_seconds / args.control_dt)))
+    if args.shield:
+        venv = CBFSafetyVectorFilter(venv)
+    return SB3VecEnv(venv, seed=args.seed)
+
+
+def main(argv: list[str] | None = None) -> dict:
+    args = parse_args(Args, argv, __doc__ or "")
+    torch.set_num_threads(1)  # on 2 shared cores more threads made PPO 10-25x slower
+    np.random.seed(args.seed)
+    torch.manual_seed(args.seed)
+    name = run_name("DeformableTransport-v0", f"{args.exp_name}_{args.algo}_{args.action_mode}"
+                    f"{'_shield' if args.shield else ''}", args.seed)
+    run_dir = Path(args.out) / name
+    env = make_env(args)
+
+    from stable_baselines3 import PPO, SAC
+    from stable_baselines3.common.callbacks import CallbackList, CheckpointCallback
+
+    algo = {"ppo": PPO, "sac": SAC}[args.algo]
+    extra = {"n_steps": max(64, 2048 // args.num_envs), "batch_size": 256} \
+        if args.algo == "ppo" else {"learning_starts": 1000}
+    model = algo("MlpPolicy", env, learning_rate=args.learning_rate, seed=args.seed,
+                 tensorboard_log=str(run_dir / "tb"), verbose=0, **extra)
+    costs = cost_callback()
+    checkpoints = CheckpointCallback(max(args.checkpoint_every // args.num_envs, 1),
+                                     str(run_dir / "checkpoints"), name_prefix="model")
+    start = time.time()
+    model.learn(args.total_timesteps, callback=CallbackList([costs, checkpoints]),
+                progress_bar=args.progress, tb_log_name="run")
+    model.save(run_dir / "model")
+    summary = {"args": asdict(args), "run": name, "model": str(run_dir / "model.zip"),
+               "safety_violations": costs.violations, "steps": costs.steps,
+               "shield_interventions": costs.interventions / max(costs.steps, 1),
+               "wall_time_s": time.time() - start}
+    write_summary(run_dir / "summary.json", summary)
+    print(f"{name}: {costs.steps} steps, safety violations {costs.violations:.0f}, "
+          f"wrote {run_dir}")
+    return summary
+
+
+if __name__ == "__main__":
+    main()

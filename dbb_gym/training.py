@@ -1,0 +1,90 @@
+"""What the training scripts in ``agents/`` share: argument parsing from dataclasses,
+environment factories, a safety-violation counter and the run summary.
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import json
+import time
+from pathlib import Path
+from typing import Any, TypeVar
+
+import numpy as np
+
+T = TypeVar("T")
+
+
+def parse_args(cls: type[T], argv: list[str] | None = None, description: str = "") -> T:
+    """Fill a dataclass from the command line: ``--field value`` per field.
+
+    The help string of a field is its ``metadata["help"]``; booleans take
+    ``--flag/--no-flag``.
+    """
+    parser = argparse.ArgumentParser(description=description,
+                                     formatter_class=argparse.ArgumentDefaultsHelpFormatter)
+    for f in dataclasses.fields(cls):  # type: ignore[arg-type]
+        name = "--" + f.name.replace("_", "-")
+        default = f.default if f.default is not dataclasses.MISSING else None
+        help_text = f.metadata.get("help", "")
+        if f.type in (bool, "bool"):
+            parser.add_argument(name, action=argparse.BooleanOptionalAction, default=default,
+                                help=help_text)
+        elif f.type in ("list[str]", list):
+            parser.add_argument(name, nargs="*", default=default, help=help_text)
+        else:
+            kind = {"int": int, "float": float, "str": str}.get(str(f.type), str)
+            parser.add_argument(name, type=kind, default=default, help=help_text)
+    return cls(**vars(parser.parse_args(argv)))
+
+
+def run_name(env: str, exp: str, seed: int) -> str:
+    """CleanRL's run naming: ``{env}__{exp}__{seed}__{unix time}``."""
+    return f"{env}__{exp}__{seed}__{int(time.time())}"
+
+
+def cost_callback() -> Any:
+    """An SB3 callback that sums ``info["cost"]`` over every sub-environment and step.
+
+    The running total is logged as ``safety/violations`` (TensorBoard) and kept in
+    ``callback.violations``; ``safety/interventions`` is the share of steps the shield
+    changed the action (when shielded).
+    """
+    from stable_baselines3.common.callbacks import BaseCallback
+
+    class CostCallback(BaseCallback):  # type: ignore[misc]
+        def __init__(self) -> None:
+            super().__init__()
+            self.violations = 0.0
+            self.steps = 0
+            self.interventions = 0
+
+        def _on_step(self) -> bool:
+            for info in self.locals.get("infos", []):
+                self.violations += float(info.get("cost", 0.0))
+                self.steps += 1
+                cbf = info.get("cbf")
+                if cbf is not None and cbf.get("correction", 0.0) > 1e-9:
+                    self.interventions += 1
+            self.logger.record("safety/violations", self.violations)
+            if self.steps:
+                self.logger.record("safety/interventions", self.interventions / self.steps)
+            return True
+
+    return CostCallback()
+
+
+def write_summary(path: Path, record: dict[str, Any]) -> None:
+    """Write the run's JSON summary (numbers made plain)."""
+    def plain(x: Any) -> Any:
+        if isinstance(x, dict):
+            return {k: plain(v) for k, v in x.items()}
+        if isinstance(x, (list, tuple)):
+            return [plain(v) for v in x]
+        if isinstance(x, (np.floating, np.integer)):
+            return x.item()
+        return x
+
+    path.parent.mkdir(parents=True, exist_ok=True)
+    path.write_text(json.dumps(plain(record), indent=2))
