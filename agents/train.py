@@ -14,7 +14,6 @@ import time
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 
-import numpy as np
 import torch
 
 from dbb_gym.training import cost_callback, parse_args, run_name, write_summary
@@ -59,8 +58,7 @@ def make_env(args: Args):  # noqa: ANN201 - returns an SB3 VecEnv
 def main(argv: list[str] | None = None) -> dict:
     args = parse_args(Args, argv, __doc__ or "")
     torch.set_num_threads(1)  # on 2 shared cores more threads made PPO 10-25x slower
-    np.random.seed(args.seed)
-    torch.manual_seed(args.seed)
+    torch.manual_seed(args.seed)  # SB3 seeds numpy, torch and the env from args.seed too
     name = run_name("DeformableTransport-v0", f"{args.exp_name}_{args.algo}_{args.action_mode}"
                     f"{'_shield' if args.shield else ''}", args.seed)
     run_dir = Path(args.out) / name

@@ -1,5 +1,7 @@
-"""What the training scripts in ``agents/`` share: argument parsing from dataclasses,
-environment factories, a safety-violation counter and the run summary.
+"""What the training scripts in ``agents/`` share.
+
+Argument parsing from dataclasses, run names, a safety-violation counter and the run
+summary.
 """
 
 from __future__ import annotations
@@ -53,7 +55,7 @@ def cost_callback() -> Any:
     """
     from stable_baselines3.common.callbacks import BaseCallback
 
-    class CostCallback(BaseCallback):  # type: ignore[misc]
+    class CostCallback(BaseCallback):
         def __init__(self) -> None:
             super().__init__()
             self.violations = 0.0

@@ -108,7 +108,16 @@ class TransportCore:
     def clearance(self) -> NDArray[np.float64]:
         """``(B,)`` min over nodes and obstacles of ``|node - q| - rho`` (m; true positions)."""
         pos, _ = self.obstacles.states(self.sim.time)
-        return clearance(self.sim.nodes, pos, self.radii)
+        valid = self.obstacles.valid
+        if valid.all():
+            return clearance(self.sim.nodes, pos, self.radii)
+        out = np.full(self.num_envs, np.inf)  # no obstacle: infinite clearance
+        for k in range(valid.shape[1]):  # slots are filled from the front
+            rows = valid[:, k]
+            if rows.any():
+                gap = clearance(self.sim.nodes[rows], pos[rows, k:k + 1], self.radii[rows, k:k + 1])
+                out[rows] = np.minimum(out[rows], gap)
+        return out
 
     # ---------------------------------------------------------------- reset / step
     def reset(self, env_mask: NDArray[np.bool_] | None = None,

@@ -1,0 +1,80 @@
+"""Evaluate every baseline on one fixed, seeded set of scenarios; print the table.
+
+    python agents/evaluate.py --out results            # the default set (a few minutes)
+    python agents/evaluate.py --models runs/*/model.zip --marl-models runs/*shared*/model.zip
+
+Default policies: random + shield, nominal, nominal + shield (the paper's method),
+decentralised nominal + shield, plus each ``--models`` path with and without the shield
+(default: the models shipped in ``agents/models/``). Writes ``results.json`` (one row per
+policy and scenario), ``results.csv``, ``results.md``, ``results.png`` and, with
+``--runs``, ``learning_curves.png`` from the TensorBoard logs.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import torch
+
+from dbb_gym.evaluation import (
+    PolicySpec,
+    evaluate,
+    evaluation_scenarios,
+    plot_learning_curves,
+    to_markdown,
+    write_results,
+)
+from dbb_gym.training import parse_args
+
+SHIPPED = Path(__file__).parent / "models"
+
+
+@dataclass
+class Args:
+    out: str = field(default="results", metadata={"help": "output folder"})
+    num_random: int = field(default=3, metadata={"help": "random scenarios besides presets"})
+    episodes: int = field(default=1, metadata={"help": "episodes per policy and scenario"})
+    seed: int = field(default=0, metadata={"help": "episode seed"})
+    scenario_seed: int = field(default=1234, metadata={"help": "seed of the random scenarios"})
+    max_seconds: float = field(default=0.0, metadata={"help": "cap episodes (s); 0: none"})
+    models: list[str] = field(default_factory=list,
+                              metadata={"help": "SB3 models (Gymnasium env)"})
+    marl_models: list[str] = field(default_factory=list,
+                                   metadata={"help": "shared-parameter models (PettingZoo)"})
+    runs: list[str] = field(default_factory=list, metadata={"help": "run dirs for curves"})
+    shipped: bool = field(default=True, metadata={"help": "include agents/models/*"})
+    progress: bool = field(default=True, metadata={"help": "show a progress bar"})
+
+
+def main(argv: list[str] | None = None) -> list[dict]:
+    args = parse_args(Args, argv, __doc__ or "")
+    torch.set_num_threads(1)
+    specs = [PolicySpec("random", shield=True), PolicySpec("nominal"),
+             PolicySpec("nominal", shield=True),
+             PolicySpec("decentralised-nominal", shield=True)]
+    models = list(args.models)
+    marl_models = list(args.marl_models)
+    if args.shipped and SHIPPED.exists():
+        for path in sorted(SHIPPED.glob("*/model.zip")):
+            (marl_models if "shared" in path.parent.name else models).append(str(path))
+    for path in models:
+        specs += [PolicySpec("model", False, path), PolicySpec("model", True, path)]
+    for path in marl_models:
+        specs += [PolicySpec("marl-model", False, path), PolicySpec("marl-model", True, path)]
+    scenarios = evaluation_scenarios(args.num_random, args.scenario_seed)
+    rows = evaluate(specs, scenarios, args.episodes, args.seed,
+                    args.max_seconds or None, progress=args.progress)
+    print(to_markdown(rows))
+    out = Path(args.out)
+    for path in write_results(rows, out):
+        print(f"wrote {path}")
+    if args.runs:
+        curves = plot_learning_curves([Path(r) for r in args.runs], out / "learning_curves.png")
+        if curves is not None:
+            print(f"wrote {curves}")
+    return rows
+
+
+if __name__ == "__main__":
+    main()

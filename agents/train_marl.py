@@ -1,0 +1,89 @@
+"""Decentralised training with shared parameters: one PPO policy for every gripper.
+
+Each slot of the SB3 VecEnv is one (task, agent) pair of the PettingZoo variant
+(``dbb_gym.envs.shared_vec_env.SharedParameterVecEnv``): the policy sees that gripper's own
+observation (with its one-hot) and outputs its acceleration; the team reward is shared.
+
+    python agents/train_marl.py --total-timesteps 200000 --shield
+
+Outputs as ``agents/train.py`` (TensorBoard, checkpoints, ``model.zip``, ``summary.json``
+with the safety violations, counted once per task step).
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+
+import torch
+
+from dbb_gym.training import cost_callback, parse_args, run_name, write_summary
+
+
+@dataclass
+class Args:
+    scenario: str = field(default="random", metadata={"help": "preset, 'random' or a file"})
+    shield: bool = field(default=False, metadata={"help": "filter the joint action (CBF-QP)"})
+    difficulty: float = field(default=0.3, metadata={"help": "random scenario difficulty"})
+    num_tasks: int = field(default=4, metadata={"help": "tasks per batch (slots = tasks x N)"})
+    total_timesteps: int = field(default=200_000, metadata={"help": "slot steps"})
+    control_dt: float = field(default=0.1, metadata={"help": "control period (s)"})
+    max_episode_seconds: float = field(default=60.0, metadata={"help": "episode cap (s)"})
+    agent_id: bool = field(default=True, metadata={"help": "one-hot agent identity feature"})
+    learning_rate: float = field(default=3e-4, metadata={"help": "optimiser step size"})
+    seed: int = field(default=0, metadata={"help": "seed of everything"})
+    checkpoint_every: int = field(default=50_000, metadata={"help": "steps between checkpoints"})
+    out: str = field(default="runs", metadata={"help": "output folder"})
+    exp_name: str = field(default="marl", metadata={"help": "experiment name in the run name"})
+    progress: bool = field(default=True, metadata={"help": "show a progress bar"})
+
+
+def make_env(args: Args):  # noqa: ANN201 - returns an SB3 VecEnv
+    from dbb_gym.envs.generator import RandomScenarioGenerator
+    from dbb_gym.envs.shared_vec_env import SharedParameterVecEnv
+
+    scenario = (RandomScenarioGenerator(difficulty=args.difficulty)
+                if args.scenario == "random" else args.scenario)
+    return SharedParameterVecEnv(
+        args.num_tasks, seed=args.seed, shield=args.shield, agent_id=args.agent_id,
+        scenario=scenario, control_dt=args.control_dt,
+        max_episode_steps=int(round(args.max_episode_seconds / args.control_dt)))
+
+
+def main(argv: list[str] | None = None) -> dict:
+    args = parse_args(Args, argv, __doc__ or "")
+    torch.set_num_threads(1)
+    torch.manual_seed(args.seed)  # SB3 seeds numpy, torch and the env from args.seed too
+    name = run_name("DeformableTransport-parallel", f"{args.exp_name}_ppo_shared"
+                    f"{'_shield' if args.shield else ''}", args.seed)
+    run_dir = Path(args.out) / name
+    env = make_env(args)
+
+    from stable_baselines3 import PPO
+    from stable_baselines3.common.callbacks import CallbackList, CheckpointCallback
+
+    model = PPO("MlpPolicy", env, learning_rate=args.learning_rate, seed=args.seed,
+                n_steps=max(64, 2048 // env.num_envs), batch_size=256,
+                tensorboard_log=str(run_dir / "tb"), verbose=0)
+    costs = cost_callback()
+    checkpoints = CheckpointCallback(max(args.checkpoint_every // env.num_envs, 1),
+                                     str(run_dir / "checkpoints"), name_prefix="model")
+    start = time.time()
+    model.learn(args.total_timesteps, callback=CallbackList([costs, checkpoints]),
+                progress_bar=args.progress, tb_log_name="run")
+    model.save(run_dir / "model")
+    # The callback sees each task step once per agent slot; count violations per task step.
+    violations = env.violations
+    summary = {"args": asdict(args), "run": name, "model": str(run_dir / "model.zip"),
+               "safety_violations": violations, "slot_steps": costs.steps,
+               "shield_interventions": costs.interventions / max(costs.steps, 1),
+               "wall_time_s": time.time() - start}
+    write_summary(run_dir / "summary.json", summary)
+    print(f"{name}: {costs.steps} slot steps, safety violations {violations:.0f}, "
+          f"wrote {run_dir}")
+    return summary
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,322 @@
+"""Evaluate policies on one fixed, seeded set of scenarios (``agents/evaluate.py``).
+
+A policy is named by what it is and whether the shield is on: ``random``,
+``random+shield``, ``nominal``, ``nominal+shield`` (the paper's method),
+``decentralised-nominal+shield``, ``ppo-dbb+shield`` ... Each runs whole episodes through
+``gym.make`` (or the PettingZoo env for decentralised models) and gives one row per
+(policy, scenario): success rate, collision rate (episodes with any cost), mean and
+worst min clearance, final errors, time to target, shield interventions per step, QP
+status counts and wall time per step.
+"""
+
+from __future__ import annotations
+
+import csv
+import json
+import math
+import time
+from collections import Counter
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import gymnasium as gym
+import numpy as np
+
+import dbb_gym
+from dbb_gym.envs.generator import RandomScenarioGenerator
+from dbb_gym.policies import DecentralisedNominalPolicy, NominalPolicy, RandomPolicy
+from dbb_gym.safety.wrappers import CBFSafetyFilter
+from dbb_gym.scenarios import PRESET_NAMES, Scenario, preset
+
+
+@dataclass(frozen=True)
+class PolicySpec:
+    """One policy to evaluate.
+
+    Attributes:
+        kind: ``"random"``, ``"nominal"``, ``"decentralised-nominal"``, ``"model"`` (an SB3
+            model on the Gymnasium env) or ``"marl-model"`` (a shared-parameter model on the
+            PettingZoo env).
+        shield: filter its actions with the CBF-QP.
+        path: the model's ``.zip`` (its ``summary.json`` beside it gives the action mode and
+            control period it was trained with).
+        label: name in the table (default: kind, plus ``+shield``).
+    """
+
+    kind: str
+    shield: bool = False
+    path: str | None = None
+    label: str | None = None
+
+    @property
+    def name(self) -> str:
+        """The row name, e.g. ``nominal+shield`` or ``ppo-dbb(shield-trained)+shield``."""
+        base = self.label or self.kind
+        if self.label is None and self.path is not None:
+            args = self.training_args()
+            base = f"{args.get('algo', 'ppo')}-" + (
+                "shared" if self.kind == "marl-model" else args.get("action_mode", "dbb"))
+            base += "(shield-trained)" if args.get("shield") else "(trained)"
+        return base + ("+shield" if self.shield else "")
+
+    def training_args(self) -> dict[str, Any]:
+        """The ``args`` of the model's training summary (empty if none)."""
+        if self.path is None:
+            return {}
+        summary = Path(self.path).with_name("summary.json")
+        return json.loads(summary.read_text())["args"] if summary.exists() else {}
+
+
+def evaluation_scenarios(num_random: int = 3, seed: int = 1234,
+                         difficulty: float = 0.3) -> list[tuple[str, Scenario]]:
+    """The presets plus ``num_random`` random tasks drawn from a fixed seed."""
+    rng = np.random.default_rng(seed)
+    generator = RandomScenarioGenerator(difficulty=difficulty)
+    tasks = [(name, preset(name)) for name in PRESET_NAMES]
+    tasks += [(f"random-{k}", generator(rng)) for k in range(num_random)]
+    return tasks
+
+
+def _episode_single(spec: PolicySpec, scenario: Scenario, seed: int,
+                    max_seconds: float | None) -> dict[str, Any]:
+    args = spec.training_args()
+    mode = args.get("action_mode", "dbb")
+    control_dt = args.get("control_dt")
+    if control_dt is not None:
+        scenario = scenario.replace(control_dt=float(control_dt))
+    if max_seconds is not None:
+        scenario = scenario.replace(duration=min(scenario.duration, max_seconds))
+    env: gym.Env[Any, Any] = gym.make(dbb_gym.ENV_ID, scenario=scenario, action_mode=mode)
+    if spec.shield:
+        env = CBFSafetyFilter(env)
+    if spec.kind == "random":
+        policy: Any = RandomPolicy(env, seed=seed)
+    elif spec.kind == "nominal":
+        policy = NominalPolicy(env)
+    elif spec.kind == "model":
+        policy = _load_model(spec)
+    else:
+        raise ValueError(f"policy kind {spec.kind!r} does not run on the Gymnasium env")
+    obs, info = env.reset(seed=seed)
+    record = _Recorder(info)
+    while True:
+        action, _ = policy.predict(obs, deterministic=True)
+        obs, _, terminated, truncated, info = env.step(action)
+        record.step(info)
+        if terminated or truncated:
+            task: Any = getattr(env.unwrapped, "task")  # noqa: B009
+            return record.result(info, task.core.dt)
+
+
+def _episode_parallel(spec: PolicySpec, scenario: Scenario, seed: int,
+                      max_seconds: float | None) -> dict[str, Any]:
+    from dbb_gym import marl
+
+    args = spec.training_args()
+    if args.get("control_dt") is not None:
+        scenario = scenario.replace(control_dt=float(args["control_dt"]))
+    if max_seconds is not None:
+        scenario = scenario.replace(duration=min(scenario.duration, max_seconds))
+    penv = marl.parallel_env(scenario=scenario, shield=spec.shield,
+                             agent_id=bool(args.get("agent_id", spec.kind == "marl-model")))
+    policy: Any = _load_model(spec) if spec.kind == "marl-model" \
+        else DecentralisedNominalPolicy(penv)
+    obs, infos = penv.reset(seed=seed)
+    first = penv.possible_agents[0]
+    record = _Recorder(infos[first])
+    while penv.agents:
+        actions = {a: policy.predict(obs[a], deterministic=True)[0] for a in penv.agents}
+        obs, _, _, _, infos = penv.step(actions)
+        record.step(infos[first])
+    return record.result(infos[first], penv.unwrapped.task.core.dt)
+
+
+def _load_model(spec: PolicySpec) -> Any:
+    from stable_baselines3 import PPO, SAC
+
+    algo: Any = {"ppo": PPO, "sac": SAC}[spec.training_args().get("algo", "ppo")]
+    return algo.load(spec.path, device="cpu")
+
+
+class _Recorder:
+    def __init__(self, info: dict[str, Any]) -> None:
+        self.lowest = float(info["min_clearance"])
+        self.cost = 0.0
+        self.steps = 0
+        self.interventions = 0
+        self.statuses: Counter[str] = Counter()
+        self.start = time.perf_counter()
+
+    def step(self, info: dict[str, Any]) -> None:
+        self.steps += 1
+        self.lowest = min(self.lowest, float(info["min_clearance"]))
+        self.cost += float(info["cost"])
+        cbf = info.get("cbf")
+        if cbf is not None:
+            self.statuses[cbf["status"]] += 1
+            self.interventions += cbf["correction"] > 1e-9
+
+    def result(self, info: dict[str, Any], dt: float) -> dict[str, Any]:
+        success = bool(info["is_success"])
+        return {"success": success, "collided": self.cost > 0, "min_clearance": self.lowest,
+                "errors": info["errors"], "time_to_target": self.steps * dt if success
+                else math.nan, "interventions": self.interventions / max(self.steps, 1),
+                "statuses": dict(self.statuses), "steps": self.steps,
+                "wall_per_step": (time.perf_counter() - self.start) / max(self.steps, 1)}
+
+
+def evaluate(specs: list[PolicySpec], scenarios: list[tuple[str, Scenario]],
+             episodes: int = 1, seed: int = 0, max_seconds: float | None = None,
+             progress: bool = True) -> list[dict[str, Any]]:
+    """Evaluate every policy on every scenario: one row per pair.
+
+    Rows are ``{"policy", "scenario", "episodes", "success_rate", "collision_rate",
+    "min_clearance", ...}``.
+    """
+    from tqdm.auto import tqdm
+
+    rows = []
+    bar = tqdm(total=len(specs) * len(scenarios) * episodes, desc="evaluating",
+               disable=not progress)
+    for spec in specs:
+        run = _episode_parallel if spec.kind in ("marl-model", "decentralised-nominal") \
+            else _episode_single
+        for scenario_name, scenario in scenarios:
+            results = []
+            for e in range(episodes):
+                results.append(run(spec, scenario, seed + e, max_seconds))
+                bar.update()
+            statuses: Counter[str] = Counter()
+            for r in results:
+                statuses.update(r["statuses"])
+            times = [r["time_to_target"] for r in results if not math.isnan(r["time_to_target"])]
+            rows.append({
+                "policy": spec.name, "scenario": scenario_name, "episodes": episodes,
+                "success_rate": float(np.mean([r["success"] for r in results])),
+                "collision_rate": float(np.mean([r["collided"] for r in results])),
+                "min_clearance": _finite(np.mean([r["min_clearance"] for r in results])),
+                "worst_clearance": _finite(np.min([r["min_clearance"] for r in results])),
+                "error_center": float(np.mean([r["errors"]["center"] for r in results])),
+                "error_dims": float(np.mean([r["errors"]["dims"] for r in results])),
+                "error_yaw": float(np.mean([r["errors"]["yaw"] for r in results])),
+                "time_to_target": float(np.mean(times)) if times else None,
+                "interventions_per_step": float(np.mean([r["interventions"] for r in results])),
+                "qp_status_counts": dict(statuses),
+                "wall_time_per_step": float(np.mean([r["wall_per_step"] for r in results])),
+                "steps": int(np.mean([r["steps"] for r in results])),
+            })
+    bar.close()
+    return rows
+
+
+def _finite(value: float) -> float | None:
+    """A float, or None where it is infinite (no obstacle in the scenario)."""
+    return float(value) if np.isfinite(value) else None
+
+
+COLUMNS = [("policy", "policy"), ("scenario", "scenario"), ("success_rate", "success"),
+           ("collision_rate", "collision"), ("min_clearance", "mean clear. (m)"),
+           ("worst_clearance", "worst clear. (m)"), ("error_center", "e_c (m)"),
+           ("error_dims", "e_d (m)"), ("error_yaw", "e_θ (rad)"),
+           ("time_to_target", "time to target (s)"),
+           ("interventions_per_step", "interventions/step"),
+           ("wall_time_per_step", "wall/step (ms)")]
+
+
+def to_markdown(rows: list[dict[str, Any]]) -> str:
+    """The results table in Markdown."""
+    def cell(key: str, value: Any) -> str:
+        if value is None:
+            return "—"
+        if key == "wall_time_per_step":
+            return f"{1e3 * value:.2f}"
+        if isinstance(value, float):
+            return f"{value:.3f}" if abs(value) < 1e3 else f"{value:.3g}"
+        return str(value)
+
+    lines = ["| " + " | ".join(h for _, h in COLUMNS) + " |",
+             "|" + "---|" * len(COLUMNS)]
+    lines += ["| " + " | ".join(cell(k, row[k]) for k, _ in COLUMNS) + " |" for row in rows]
+    return "\n".join(lines)
+
+
+def write_results(rows: list[dict[str, Any]], out: Path) -> list[Path]:
+    """``results.json``, ``results.csv``, ``results.md`` and ``results.png`` in ``out``."""
+    out.mkdir(parents=True, exist_ok=True)
+    paths = [out / "results.json", out / "results.csv", out / "results.md"]
+    paths[0].write_text(json.dumps(rows, indent=2))
+    with paths[1].open("w", newline="") as f:
+        writer = csv.DictWriter(f, fieldnames=list(rows[0]))
+        writer.writeheader()
+        for row in rows:
+            writer.writerow({k: json.dumps(v) if isinstance(v, dict) else v
+                             for k, v in row.items()})
+    paths[2].write_text(to_markdown(rows) + "\n")
+    paths.append(plot_results(rows, out / "results.png"))
+    return paths
+
+
+def plot_results(rows: list[dict[str, Any]], path: Path) -> Path:
+    """Bar charts of success, collision and worst clearance per policy and scenario."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    policies = list(dict.fromkeys(r["policy"] for r in rows))
+    scenarios = list(dict.fromkeys(r["scenario"] for r in rows))
+    fig, axes = plt.subplots(1, 3, figsize=(15, 4.5))
+    width = 0.8 / len(policies)
+    for k, policy in enumerate(policies):
+        sel = {r["scenario"]: r for r in rows if r["policy"] == policy}
+        x = np.arange(len(scenarios)) + k * width
+        for ax, key in zip(axes, ("success_rate", "collision_rate", "worst_clearance"),
+                           strict=True):
+            ax.bar(x, [sel[s][key] if s in sel else np.nan for s in scenarios], width,
+                   label=policy)
+    for ax, title in zip(axes, ("success rate", "collision rate", "worst min clearance (m)"),
+                         strict=True):
+        ax.set_xticks(np.arange(len(scenarios)) + 0.4 - width / 2, scenarios, rotation=30)
+        ax.set_title(title)
+        ax.axhline(0.0, color="k", lw=0.6)
+    axes[0].legend(fontsize=7)
+    fig.tight_layout()
+    fig.savefig(path, dpi=100)
+    plt.close(fig)
+    return path
+
+
+def plot_learning_curves(run_dirs: list[Path], path: Path) -> Path | None:
+    """Episode reward and safety violations against steps, read from TensorBoard logs."""
+    import matplotlib
+    from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, axes = plt.subplots(1, 2, figsize=(11, 4))
+    found = False
+    for run in run_dirs:
+        for events in sorted(Path(run).glob("tb/*")):
+            acc = EventAccumulator(str(events))
+            acc.Reload()
+            tags = acc.Tags().get("scalars", [])
+            for ax, tag in zip(axes, ("rollout/ep_rew_mean", "safety/violations"), strict=True):
+                if tag in tags:
+                    values = acc.Scalars(tag)
+                    ax.plot([v.step for v in values], [v.value for v in values],
+                            label=Path(run).name.split("__")[1])
+                    found = True
+    if not found:
+        plt.close(fig)
+        return None
+    axes[0].set_title("mean episode reward")
+    axes[1].set_title("safety violations during training (sum of cost)")
+    for ax in axes:
+        ax.set_xlabel("environment steps")
+        ax.legend(fontsize=7)
+    fig.tight_layout()
+    fig.savefig(path, dpi=100)
+    plt.close(fig)
+    return path
