@@ -273,8 +273,9 @@ def plot_results(rows: list[dict[str, Any]], path: Path) -> Path:
         x = np.arange(len(scenarios)) + k * width
         for ax, key in zip(axes, ("success_rate", "collision_rate", "worst_clearance"),
                            strict=True):
-            ax.bar(x, [sel[s][key] if s in sel else np.nan for s in scenarios], width,
-                   label=policy)
+            values = [sel[s][key] if s in sel and sel[s][key] is not None else np.nan
+                      for s in scenarios]
+            ax.bar(x, values, width, label=policy)
     for ax, title in zip(axes, ("success rate", "collision rate", "worst min clearance (m)"),
                          strict=True):
         ax.set_xticks(np.arange(len(scenarios)) + 0.4 - width / 2, scenarios, rotation=30)

@@ -1,0 +1,83 @@
+"""Smoke tests of the scripts in agents/ (subprocesses, a few hundred steps each)."""
+
+import json
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+def run(script, *args, timeout=600):
+    out = subprocess.run([sys.executable, str(ROOT / "agents" / script), *args],
+                         capture_output=True, text=True, timeout=timeout, cwd=ROOT)
+    assert out.returncode == 0, out.stderr[-3000:]
+    return out.stdout
+
+
+@pytest.fixture(scope="module")
+def trained(tmp_path_factory):
+    out = tmp_path_factory.mktemp("runs")
+    run("train.py", "--total-timesteps", "256", "--num-envs", "2", "--shield", "--out",
+        str(out), "--no-progress", "--checkpoint-every", "128")
+    run("train_marl.py", "--total-timesteps", "256", "--num-tasks", "1", "--out", str(out),
+        "--no-progress")
+    return out
+
+
+def test_train_writes_model_logs_and_summary(trained):
+    (single,) = [p for p in trained.iterdir() if "parallel" not in p.name]
+    summary = json.loads((single / "summary.json").read_text())
+    assert summary["args"]["shield"] is True and summary["safety_violations"] == 0
+    assert summary["steps"] >= 256
+    assert (single / "model.zip").stat().st_size > 1000
+    assert list((single / "tb").rglob("events.out.tfevents.*"))
+    assert list((single / "checkpoints").glob("model_*.zip"))
+
+
+def test_train_marl_writes_model_logs_and_summary(trained):
+    (marl,) = [p for p in trained.iterdir() if "parallel" in p.name]
+    summary = json.loads((marl / "summary.json").read_text())
+    assert "safety_violations" in summary and summary["slot_steps"] >= 256
+    assert (marl / "model.zip").exists()
+
+
+def test_train_sac_option(tmp_path):
+    run("train.py", "--algo", "sac", "--total-timesteps", "64", "--num-envs", "2",
+        "--out", str(tmp_path), "--no-progress")
+    (run_dir,) = tmp_path.iterdir()
+    assert json.loads((run_dir / "summary.json").read_text())["args"]["algo"] == "sac"
+
+
+def test_evaluate_writes_the_documented_results(trained, tmp_path):
+    single = next(p for p in trained.iterdir() if "parallel" not in p.name)
+    marl = next(p for p in trained.iterdir() if "parallel" in p.name)
+    stdout = run("evaluate.py", "--num-random", "1", "--max-seconds", "5", "--out",
+                 str(tmp_path), "--no-progress", "--no-shipped", "--models",
+                 str(single / "model.zip"), "--marl-models", str(marl / "model.zip"),
+                 "--runs", str(single), str(marl))
+    assert "| policy |" in stdout
+    rows = json.loads((tmp_path / "results.json").read_text())
+    names = {r["policy"] for r in rows}
+    assert {"random+shield", "nominal", "nominal+shield",
+            "decentralised-nominal+shield"} <= names
+    assert any(n.startswith("ppo-dbb") for n in names)
+    assert any(n.startswith("ppo-shared") for n in names)
+    for row in rows:
+        for key in ("policy", "scenario", "episodes", "success_rate", "collision_rate",
+                    "min_clearance"):
+            assert key in row
+    assert (tmp_path / "results.csv").read_text().startswith("policy,scenario")
+    assert (tmp_path / "results.png").stat().st_size > 5000
+    assert (tmp_path / "learning_curves.png").exists()
+
+
+@pytest.mark.slow
+def test_default_evaluation_is_collision_free_for_the_shielded_baselines(tmp_path):
+    run("evaluate.py", "--out", str(tmp_path), "--no-progress", "--no-shipped", timeout=1800)
+    rows = json.loads((tmp_path / "results.json").read_text())
+    for row in rows:
+        if row["policy"] in ("nominal+shield", "random+shield"):
+            assert row["collision_rate"] == 0.0, row
