@@ -3,7 +3,7 @@ VENV ?= .venv
 PIPFLAGS ?=
 PY := $(VENV)/bin/python
 
-.PHONY: setup main test test-slow lint typecheck bench figures
+.PHONY: setup main identify test test-slow lint typecheck bench figures
 
 setup:
 	python3 -m venv $(VENV)
@@ -12,6 +12,9 @@ setup:
 	$(PY) -m pip install $(PIPFLAGS) -e ".[all]"
 
 main: setup
+	$(PY) agents/evaluate.py --out results
+
+identify:
 	$(VENV)/bin/dbb-gym identify --configuration 1 --samples 7 --json out/identify.json
 	$(VENV)/bin/dbb-gym observability --configurations 1 --out out/observability
 

@@ -25,7 +25,7 @@ class Args:
     scenario: str = field(default="random", metadata={"help": "preset, 'random' or a file"})
     action_mode: str = field(default="dbb", metadata={"help": "dbb or grippers"})
     shield: bool = field(default=False, metadata={"help": "filter actions with the CBF-QP"})
-    difficulty: float = field(default=0.3, metadata={"help": "random scenario difficulty"})
+    difficulty: float = field(default=0.5, metadata={"help": "random scenario difficulty"})
     num_envs: int = field(default=16, metadata={"help": "parallel environments (one batch)"})
     total_timesteps: int = field(default=200_000, metadata={"help": "environment steps"})
     control_dt: float = field(default=0.1, metadata={"help": "control period (s)"})

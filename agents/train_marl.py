@@ -25,7 +25,7 @@ from dbb_gym.training import cost_callback, parse_args, run_name, write_summary
 class Args:
     scenario: str = field(default="random", metadata={"help": "preset, 'random' or a file"})
     shield: bool = field(default=False, metadata={"help": "filter the joint action (CBF-QP)"})
-    difficulty: float = field(default=0.3, metadata={"help": "random scenario difficulty"})
+    difficulty: float = field(default=0.5, metadata={"help": "random scenario difficulty"})
     num_tasks: int = field(default=4, metadata={"help": "tasks per batch (slots = tasks x N)"})
     total_timesteps: int = field(default=200_000, metadata={"help": "slot steps"})
     control_dt: float = field(default=0.1, metadata={"help": "control period (s)"})

@@ -69,7 +69,7 @@ class PolicySpec:
 
 
 def evaluation_scenarios(num_random: int = 3, seed: int = 1234,
-                         difficulty: float = 0.3) -> list[tuple[str, Scenario]]:
+                         difficulty: float = 0.5) -> list[tuple[str, Scenario]]:
     """The presets plus ``num_random`` random tasks drawn from a fixed seed."""
     rng = np.random.default_rng(seed)
     generator = RandomScenarioGenerator(difficulty=difficulty)

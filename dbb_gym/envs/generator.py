@@ -3,7 +3,7 @@
 Each draw keeps the paper's sheet (or, optionally, a random material) held at its four
 corners and places a start pose, a target and obstacles at random:
 
-* travel distance ``3 + 6 d`` m in a random direction (d = ``difficulty`` in [0, 1]);
+* travel distance ``6 + 6 d`` m in a random direction (d = ``difficulty`` in [0, 1]);
 * target dimensions within ``+-20 d`` % of the rest sheet, target yaw within ``+-(pi/2) d``
   of the start yaw, start yaw uniform;
 * ``round(1 + 3 d)`` obstacles near the straight route (lateral offset below the sheet's
@@ -73,7 +73,7 @@ class RandomScenarioGenerator:
         rest_dims = np.array([sheet.size[0], sheet.size[1], base.target.dims[2]])
         start_yaw = float(rng.uniform(-np.pi, np.pi))
         heading = rng.uniform(-np.pi, np.pi)
-        distance = 3.0 + 6.0 * d
+        distance = 6.0 + 6.0 * d
         start = np.zeros(2)
         goal = start + distance * np.array([np.cos(heading), np.sin(heading)])
         scale = 1.0 + rng.uniform(-0.2, 0.2, size=2) * d
@@ -97,7 +97,7 @@ class RandomScenarioGenerator:
     @staticmethod
     def _obstacle(rng: np.random.Generator, start: np.ndarray, goal: np.ndarray,
                   half_diag: float, height: float, d: float) -> Obstacle:
-        along = rng.uniform(0.25, 0.75)
+        along = rng.uniform(0.3, 0.7)
         route = goal - start
         normal = np.array([-route[1], route[0]]) / np.linalg.norm(route)
         xy = start + along * route + rng.uniform(-0.8, 0.8) * half_diag * normal
@@ -120,9 +120,9 @@ class RandomScenarioGenerator:
         pos, _ = o.state_at(t)
         to_start = np.linalg.norm(pos[:, :2] - start, axis=1).min()
         to_goal = np.linalg.norm(pos[:, :2] - goal, axis=1).min()
-        if to_start < start_radius + o.safety_distance + 0.5:
+        if to_start < start_radius + o.safety_distance + 0.3:
             return False
-        if to_goal < goal_radius * np.sqrt(2) + o.safety_distance + 0.3:
+        if to_goal < goal_radius * np.sqrt(2) + o.safety_distance + 0.2:
             return False
         for other in others:  # keep a gap the sheet can pass through, at t = 0
             gap = np.linalg.norm(np.subtract(o.position[:2], other.position[:2]))
