@@ -28,7 +28,7 @@ class Args:
     difficulty: float = field(default=0.5, metadata={"help": "random scenario difficulty"})
     num_envs: int = field(default=16, metadata={"help": "parallel environments (one batch)"})
     total_timesteps: int = field(default=200_000, metadata={"help": "environment steps"})
-    control_dt: float = field(default=0.1, metadata={"help": "control period (s)"})
+    control_dt: float = field(default=0.05, metadata={"help": "control period (s)"})
     max_episode_seconds: float = field(default=60.0, metadata={"help": "episode cap (s)"})
     learning_rate: float = field(default=3e-4, metadata={"help": "optimiser step size"})
     seed: int = field(default=0, metadata={"help": "seed of everything"})

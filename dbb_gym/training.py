@@ -28,7 +28,10 @@ def parse_args(cls: type[T], argv: list[str] | None = None, description: str = "
                                      formatter_class=argparse.ArgumentDefaultsHelpFormatter)
     for f in dataclasses.fields(cls):  # type: ignore[arg-type]
         name = "--" + f.name.replace("_", "-")
-        default = f.default if f.default is not dataclasses.MISSING else None
+        default = f.default
+        if default is dataclasses.MISSING:
+            factory = f.default_factory
+            default = factory() if factory is not dataclasses.MISSING else None
         help_text = f.metadata.get("help", "")
         if f.type in (bool, "bool"):
             parser.add_argument(name, action=argparse.BooleanOptionalAction, default=default,
