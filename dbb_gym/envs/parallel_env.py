@@ -30,6 +30,7 @@ from numpy.typing import NDArray
 from pettingzoo import ParallelEnv
 from pettingzoo.utils import BaseParallelWrapper
 
+from dbb_gym.envs.rendering import RenderingMixin
 from dbb_gym.envs.task import (
     BOX_FEATURES,
     OBS_LIMIT,
@@ -73,7 +74,7 @@ def agent_observations(task: TaskBatch, agent_id: bool) -> NDArray[np.float32]:
     return np.clip(np.nan_to_num(out), -OBS_LIMIT, OBS_LIMIT).astype(np.float32)
 
 
-class DeformableTransportParallelEnv(ParallelEnv):
+class DeformableTransportParallelEnv(RenderingMixin, ParallelEnv):
     """One agent per gripper (module docstring).
 
     Args:
@@ -184,28 +185,6 @@ class DeformableTransportParallelEnv(ParallelEnv):
         obs = agent_observations(self.task, self.agent_id)[0]
         return {a: obs[i] for i, a in enumerate(self.possible_agents)}
 
-    def render(self) -> Any:
-        if self.render_mode is None:
-            return None
-        from dbb_gym.envs.rendering import Renderer
-
-        if self._renderer is None:
-            self._renderer = Renderer()
-        frame = self._renderer.frame(self.task)
-        if self.render_mode == "human":
-            self._renderer.show(frame)
-            return None
-        return frame
-
-    def close(self) -> None:
-        if self._renderer is not None:
-            self._renderer.close()
-            self._renderer = None
-
-    def __getstate__(self) -> dict[str, Any]:
-        state = self.__dict__.copy()
-        state["_renderer"] = None
-        return state
 
 
 class ParallelCBFSafetyFilter(BaseParallelWrapper):

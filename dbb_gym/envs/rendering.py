@@ -93,3 +93,40 @@ class Renderer:
 
             plt.close(self._window[0])
             self._window = None
+
+
+class RenderingMixin:
+    """``render``, ``close`` and pickling for the environments that hold a ``task``.
+
+    Expects ``self.task`` (a :class:`~dbb_gym.envs.task.TaskBatch`), ``self.render_mode``
+    and ``self._renderer`` (initially ``None``). The renderer is a matplotlib figure, so it
+    is left out of pickles and rebuilt on demand.
+    """
+
+    task: Any
+    render_mode: str | None
+    _renderer: Renderer | None
+
+    def render(self) -> NDArray[np.uint8] | None:
+        if self.render_mode is None:
+            import gymnasium as gym
+
+            gym.logger.warn("render() called without a render_mode")
+            return None
+        if self._renderer is None:
+            self._renderer = Renderer()
+        frame = self._renderer.frame(self.task)
+        if self.render_mode == "human":
+            self._renderer.show(frame)
+            return None
+        return frame
+
+    def close(self) -> None:
+        if self._renderer is not None:
+            self._renderer.close()
+            self._renderer = None
+
+    def __getstate__(self) -> dict[str, Any]:
+        state = self.__dict__.copy()
+        state["_renderer"] = None
+        return state

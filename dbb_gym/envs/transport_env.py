@@ -7,12 +7,12 @@ from typing import Any
 import gymnasium as gym
 import numpy as np
 from gymnasium import spaces
-from numpy.typing import NDArray
 
+from dbb_gym.envs.rendering import RenderingMixin
 from dbb_gym.envs.task import OBS_LIMIT, RewardWeights, TaskBatch
 
 
-class DeformableTransportEnv(gym.Env):
+class DeformableTransportEnv(RenderingMixin, gym.Env):
     """Multirobot transport of a deformable sheet with obstacle avoidance.
 
     ## Description
@@ -164,30 +164,6 @@ class DeformableTransportEnv(gym.Env):
             self.render()
         return (self._observation(), float(reward[0]), bool(terminated[0]), bool(truncated[0]),
                 self.task.info(0))
-
-    def render(self) -> NDArray[np.uint8] | None:
-        if self.render_mode is None:
-            gym.logger.warn("render() called without a render_mode")
-            return None
-        from dbb_gym.envs.rendering import Renderer
-
-        if self._renderer is None:
-            self._renderer = Renderer()
-        frame = self._renderer.frame(self.task)
-        if self.render_mode == "human":
-            self._renderer.show(frame)
-            return None
-        return frame
-
-    def close(self) -> None:
-        if self._renderer is not None:
-            self._renderer.close()
-            self._renderer = None
-
-    def __getstate__(self) -> dict[str, Any]:
-        state = self.__dict__.copy()
-        state["_renderer"] = None  # matplotlib figures are rebuilt on demand
-        return state
 
     def _observation(self) -> Any:
         if self.observation_mode == "dict":
