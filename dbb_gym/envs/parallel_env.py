@@ -98,7 +98,8 @@ class DeformableTransportParallelEnv(RenderingMixin, ParallelEnv):
                  action_scale: float | None = None,
                  success_tolerance: tuple[float, float, float] | None = None,
                  hold_time: float = 1.0, terminate_on_collision: bool = False,
-                 reward_weights: RewardWeights | dict[str, float] | None = None) -> None:
+                 reward_weights: RewardWeights | dict[str, float] | None = None,
+                 formation_gain: float = 1.0) -> None:
         if render_mode is not None and render_mode not in self.metadata["render_modes"]:
             raise ValueError(f"render_mode must be one of {self.metadata['render_modes']} or "
                              f"None, got {render_mode!r}")
@@ -107,7 +108,7 @@ class DeformableTransportParallelEnv(RenderingMixin, ParallelEnv):
         self.task = TaskBatch(scenario, 1, "grippers", control_dt, num_obstacles,
                               action_scale=action_scale, success_tolerance=success_tolerance,
                               hold_time=hold_time, terminate_on_collision=terminate_on_collision,
-                              reward=reward_weights)
+                              reward=reward_weights, formation_gain=formation_gain)
         self.render_mode = render_mode
         self.max_cycles = max_cycles
         self.agent_id = agent_id

@@ -97,7 +97,9 @@ class DeformableTransportEnv(RenderingMixin, gym.Env):
     :class:`~dbb_gym.envs.generator.RandomScenarioGenerator` or a dict form),
     ``action_mode``, ``render_mode`` (``"rgb_array"``, ``"human"``), ``control_dt`` (s),
     ``observation_mode`` (``"flat"``, ``"dict"``), ``num_obstacles``, ``action_scale``,
-    ``success_tolerance``, ``hold_time``, ``terminate_on_collision``, ``reward_weights``.
+    ``success_tolerance``, ``hold_time``, ``terminate_on_collision``, ``reward_weights``,
+    ``formation_gain`` (the robots' formation keeping, 1/s^2, 0 = off as in the paper;
+    see :meth:`dbb_gym.transport.TransportCore.formation_correction`).
 
     ## Version History
 
@@ -119,6 +121,7 @@ class DeformableTransportEnv(RenderingMixin, gym.Env):
         hold_time: float = 1.0,
         terminate_on_collision: bool = False,
         reward_weights: RewardWeights | dict[str, float] | None = None,
+        formation_gain: float = 1.0,
     ) -> None:
         if render_mode is not None and render_mode not in self.metadata["render_modes"]:
             raise ValueError(f"render_mode must be one of {self.metadata['render_modes']} or "
@@ -130,7 +133,7 @@ class DeformableTransportEnv(RenderingMixin, gym.Env):
         self.task = TaskBatch(scenario, 1, action_mode, control_dt, num_obstacles,
                               action_scale=action_scale, success_tolerance=success_tolerance,
                               hold_time=hold_time, terminate_on_collision=terminate_on_collision,
-                              reward=reward_weights)
+                              reward=reward_weights, formation_gain=formation_gain)
         self.render_mode = render_mode
         self.observation_mode = observation_mode
         self.action_space = spaces.Box(-1.0, 1.0, (self.task.action_dim,), np.float32)

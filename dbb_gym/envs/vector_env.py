@@ -48,7 +48,8 @@ class DeformableTransportVectorEnv(VectorEnv):
                  success_tolerance: tuple[float, float, float] | None = None,
                  hold_time: float = 1.0, terminate_on_collision: bool = False,
                  reward_weights: RewardWeights | dict[str, float] | None = None,
-                 observation_mode: str = "flat", max_episode_steps: int | None = None) -> None:
+                 observation_mode: str = "flat", max_episode_steps: int | None = None,
+                 formation_gain: float = 1.0) -> None:
         if observation_mode != "flat":
             raise ValueError("the vector env supports observation_mode='flat' only")
         if isinstance(reward_weights, dict):
@@ -56,7 +57,7 @@ class DeformableTransportVectorEnv(VectorEnv):
         self.task = TaskBatch(scenario, num_envs, action_mode, control_dt, num_obstacles,
                               action_scale=action_scale, success_tolerance=success_tolerance,
                               hold_time=hold_time, terminate_on_collision=terminate_on_collision,
-                              reward=reward_weights)
+                              reward=reward_weights, formation_gain=formation_gain)
         self.task.max_steps = max_episode_steps
         self.num_envs = num_envs
         self.render_mode = render_mode
