@@ -39,7 +39,7 @@ from dbb_gym.envs.task import (
     TaskBatch,
     select,
 )
-from dbb_gym.safety.wrappers import RESIDUAL_MODES, _build_filter
+from dbb_gym.safety.wrappers import RESIDUAL_MODES, build_filter
 
 
 def agent_observations(task: TaskBatch, agent_id: bool) -> NDArray[np.float32]:
@@ -206,7 +206,7 @@ class ParallelCBFSafetyFilter(BaseParallelWrapper):
         self.task = env.unwrapped.task
         self.residual = residual
         self.timing = timing
-        self.shield = _build_filter(self.task, form, working_set)
+        self.shield = build_filter(self.task, form, working_set)
 
     def reset(self, seed: int | None = None, options: dict[str, Any] | None = None
               ) -> tuple[dict[str, Any], dict[str, Any]]:

@@ -21,7 +21,7 @@ from stable_baselines3.common.vec_env import VecEnv
 
 from dbb_gym.envs.parallel_env import agent_observations
 from dbb_gym.envs.task import BOX_FEATURES, OBS_LIMIT, OBSTACLE_FEATURES, TaskBatch, select
-from dbb_gym.safety.wrappers import RESIDUAL_MODES, _build_filter
+from dbb_gym.safety.wrappers import RESIDUAL_MODES, build_filter
 
 
 class SharedParameterVecEnv(VecEnv):
@@ -49,7 +49,7 @@ class SharedParameterVecEnv(VecEnv):
         self.task.max_steps = max_steps
         self.num_tasks, self.num_agents = num_tasks, self.task.num_grippers
         self.agent_id, self.residual = agent_id, residual
-        self.shield = _build_filter(self.task, None, None) if shield else None
+        self.shield = build_filter(self.task, None, None) if shield else None
         dim = BOX_FEATURES + 4 + OBSTACLE_FEATURES * self.task.num_obstacles
         dim += self.num_agents if agent_id else 0
         self.render_mode = None

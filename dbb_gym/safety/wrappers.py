@@ -38,7 +38,8 @@ from dbb_gym.safety.filter import CBFQPFilter
 RESIDUAL_MODES = ("drop", "keep")
 
 
-def _build_filter(task: Any, form: str | None, working_set: int | None) -> CBFQPFilter:
+def build_filter(task: Any, form: str | None, working_set: int | None) -> CBFQPFilter:
+    """The CBF-QP of an environment engine (``TaskBatch``), with optional overrides."""
     overrides: dict[str, Any] = {}
     if form is not None:
         overrides["form"] = form
@@ -72,7 +73,7 @@ class CBFSafetyFilter(gym.Wrapper, gym.utils.RecordConstructorArgs):
         self.task = task
         self.residual = residual
         self.timing = timing
-        self.shield = _build_filter(task, form, working_set)
+        self.shield = build_filter(task, form, working_set)
 
     def reset(self, **kwargs: Any) -> tuple[Any, dict[str, Any]]:
         self.shield.reset()
@@ -107,7 +108,7 @@ class CBFSafetyVectorFilter(VectorWrapper):
             raise ValueError("CBFSafetyVectorFilter needs a DeformableTransportVectorEnv")
         self.task = task
         self.residual = residual
-        self.shield = _build_filter(task, form, working_set)
+        self.shield = build_filter(task, form, working_set)
 
     def reset(self, **kwargs: Any) -> tuple[Any, dict[str, Any]]:
         self.shield.reset()
