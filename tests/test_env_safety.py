@@ -1,4 +1,7 @@
-"""Acceptance of the shield and the nominal baseline through the Gymnasium API (~3 min)."""
+"""Acceptance of the shield and the nominal baseline through the Gymnasium API.
+
+The 20-random-scenario runs are marked slow (about 2.5 min; CI runs them).
+"""
 
 import gymnasium as gym
 import numpy as np
@@ -53,6 +56,7 @@ def first_episode_clearance(venv, seed, action_seed):
     return lowest
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("mode", ["dbb", "grippers"])
 def test_random_actions_under_the_shield_never_collide_on_20_random_scenarios(mode):
     def venv():
