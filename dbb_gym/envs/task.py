@@ -272,7 +272,8 @@ class TaskBatch:
         else:
             self.core.step_grippers(a.reshape(self.num_envs, self.num_grippers, 2))
         self._steps += 1
-        cost = (self.core.clearance() < 0.0).astype(np.float64)
+        clearance = self.core.clearance()
+        cost = (clearance < 0.0).astype(np.float64)
         potential = self._potentials()
         progress = self.weights.progress * (self._potential - potential)
         self._potential = potential
@@ -296,6 +297,7 @@ class TaskBatch:
             "cost": cost,
             "is_success": success,
             "diverged": diverged,
+            "clearance": clearance,
         }
         reward = sum(self.last[k] for k in ("reward_progress", "reward_collision",
                                             "reward_action", "reward_success"))
@@ -314,7 +316,8 @@ class TaskBatch:
     def infos(self, after_step: bool = True) -> dict[str, Any]:
         """Every environment's ``info`` as a dict of ``(B,)`` arrays (keys in the env docs)."""
         e_c, e_d, e_theta = self.errors()
-        clearance = self.core.clearance()
+        # After a step the state is the one the step measured: reuse its clearance.
+        clearance = self.last["clearance"] if after_step else self.core.clearance()
         out: dict[str, Any] = {
             "min_clearance": clearance,
             "errors": {"center": e_c, "dims": e_d, "yaw": np.abs(e_theta)},
