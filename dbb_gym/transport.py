@@ -63,6 +63,7 @@ class TransportCore:
         n = self.grasp.num_grippers
         rest = scenario.sheet.rest_positions()[list(self.grasp.nodes), :2]
         self._layout = rest - rest.mean(axis=0)
+        self._shape_projector = shape_projector(self._layout)
         self.heading = np.zeros((num_envs, n))  # unicycle headings psi (rad)
         self._grippers_measured = np.zeros((num_envs, n, 2))
         self._state: DBBState | None = None
@@ -182,11 +183,11 @@ class TransportCore:
         The DBB model moves the grippers as a box that translates, turns and stretches
         along its axes; it can neither express nor observe the rest of the polygon's
         motion (shear, for four grippers), which an arbitrary policy drives freely until the
-        polygon collapses. Per BB axis, the grippers' coordinates are fitted by least
-        squares as ``t + sigma s_i`` (s_i: each gripper's coordinate in the rest layout);
-        what the fit leaves, e, and the same residual of the velocities, e', are fed back:
-        ``R (-k e - 2 sqrt(k) e')``. The correction is orthogonal to the box's own modes,
-        so it does not fight u. Not in the paper (its robots keep their formation).
+        polygon collapses. The grippers' BB coordinates are fitted by least squares with
+        the box's modes (:func:`shape_projector`); what the fit leaves, e, and the same
+        residual of the velocities, e', are fed back: ``R (-k e - 2 sqrt(k) e')``. The
+        correction is orthogonal to translation, stretch and rotation, so it neither fights
+        u nor moves the measured yaw. Not in the paper (its robots keep their formation).
         """
         st, k = self.state, self.formation_gain
         R = rotation_2d(st.yaw)
@@ -195,17 +196,9 @@ class TransportCore:
         rel_v = self.sim.gripper_velocities - st.center_rate[:, None, :2]
         v_bb = np.einsum("bji,bnj->bni", R, rel_v)
         v_bb -= st.yaw_rate[:, None, None] * np.stack([-p_bb[..., 1], p_bb[..., 0]], -1)
-        s = self._layout  # (N, 2) rest BB coordinates of the grippers
-        basis = np.stack([np.ones_like(s), s], axis=-1)  # (N, 2 axes, 2 params)
-
-        def residual(x: NDArray[np.float64]) -> NDArray[np.float64]:
-            out = np.empty_like(x)
-            for axis in range(2):
-                A = basis[:, axis, :]  # (N, 2)
-                coef = np.linalg.lstsq(A, x[..., axis].T, rcond=None)[0]  # (2, B)
-                out[..., axis] = x[..., axis] - (A @ coef).T
-            return out
-        e, e_dot = residual(p_bb), residual(v_bb)
+        P = self._shape_projector
+        e = np.einsum("ij,bj->bi", P, p_bb.reshape(p_bb.shape[0], -1)).reshape(p_bb.shape)
+        e_dot = np.einsum("ij,bj->bi", P, v_bb.reshape(v_bb.shape[0], -1)).reshape(v_bb.shape)
         corr_bb = -k * e - 2.0 * np.sqrt(k) * e_dot
         return np.einsum("bij,bnj->bni", R, corr_bb)
 
@@ -265,6 +258,25 @@ class TransportCore:
         v_point = np.stack([v * c - l_omega * s, v * s + l_omega * c], axis=-1)
         self.heading = self.heading + omega * self.dt
         return (v_point - self.sim.gripper_velocities) / self.dt
+
+
+def shape_projector(layout: NDArray[np.float64]) -> NDArray[np.float64]:
+    """Projector ``(2N, 2N)`` onto the grasp-polygon motions the DBB model does not describe.
+
+    Columns of the box's modes in BB coordinates, for the rest layout s_i ``(N, 2)``
+    (centred): translation along x and y, stretch ``(s_x, 0)`` and ``(0, s_y)``, and
+    rotation ``(-s_y, s_x)``, the direction in which the Procrustes (``"grasp"``) yaw
+    estimate moves to first order. Returns ``I - M M^+`` (coordinates ordered x0, y0,
+    x1, ...); for three grippers one shape mode remains, for four three.
+    """
+    s = np.asarray(layout, dtype=np.float64)
+    n = s.shape[0]
+    modes = np.zeros((n, 2, 5))
+    modes[:, 0, 0] = modes[:, 1, 1] = 1.0
+    modes[:, 0, 2], modes[:, 1, 3] = s[:, 0], s[:, 1]
+    modes[:, 0, 4], modes[:, 1, 4] = -s[:, 1], s[:, 0]
+    M = modes.reshape(2 * n, 5)
+    return np.eye(2 * n) - M @ np.linalg.pinv(M)
 
 
 def grasp_rates(

@@ -102,6 +102,30 @@ def test_cbf_rows_match_finite_difference_along_model_trajectory(form, args):
         np.testing.assert_allclose(rows.lf - exact.lf, (2 * v_perp * T).ravel(), atol=1e-6)
 
 
+@given(args=state_args)
+@settings(max_examples=25, deadline=None)
+def test_recovery_terms_match_finite_differences_of_the_distance(args):
+    """h_0 = |r| - D: speed = h_0' and accel_drift + accel_gain u = h_0'' along the model."""
+    vx, vy, ddx, w0, th0, wz, seed = args
+    rng = np.random.default_rng(seed)
+    d0, dd0 = np.array([2.0, 3.0, 0.9]), np.array([ddx, -ddx, 0.1 * ddx])
+    u = rng.uniform(-1, 1, 5)
+    state = model_trajectory(rng.uniform(-1, 1, 2), np.array([vx, vy]), d0, dd0, th0, w0 + wz, u)
+    q0 = np.array([[3.0, 0.5, 1.2], [-0.5, -3.5, 0.8]])
+    qd = np.array([[-0.3, 0.1, 0.0], [0.0, 0.2, 0.05]])
+    t, eps = 0.2, 1e-4
+
+    def distance(tt):
+        return np.linalg.norm(relative_motion(state, tt, q0, qd)[0], axis=-1).ravel()
+
+    c, cd, d, dd, theta, w = state(t)
+    rows = cbf_rows(c, d, theta, cd, dd, w, POINTS, MODEL, q0 + qd * t, qd, [0.5, 0.9], ALPHA)
+    speed_fd = (distance(t + eps) - distance(t - eps)) / (2 * eps)
+    accel_fd = (distance(t + eps) - 2 * distance(t) + distance(t - eps)) / eps**2
+    np.testing.assert_allclose(rows.speed, speed_fd, atol=1e-6)
+    np.testing.assert_allclose(rows.accel_drift + rows.accel_gain @ u, accel_fd, atol=2e-3)
+
+
 def test_paper_form_is_more_conservative_when_approaching():
     c, d = np.array([0.0, 0.0, 1.2]), np.array([2.0, 3.0, 1.0])
     q, qd = np.array([[3.0, 0.4, 1.0]]), np.zeros((1, 3))

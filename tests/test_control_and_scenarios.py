@@ -8,7 +8,8 @@ from dbb_gym.control.nominal import NominalController, NominalGains, Target
 from dbb_gym.model.bbox import DBBState
 from dbb_gym.model.dbb import rotation_2d
 from dbb_gym.scenarios import PRESET_NAMES, preset, scenario_from_dict
-from dbb_gym.transport import TransportCore, grasp_rates
+from dbb_gym.model.bbox import procrustes_rotation
+from dbb_gym.transport import TransportCore, grasp_rates, shape_projector
 
 
 def test_nominal_controller_worked_value():
@@ -46,6 +47,38 @@ def test_grasp_rates_of_a_rigid_motion(rng):
     np.testing.assert_allclose(yaw_rate, [w])
     np.testing.assert_allclose(center_rate[0], v, atol=1e-12)
     np.testing.assert_allclose(dims_rate[0], 0.0, atol=1e-12)
+
+
+@pytest.mark.parametrize("layout", ["three", "corners", "five"])
+def test_shape_projector_removes_exactly_the_box_modes(layout):
+    sc = preset("static").replace(grasp=layout)
+    rest = sc.sheet.rest_positions()[list(sc.grasp_layout().nodes), :2]
+    s = rest - rest.mean(axis=0)
+    P = shape_projector(s)
+    n = s.shape[0]
+    np.testing.assert_allclose(P @ P, P, atol=1e-12)
+    np.testing.assert_allclose(P, P.T, atol=1e-12)
+    assert round(np.trace(P)) == 2 * n - 5
+    stretched = s * np.array([1.3, 0.8]) + np.array([0.4, -0.2])
+    np.testing.assert_allclose(P @ (stretched - s).ravel(), 0.0, atol=1e-12)
+    turned = s @ rotation_2d(1e-3).T
+    np.testing.assert_allclose(P @ (turned - s).ravel(), 0.0, atol=1e-6)  # O(yaw^2)
+    shear = s + 0.1 * s[:, ::-1]  # x += 0.1 y, y += 0.1 x: not a box motion
+    assert np.linalg.norm(P @ (shear - s).ravel()) > 0.01 * np.linalg.norm(s)
+
+
+def test_formation_correction_leaves_the_grasp_yaw_unchanged_to_first_order(rng):
+    """A step along the correction moves the Procrustes yaw by O(step^2), not O(step)."""
+    sc = preset("realistic")
+    rest = sc.sheet.rest_positions()[list(sc.grasp_layout().nodes), :2]
+    s = rest - rest.mean(axis=0)
+    shape = s * np.array([1.3, 0.7]) + rng.normal(0, 0.02, s.shape)  # stretched and sheared
+    e = (shape_projector(s) @ shape.ravel()).reshape(shape.shape)
+    base = procrustes_rotation(shape[None], s[None])[0]
+    changes = [abs(procrustes_rotation((shape - h * e)[None], s[None])[0] - base)
+               for h in (1e-3, 2e-3)]
+    assert changes[1] < 4.5 * changes[0] + 1e-15  # quadratic in h (linear would be 2x)
+    assert changes[0] < 1e-6
 
 
 def test_unicycles_realise_unsaturated_accelerations():

@@ -110,6 +110,25 @@ def test_at_rest_inside_the_safety_distance_is_relaxed_not_raised():
     assert np.all(np.isfinite(u))
 
 
+def test_recovery_rows_push_a_box_at_rest_inside_d_back_out():
+    """With recovery rows the same situation has a solution that accelerates away from q."""
+    q = np.array([[[1.3, 0.0, 1.0]]])
+    u_n = np.array([[0.0, 0.0, 0.0, 1.0, 0.0]])  # pushes +x, into the obstacle
+    plain = CBFQPFilter(MODEL, FilterConfig(alpha=1.0))
+    u_plain, _ = plain(box_state(), q, np.zeros((1, 1, 3)), [0.55], u_n, DT)
+    assert u_plain[0, 3] > 0.5  # the flat rows are relaxed: the push goes through
+    filt = CBFQPFilter(MODEL, FilterConfig(alpha=1.0, recovery_rate=2.0))
+    u, (res,) = filt(box_state(), q, np.zeros((1, 1, 3)), [0.55], u_n, DT)
+    assert u[0, 3] < -0.1  # now the box accelerates in -x, away from the obstacle
+    a, b, h = filt.constraint_rows(np.array([0, 0, 1.2]), np.array([2, 3, 0.95]), 0.0,
+                                   np.zeros(3), np.zeros(3), 0.0, q[0], np.zeros((1, 3)),
+                                   np.array([0.55]))
+    recovery = slice(a.shape[0] // 2, None)
+    inside = h[recovery] < 0
+    assert inside.any()
+    assert np.all(a[recovery][inside] @ u[0] <= b[recovery][inside] + 1e-5 + res.slack)
+
+
 def test_contradicting_limits_are_relaxed():
     filt = CBFQPFilter(MODEL, FilterConfig(alpha=1.0))
     state = box_state(center_rate=(2.0, 0.0, 0.0))  # far above the 0.5 m/s limit

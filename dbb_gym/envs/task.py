@@ -29,6 +29,8 @@ from dbb_gym.transport import TransportCore
 ACTION_MODES = ("dbb", "grippers")
 SCENARIO_NAMES = (*PRESET_NAMES, "random")
 OBSTACLE_FEATURES = 9  # relative position (3), relative velocity (3), radius, D, valid
+#: omega (1/s) of the environments' recovery rows (FilterConfig.recovery_rate).
+RECOVERY_RATE = 2.0
 BOX_FEATURES = 19  # e_c (2), e_d (3), e_theta (2), d (3), theta (2), c' (2), d' (3), theta' (1), t
 
 
@@ -177,8 +179,9 @@ class TaskBatch:
         # Rotation no faster than what moves the farthest gripper at the speed limit.
         limits = replace(limits, yaw_rate_max=min(limits.yaw_rate_max,
                                                   limits.center_speed_max / self.reach))
+        recovery = cfg.recovery_rate if cfg.recovery_rate is not None else RECOVERY_RATE
         return replace(cfg, input_bound=(self.scale,) * 5, braking=braking, limits=limits,
-                       **overrides)
+                       recovery_rate=recovery, **overrides)
 
     # ---------------------------------------------------------------- reset
     def reset(self, mask: NDArray[np.bool_], rngs: list[np.random.Generator]) -> None:

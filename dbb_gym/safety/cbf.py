@@ -21,6 +21,14 @@ which :func:`cbf_rows` returns as ``h' = lf + lg u``. ``form="exact"`` keeps the
 tangential term T; ``form="paper"`` drops it as eq. (26) does (more conservative while
 approaching, since then ``-2 r_perp' T >= 0``). The constraint of eq. (25) is
 ``h' >= -epsilon(h)``, i.e. ``-lg u <= lf + epsilon(h)``.
+
+Not in the paper: lg vanishes with r_perp', so a box that is inside D at rest (or moving
+tangentially) has rows no input can satisfy, and nothing pushes it out. The rows also
+carry the relative-degree-2 form of the same distance, ``h_0 = |r| - D``:
+``h_0'' = r^T r'' / |r| + T = accel_drift + accel_gain u``, from which
+:class:`~dbb_gym.safety.filter.CBFQPFilter` builds the optional *recovery* rows
+``h_0'' >= -2 omega h_0' - omega^2 h_0`` (an exponential CBF, critically damped), whose
+input gain is the point's radial acceleration and never vanishes.
 """
 
 from __future__ import annotations
@@ -84,6 +92,9 @@ class CBFRows:
         lf: ``(R,)`` drift part of h'.
         lg: ``(R, 5)`` input part of h'.
         distance: ``(R,)`` |r| (m).
+        speed: ``(R,)`` r_perp' = h_0' (m/s), negative while approaching.
+        accel_drift: ``(R,)`` drift part of h_0'' (m/s^2).
+        accel_gain: ``(R, 5)`` input part of h_0'' (the point's radial acceleration per u).
         point: ``(R,)`` virtual-point index l. obstacle: ``(R,)`` obstacle index j.
     """
 
@@ -91,6 +102,9 @@ class CBFRows:
     lf: NDArray[np.float64]
     lg: NDArray[np.float64]
     distance: NDArray[np.float64]
+    speed: NDArray[np.float64]
+    accel_drift: NDArray[np.float64]
+    accel_gain: NDArray[np.float64]
     point: NDArray[np.intp]
     obstacle: NDArray[np.intp]
 
@@ -166,11 +180,14 @@ def cbf_rows(
     lg[..., :3] = coef @ model.interaction_matrix
     lg[..., 3], lg[..., 4] = ux, uy
     radial_drift = ux * ax0 + uy * ay0
+    tangential = (rdx * rdx + rdy * rdy + rdz * rdz - v_perp**2) / dist
+    accel_drift = radial_drift + tangential  # h_0'' = accel_drift + lg_radial u
     if form == "exact":
-        tangential = (rdx * rdx + rdy * rdy + rdz * rdz - v_perp**2) / dist
         lf = 2.0 * v_perp * (alpha - radial_drift - tangential)
     else:
         lf = 2.0 * v_perp * (alpha - radial_drift)
+    accel_gain = lg.reshape(-1, 5).copy()
     lg *= -2.0 * v_perp[..., None]
     point, obstacle = np.divmod(np.arange(L * K), K)
-    return CBFRows(h.ravel(), lf.ravel(), lg.reshape(-1, 5), dist.ravel(), point, obstacle)
+    return CBFRows(h.ravel(), lf.ravel(), lg.reshape(-1, 5), dist.ravel(), v_perp.ravel(),
+                   accel_drift.ravel(), accel_gain, point, obstacle)

@@ -104,6 +104,11 @@ class FilterConfig:
         limit_horizon: dt of eqs. (34)-(35) (s); ``None``: the control period.
         working_set: CBF rows held in the QP at once (screening).
         slack_penalty: weight rho of the squared slacks in the relaxed QP.
+        recovery_rate: omega (1/s) of the recovery rows
+            ``h_0'' >= -2 omega h_0' - omega^2 h_0`` added for every (point, obstacle)
+            pair, ``h_0 = |r| - D`` (:mod:`dbb_gym.safety.cbf`); ``None``: none (the
+            paper). Not in the paper: the environments' shield sets it, so that a box
+            that model error has carried inside D is pushed back out.
     """
 
     alpha: float = 10.0
@@ -118,6 +123,7 @@ class FilterConfig:
     limit_horizon: float | None = None
     working_set: int = 32
     slack_penalty: float = 100.0
+    recovery_rate: float | None = None
 
     def __post_init__(self) -> None:
         check.positive("alpha", self.alpha)
@@ -139,6 +145,8 @@ class FilterConfig:
             raise ValueError(f"form must be one of {CBF_FORMS}, got {self.form!r}")
         if self.limit_horizon is not None:
             check.positive("limit_horizon", self.limit_horizon)
+        if self.recovery_rate is not None:
+            check.positive("recovery_rate", self.recovery_rate)
 
 
 @dataclass(frozen=True)
@@ -298,13 +306,23 @@ class CBFQPFilter:
         center_rate: NDArray[np.float64], dims_rate: NDArray[np.float64], yaw_rate: float,
         q: NDArray[np.float64], qd: NDArray[np.float64], D: NDArray[np.float64],
     ) -> tuple[NDArray[np.float64], NDArray[np.float64], NDArray[np.float64]]:
-        """CBF rows as ``a u <= b`` for one box: ``(a (R, 5), b (R,), h (R,))``, unnormalised."""
+        """CBF rows as ``a u <= b`` for one box: ``(a (R, 5), b (R,), h (R,))``, unnormalised.
+
+        Eq. (25) for every (point, obstacle) pair, followed, when ``recovery_rate`` is
+        set, by one recovery row per pair (h holds h_0 = |r| - D for those).
+        """
         if q.shape[0] == 0:
             return np.zeros((0, 5)), np.zeros(0), np.zeros(0)
+        cfg = self.config
         rows = cbf_rows(center, dims, yaw, center_rate, dims_rate, yaw_rate, self.points,
-                        self.model, q, qd, D, self.config.braking or self.config.alpha,
-                        self.config.form)
-        return -rows.lg, rows.lf + self.config.class_k(rows.h), rows.h
+                        self.model, q, qd, D, cfg.braking or cfg.alpha, cfg.form)
+        a, b, h = -rows.lg, rows.lf + cfg.class_k(rows.h), rows.h
+        if cfg.recovery_rate is None:
+            return a, b, h
+        w = cfg.recovery_rate
+        h0 = rows.distance - np.asarray(D)[rows.obstacle]
+        b0 = rows.accel_drift + 2.0 * w * rows.speed + w * w * h0
+        return np.vstack([a, -rows.accel_gain]), np.r_[b, b0], np.r_[h, h0]
 
     def limit_rows(
         self, dims: NDArray[np.float64], yaw: float, center_rate: NDArray[np.float64],
