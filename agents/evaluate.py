@@ -4,9 +4,11 @@
     python agents/evaluate.py --models runs/*/model.zip --marl-models runs/*shared*/model.zip
 
 Default policies: random + shield, nominal, nominal + shield (the paper's method),
-decentralised nominal + shield, plus each ``--models`` path with and without the shield
-(default: the models shipped in ``agents/models/``). Writes ``results.json`` (one row per
-policy and scenario), ``results.csv``, ``results.md``, ``results.png`` and, with
+decentralised nominal + shield, each ``--models`` / ``--marl-models`` path with and
+without the shield, and the models shipped in ``agents/models/`` with the shield
+(``--no-shipped`` leaves them out). Writes ``results.json`` (one row per
+policy and scenario), ``results.csv``, ``results.md``, ``results.png``, the per-policy
+``summary.json`` / ``summary.md`` (also printed) and, with
 ``--runs``, ``learning_curves.png`` from the TensorBoard logs.
 """
 
@@ -18,10 +20,12 @@ from pathlib import Path
 import torch
 
 from dbb_gym.evaluation import (
+    SUMMARY_COLUMNS,
     PolicySpec,
     evaluate,
     evaluation_scenarios,
     plot_learning_curves,
+    summarise,
     to_markdown,
     write_results,
 )
@@ -45,6 +49,7 @@ class Args:
     runs: list[str] = field(default_factory=list, metadata={"help": "run dirs for curves"})
     shipped: bool = field(default=True, metadata={"help": "include agents/models/*"})
     progress: bool = field(default=True, metadata={"help": "show a progress bar"})
+    jobs: int = field(default=1, metadata={"help": "processes running episodes"})
 
 
 def main(argv: list[str] | None = None) -> list[dict]:
@@ -55,17 +60,20 @@ def main(argv: list[str] | None = None) -> list[dict]:
              PolicySpec("decentralised-nominal", shield=True)]
     models = list(args.models)
     marl_models = list(args.marl_models)
-    if args.shipped and SHIPPED.exists():
-        for path in sorted(SHIPPED.glob("*/model.zip")):
-            (marl_models if "shared" in path.parent.name else models).append(str(path))
     for path in models:
         specs += [PolicySpec("model", False, path), PolicySpec("model", True, path)]
     for path in marl_models:
         specs += [PolicySpec("marl-model", False, path), PolicySpec("marl-model", True, path)]
+    if args.shipped and SHIPPED.exists():  # shielded only: keeps the main job to minutes
+        for path in sorted(SHIPPED.glob("*/model.zip")):
+            kind = "marl-model" if "parallel" in path.parent.name else "model"
+            specs.append(PolicySpec(kind, True, str(path)))
     scenarios = evaluation_scenarios(args.num_random, args.scenario_seed)
     rows = evaluate(specs, scenarios, args.episodes, args.seed,
-                    args.max_seconds or None, progress=args.progress)
+                    args.max_seconds or None, progress=args.progress, jobs=args.jobs)
     print(to_markdown(rows))
+    print()
+    print(to_markdown(summarise(rows), SUMMARY_COLUMNS))
     out = Path(args.out)
     for path in write_results(rows, out):
         print(f"wrote {path}")

@@ -39,7 +39,7 @@ class Args:
 
 
 def make_env(args: Args):  # noqa: ANN201 - returns an SB3 VecEnv
-    """The wrapper stack: native vector env -> (CBF shield) -> SB3 adapter."""
+    """The wrapper stack: native vector env -> (CBF shield) -> SB3 adapter -> VecMonitor."""
     from dbb_gym.envs.generator import RandomScenarioGenerator
     from dbb_gym.envs.vector_env import DeformableTransportVectorEnv, SB3VecEnv
     from dbb_gym.safety.wrappers import CBFSafetyVectorFilter
@@ -52,7 +52,9 @@ def make_env(args: Args):  # noqa: ANN201 - returns an SB3 VecEnv
         max_episode_steps=int(round(args.max_episode_seconds / args.control_dt)))
     if args.shield:
         venv = CBFSafetyVectorFilter(venv)
-    return SB3VecEnv(venv, seed=args.seed)
+    from stable_baselines3.common.vec_env import VecMonitor
+
+    return VecMonitor(SB3VecEnv(venv, seed=args.seed))  # episode returns for the logs
 
 
 def main(argv: list[str] | None = None) -> dict:

@@ -45,10 +45,12 @@ def make_env(args: Args):  # noqa: ANN201 - returns an SB3 VecEnv
 
     scenario = (RandomScenarioGenerator(difficulty=args.difficulty)
                 if args.scenario == "random" else args.scenario)
-    return SharedParameterVecEnv(
+    from stable_baselines3.common.vec_env import VecMonitor
+
+    return VecMonitor(SharedParameterVecEnv(  # VecMonitor: episode returns for the logs
         args.num_tasks, seed=args.seed, shield=args.shield, agent_id=args.agent_id,
         scenario=scenario, control_dt=args.control_dt,
-        max_episode_steps=int(round(args.max_episode_seconds / args.control_dt)))
+        max_episode_steps=int(round(args.max_episode_seconds / args.control_dt))))
 
 
 def main(argv: list[str] | None = None) -> dict:

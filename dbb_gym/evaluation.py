@@ -166,48 +166,73 @@ class _Recorder:
                 "wall_per_step": (time.perf_counter() - self.start) / max(self.steps, 1)}
 
 
+def run_episode(spec: PolicySpec, scenario: Scenario, seed: int,
+                max_seconds: float | None) -> dict[str, Any]:
+    """One episode of one policy (through the PettingZoo env for decentralised policies)."""
+    decentralised = spec.kind in ("marl-model", "decentralised-nominal")
+    return (_episode_parallel if decentralised else _episode_single)(
+        spec, scenario, seed, max_seconds)
+
+
+def _single_thread() -> None:
+    import torch
+
+    torch.set_num_threads(1)
+
+
 def evaluate(specs: list[PolicySpec], scenarios: list[tuple[str, Scenario]],
              episodes: int = 1, seed: int = 0, max_seconds: float | None = None,
-             progress: bool = True) -> list[dict[str, Any]]:
+             progress: bool = True, jobs: int = 1) -> list[dict[str, Any]]:
     """Evaluate every policy on every scenario: one row per pair.
 
     Rows are ``{"policy", "scenario", "episodes", "success_rate", "collision_rate",
-    "min_clearance", ...}``.
+    "min_clearance", ...}``. ``jobs > 1`` runs the episodes in that many processes: the
+    rows are the same except ``wall_time_per_step``, which then includes their contention.
     """
+    from concurrent.futures import ProcessPoolExecutor
+
     from tqdm.auto import tqdm
 
-    rows = []
-    bar = tqdm(total=len(specs) * len(scenarios) * episodes, desc="evaluating",
-               disable=not progress)
-    for spec in specs:
-        run = _episode_parallel if spec.kind in ("marl-model", "decentralised-nominal") \
-            else _episode_single
-        for scenario_name, scenario in scenarios:
-            results = []
-            for e in range(episodes):
-                results.append(run(spec, scenario, seed + e, max_seconds))
+    pairs = [(spec, name, scenario) for spec in specs for name, scenario in scenarios]
+    tasks = [(spec, scenario, seed + e, max_seconds)
+             for spec, _, scenario in pairs for e in range(episodes)]
+    with tqdm(total=len(tasks), desc="evaluating", disable=not progress) as bar:
+        if jobs > 1:
+            with ProcessPoolExecutor(jobs, initializer=_single_thread) as pool:
+                futures = [pool.submit(run_episode, *task) for task in tasks]
+                for future in futures:
+                    future.add_done_callback(lambda _: bar.update())
+                done = [future.result() for future in futures]
+        else:
+            done = []
+            for task in tasks:
+                done.append(run_episode(*task))
                 bar.update()
-            statuses: Counter[str] = Counter()
-            for r in results:
-                statuses.update(r["statuses"])
-            times = [r["time_to_target"] for r in results if not math.isnan(r["time_to_target"])]
-            rows.append({
-                "policy": spec.name, "scenario": scenario_name, "episodes": episodes,
-                "success_rate": float(np.mean([r["success"] for r in results])),
-                "collision_rate": float(np.mean([r["collided"] for r in results])),
-                "min_clearance": _finite(np.mean([r["min_clearance"] for r in results])),
-                "worst_clearance": _finite(np.min([r["min_clearance"] for r in results])),
-                "error_center": float(np.mean([r["errors"]["center"] for r in results])),
-                "error_dims": float(np.mean([r["errors"]["dims"] for r in results])),
-                "error_yaw": float(np.mean([r["errors"]["yaw"] for r in results])),
-                "time_to_target": float(np.mean(times)) if times else None,
-                "interventions_per_step": float(np.mean([r["interventions"] for r in results])),
-                "qp_status_counts": dict(statuses),
-                "wall_time_per_step": float(np.mean([r["wall_per_step"] for r in results])),
-                "steps": int(np.mean([r["steps"] for r in results])),
-            })
-    bar.close()
-    return rows
+    return [_row(spec.name, name, done[k * episodes:(k + 1) * episodes])
+            for k, (spec, name, _) in enumerate(pairs)]
+
+
+def _row(policy: str, scenario: str, results: list[dict[str, Any]]) -> dict[str, Any]:
+    """The table row of one (policy, scenario) pair from its episodes."""
+    statuses: Counter[str] = Counter()
+    for r in results:
+        statuses.update(r["statuses"])
+    times = [r["time_to_target"] for r in results if not math.isnan(r["time_to_target"])]
+    return {
+        "policy": policy, "scenario": scenario, "episodes": len(results),
+        "success_rate": float(np.mean([r["success"] for r in results])),
+        "collision_rate": float(np.mean([r["collided"] for r in results])),
+        "min_clearance": _finite(np.mean([r["min_clearance"] for r in results])),
+        "worst_clearance": _finite(np.min([r["min_clearance"] for r in results])),
+        "error_center": float(np.mean([r["errors"]["center"] for r in results])),
+        "error_dims": float(np.mean([r["errors"]["dims"] for r in results])),
+        "error_yaw": float(np.mean([r["errors"]["yaw"] for r in results])),
+        "time_to_target": float(np.mean(times)) if times else None,
+        "interventions_per_step": float(np.mean([r["interventions"] for r in results])),
+        "qp_status_counts": dict(statuses),
+        "wall_time_per_step": float(np.mean([r["wall_per_step"] for r in results])),
+        "steps": int(np.mean([r["steps"] for r in results])),
+    }
 
 
 def _finite(value: float) -> float | None:
@@ -224,8 +249,10 @@ COLUMNS = [("policy", "policy"), ("scenario", "scenario"), ("success_rate", "suc
            ("wall_time_per_step", "wall/step (ms)")]
 
 
-def to_markdown(rows: list[dict[str, Any]]) -> str:
-    """The results table in Markdown."""
+def to_markdown(rows: list[dict[str, Any]],
+                columns: list[tuple[str, str]] | None = None) -> str:
+    """The results table (or, with ``SUMMARY_COLUMNS``, the summary) in Markdown."""
+    columns = columns or COLUMNS
     def cell(key: str, value: Any) -> str:
         if value is None:
             return "—"
@@ -235,14 +262,39 @@ def to_markdown(rows: list[dict[str, Any]]) -> str:
             return f"{value:.3f}" if abs(value) < 1e3 else f"{value:.3g}"
         return str(value)
 
-    lines = ["| " + " | ".join(h for _, h in COLUMNS) + " |",
-             "|" + "---|" * len(COLUMNS)]
-    lines += ["| " + " | ".join(cell(k, row[k]) for k, _ in COLUMNS) + " |" for row in rows]
+    lines = ["| " + " | ".join(h for _, h in columns) + " |",
+             "|" + "---|" * len(columns)]
+    lines += ["| " + " | ".join(cell(k, row[k]) for k, _ in columns) + " |" for row in rows]
     return "\n".join(lines)
 
 
+SUMMARY_COLUMNS = [("policy", "policy"), ("scenarios", "scenarios"),
+                   ("success_rate", "success"), ("collision_rate", "collision"),
+                   ("worst_clearance", "worst clear. (m)"), ("error_center", "mean e_c (m)"),
+                   ("error_yaw", "mean e_θ (rad)"),
+                   ("interventions_per_step", "interventions/step")]
+
+
+def summarise(rows: list[dict[str, Any]]) -> list[dict[str, Any]]:
+    """One row per policy over all its scenarios (every scenario weighs the same)."""
+    out = []
+    for policy in dict.fromkeys(r["policy"] for r in rows):
+        sel = [r for r in rows if r["policy"] == policy]
+        clear = [r["worst_clearance"] for r in sel if r["worst_clearance"] is not None]
+        out.append({
+            "policy": policy, "scenarios": len(sel),
+            "success_rate": float(np.mean([r["success_rate"] for r in sel])),
+            "collision_rate": float(np.mean([r["collision_rate"] for r in sel])),
+            "worst_clearance": float(min(clear)) if clear else None,
+            "error_center": float(np.mean([r["error_center"] for r in sel])),
+            "error_yaw": float(np.mean([r["error_yaw"] for r in sel])),
+            "interventions_per_step": float(np.mean([r["interventions_per_step"] for r in sel])),
+        })
+    return out
+
+
 def write_results(rows: list[dict[str, Any]], out: Path) -> list[Path]:
-    """``results.json``, ``results.csv``, ``results.md`` and ``results.png`` in ``out``."""
+    """``results.{json,csv,md,png}`` and the per-policy ``summary.{json,md}`` in ``out``."""
     out.mkdir(parents=True, exist_ok=True)
     paths = [out / "results.json", out / "results.csv", out / "results.md"]
     paths[0].write_text(json.dumps(rows, indent=2))
@@ -254,6 +306,10 @@ def write_results(rows: list[dict[str, Any]], out: Path) -> list[Path]:
                              for k, v in row.items()})
     paths[2].write_text(to_markdown(rows) + "\n")
     paths.append(plot_results(rows, out / "results.png"))
+    summary = summarise(rows)
+    paths += [out / "summary.json", out / "summary.md"]
+    paths[-2].write_text(json.dumps(summary, indent=2))
+    paths[-1].write_text(to_markdown(summary, SUMMARY_COLUMNS) + "\n")
     return paths
 
 

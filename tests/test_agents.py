@@ -21,7 +21,7 @@ def run(script, *args, timeout=600):
 def trained(tmp_path_factory):
     out = tmp_path_factory.mktemp("runs")
     run("train.py", "--total-timesteps", "256", "--num-envs", "2", "--shield", "--out",
-        str(out), "--no-progress", "--checkpoint-every", "128")
+        str(out), "--no-progress", "--checkpoint-every", "128", "--max-episode-seconds", "2")
     run("train_marl.py", "--total-timesteps", "256", "--num-tasks", "1", "--out", str(out),
         "--no-progress")
     return out
@@ -33,7 +33,12 @@ def test_train_writes_model_logs_and_summary(trained):
     assert summary["args"]["shield"] is True and summary["safety_violations"] == 0
     assert summary["steps"] >= 256
     assert (single / "model.zip").stat().st_size > 1000
-    assert list((single / "tb").rglob("events.out.tfevents.*"))
+    (events,) = (single / "tb").rglob("events.out.tfevents.*")
+    from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
+
+    acc = EventAccumulator(str(events.parent))
+    acc.Reload()
+    assert {"rollout/ep_rew_mean", "safety/violations"} <= set(acc.Tags()["scalars"])
     assert list((single / "checkpoints").glob("model_*.zip"))
 
 
@@ -72,6 +77,25 @@ def test_evaluate_writes_the_documented_results(trained, tmp_path):
     assert (tmp_path / "results.csv").read_text().startswith("policy,scenario")
     assert (tmp_path / "results.png").stat().st_size > 5000
     assert (tmp_path / "learning_curves.png").exists()
+    summary = {r["policy"]: r for r in json.loads((tmp_path / "summary.json").read_text())}
+    assert set(summary) == names
+    nominal = [r for r in rows if r["policy"] == "nominal"]
+    assert summary["nominal"]["scenarios"] == len(nominal) == 4
+    assert summary["nominal"]["collision_rate"] == pytest.approx(
+        sum(r["collision_rate"] for r in nominal) / len(nominal))
+
+
+def test_parallel_evaluation_gives_the_same_rows():
+    from dbb_gym.evaluation import PolicySpec, evaluate, evaluation_scenarios
+
+    specs = [PolicySpec("nominal", shield=True), PolicySpec("decentralised-nominal", True)]
+    scenarios = evaluation_scenarios(1, seed=7)[-2:]
+    kwargs = {"max_seconds": 1.0, "progress": False}
+    one, two = evaluate(specs, scenarios, **kwargs), evaluate(specs, scenarios, jobs=2, **kwargs)
+    assert [r["policy"] for r in one] == [r["policy"] for r in two]
+    for a, b in zip(one, two, strict=True):
+        a.pop("wall_time_per_step"), b.pop("wall_time_per_step")
+        assert a == b
 
 
 @pytest.mark.slow
@@ -81,3 +105,15 @@ def test_default_evaluation_is_collision_free_for_the_shielded_baselines(tmp_pat
     for row in rows:
         if row["policy"] in ("nominal+shield", "random+shield"):
             assert row["collision_rate"] == 0.0, row
+
+
+@pytest.mark.slow
+def test_documented_training_run_is_violation_free_only_with_the_shield(tmp_path):
+    """The README's training budget: PPO on "dbb" actions, 200k steps, seed 0."""
+    budget = ["--total-timesteps", "200000", "--out", str(tmp_path), "--no-progress"]
+    run("train.py", *budget, "--shield", "--exp-name", "shielded", timeout=2400)
+    run("train.py", *budget, "--exp-name", "unshielded", timeout=1200)
+    summaries = {p.name.split("__")[1]: json.loads((p / "summary.json").read_text())
+                 for p in tmp_path.iterdir()}
+    assert summaries["shielded_ppo_dbb_shield"]["safety_violations"] == 0
+    assert summaries["unshielded_ppo_dbb"]["safety_violations"] > 0
