@@ -12,7 +12,7 @@ setup:
 	$(PY) -m pip install $(PIPFLAGS) -e ".[all]"
 
 main: setup
-	$(PY) agents/evaluate.py --out results
+	$(PY) agents/evaluate.py --out results --jobs 2
 
 identify:
 	$(VENV)/bin/dbb-gym identify --configuration 1 --samples 7 --json out/identify.json

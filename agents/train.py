@@ -16,7 +16,7 @@ from pathlib import Path
 
 import torch
 
-from dbb_gym.training import cost_callback, parse_args, run_name, write_summary
+from dbb_gym.training import command_line, cost_callback, parse_args, run_name, write_summary
 
 
 @dataclass
@@ -81,7 +81,8 @@ def main(argv: list[str] | None = None) -> dict:
     model.learn(args.total_timesteps, callback=CallbackList([costs, checkpoints]),
                 progress_bar=args.progress, tb_log_name="run")
     model.save(run_dir / "model")
-    summary = {"args": asdict(args), "run": name, "model": str(run_dir / "model.zip"),
+    summary = {"args": asdict(args), "command": command_line("agents/train.py", argv),
+               "run": name, "model": str(run_dir / "model.zip"),
                "safety_violations": costs.violations, "steps": costs.steps,
                "shield_interventions": costs.interventions / max(costs.steps, 1),
                "wall_time_s": time.time() - start}

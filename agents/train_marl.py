@@ -18,7 +18,7 @@ from pathlib import Path
 
 import torch
 
-from dbb_gym.training import cost_callback, parse_args, run_name, write_summary
+from dbb_gym.training import command_line, cost_callback, parse_args, run_name, write_summary
 
 
 @dataclass
@@ -68,16 +68,16 @@ def main(argv: list[str] | None = None) -> dict:
     model = PPO("MlpPolicy", env, learning_rate=args.learning_rate, seed=args.seed,
                 n_steps=max(64, 2048 // env.num_envs), batch_size=256,
                 tensorboard_log=str(run_dir / "tb"), verbose=0)
-    costs = cost_callback()
+    costs = cost_callback(slots_per_task=env.num_envs // args.num_tasks)
     checkpoints = CheckpointCallback(max(args.checkpoint_every // env.num_envs, 1),
                                      str(run_dir / "checkpoints"), name_prefix="model")
     start = time.time()
     model.learn(args.total_timesteps, callback=CallbackList([costs, checkpoints]),
                 progress_bar=args.progress, tb_log_name="run")
     model.save(run_dir / "model")
-    # The callback sees each task step once per agent slot; count violations per task step.
-    violations = env.violations
-    summary = {"args": asdict(args), "run": name, "model": str(run_dir / "model.zip"),
+    violations = costs.violations  # per task step (equal to env.violations)
+    summary = {"args": asdict(args), "command": command_line("agents/train_marl.py", argv),
+               "run": name, "model": str(run_dir / "model.zip"),
                "safety_violations": violations, "slot_steps": costs.steps,
                "shield_interventions": costs.interventions / max(costs.steps, 1),
                "wall_time_s": time.time() - start}

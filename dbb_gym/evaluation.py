@@ -368,7 +368,8 @@ def plot_learning_curves(run_dirs: list[Path], path: Path) -> Path | None:
     if not found:
         plt.close(fig)
         return None
-    axes[0].set_title("mean episode reward")
+    axes[0].set_yscale("symlog", linthresh=10.0)  # unshielded runs reach -1e3 and below
+    axes[0].set_title("mean episode reward (symlog)")
     axes[1].set_title("safety violations during training (sum of cost)")
     for ax in axes:
         ax.set_xlabel("environment steps")

@@ -44,17 +44,27 @@ def parse_args(cls: type[T], argv: list[str] | None = None, description: str = "
     return cls(**vars(parser.parse_args(argv)))
 
 
+def command_line(script: str, argv: list[str] | None) -> str:
+    """The shell command that reproduces a run: ``python {script} {arguments}``."""
+    import shlex
+    import sys
+
+    return shlex.join(["python", script, *(sys.argv[1:] if argv is None else argv)])
+
+
 def run_name(env: str, exp: str, seed: int) -> str:
     """CleanRL's run naming: ``{env}__{exp}__{seed}__{unix time}``."""
     return f"{env}__{exp}__{seed}__{int(time.time())}"
 
 
-def cost_callback() -> Any:
+def cost_callback(slots_per_task: int = 1) -> Any:
     """An SB3 callback that sums ``info["cost"]`` over every sub-environment and step.
 
     The running total is logged as ``safety/violations`` (TensorBoard) and kept in
     ``callback.violations``; ``safety/interventions`` is the share of steps the shield
-    changed the action (when shielded).
+    changed the action (when shielded). With ``slots_per_task = N`` (a shared-parameter
+    VecEnv, where the N agents of a task all report the task's cost) each task step
+    counts once.
     """
     from stable_baselines3.common.callbacks import BaseCallback
 
@@ -67,7 +77,7 @@ def cost_callback() -> Any:
 
         def _on_step(self) -> bool:
             for info in self.locals.get("infos", []):
-                self.violations += float(info.get("cost", 0.0))
+                self.violations += float(info.get("cost", 0.0)) / slots_per_task
                 self.steps += 1
                 cbf = info.get("cbf")
                 if cbf is not None and cbf.get("correction", 0.0) > 1e-9:

@@ -32,6 +32,7 @@ def test_train_writes_model_logs_and_summary(trained):
     summary = json.loads((single / "summary.json").read_text())
     assert summary["args"]["shield"] is True and summary["safety_violations"] == 0
     assert summary["steps"] >= 256
+    assert summary["command"].startswith("python agents/train.py --total-timesteps 256")
     assert (single / "model.zip").stat().st_size > 1000
     (events,) = (single / "tb").rglob("events.out.tfevents.*")
     from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
