@@ -324,6 +324,7 @@ def plot_results(rows: list[dict[str, Any]], path: Path) -> Path:
     scenarios = list(dict.fromkeys(r["scenario"] for r in rows))
     fig, axes = plt.subplots(1, 3, figsize=(15, 4.5))
     width = 0.8 / len(policies)
+    colors = plt.get_cmap("tab20" if len(policies) > 10 else "tab10")
     for k, policy in enumerate(policies):
         sel = {r["scenario"]: r for r in rows if r["policy"] == policy}
         x = np.arange(len(scenarios)) + k * width
@@ -331,14 +332,15 @@ def plot_results(rows: list[dict[str, Any]], path: Path) -> Path:
                            strict=True):
             values = [sel[s][key] if s in sel and sel[s][key] is not None else np.nan
                       for s in scenarios]
-            ax.bar(x, values, width, label=policy)
+            ax.bar(x, values, width, label=policy, color=colors(k))
     for ax, title in zip(axes, ("success rate", "collision rate", "worst min clearance (m)"),
                          strict=True):
         ax.set_xticks(np.arange(len(scenarios)) + 0.4 - width / 2, scenarios, rotation=30)
         ax.set_title(title)
         ax.axhline(0.0, color="k", lw=0.6)
-    axes[0].legend(fontsize=7)
-    fig.tight_layout()
+    fig.legend(*axes[0].get_legend_handles_labels(), loc="lower center", fontsize=7,
+               ncol=min(len(policies), 4), frameon=False)
+    fig.tight_layout(rect=(0, 0.05 + 0.035 * math.ceil(len(policies) / 4), 1, 1))
     fig.savefig(path, dpi=100)
     plt.close(fig)
     return path
