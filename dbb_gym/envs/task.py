@@ -169,7 +169,9 @@ class TaskBatch:
         The CBF's braking deceleration is at most the bound, so that what the barrier
         assumes the robots can do is within what the actions allow; the deformation rate
         |d'_x|, |d'_y| is bounded by the speed limit c'^max (an addition to the paper's
-        limits, see :class:`~dbb_gym.safety.filter.SafetyLimits`).
+        limits, see :class:`~dbb_gym.safety.filter.SafetyLimits`); and recovery rows
+        (``recovery_rate = RECOVERY_RATE`` unless the scenario sets one) push a box that
+        model error carried inside D back out, where the paper's rows are flat.
         """
         cfg = self.template.filter
         braking = min(cfg.braking or cfg.alpha, self.scale)
