@@ -51,13 +51,22 @@ class PolicySpec:
 
     @property
     def name(self) -> str:
-        """The row name, e.g. ``nominal+shield`` or ``ppo-dbb(shield-trained)+shield``."""
+        """The row name, e.g. ``nominal+shield`` or ``ppo-dbb(shield-trained 200k)+shield``.
+
+        A model's name gives its algorithm, action mode, whether it was trained under the
+        shield and its training budget (steps, from its ``summary.json``).
+        """
         base = self.label or self.kind
         if self.label is None and self.path is not None:
             args = self.training_args()
             base = f"{args.get('algo', 'ppo')}-" + (
                 "shared" if self.kind == "marl-model" else args.get("action_mode", "dbb"))
-            base += "(shield-trained)" if args.get("shield") else "(trained)"
+            trained = "shield-trained" if args.get("shield") else "trained"
+            steps = args.get("total_timesteps")
+            budget = "" if steps is None else (
+                f" {steps / 1e6:g}M" if steps >= 1e6 else
+                f" {steps / 1e3:g}k" if steps >= 1e3 else f" {steps}")
+            base += f"({trained}{budget})"
         return base + ("+shield" if self.shield else "")
 
     def training_args(self) -> dict[str, Any]:

@@ -69,7 +69,7 @@ def test_evaluate_writes_the_documented_results(trained, tmp_path):
     names = {r["policy"] for r in rows}
     assert {"random+shield", "nominal", "nominal+shield",
             "decentralised-nominal+shield"} <= names
-    assert any(n.startswith("ppo-dbb") for n in names)
+    assert "ppo-dbb(shield-trained 256)+shield" in names  # algorithm, mode, shield, budget
     assert any(n.startswith("ppo-shared") for n in names)
     for row in rows:
         for key in ("policy", "scenario", "episodes", "success_rate", "collision_rate",
