@@ -14,6 +14,10 @@ Departures from the paper, each for a reason (DESIGN.md section 8):
   violated at u_n); after each solve all rows are checked and violated ones swapped in,
   until the solution satisfies every row. The result is the QP over all rows, with a
   workspace of fixed size that is set up once, updated and warm-started.
+* Optional recovery rows (``FilterConfig.recovery_rate``, set by the environments): an
+  exponential CBF on ``|r| - D`` per (point, obstacle) pair, so that a box inside D is
+  pushed out where the rows of eq. (25) have lost their input gain
+  (:mod:`dbb_gym.safety.cbf`).
 * Infeasibility is handled, never raised: if the hard QP has no solution (or a row with
   zero gradient is violated, e.g. at rest inside D), a relaxed QP adds two slacks, one
   shared by the CBF rows (in the units of the unnormalised rows, h') and one by the limit
