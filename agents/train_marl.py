@@ -75,7 +75,7 @@ def main(argv: list[str] | None = None) -> dict:
     model.learn(args.total_timesteps, callback=CallbackList([costs, checkpoints]),
                 progress_bar=args.progress, tb_log_name="run")
     model.save(run_dir / "model")
-    violations = costs.violations  # per task step (equal to env.violations)
+    violations = costs.violations  # counted once per task step
     summary = {"args": asdict(args), "command": command_line("agents/train_marl.py", argv),
                "run": name, "model": str(run_dir / "model.zip"),
                "safety_violations": violations, "slot_steps": costs.steps,

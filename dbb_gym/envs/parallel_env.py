@@ -187,7 +187,6 @@ class DeformableTransportParallelEnv(RenderingMixin, ParallelEnv):
         return {a: obs[i] for i, a in enumerate(self.possible_agents)}
 
 
-
 class ParallelCBFSafetyFilter(BaseParallelWrapper):
     """Shields the joint action of a :class:`DeformableTransportParallelEnv`.
 

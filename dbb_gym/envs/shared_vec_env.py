@@ -59,7 +59,6 @@ class SharedParameterVecEnv(VecEnv):
         self._seed = seed
         self._rngs = [np.random.default_rng() for _ in range(num_tasks)]
         self._actions: Any = None
-        self.violations = 0.0  # sum of info["cost"] over tasks and steps (one per task step)
 
     def _obs(self) -> Any:
         return agent_observations(self.task, self.agent_id).reshape(self.num_envs, -1)
@@ -83,7 +82,6 @@ class SharedParameterVecEnv(VecEnv):
             joint, cbf = self.task.shield(joint, self.shield, self.residual)
         reward, terminated, truncated = self.task.step(joint)
         infos_all = self.task.infos()
-        self.violations += float(np.sum(infos_all["cost"]))
         done = terminated | truncated
         obs = self._obs()
         n = self.num_agents

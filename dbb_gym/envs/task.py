@@ -29,9 +29,9 @@ from dbb_gym.transport import TransportCore
 ACTION_MODES = ("dbb", "grippers")
 SCENARIO_NAMES = (*PRESET_NAMES, "random")
 OBSTACLE_FEATURES = 9  # relative position (3), relative velocity (3), radius, D, valid
+BOX_FEATURES = 19  # e_c (2), e_d (3), e_theta (2), d (3), theta (2), c' (2), d' (3), theta' (1), t
 #: omega (1/s) of the environments' recovery rows (FilterConfig.recovery_rate).
 RECOVERY_RATE = 2.0
-BOX_FEATURES = 19  # e_c (2), e_d (3), e_theta (2), d (3), theta (2), c' (2), d' (3), theta' (1), t
 
 
 @functools.lru_cache(maxsize=64)
