@@ -83,7 +83,8 @@ def main(argv: list[str] | None = None) -> dict:
     model.save(run_dir / "model")
     summary = {"args": asdict(args), "command": command_line("agents/train.py", argv),
                "run": name, "model": str(run_dir / "model.zip"),
-               "safety_violations": costs.violations, "steps": costs.steps,
+               "safety_violations": costs.violations,
+               "steps_inside_safety_distance": costs.inside_safety_distance, "steps": costs.steps,
                "shield_interventions": costs.interventions / max(costs.steps, 1),
                "wall_time_s": time.time() - start}
     write_summary(run_dir / "summary.json", summary)

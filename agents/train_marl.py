@@ -79,6 +79,7 @@ def main(argv: list[str] | None = None) -> dict:
     summary = {"args": asdict(args), "command": command_line("agents/train_marl.py", argv),
                "run": name, "model": str(run_dir / "model.zip"),
                "safety_violations": violations, "slot_steps": costs.steps,
+               "steps_inside_safety_distance": costs.inside_safety_distance,
                "shield_interventions": costs.interventions / max(costs.steps, 1),
                "wall_time_s": time.time() - start}
     write_summary(run_dir / "summary.json", summary)

@@ -3,7 +3,8 @@
 :class:`NominalPolicy` is the paper's nominal controller (eqs. 15-18), computed from the
 observation alone, so ``stable_baselines3.common.evaluation.evaluate_policy`` scores it
 like any learned model. Nominal + :class:`~dbb_gym.safety.wrappers.CBFSafetyFilter` is
-the paper's method. :class:`RandomPolicy` samples the action space.
+the paper's method. :class:`RandomPolicy` samples the action space;
+:class:`ObstacleSeekingPolicy` is an adversary for testing shields.
 """
 
 from __future__ import annotations
@@ -14,6 +15,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from dbb_gym.control.nominal import NominalGains
+from dbb_gym.envs.task import BOX_FEATURES, OBSTACLE_FEATURES
 
 
 class NominalPolicy:
@@ -32,6 +34,7 @@ class NominalPolicy:
         self.num_grippers = task.num_grippers
         self.length, self.speed = task.length, task.speed
         self.yaw_rate_scale, self.unit = task.yaw_rate_scale, task.action_unit
+        self.scale = task.scale
 
     def _u(self, obs: NDArray[np.float64]) -> NDArray[np.float64]:
         g, L, V, W = self.gains, self.length, self.speed, self.yaw_rate_scale
@@ -89,6 +92,36 @@ class RandomPolicy:
             shape = (obs.shape[0], *shape)
         low, high = -1.0, 1.0
         return self.rng.uniform(low, high, size=shape).astype(np.float32), state
+
+
+class ObstacleSeekingPolicy(NominalPolicy):
+    """An adversary of the shield: drive the box into the nearest sensed obstacle.
+
+    The box is accelerated at the full action scale towards the nearest sensed obstacle
+    (towards the target while none is sensed) and deformed and turned by uniform random
+    inputs, so it presses against the safety distance while the sheet is stretched,
+    compressed and swung. A policy that learns to push (as PPO does) meets the same
+    states; this one meets them at once. In ``"grippers"`` mode the same u is mapped to
+    the grippers by eq. (9).
+
+    Args:
+        env: the environment (as :class:`NominalPolicy`).
+        seed: seed of the random deformation inputs.
+    """
+
+    def __init__(self, env: Any, seed: int | None = None) -> None:
+        super().__init__(env)
+        self.rng = np.random.default_rng(seed)
+        self.obstacle_start = BOX_FEATURES + 4 * self.num_grippers  # the nearest slot
+
+    def _u(self, obs: NDArray[np.float64]) -> NDArray[np.float64]:
+        j = self.obstacle_start
+        nearest, valid = obs[:, j:j + 2], obs[:, j + OBSTACLE_FEATURES - 1] > 0.5
+        heading = np.where(valid[:, None], nearest, -obs[:, 0:2])  # BB axes
+        heading = heading / np.maximum(np.linalg.norm(heading, axis=1, keepdims=True), 1e-9)
+        u = self.rng.uniform(-1.0, 1.0, size=(obs.shape[0], 5))
+        u[:, 3:5] = heading
+        return u * self.scale
 
 
 class DecentralisedNominalPolicy:

@@ -61,8 +61,10 @@ def cost_callback(slots_per_task: int = 1) -> Any:
     """An SB3 callback that sums ``info["cost"]`` over every sub-environment and step.
 
     The running total is logged as ``safety/violations`` (TensorBoard) and kept in
-    ``callback.violations``; ``safety/interventions`` is the share of steps the shield
-    changed the action (when shielded). With ``slots_per_task = N`` (a shared-parameter
+    ``callback.violations``; ``callback.inside_safety_distance`` counts the steps with the
+    mesh inside a safety distance D (``info["min_safety_margin"] < 0``, logged as
+    ``safety/inside_safety_distance``); ``safety/interventions`` is the share of steps the
+    shield changed the action (when shielded). With ``slots_per_task = N`` (a shared-parameter
     VecEnv, where the N agents of a task all report the task's cost) each task step
     counts once.
     """
@@ -72,17 +74,21 @@ def cost_callback(slots_per_task: int = 1) -> Any:
         def __init__(self) -> None:
             super().__init__()
             self.violations = 0.0
+            self.inside_safety_distance = 0.0
             self.steps = 0
             self.interventions = 0
 
         def _on_step(self) -> bool:
             for info in self.locals.get("infos", []):
                 self.violations += float(info.get("cost", 0.0)) / slots_per_task
+                if info.get("min_safety_margin", np.inf) < 0.0:
+                    self.inside_safety_distance += 1.0 / slots_per_task
                 self.steps += 1
                 cbf = info.get("cbf")
                 if cbf is not None and cbf.get("correction", 0.0) > 1e-9:
                     self.interventions += 1
             self.logger.record("safety/violations", self.violations)
+            self.logger.record("safety/inside_safety_distance", self.inside_safety_distance)
             if self.steps:
                 self.logger.record("safety/interventions", self.interventions / self.steps)
             return True

@@ -23,7 +23,7 @@ from dbb_gym.control.nominal import TargetBatch
 from dbb_gym.model.bbox import BoundingBoxTracker, DBBState
 from dbb_gym.model.dbb import gripper_accelerations, rotation_2d
 from dbb_gym.scenarios import Scenario
-from dbb_gym.sim.obstacles import ObstacleBatch, clearance
+from dbb_gym.sim.obstacles import ObstacleBatch
 from dbb_gym.sim.sheet import SheetSim
 
 
@@ -108,17 +108,29 @@ class TransportCore:
 
     def clearance(self) -> NDArray[np.float64]:
         """``(B,)`` min over nodes and obstacles of ``|node - q| - rho`` (m; true positions)."""
+        return self.clearances()[0]
+
+    def clearances(self) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
+        """``(B,)`` clearances of the mesh from the obstacles' radii and safety distances.
+
+        Returns ``(min |node - q_j| - rho_j, min |node - q_j| - D_j)`` over nodes and
+        obstacles (m; true positions, +inf without obstacles): the first negative is a
+        collision, the second the mesh inside a safety distance D.
+        """
         pos, _ = self.obstacles.states(self.sim.time)
         valid = self.obstacles.valid
-        if valid.all():
-            return clearance(self.sim.nodes, pos, self.radii)
-        out = np.full(self.num_envs, np.inf)  # no obstacle: infinite clearance
-        for k in range(valid.shape[1]):  # slots are filled from the front
-            rows = valid[:, k]
-            if rows.any():
-                gap = clearance(self.sim.nodes[rows], pos[rows, k:k + 1], self.radii[rows, k:k + 1])
-                out[rows] = np.minimum(out[rows], gap)
-        return out
+        if not valid.any():
+            inf = np.full(self.num_envs, np.inf)
+            return inf, inf.copy()
+        rows = valid.any(axis=1)
+        nodes = self.sim.nodes[rows]
+        diff = nodes[:, :, None, :] - pos[rows][:, None, :, :]
+        nearest = np.sqrt(np.einsum("bnkd,bnkd->bnk", diff, diff)).min(axis=1)  # (b, K)
+        nearest[~valid[rows]] = np.inf  # unused slots
+        out = np.full((2, self.num_envs), np.inf)
+        out[0, rows] = np.min(nearest - self.radii[rows], axis=1)
+        out[1, rows] = np.min(nearest - self.safety_distances[rows], axis=1)
+        return out[0], out[1]
 
     # ---------------------------------------------------------------- reset / step
     def reset(self, env_mask: NDArray[np.bool_] | None = None,

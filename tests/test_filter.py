@@ -123,9 +123,10 @@ def test_recovery_rows_push_a_box_at_rest_inside_d_back_out():
     a, b, h = filt.constraint_rows(np.array([0, 0, 1.2]), np.array([2, 3, 0.95]), 0.0,
                                    np.zeros(3), np.zeros(3), 0.0, q[0], np.zeros((1, 3)),
                                    np.array([0.55]))
-    recovery = slice(a.shape[0] // 2, None)
+    recovery = slice(a.shape[0] - filt.num_points, None)  # the last row of every pair
     inside = h[recovery] < 0
     assert inside.any()
+    assert a.shape[0] == filt.num_points + np.sum(~inside)  # no eq. (25) row inside D
     assert np.all(a[recovery][inside] @ u[0] <= b[recovery][inside] + 1e-5 + res.slack)
 
 
@@ -166,3 +167,46 @@ def test_filter_pickles_and_rejects_bad_input():
         FilterConfig(weights=(0.2, 0.2, 0.2, 0.2, 0.3))
     with pytest.raises(ValueError, match="dims_min < dims_max"):
         SafetyLimits(dims_min=(1, 1, 1), dims_max=(0.5, 2, 2))
+
+
+def test_limits_relax_before_the_cbf_rows():
+    """A speed far above its limit and an obstacle ahead: the limit rows give way, the CBF
+    rows (eq. 25 and recovery) stay satisfied."""
+    filt = CBFQPFilter(MODEL, FilterConfig(alpha=1.0, recovery_rate=2.0))
+    state = box_state(center_rate=(0.0, 2.0, 0.0))  # 2 m/s along y, limit 0.5 m/s
+    q, qd, D = np.array([[3.0, 0.0, 1.0]]), np.zeros((1, 3)), np.array([0.55])
+    u_n = np.array([[0.0, 0.0, 0.0, 1.0, 1.0]])  # pushes towards the obstacle (+x)
+    u, (res,) = filt(state, q[None], qd[None], D, u_n, DT)
+    assert res.status == "relaxed" and res.slack > 0 and res.cbf_slack == 0.0
+    a, b, A_lim, lo, hi = all_rows(filt, state, q, qd, D)
+    assert np.all(a @ u[0] <= b + 1e-5 * np.linalg.norm(a, axis=1))
+    assert np.any(A_lim @ u[0] > hi + 1e-3)  # the speed row is the one relaxed
+
+
+def test_dims_barrier_rows_are_the_exponential_cbf():
+    omega, lim = 0.5, SafetyLimits(dims_min=(1.5, 2.25, 0.1), dims_max=(2.6, 3.9, 1.5))
+    filt = CBFQPFilter(MODEL, FilterConfig(limits=lim, dims_barrier_rate=omega))
+    d, d_rate = np.array([1.7, 3.0, 0.9]), np.array([-0.3, 0.2, 0.1])
+    A, lo, hi = filt.limit_rows(d, 0.0, np.zeros(3), d_rate, 0.0, DT)
+    np.testing.assert_allclose(A[:3], MODEL.extended_matrix[:3])  # d'' = J u
+    np.testing.assert_allclose(lo[:3], -2 * omega * d_rate - omega**2 * (d - lim.dims_min))
+    np.testing.assert_allclose(hi[:3], -2 * omega * d_rate + omega**2 * (lim.dims_max - d))
+
+
+def test_dims_barrier_keeps_a_compression_within_the_limit():
+    """Model closed loop d'' = J u: a nominal input that compresses d_x at full scale is
+    braked before d^min (eq. 34 with a one-step horizon would be infeasible too late)."""
+    lim = SafetyLimits(dims_min=(1.5, 2.25, 0.1), dims_max=(2.6, 3.9, 1.5),
+                       center_speed_max=0.5, dims_rate_max=0.5)
+    filt = CBFQPFilter(MODEL, FilterConfig(alpha=1.0, limits=lim, dims_barrier_rate=0.5))
+    d, d_rate = np.array([2.0, 3.0, 0.95]), np.zeros(3)
+    u_n = np.array([[-1.0, 0.0, 0.0, 0.0, 0.0]])
+    lowest = d[0]
+    for _ in range(400):  # 20 s
+        u, (res,) = filt(box_state(dims=d, dims_rate=d_rate), np.zeros((1, 0, 3)),
+                         np.zeros((1, 0, 3)), np.zeros(0), u_n, DT)
+        assert res.status == "optimal"
+        d_acc = MODEL.extended_matrix[:3] @ u[0]
+        d, d_rate = d + d_rate * DT + 0.5 * d_acc * DT**2, d_rate + d_acc * DT
+        lowest = min(lowest, d[0])
+    assert lim.dims_min[0] - 1e-3 <= lowest < lim.dims_min[0] + 0.05

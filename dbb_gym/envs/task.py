@@ -32,6 +32,14 @@ OBSTACLE_FEATURES = 9  # relative position (3), relative velocity (3), radius, D
 BOX_FEATURES = 19  # e_c (2), e_d (3), e_theta (2), d (3), theta (2), c' (2), d' (3), theta' (1), t
 #: omega (1/s) of the environments' recovery rows (FilterConfig.recovery_rate).
 RECOVERY_RATE = 2.0
+#: omega_d (1/s) of the environments' deformation barrier (FilterConfig.dims_barrier_rate).
+DIMS_BARRIER_RATE = 0.5
+#: The environments' shield keeps d_x, d_y within these fractions of the rest sheet.
+DEFORMATION_ENVELOPE = (0.75, 1.3)
+#: Least margin D_j - rho_j the environments' shield keeps, as a fraction of the sheet's
+#: longer side: the mesh's swing relative to the box model reached 0.052 of it (0.155 m
+#: for the 3 m sheet) under the obstacle-seeking adversary (docs/safety.md).
+MODEL_ERROR_MARGIN = 0.07
 
 
 @functools.lru_cache(maxsize=64)
@@ -181,9 +189,17 @@ class TaskBatch:
         # Rotation no faster than what moves the farthest gripper at the speed limit.
         limits = replace(limits, yaw_rate_max=min(limits.yaw_rate_max,
                                                   limits.center_speed_max / self.reach))
+        rest = np.asarray(self.template.sheet.size)
+        low, high = DEFORMATION_ENVELOPE
+        dims_min, dims_max = np.array(limits.dims_min), np.array(limits.dims_max)
+        dims_min[:2] = np.maximum(dims_min[:2], low * rest)
+        dims_max[:2] = np.minimum(dims_max[:2], high * rest)
+        limits = replace(limits, dims_min=tuple(dims_min), dims_max=tuple(dims_max))
         recovery = cfg.recovery_rate if cfg.recovery_rate is not None else RECOVERY_RATE
+        dims_rate = cfg.dims_barrier_rate if cfg.dims_barrier_rate is not None \
+            else DIMS_BARRIER_RATE
         return replace(cfg, input_bound=(self.scale,) * 5, braking=braking, limits=limits,
-                       recovery_rate=recovery, **overrides)
+                       recovery_rate=recovery, dims_barrier_rate=dims_rate, **overrides)
 
     # ---------------------------------------------------------------- reset
     def reset(self, mask: NDArray[np.bool_], rngs: list[np.random.Generator]) -> None:
@@ -239,6 +255,16 @@ class TaskBatch:
             G[:, :, k] = self.core.gripper_accelerations(e).reshape(b, -1) - f
         return G, f
 
+    def shield_distances(self) -> NDArray[np.float64]:
+        """``(B, K)`` safety distances the shield keeps: ``max(D_j, rho_j + m L)``.
+
+        m = ``MODEL_ERROR_MARGIN`` and L the sheet's longer side: where a scenario leaves
+        less than m L between an obstacle's radius and its D, the shield keeps m L, the
+        measured swing of the mesh about the box model plus a reserve.
+        """
+        core = self.core
+        return np.maximum(core.safety_distances, core.radii + MODEL_ERROR_MARGIN * self.length)
+
     def shield(
         self, actions: NDArray[np.float64], shield: CBFQPFilter, residual: str = "drop"
     ) -> tuple[NDArray[np.float64], list[FilterResult]]:
@@ -252,15 +278,16 @@ class TaskBatch:
         """
         core, dt = self.core, self.core.dt
         pos, vel, sensed = core.obstacle_states()
+        D = self.shield_distances()
         if self.action_mode == "dbb":
             u_n = actions * self.scale
-            u, results = shield(core.state, pos, vel, core.safety_distances, u_n, dt, sensed)
+            u, results = shield(core.state, pos, vel, D, u_n, dt, sensed)
             return np.clip(u / self.scale, -1.0, 1.0), results
         G, f = self.gripper_map()
         a = actions * self.gripper_scale
         u_n = np.einsum("bij,bj->bi", np.linalg.pinv(G), a - f)
         u_n = np.clip(u_n, -self.scale, self.scale)
-        u, results = shield(core.state, pos, vel, core.safety_distances, u_n, dt, sensed)
+        u, results = shield(core.state, pos, vel, D, u_n, dt, sensed)
         if residual == "drop":
             safe = np.einsum("bij,bj->bi", G, u) + f
         else:
@@ -277,7 +304,7 @@ class TaskBatch:
         else:
             self.core.step_grippers(a.reshape(self.num_envs, self.num_grippers, 2))
         self._steps += 1
-        clearance = self.core.clearance()
+        clearance, margin = self.core.clearances()
         cost = (clearance < 0.0).astype(np.float64)
         potential = self._potentials()
         progress = self.weights.progress * (self._potential - potential)
@@ -303,6 +330,7 @@ class TaskBatch:
             "is_success": success,
             "diverged": diverged,
             "clearance": clearance,
+            "margin": margin,
         }
         reward = sum(self.last[k] for k in ("reward_progress", "reward_collision",
                                             "reward_action", "reward_success"))
@@ -321,10 +349,12 @@ class TaskBatch:
     def infos(self, after_step: bool = True) -> dict[str, Any]:
         """Every environment's ``info`` as a dict of ``(B,)`` arrays (keys in the env docs)."""
         e_c, e_d, e_theta = self.errors()
-        # After a step the state is the one the step measured: reuse its clearance.
-        clearance = self.last["clearance"] if after_step else self.core.clearance()
+        # After a step the state is the one the step measured: reuse its clearances.
+        clearance, margin = (self.last["clearance"], self.last["margin"]) if after_step \
+            else self.core.clearances()
         out: dict[str, Any] = {
             "min_clearance": clearance,
+            "min_safety_margin": margin,
             "errors": {"center": e_c, "dims": e_d, "yaw": np.abs(e_theta)},
             "time": self.core.time.copy(),
         }

@@ -113,6 +113,11 @@ class FilterConfig:
             pair, ``h_0 = |r| - D`` (:mod:`dbb_gym.safety.cbf`); ``None``: none (the
             paper). Not in the paper: the environments' shield sets it, so that a box
             that model error has carried inside D is pushed back out.
+        dims_barrier_rate: omega_d (1/s); when set, the d rows of eq. (34) become the
+            exponential CBF rows ``d'' >= -2 omega_d d' - omega_d^2 (d - d^min)`` and
+            ``d'' <= -2 omega_d d' + omega_d^2 (d^max - d)``, which brake the deformation
+            before the limit instead of within one horizon; ``None``: eq. (34) (the
+            paper). Not in the paper: the environments' shield sets it (docs/design.md).
     """
 
     alpha: float = 10.0
@@ -128,6 +133,7 @@ class FilterConfig:
     working_set: int = 32
     slack_penalty: float = 100.0
     recovery_rate: float | None = None
+    dims_barrier_rate: float | None = None
 
     def __post_init__(self) -> None:
         check.positive("alpha", self.alpha)
@@ -151,6 +157,8 @@ class FilterConfig:
             check.positive("limit_horizon", self.limit_horizon)
         if self.recovery_rate is not None:
             check.positive("recovery_rate", self.recovery_rate)
+        if self.dims_barrier_rate is not None:
+            check.positive("dims_barrier_rate", self.dims_barrier_rate)
 
 
 @dataclass(frozen=True)
@@ -162,6 +170,7 @@ class FilterResult:
     correction: float
     active: int
     solve_time: float
+    cbf_slack: float = 0.0
 
     def to_dict(self) -> dict[str, Any]:
         """The ``info["cbf"]`` form."""
@@ -326,7 +335,9 @@ class CBFQPFilter:
         w = cfg.recovery_rate
         h0 = rows.distance - np.asarray(D)[rows.obstacle]
         b0 = rows.accel_drift + 2.0 * w * rows.speed + w * w * h0
-        return np.vstack([a, -rows.accel_gain]), np.r_[b, b0], np.r_[h, h0]
+        outside = h0 >= 0.0  # inside D the eq. (25) row loses its gain: recovery rows only
+        return (np.vstack([a[outside], -rows.accel_gain]), np.r_[b[outside], b0],
+                np.r_[h[outside], h0])
 
     def limit_rows(
         self, dims: NDArray[np.float64], yaw: float, center_rate: NDArray[np.float64],
@@ -338,9 +349,15 @@ class CBFQPFilter:
         c, s = np.cos(yaw), np.sin(yaw)
         A[4, 3], A[4, 4], A[5, 3], A[5, 4] = c, -s, s, c  # world c'' = R [u4, u5]
         lo, hi = np.full(_LIMIT_ROWS, -np.inf), np.full(_LIMIT_ROWS, np.inf)
-        drift = 2.0 * (np.asarray(dims) / h**2 + np.asarray(dims_rate) / h)
-        lo[:3] = self._dims_min_scaled / h**2 - drift
-        hi[:3] = self._dims_max_scaled / h**2 - drift
+        d, d_rate = np.asarray(dims), np.asarray(dims_rate)
+        w = self.config.dims_barrier_rate
+        if w is None:  # eq. (34): d + d' h + d'' h^2 / 2 within the limits
+            drift = 2.0 * (d / h**2 + d_rate / h)
+            lo[:3] = self._dims_min_scaled / h**2 - drift
+            hi[:3] = self._dims_max_scaled / h**2 - drift
+        else:  # exponential CBF on d - d^min and d^max - d
+            lo[:3] = -2.0 * w * d_rate - w * w * (d - np.asarray(lim.dims_min))
+            hi[:3] = -2.0 * w * d_rate + w * w * (np.asarray(lim.dims_max) - d)
         lo[3], hi[3] = (-lim.yaw_rate_max - yaw_rate) / h, (lim.yaw_rate_max - yaw_rate) / h
         speed = np.asarray(center_rate)[:2]
         lo[4:6] = (-lim.center_speed_max - speed) / h
@@ -384,26 +401,29 @@ class CBFQPFilter:
         a, b, norm = a[reachable], b[reachable], norm[reachable]
         A_lim, lo, hi = self.limit_rows(dims, yaw, center_rate, dims_rate, yaw_rate, dt)
         hard, relaxed = self._workspace(env_index)
-        u: NDArray[np.float64] | None = None
-        if stuck <= _FEASIBILITY_TOL:
-            if self._feasible(u_nominal, a, b, A_lim, lo, hi):
-                u = np.array(u_nominal, dtype=np.float64)  # zero cost: u_n is the optimum
-            else:
-                u = self._screened(hard, a, b, norm, A_lim, lo, hi, u_nominal, relax=False)
-        status, slack = "optimal", 0.0
-        if u is None:
+        status, slack, cbf_slack = "optimal", stuck, stuck
+        if self._feasible(u_nominal, a, b, A_lim, lo, hi):
+            u: NDArray[np.float64] | None = np.array(u_nominal, dtype=np.float64)  # zero cost
+        else:
+            u = self._screened(hard, a, b, norm, A_lim, lo, hi, u_nominal, relax=None)
+        if u is None:  # limits first: the CBF rows stay hard while a solution exists
             status = "relaxed"
-            x = self._screened(relaxed, a, b, norm, A_lim, lo, hi, u_nominal, relax=True)
+            x = self._screened(relaxed, a, b, norm, A_lim, lo, hi, u_nominal, relax="limits")
+            if x is None:
+                x = self._screened(relaxed, a, b, norm, A_lim, lo, hi, u_nominal, relax="all")
             if x is None:
                 status = "fallback"
                 u = self.braking_input(yaw, center_rate, dims_rate, yaw_rate, dt)
             else:
                 u, slack = x[:5], max(float(np.max(x[5:], initial=0.0)), stuck)
+                cbf_slack = max(float(x[5]), stuck)
+        if status == "optimal" and stuck > _FEASIBILITY_TOL:
+            status = "relaxed"  # rows no input can change stay violated
         active = int(np.sum(a @ u >= b - _ACTIVE_TOL))
         lim_val = A_lim @ u
         active += int(np.sum((lim_val <= lo + _ACTIVE_TOL) | (lim_val >= hi - _ACTIVE_TOL)))
         result = FilterResult(status, slack, float(np.linalg.norm(u - u_nominal)), active,
-                              time.perf_counter() - start)
+                              time.perf_counter() - start, cbf_slack)
         return u, result
 
     # ------------------------------------------------------------------ internals
@@ -418,7 +438,7 @@ class CBFQPFilter:
     def _screened(
         self, ws: _Workspace, a: NDArray[np.float64], b: NDArray[np.float64],
         norm: NDArray[np.float64], A_lim: NDArray[np.float64], lo: NDArray[np.float64],
-        hi: NDArray[np.float64], u_nominal: NDArray[np.float64], relax: bool,
+        hi: NDArray[np.float64], u_nominal: NDArray[np.float64], relax: str | None,
         max_rounds: int = 8,
     ) -> NDArray[np.float64] | None:
         """Solve the QP over all rows with a fixed working set of CBF rows (screening).
@@ -431,7 +451,7 @@ class CBFQPFilter:
         """
         cfg = self.config
         K, bound = cfg.working_set, self._bound
-        n = 7 if relax else 5
+        n = 5 if relax is None else 7
         w = 2.0 * np.asarray(cfg.weights)
         q = np.zeros(n)
         q[:5] = -w * u_nominal
@@ -439,14 +459,16 @@ class CBFQPFilter:
         for _ in range(max_rounds):
             A, low, high = self._assemble(a[working], b[working], norm[working], A_lim, lo, hi,
                                           n, K, bound)
+            if relax == "limits":
+                high[-2] = 0.0  # the CBF slack is held at zero: only the limit rows relax
             x = ws.solve(q, A, low, high)
             if x is None:
                 return None
             u = x[:5]
-            slack_c = x[5] / norm if relax else 0.0
+            slack_c = x[5] / norm if relax == "all" else 0.0
             if np.any(np.abs(u) > bound + _FEASIBILITY_TOL):
                 return None
-            if not relax:
+            if relax is None:
                 lim_val = A_lim @ u
                 tol = _FEASIBILITY_TOL
                 if np.any(lim_val < lo - tol) or np.any(lim_val > hi + tol):

@@ -33,7 +33,7 @@ import gymnasium as gym
 import numpy as np
 from gymnasium.vector import VectorEnv, VectorWrapper
 
-from dbb_gym.safety.filter import CBFQPFilter
+from dbb_gym.safety.filter import CBFQPFilter, FilterResult
 
 RESIDUAL_MODES = ("drop", "keep")
 
@@ -120,7 +120,7 @@ class CBFSafetyVectorFilter(VectorWrapper):
         obs, reward, terminated, truncated, infos = self.env.step(
             safe.astype(np.asarray(actions).dtype))
         infos["cbf"] = {key: np.array([getattr(r, key) for r in results])
-                        for key in ("status", "slack", "correction", "active", "solve_time")}
+                        for key in FilterResult.__dataclass_fields__}
         if not self.timing:
             infos["cbf"]["solve_time"] = np.zeros(len(results))
         self.shield.reset(np.flatnonzero(terminated | truncated))  # those were autoreset
