@@ -109,12 +109,21 @@ def test_default_evaluation_is_collision_free_for_the_shielded_baselines(tmp_pat
 
 
 @pytest.mark.slow
-def test_documented_training_run_is_violation_free_only_with_the_shield(tmp_path):
-    """The README's training budget: PPO on "dbb" actions, 200k steps, seed 0."""
-    budget = ["--total-timesteps", "200000", "--out", str(tmp_path), "--no-progress"]
-    run("train.py", *budget, "--shield", "--exp-name", "shielded", timeout=2400)
-    run("train.py", *budget, "--exp-name", "unshielded", timeout=1200)
+@pytest.mark.parametrize("mode,seeds", [("dbb", (1, 2, 3)), ("grippers", (1,))])
+def test_shielded_training_is_violation_free_over_seeds(tmp_path, mode, seeds):
+    """PPO learning under the shield finds the states a shield leaks in (it found the
+    folding leak, docs/safety.md): 0 violations (radius) on every seed, and the same
+    budget without the shield collides."""
+    budget = ["--total-timesteps", "50000", "--out", str(tmp_path), "--no-progress",
+              "--action-mode", mode]
+    for seed in seeds:
+        run("train.py", *budget, "--shield", "--seed", str(seed), "--exp-name", f"s{seed}",
+            timeout=1200)
+    run("train.py", *budget, "--seed", str(seeds[0]), "--exp-name", "raw", timeout=1200)
     summaries = {p.name.split("__")[1]: json.loads((p / "summary.json").read_text())
                  for p in tmp_path.iterdir()}
-    assert summaries["shielded_ppo_dbb_shield"]["safety_violations"] == 0
-    assert summaries["unshielded_ppo_dbb"]["safety_violations"] > 0
+    for seed in seeds:
+        shielded = summaries[f"s{seed}_ppo_{mode}_shield"]
+        assert shielded["safety_violations"] == 0, shielded
+        assert shielded["steps"] >= 50000
+    assert summaries[f"raw_ppo_{mode}"]["safety_violations"] > 0

@@ -89,8 +89,9 @@ class DeformableTransportEnv(RenderingMixin, gym.Env):
     ``cost`` (1.0 if any mesh node is inside an obstacle, the safe-RL convention),
     ``min_clearance`` (m, min over nodes and obstacles of ``|node - q_j| - rho_j``),
     ``min_safety_margin`` (m, the same from the safety distances D_j: negative while the
-    mesh is inside some D_j, which the shield avoids but does not promise), ``is_success``, ``errors = {"center", "dims", "yaw"}``,
-    ``reward_<term>``, ``sim_diverged``, ``time`` (s); ``cbf`` when shielded.
+    mesh is inside some D_j, which the shield avoids but does not promise), ``is_success``,
+    ``errors = {"center", "dims", "yaw"}``, ``reward_<term>``, ``sim_diverged``, ``time``
+    (s); ``cbf`` when shielded.
 
     ## Arguments
 

@@ -8,7 +8,8 @@ counts what the shield promises and what it does not:
 |---|---|
 | ``violation_steps`` | env-steps with a mesh node inside an obstacle's radius (``cost`` 1) |
 | ``inside_safety_distance_steps`` | env-steps with a mesh node inside a safety distance D |
-| ``worst_clearance`` / ``worst_safety_margin`` | minima of ``min_clearance`` and ``min_safety_margin`` (m) |
+| ``worst_clearance`` | minimum of ``info["min_clearance"]`` (m) |
+| ``worst_safety_margin`` | minimum of ``info["min_safety_margin"]`` (m) |
 | ``relaxed`` / ``fallback`` | share of shielded steps with that filter status |
 
 Policies (``STRESS_POLICIES``): ``"random"`` (uniform actions each step), ``"sticky"``

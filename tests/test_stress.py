@@ -1,0 +1,117 @@
+"""The shield against what broke it: folding, pressing against D, thin margins.
+
+What leaked (docs/safety.md): a policy that pushed into an obstacle while squeezing the
+sheet folded it below the dims limit (the one-step limit rows of eq. 34 turned infeasible,
+the relaxed QP then also relaxed the CBF rows) and the folded sheet's swing carried the
+mesh through the margin D - rho. The fast tests here check each mechanism directly; the
+slow ones run the obstacle-seeking adversary over seeds, difficulties and both modes.
+"""
+
+import gymnasium as gym
+import numpy as np
+import pytest
+
+import dbb_gym
+from dbb_gym.envs.generator import RandomScenarioGenerator
+from dbb_gym.envs.task import DEFORMATION_ENVELOPE, MODEL_ERROR_MARGIN
+from dbb_gym.envs.vector_env import DeformableTransportVectorEnv
+from dbb_gym.model.dbb import rotation_2d
+from dbb_gym.policies import ObstacleSeekingPolicy
+from dbb_gym.safety.stress import soak
+from dbb_gym.safety.wrappers import CBFSafetyFilter, CBFSafetyVectorFilter
+
+ENV_ID = dbb_gym.ENV_ID
+
+
+def test_clearances_match_a_brute_force_count():
+    env = gym.make(ENV_ID, scenario="static")
+    env.reset(seed=0)
+    core = env.unwrapped.task.core
+    pos, _ = core.obstacles.states(core.time)
+    nodes = core.sim.nodes[0]
+    dist = np.array([[np.linalg.norm(n - q) for q in pos[0]] for n in nodes])
+    radius, margin = core.clearances()
+    assert radius[0] == pytest.approx(np.min(dist - core.radii[0]))
+    assert margin[0] == pytest.approx(np.min(dist - core.safety_distances[0]))
+    _, info = env.reset(seed=0)
+    assert info["min_safety_margin"] == pytest.approx(margin[0])
+
+
+def test_obstacle_seeking_policy_heads_for_the_nearest_sensed_obstacle():
+    env = gym.make(ENV_ID, scenario="static")
+    obs, _ = env.reset(seed=0)
+    task = env.unwrapped.task
+    pos, _, sensed = task.core.obstacle_states()
+    st = task.core.state
+    rel = pos[0, :, :2] - st.center[0, :2]
+    rel[~sensed[0]] = np.inf
+    nearest = rel[np.argmin(np.linalg.norm(rel, axis=1))]
+    want = rotation_2d(st.yaw[0]).T @ nearest
+    action, _ = ObstacleSeekingPolicy(env, seed=0).predict(obs)
+    np.testing.assert_allclose(action[3:5], want / np.linalg.norm(want), atol=1e-5)
+    assert np.all(np.abs(action) <= 1.0)
+
+
+@pytest.mark.parametrize("mode", ["dbb", "grippers"])
+def test_shield_keeps_the_sheet_within_the_deformation_envelope(mode):
+    """Squeezing d_x at full scale: the shield brakes it before the envelope (the paper's
+    one-step rows let it fold to a third of its width)."""
+    env = CBFSafetyFilter(gym.make(ENV_ID, scenario="static", action_mode=mode), timing=False)
+    env.reset(seed=0)
+    task = env.unwrapped.task
+    squeeze = np.zeros(5)
+    squeeze[0] = -1.0
+    rest = task.template.sheet.size[0]
+    lowest = np.inf
+    for _ in range(300):  # 15 s
+        if mode == "dbb":
+            action = squeeze
+        else:
+            G, f = task.gripper_map()
+            action = (G[0] @ (squeeze * task.scale) + f[0]) / task.gripper_scale
+        env.step(np.clip(action, -1, 1).astype(np.float32))
+        lowest = min(lowest, float(task.core.state.dims[0, 0]))
+    assert lowest >= DEFORMATION_ENVELOPE[0] * rest - 0.05, lowest
+
+
+def test_shield_keeps_a_least_margin_where_a_scenario_leaves_none():
+    env = gym.make(ENV_ID, scenario="static")
+    env.reset(seed=0)
+    task = env.unwrapped.task
+    D = task.shield_distances()
+    valid = task.core.obstacles.valid
+    floor = task.core.radii + MODEL_ERROR_MARGIN * task.length
+    assert np.all(D[valid] >= floor[valid] - 1e-12)
+    np.testing.assert_allclose(D[valid], np.maximum(task.core.safety_distances, floor)[valid])
+
+
+def seeking_clearance(venv, seed, steps):
+    policy = ObstacleSeekingPolicy(venv, seed=seed)
+    obs, info = venv.reset(seed=seed)
+    lowest = np.min(info["min_clearance"])
+    for _ in range(steps):
+        obs, _, _, _, info = venv.step(policy.predict(obs)[0])
+        lowest = min(lowest, np.min(info["min_clearance"]))
+    return lowest
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("mode", ["dbb", "grippers"])
+@pytest.mark.parametrize("difficulty,seed", [(0.0, 11), (0.5, 12), (1.0, 13)])
+def test_obstacle_seeking_adversary_never_collides_under_the_shield(mode, difficulty, seed):
+    result = soak("seeking", mode, difficulty, shield=True, num_envs=16, steps=600, seed=seed)
+    assert result["violation_steps"] == 0, result
+    if difficulty == 0.5:  # the same adversary without the shield collides
+        raw = soak("seeking", mode, difficulty, shield=False, num_envs=16, steps=600, seed=seed)
+        assert raw["violation_steps"] > 0, raw
+
+
+@pytest.mark.slow
+def test_thin_margins_are_covered_by_the_least_margin():
+    """Obstacles whose D is only 2 cm beyond their radius: the shield keeps m L anyway."""
+    base = RandomScenarioGenerator(difficulty=0.5)(np.random.default_rng(3))
+    thin = base.replace(obstacles=tuple(
+        o.__class__(o.position, o.radius, o.radius + 0.02, velocity=o.velocity)
+        for o in base.obstacles))
+    venv = CBFSafetyVectorFilter(DeformableTransportVectorEnv(8, scenario=thin), timing=False)
+    assert seeking_clearance(venv, seed=5, steps=600) >= 0.0
