@@ -17,17 +17,23 @@ Departures from the paper, each for a reason (DESIGN.md section 8):
 * Optional recovery rows (``FilterConfig.recovery_rate``, set by the environments): an
   exponential CBF on ``|r| - D`` per (point, obstacle) pair, so that a box inside D is
   pushed out where the rows of eq. (25) have lost their input gain
-  (:mod:`dbb_gym.safety.cbf`).
-* Infeasibility is handled, never raised: if the hard QP has no solution (or a row with
-  zero gradient is violated, e.g. at rest inside D), a relaxed QP adds two slacks, one
-  shared by the CBF rows (in the units of the unnormalised rows, h') and one by the limit
-  rows, with a squared penalty ``slack_penalty``; if that fails too, a braking input
-  (decelerating c, d and theta) is returned. No solution whose OSQP status is not
-  "solved" is ever applied.
+  (:mod:`dbb_gym.safety.cbf`); for a point inside D only its recovery row is kept.
+* Optional exponential-CBF deformation rows (``FilterConfig.dims_barrier_rate``) in
+  place of eq. (34)'s one-horizon bound on d.
+* Infeasibility is handled, never raised, in stages: if the hard QP has no solution, a
+  relaxed QP gives the limit rows a slack while the CBF rows stay hard (collision
+  avoidance outranks the stretch and speed limits); if that has none either, the CBF
+  rows get a slack too (one shared by the CBF rows, in the units of the unnormalised
+  rows, h', and one by the limit rows, with a squared penalty ``slack_penalty``); if that
+  fails, a braking input (decelerating c, d and theta) is returned. A violated row with
+  zero gradient (e.g. at rest inside D) cannot be helped by any input: it is left out of
+  the QP and reported (status "relaxed", its violation as the slack). No solution whose
+  OSQP status is not "solved" is ever applied.
 
 Each call reports, per environment, a :class:`FilterResult`: ``status`` ("optimal" |
 "relaxed" | "fallback"), ``slack`` (largest slack used: h' units for the CBF rows, the
-row's own units, m/s^2 or rad/s^2, for the limit rows), ``correction``
+row's own units, m/s^2 or rad/s^2, for the limit rows), ``cbf_slack`` (the CBF rows'
+slack alone), ``correction``
 (``|u_safe - u_nominal|_2``), ``active`` (CBF and limit rows active at the solution) and
 ``solve_time`` (s, row assembly and solves).
 """
@@ -322,7 +328,8 @@ class CBFQPFilter:
         """CBF rows as ``a u <= b`` for one box: ``(a (R, 5), b (R,), h (R,))``, unnormalised.
 
         Eq. (25) for every (point, obstacle) pair, followed, when ``recovery_rate`` is
-        set, by one recovery row per pair (h holds h_0 = |r| - D for those).
+        set, by one recovery row per pair (h holds h_0 = |r| - D for those); with
+        recovery rows, the eq. (25) rows of the pairs inside D (h_0 < 0) are left out.
         """
         if q.shape[0] == 0:
             return np.zeros((0, 5)), np.zeros(0), np.zeros(0)
