@@ -1,4 +1,5 @@
 import pickle
+from dataclasses import replace
 
 import numpy as np
 import pytest
@@ -141,9 +142,8 @@ def test_contradicting_limits_are_relaxed():
 
 def test_solver_failure_falls_back_to_braking(monkeypatch):
     filt = CBFQPFilter(MODEL)
-    hard, relaxed = filt._workspace(0)
-    monkeypatch.setattr(hard, "solve", lambda *args: None)
-    monkeypatch.setattr(relaxed, "solve", lambda *args: None)
+    for workspace in filt._workspace(0):
+        monkeypatch.setattr(workspace, "solve", lambda *args: None)
     state = box_state(center_rate=(0.4, 0.0, 0.0), dims_rate=(0.1, 0, 0), yaw_rate=0.2)
     q = np.array([[[2.2, 0.2, 1.0]]])
     u, (res,) = filt(state, q, np.zeros((1, 1, 3)), [0.55], np.array([[0, 0, 0, 3.0, 0]]), DT)
@@ -172,15 +172,19 @@ def test_filter_pickles_and_rejects_bad_input():
 def test_limits_relax_before_the_cbf_rows():
     """A speed far above its limit and an obstacle ahead: the limit rows give way, the CBF
     rows (eq. 25 and recovery) stay satisfied."""
-    filt = CBFQPFilter(MODEL, FilterConfig(alpha=1.0, recovery_rate=2.0))
+    cfg = FilterConfig(alpha=1.0, recovery_rate=2.0, staged_relaxation=True)
+    filt = CBFQPFilter(MODEL, cfg)
     state = box_state(center_rate=(0.0, 2.0, 0.0))  # 2 m/s along y, limit 0.5 m/s
-    q, qd, D = np.array([[3.0, 0.0, 1.0]]), np.zeros((1, 3)), np.array([0.55])
+    q, qd, D = np.array([[2.1, 0.0, 1.0]]), np.zeros((1, 3)), np.array([0.55])
     u_n = np.array([[0.0, 0.0, 0.0, 1.0, 1.0]])  # pushes towards the obstacle (+x)
     u, (res,) = filt(state, q[None], qd[None], D, u_n, DT)
     assert res.status == "relaxed" and res.slack > 0 and res.cbf_slack == 0.0
     a, b, A_lim, lo, hi = all_rows(filt, state, q, qd, D)
     assert np.all(a @ u[0] <= b + 1e-5 * np.linalg.norm(a, axis=1))
     assert np.any(A_lim @ u[0] > hi + 1e-3)  # the speed row is the one relaxed
+    joint, (res,) = CBFQPFilter(MODEL, replace(cfg, staged_relaxation=False))(
+        state, q[None], qd[None], D, u_n, DT)
+    assert res.status == "relaxed" and res.cbf_slack > 0  # one relaxed QP gives them up
 
 
 def test_dims_barrier_rows_are_the_exponential_cbf():

@@ -199,7 +199,8 @@ class TaskBatch:
         dims_rate = cfg.dims_barrier_rate if cfg.dims_barrier_rate is not None \
             else DIMS_BARRIER_RATE
         return replace(cfg, input_bound=(self.scale,) * 5, braking=braking, limits=limits,
-                       recovery_rate=recovery, dims_barrier_rate=dims_rate, **overrides)
+                       recovery_rate=recovery, dims_barrier_rate=dims_rate,
+                       staged_relaxation=True, **overrides)
 
     # ---------------------------------------------------------------- reset
     def reset(self, mask: NDArray[np.bool_], rngs: list[np.random.Generator]) -> None:

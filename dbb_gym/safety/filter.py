@@ -20,15 +20,15 @@ Departures from the paper, each for a reason (DESIGN.md section 8):
   (:mod:`dbb_gym.safety.cbf`); for a point inside D only its recovery row is kept.
 * Optional exponential-CBF deformation rows (``FilterConfig.dims_barrier_rate``) in
   place of eq. (34)'s one-horizon bound on d.
-* Infeasibility is handled, never raised, in stages: if the hard QP has no solution, a
-  relaxed QP gives the limit rows a slack while the CBF rows stay hard (collision
-  avoidance outranks the stretch and speed limits); if that has none either, the CBF
-  rows get a slack too (one shared by the CBF rows, in the units of the unnormalised
-  rows, h', and one by the limit rows, with a squared penalty ``slack_penalty``); if that
-  fails, a braking input (decelerating c, d and theta) is returned. A violated row with
-  zero gradient (e.g. at rest inside D) cannot be helped by any input: it is left out of
-  the QP and reported (status "relaxed", its violation as the slack). No solution whose
-  OSQP status is not "solved" is ever applied.
+* Infeasibility is handled, never raised: if the hard QP has no solution (or a row with
+  zero gradient is violated, e.g. at rest inside D), a relaxed QP adds two slacks, one
+  shared by the CBF rows (in the units of the unnormalised rows, h') and one by the limit
+  rows, with a squared penalty ``slack_penalty``; if that fails too, a braking input
+  (decelerating c, d and theta) is returned. With ``staged_relaxation`` (the
+  environments' shield) a relaxed QP with the limit rows' slack alone, the CBF rows hard,
+  comes first (collision avoidance outranks the stretch and speed limits), and a
+  zero-gradient row is left out of the QP and reported instead of relaxing the rest.
+  No solution whose OSQP status is not "solved" is ever applied.
 
 Each call reports, per environment, a :class:`FilterResult`: ``status`` ("optimal" |
 "relaxed" | "fallback"), ``slack`` (largest slack used: h' units for the CBF rows, the
@@ -123,7 +123,12 @@ class FilterConfig:
             exponential CBF rows ``d'' >= -2 omega_d d' - omega_d^2 (d - d^min)`` and
             ``d'' <= -2 omega_d d' + omega_d^2 (d^max - d)``, which brake the deformation
             before the limit instead of within one horizon; ``None``: eq. (34) (the
-            paper). Not in the paper: the environments' shield sets it (docs/design.md).
+            paper). Not in the paper: the environments' shield sets it (docs/safety.md).
+        staged_relaxation: when the hard QP is infeasible, first relax only the limit
+            rows, keeping the CBF rows hard, and relax those too only if that fails;
+            ``False``: one relaxed QP with slacks on both (the presets, whose paper
+            barrier cannot recover from inside D without relaxing its rows). The
+            environments' shield, which has recovery rows, sets it (docs/safety.md).
     """
 
     alpha: float = 10.0
@@ -140,6 +145,7 @@ class FilterConfig:
     slack_penalty: float = 100.0
     recovery_rate: float | None = None
     dims_barrier_rate: float | None = None
+    staged_relaxation: bool = False
 
     def __post_init__(self) -> None:
         check.positive("alpha", self.alpha)
@@ -229,7 +235,7 @@ class CBFQPFilter:
         self.model = model
         self.config = config or FilterConfig()
         self.points = face_points(self.config.num_points, self.config.box_dims)
-        self._workspaces: list[tuple[_Workspace, _Workspace]] = []
+        self._workspaces: list[tuple[_Workspace, ...]] = []
         J_ext = model.extended_matrix
         self._limit_matrix = np.zeros((_LIMIT_ROWS, 5))
         self._limit_matrix[:4] = J_ext[:4]  # d'' (3 rows), theta'' (1 row)
@@ -244,15 +250,24 @@ class CBFQPFilter:
         """Number L of virtual points."""
         return int(self.points.shape[0])
 
-    def _new_workspaces(self) -> tuple[_Workspace, _Workspace]:
+    def _new_workspaces(self) -> tuple[_Workspace, ...]:
+        """The hard QP's workspace, the relaxed QP's, and (staged) the limit-relaxed QP's.
+
+        Each stage has its own: an infeasible solve leaves OSQP's step size adapted to the
+        infeasibility, which made the next stage's solve in the same workspace stop at its
+        iteration limit.
+        """
         cfg = self.config
         w = 2.0 * np.asarray(cfg.weights)
         hard = _Workspace(w, cfg.working_set + _LIMIT_ROWS + 5)
-        relaxed = _Workspace(np.r_[w, cfg.slack_penalty, cfg.slack_penalty],
-                             cfg.working_set + 2 * _LIMIT_ROWS + 5 + 2)
-        return hard, relaxed
+        p_relaxed, m_relaxed = np.r_[w, cfg.slack_penalty, cfg.slack_penalty], \
+            cfg.working_set + 2 * _LIMIT_ROWS + 5 + 2
+        relaxed = _Workspace(p_relaxed, m_relaxed)
+        if not cfg.staged_relaxation:
+            return hard, relaxed
+        return hard, relaxed, _Workspace(p_relaxed, m_relaxed)
 
-    def _workspace(self, k: int) -> tuple[_Workspace, _Workspace]:
+    def _workspace(self, k: int) -> tuple[_Workspace, ...]:
         while len(self._workspaces) <= k:
             self._workspaces.append(self._new_workspaces())
         return self._workspaces[k]
@@ -407,15 +422,22 @@ class CBFQPFilter:
         reachable = np.abs(a) @ self._bound > b  # prune rows inactive on the box
         a, b, norm = a[reachable], b[reachable], norm[reachable]
         A_lim, lo, hi = self.limit_rows(dims, yaw, center_rate, dims_rate, yaw_rate, dt)
-        hard, relaxed = self._workspace(env_index)
-        status, slack, cbf_slack = "optimal", stuck, stuck
-        if self._feasible(u_nominal, a, b, A_lim, lo, hi):
-            u: NDArray[np.float64] | None = np.array(u_nominal, dtype=np.float64)  # zero cost
-        else:
-            u = self._screened(hard, a, b, norm, A_lim, lo, hi, u_nominal, relax=None)
-        if u is None:  # limits first: the CBF rows stay hard while a solution exists
+        hard, relaxed, *limits_relaxed = self._workspace(env_index)
+        staged = self.config.staged_relaxation
+        u: NDArray[np.float64] | None = None
+        if staged or stuck <= _FEASIBILITY_TOL:  # joint: a stuck row relaxes at once
+            if self._feasible(u_nominal, a, b, A_lim, lo, hi):
+                u = np.array(u_nominal, dtype=np.float64)  # zero cost: u_n is the optimum
+            else:
+                u = self._screened(hard, a, b, norm, A_lim, lo, hi, u_nominal, relax=None)
+        status, slack, cbf_slack = "optimal", (stuck if staged else 0.0), 0.0
+        if u is None:
             status = "relaxed"
-            x = self._screened(relaxed, a, b, norm, A_lim, lo, hi, u_nominal, relax="limits")
+            x, stage = None, "all"
+            if staged:  # limits first: the CBF rows stay hard while a solution exists
+                x = self._screened(limits_relaxed[0], a, b, norm, A_lim, lo, hi, u_nominal,
+                                   relax="limits")
+                stage = "limits" if x is not None else "all"
             if x is None:
                 x = self._screened(relaxed, a, b, norm, A_lim, lo, hi, u_nominal, relax="all")
             if x is None:
@@ -423,9 +445,9 @@ class CBFQPFilter:
                 u = self.braking_input(yaw, center_rate, dims_rate, yaw_rate, dt)
             else:
                 u, slack = x[:5], max(float(np.max(x[5:], initial=0.0)), stuck)
-                cbf_slack = max(float(x[5]), stuck)
+                cbf_slack = max(float(x[5]) if stage == "all" else 0.0, stuck)
         if status == "optimal" and stuck > _FEASIBILITY_TOL:
-            status = "relaxed"  # rows no input can change stay violated
+            status, cbf_slack = "relaxed", stuck  # rows no input can change stay violated
         active = int(np.sum(a @ u >= b - _ACTIVE_TOL))
         lim_val = A_lim @ u
         active += int(np.sum((lim_val <= lo + _ACTIVE_TOL) | (lim_val >= hi - _ACTIVE_TOL)))
