@@ -229,3 +229,19 @@ def test_human_render_mode(monkeypatch):
     env.reset(seed=0)
     env.step(env.action_space.sample())
     env.close()
+
+
+def test_shields_are_importable_from_dbb_gym_safety():
+    from dbb_gym.envs.parallel_env import ParallelCBFSafetyFilter as parallel
+    from dbb_gym.safety import (
+        CBFQPFilter,
+        CBFSafetyFilter,
+        CBFSafetyVectorFilter,
+        ParallelCBFSafetyFilter,
+    )
+    from dbb_gym.safety.filter import CBFQPFilter as qp
+    from dbb_gym.safety.wrappers import CBFSafetyFilter as single
+    from dbb_gym.safety.wrappers import CBFSafetyVectorFilter as vector
+
+    assert (CBFQPFilter, CBFSafetyFilter, CBFSafetyVectorFilter, ParallelCBFSafetyFilter) == \
+        (qp, single, vector, parallel)
