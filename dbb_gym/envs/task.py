@@ -37,8 +37,9 @@ DIMS_BARRIER_RATE = 0.5
 #: The environments' shield keeps d_x, d_y within these fractions of the rest sheet.
 DEFORMATION_ENVELOPE = (0.75, 1.3)
 #: Least margin D_j - rho_j the environments' shield keeps, as a fraction of the sheet's
-#: longer side: the mesh's swing relative to the box model reached 0.052 of it (0.155 m
-#: for the 3 m sheet) under the obstacle-seeking adversary (docs/safety.md).
+#: longer side: the mesh's swing relative to the box model reached 0.046 of it (0.14 m
+#: for the 3 m sheet; 0.052 on an earlier build) under the obstacle-seeking adversary
+#: (docs/safety.md).
 MODEL_ERROR_MARGIN = 0.07
 
 
