@@ -178,9 +178,13 @@ class TaskBatch:
         The CBF's braking deceleration is at most the bound, so that what the barrier
         assumes the robots can do is within what the actions allow; the deformation rate
         |d'_x|, |d'_y| is bounded by the speed limit c'^max (an addition to the paper's
-        limits, see :class:`~dbb_gym.safety.filter.SafetyLimits`); and recovery rows
+        limits, see :class:`~dbb_gym.safety.filter.SafetyLimits`); recovery rows
         (``recovery_rate = RECOVERY_RATE`` unless the scenario sets one) push a box that
-        model error carried inside D back out, where the paper's rows are flat.
+        model error carried inside D back out, where the paper's rows are flat; d_x, d_y
+        stay within ``DEFORMATION_ENVELOPE`` of the rest sheet through exponential-CBF
+        rows (``dims_barrier_rate = DIMS_BARRIER_RATE``), out of the folded states where
+        the box model fails; and the relaxation is staged, so that the limit rows give way
+        before the CBF rows (docs/safety.md).
         """
         cfg = self.template.filter
         braking = min(cfg.braking or cfg.alpha, self.scale)

@@ -473,7 +473,9 @@ class CBFQPFilter:
         """Solve the QP over all rows with a fixed working set of CBF rows (screening).
 
         ``a``, ``b`` are the normalised CBF rows and ``norm`` their original gradient norms.
-        In the relaxed QP the CBF slack enters each normalised row as ``slack / norm``,
+        ``relax``: ``None`` (the hard QP, 5 variables), ``"limits"`` (a slack on the limit
+        rows, the CBF slack held at zero) or ``"all"`` (both slacks). In the relaxed QP the
+        CBF slack enters each normalised row as ``slack / norm``,
         i.e. in the units of the unnormalised row (h'): a row that no reasonable input
         can fix (nearly flat, as at rest inside D) is then relaxed cheaply instead of
         driving u to the corners of the box.
