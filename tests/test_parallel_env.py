@@ -140,3 +140,14 @@ def test_shared_parameter_vec_env():
         assert "cbf" in infos[0]
     actions, _ = DecentralisedNominalPolicy(venv).predict(obs)
     assert actions.shape == (3 * n, 2)
+
+
+def test_reward_weights_dict_works_on_the_shared_parameter_vec_env():
+    from dbb_gym.envs.shared_vec_env import SharedParameterVecEnv
+
+    venv = SharedParameterVecEnv(1, seed=0, scenario="static", reward_weights={"progress": 5.0})
+    assert venv.task.weights.progress == 5.0
+    venv.reset()
+    venv.step_async(np.zeros((venv.num_envs, 2), np.float32))
+    _, rewards, _, infos = venv.step_wait()
+    assert rewards.shape == (venv.num_envs,) and "reward_progress" in infos[0]

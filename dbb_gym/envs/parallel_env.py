@@ -103,8 +103,6 @@ class DeformableTransportParallelEnv(RenderingMixin, ParallelEnv):
         if render_mode is not None and render_mode not in self.metadata["render_modes"]:
             raise ValueError(f"render_mode must be one of {self.metadata['render_modes']} or "
                              f"None, got {render_mode!r}")
-        if isinstance(reward_weights, dict):
-            reward_weights = RewardWeights(**reward_weights)
         self.task = TaskBatch(scenario, 1, "grippers", control_dt, num_obstacles,
                               action_scale=action_scale, success_tolerance=success_tolerance,
                               hold_time=hold_time, terminate_on_collision=terminate_on_collision,

@@ -100,7 +100,7 @@ class TaskBatch:
             0.05 L/3, 2 deg)`` with L the sheet's longer side.
         hold_time: seconds the errors must stay within tolerance to succeed.
         terminate_on_collision: end the episode on a step with cost 1.
-        reward: reward weights.
+        reward: reward weights (a :class:`RewardWeights` or its dict form).
         formation_gain: the robots' formation keeping in ``"dbb"`` mode and in the
             shield's output (1/s^2; :meth:`TransportCore.formation_correction`).
     """
@@ -117,7 +117,7 @@ class TaskBatch:
         success_tolerance: tuple[float, float, float] | None = None,
         hold_time: float = 1.0,
         terminate_on_collision: bool = False,
-        reward: RewardWeights | None = None,
+        reward: RewardWeights | dict[str, float] | None = None,
         formation_gain: float = 1.0,
     ) -> None:
         if action_mode not in ACTION_MODES:
@@ -137,7 +137,8 @@ class TaskBatch:
         self.max_obstacles = max(int(max_obstacles), len(template.obstacles))
         self.hold_time = float(hold_time)
         self.terminate_on_collision = bool(terminate_on_collision)
-        self.weights = reward or RewardWeights()
+        self.weights = RewardWeights(**reward) if isinstance(reward, dict) else \
+            reward or RewardWeights()
         self.formation_gain = float(formation_gain)
         self.core = TransportCore(template, num_envs, seed=0, max_obstacles=self.max_obstacles,
                                   formation_gain=self.formation_gain)

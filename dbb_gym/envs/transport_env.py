@@ -131,8 +131,6 @@ class DeformableTransportEnv(RenderingMixin, gym.Env):
                              f"None, got {render_mode!r}")
         if observation_mode not in ("flat", "dict"):
             raise ValueError(f"observation_mode must be 'flat' or 'dict', got {observation_mode!r}")
-        if isinstance(reward_weights, dict):
-            reward_weights = RewardWeights(**reward_weights)
         self.task = TaskBatch(scenario, 1, action_mode, control_dt, num_obstacles,
                               action_scale=action_scale, success_tolerance=success_tolerance,
                               hold_time=hold_time, terminate_on_collision=terminate_on_collision,

@@ -52,8 +52,6 @@ class DeformableTransportVectorEnv(VectorEnv):
                  formation_gain: float = 1.0) -> None:
         if observation_mode != "flat":
             raise ValueError("the vector env supports observation_mode='flat' only")
-        if isinstance(reward_weights, dict):
-            reward_weights = RewardWeights(**reward_weights)
         self.task = TaskBatch(scenario, num_envs, action_mode, control_dt, num_obstacles,
                               action_scale=action_scale, success_tolerance=success_tolerance,
                               hold_time=hold_time, terminate_on_collision=terminate_on_collision,
