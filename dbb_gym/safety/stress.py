@@ -81,9 +81,8 @@ def soak(
             action = rng.uniform(-1.0, 1.0, shape)
         obs, _, terminated, truncated, infos = env.step(np.asarray(action, np.float32))
         done = terminated | truncated
-        last = infos.get("final_info", infos)
-        clearance = np.where(done, last["min_clearance"], infos["min_clearance"])
-        margin = np.where(done, last["min_safety_margin"], infos["min_safety_margin"])
+        # Same-step autoreset: the infos are those of the step taken, before any reset.
+        clearance, margin = infos["min_clearance"], infos["min_safety_margin"]
         counts["violation_steps"] += int(np.sum(clearance < 0.0))
         counts["inside_safety_distance_steps"] += int(np.sum(margin < 0.0))
         counts["episodes"] += int(np.sum(done))
