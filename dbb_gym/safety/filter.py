@@ -489,9 +489,7 @@ class CBFQPFilter:
         working = np.argsort(b - a @ u_nominal)[:K]  # most violated (or nearest) first
         for _ in range(max_rounds):
             A, low, high = self._assemble(a[working], b[working], norm[working], A_lim, lo, hi,
-                                          n, K, bound)
-            if relax == "limits":
-                high[-2] = 0.0  # the CBF slack is held at zero: only the limit rows relax
+                                          n, K, bound, hold_cbf_slack=relax == "limits")
             x = ws.solve(q, A, low, high)
             if x is None:
                 return None
@@ -517,9 +515,13 @@ class CBFQPFilter:
     def _assemble(
         a: NDArray[np.float64], b: NDArray[np.float64], norm: NDArray[np.float64],
         A_lim: NDArray[np.float64], lo: NDArray[np.float64], hi: NDArray[np.float64],
-        n: int, K: int, bound: NDArray[np.float64],
+        n: int, K: int, bound: NDArray[np.float64], hold_cbf_slack: bool = False,
     ) -> tuple[NDArray[np.float64], NDArray[np.float64], NDArray[np.float64]]:
-        """Constraint matrix and bounds of the hard (n = 5) or relaxed (n = 7) QP."""
+        """Constraint matrix and bounds of the hard (n = 5) or relaxed (n = 7) QP.
+
+        ``hold_cbf_slack``: the relaxed QP's CBF slack is bounded to zero (only the limit
+        rows relax).
+        """
         relax, M = n == 7, _LIMIT_ROWS
         m = K + (2 * M if relax else M) + 5 + (2 if relax else 0)
         A = np.zeros((m, n))
@@ -541,4 +543,6 @@ class CBFQPFilter:
         if relax:
             A[row + 5, 5] = A[row + 6, 6] = 1.0
             low[row + 5:row + 7] = 0.0
+            if hold_cbf_slack:
+                high[row + 5] = 0.0
         return A, low, high
