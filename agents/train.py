@@ -40,7 +40,7 @@ class Args:
 
 def make_env(args: Args):  # noqa: ANN201 - returns an SB3 VecEnv
     """The wrapper stack: native vector env -> (CBF shield) -> SB3 adapter -> VecMonitor."""
-    from dbb_gym.envs.generator import RandomScenarioGenerator
+    from dbb_gym.engine.generator import RandomScenarioGenerator
     from dbb_gym.envs.vector_env import DeformableTransportVectorEnv, SB3VecEnv
     from dbb_gym.safety.wrappers import CBFSafetyVectorFilter
 

@@ -40,7 +40,7 @@ class Args:
 
 
 def make_env(args: Args):  # noqa: ANN201 - returns an SB3 VecEnv
-    from dbb_gym.envs.generator import RandomScenarioGenerator
+    from dbb_gym.engine.generator import RandomScenarioGenerator
     from dbb_gym.envs.shared_vec_env import SharedParameterVecEnv
 
     scenario = (RandomScenarioGenerator(difficulty=args.difficulty)

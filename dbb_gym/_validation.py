@@ -12,9 +12,17 @@ import numpy as np
 from numpy.typing import NDArray
 
 
+def number(name: str, value: Any) -> float:
+    """Return ``value`` as float if it is a real number (not a bool or a string), else raise."""
+    if isinstance(value, (bool, np.bool_, str, bytes)) or not isinstance(
+            value, (int, float, np.integer, np.floating)):
+        raise ValueError(f"{name} must be a number, got {value!r} ({type(value).__name__})")
+    return float(value)
+
+
 def positive(name: str, value: float) -> float:
     """Return ``value`` as float if it is finite and > 0, else raise."""
-    value = float(value)
+    value = number(name, value)
     if not np.isfinite(value) or value <= 0.0:
         raise ValueError(f"{name} must be a finite number > 0, got {value!r}")
     return value
@@ -22,7 +30,7 @@ def positive(name: str, value: float) -> float:
 
 def non_negative(name: str, value: float) -> float:
     """Return ``value`` as float if it is finite and >= 0, else raise."""
-    value = float(value)
+    value = number(name, value)
     if not np.isfinite(value) or value < 0.0:
         raise ValueError(f"{name} must be a finite number >= 0, got {value!r}")
     return value
@@ -30,7 +38,7 @@ def non_negative(name: str, value: float) -> float:
 
 def in_range(name: str, value: float, low: float, high: float) -> float:
     """Return ``value`` as float if ``low <= value <= high``, else raise."""
-    value = float(value)
+    value = number(name, value)
     if not np.isfinite(value) or not low <= value <= high:
         raise ValueError(f"{name} must lie in [{low}, {high}], got {value!r}")
     return value
@@ -38,7 +46,9 @@ def in_range(name: str, value: float, low: float, high: float) -> float:
 
 def integer_at_least(name: str, value: Any, low: int) -> int:
     """Return ``value`` as int if it is an integer >= ``low``, else raise."""
-    if isinstance(value, bool) or int(value) != value or int(value) < low:
+    if isinstance(value, (bool, np.bool_)) or not isinstance(value, (int, float, np.integer,
+                                                                    np.floating)) \
+            or int(value) != value or int(value) < low:
         raise ValueError(f"{name} must be an integer >= {low}, got {value!r}")
     return int(value)
 
@@ -61,3 +71,17 @@ def finite_array(
     if not np.all(np.isfinite(array)):
         raise ValueError(f"{name} must be finite (no NaN or inf)")
     return array
+
+
+def boolean(name: str, value: Any) -> bool:
+    """Return ``value`` if it is a bool (``numpy.bool_`` too), else raise."""
+    if not isinstance(value, (bool, np.bool_)):
+        raise ValueError(f"{name} must be True or False, got {value!r}")
+    return bool(value)
+
+
+def one_of(name: str, value: Any, allowed: tuple[Any, ...]) -> Any:
+    """Return ``value`` if it is one of ``allowed``, else raise."""
+    if not isinstance(value, str) or value not in allowed:
+        raise ValueError(f"{name} must be one of {allowed}, got {value!r}")
+    return value

@@ -2,7 +2,7 @@
 
 :class:`NominalPolicy` is the paper's nominal controller (eqs. 15-18), computed from the
 observation alone, so ``stable_baselines3.common.evaluation.evaluate_policy`` scores it
-like any learned model. Nominal + :class:`~dbb_gym.safety.wrappers.CBFSafetyFilter` is
+like any learned model. Nominal + :class:`~dbb_gym.safety.CBFSafetyFilter` is
 the paper's method. :class:`RandomPolicy` samples the action space;
 :class:`ObstacleSeekingPolicy` is an adversary for testing shields.
 """
@@ -14,8 +14,38 @@ from typing import Any
 import numpy as np
 from numpy.typing import NDArray
 
-from dbb_gym.control.nominal import NominalGains
-from dbb_gym.envs.task import BOX_FEATURES, OBSTACLE_FEATURES
+from dbb_gym.control.nominal import NominalGains, pd_law
+from dbb_gym.engine.task import TaskBatch
+from dbb_gym.model.dbb import gripper_accelerations, rotation_2d
+
+
+def task_of(env: Any) -> TaskBatch:
+    """The task batch under an environment (any wrapper stack, or the shared VecEnv)."""
+    for layer in (getattr(env, "unwrapped", None), env):
+        task = getattr(layer, "task", None)
+        if isinstance(task, TaskBatch):
+            return task
+    raise ValueError(f"expected a dbb_gym environment (any wrapper stack over one), got "
+                     f"{type(env).__name__}")
+
+
+def eq9_from_observation(layout: Any, obs: NDArray[np.float64], u: NDArray[np.float64],
+                         agent: bool = False) -> NDArray[np.float64]:
+    """Eq. (9) (:func:`~dbb_gym.model.dbb.gripper_accelerations`) from observations.
+
+    The observation holds the grippers relative to c in BB axes; rotated back by the
+    observed yaw they are the world-frame quantities relative to c that eq. (9) needs.
+    Returns the world accelerations ``(M, 2n)`` of the n observed grippers (n = 1 for an
+    agent observation).
+    """
+    box = layout.box(obs)
+    p_bb, v_bb = layout.grippers(obs, agent)
+    R = rotation_2d(box.yaw)
+    p = np.einsum("bij,bnj->bni", R, p_bb)
+    v = np.einsum("bij,bnj->bni", R, v_bb)
+    c_rate = np.einsum("bij,bj->bi", R, box.center_rate)
+    acc = gripper_accelerations(p, v, np.zeros_like(c_rate), c_rate, box.yaw, box.yaw_rate, u)
+    return acc.reshape(acc.shape[0], -1)
 
 
 class NominalPolicy:
@@ -28,39 +58,22 @@ class NominalPolicy:
     """
 
     def __init__(self, env: Any, gains: NominalGains | None = None) -> None:
-        task = env.unwrapped.task
+        task = task_of(env)
         self.gains = gains or task.template.gains
         self.action_mode = task.action_mode
+        self.layout = task.layout
         self.num_grippers = task.num_grippers
-        self.length, self.speed = task.length, task.speed
-        self.yaw_rate_scale, self.unit = task.yaw_rate_scale, task.action_unit
-        self.scale = task.scale
+        self.unit, self.scale = task.action_unit, task.scale
 
     def _u(self, obs: NDArray[np.float64]) -> NDArray[np.float64]:
-        g, L, V, W = self.gains, self.length, self.speed, self.yaw_rate_scale
-        e_c, e_d = obs[:, 0:2] * L, obs[:, 2:5] * L
-        e_theta = np.arctan2(obs[:, 5], obs[:, 6])
-        c_rate, d_rate, w = obs[:, 12:14] * V, obs[:, 14:17] * V, obs[:, 17] * W
-        u = np.empty((obs.shape[0], 5))
-        u[:, 0:2] = -g.k1d * e_d[:, :2] - g.k2d * d_rate[:, :2]  # eq. (15)
-        u[:, 2] = -g.k1r * e_theta - g.k2r * w  # eq. (16)
-        u[:, 3:5] = -g.k1t * e_c - g.k2t * c_rate  # eq. (17), already in BB axes
-        return u
+        """Eqs. (15)-(17) from the observed errors and rates (in BB axes: c_t''^BB)."""
+        box = self.layout.box(obs)
+        return pd_law(self.gains, box.center_error, box.dims_error, box.yaw_error,
+                      box.center_rate, box.dims_rate, box.yaw_rate)
 
     def _grippers(self, obs: NDArray[np.float64], u: NDArray[np.float64]) -> NDArray[np.float64]:
         """Eq. (9) from the observation: each gripper's world acceleration."""
-        L, V, n = self.length, self.speed, self.num_grippers
-        grip = obs[:, 19:19 + 4 * n].reshape(-1, n, 4)
-        p, v = grip[..., 0:2] * L, grip[..., 2:4] * V
-        w = obs[:, 17:18] * self.yaw_rate_scale
-        c_rate = obs[:, None, 12:14] * V
-        cross = lambda s, x: s[..., None] * np.stack([-x[..., 1], x[..., 0]], -1)  # noqa: E731
-        p_dot = v - c_rate - cross(w, p)  # velocity relative to the rotating BB frame
-        a_bb = (u[:, None, 3:5] + cross(u[:, 2:3], p) - (w * w)[..., None] * p
-                + 2.0 * cross(w, p_dot) + 0.5 * u[:, None, 0:2] * np.sign(p))
-        sin, cos = obs[:, 10], obs[:, 11]
-        R = np.stack([np.stack([cos, -sin], -1), np.stack([sin, cos], -1)], -2)
-        return np.einsum("bij,bnj->bni", R, a_bb).reshape(obs.shape[0], -1)
+        return eq9_from_observation(self.layout, obs, u)
 
     def predict(
         self, observation: Any, state: Any = None, episode_start: Any = None,
@@ -71,8 +84,8 @@ class NominalPolicy:
         single = obs.ndim == 1
         obs = np.atleast_2d(obs)
         u = self._u(obs)
-        action = u if self.action_mode == "dbb" else self._grippers(obs, u)
-        action = np.clip(action / self.unit, -1.0, 1.0).astype(np.float32)
+        physical = u if self.action_mode == "dbb" else self._grippers(obs, u)
+        action = np.clip(physical / self.unit, -1.0, 1.0).astype(np.float32)
         return (action[0] if single else action), state
 
 
@@ -112,12 +125,14 @@ class ObstacleSeekingPolicy(NominalPolicy):
     def __init__(self, env: Any, seed: int | None = None) -> None:
         super().__init__(env)
         self.rng = np.random.default_rng(seed)
-        self.obstacle_start = BOX_FEATURES + 4 * self.num_grippers  # the nearest slot
 
     def _u(self, obs: NDArray[np.float64]) -> NDArray[np.float64]:
-        j = self.obstacle_start
-        nearest, valid = obs[:, j:j + 2], obs[:, j + OBSTACLE_FEATURES - 1] > 0.5
-        heading = np.where(valid[:, None], nearest, -obs[:, 0:2])  # BB axes
+        if self.layout.num_obstacles == 0:
+            nearest, valid = np.zeros((obs.shape[0], 2)), np.zeros(obs.shape[0], bool)
+        else:
+            nearest = obs[:, self.layout.obstacle_slot(0, "position")][:, :2]  # BB axes
+            valid = obs[:, self.layout.obstacle_slot(0, "valid")][:, 0] > 0.5
+        heading = np.where(valid[:, None], nearest, -self.layout.box(obs).center_error)
         heading = heading / np.maximum(np.linalg.norm(heading, axis=1, keepdims=True), 1e-9)
         u = self.rng.uniform(-1.0, 1.0, size=(obs.shape[0], 5))
         u[:, 3:5] = heading
@@ -139,28 +154,16 @@ class DecentralisedNominalPolicy:
     """
 
     def __init__(self, env: Any, gains: NominalGains | None = None) -> None:
-        task = getattr(env, "task", None) or env.unwrapped.task
+        task = task_of(env)
         self.gains = gains or task.template.gains
-        self.num_grippers = task.num_grippers
-        self.length, self.speed = task.length, task.speed
-        self.yaw_rate_scale, self.unit = task.yaw_rate_scale, task.gripper_scale
+        self.layout, self.unit = task.layout, task.gripper_scale
 
     def act(self, obs: NDArray[np.float64]) -> NDArray[np.float32]:
         """Normalised accelerations ``(M, 2)`` for M agent observations."""
-        L, V, W = self.length, self.speed, self.yaw_rate_scale
-        u = NominalPolicy._u(self, obs)  # type: ignore[arg-type]
-        p, v = obs[:, 19:21] * L, obs[:, 21:23] * V
-        w, c_rate = obs[:, 17] * W, obs[:, 12:14] * V
-
-        def cross(s: NDArray[np.float64], x: NDArray[np.float64]) -> NDArray[np.float64]:
-            return s[:, None] * np.stack([-x[:, 1], x[:, 0]], -1)
-
-        p_dot = v - c_rate - cross(w, p)
-        a_bb = (u[:, 3:5] + cross(u[:, 2], p) - (w * w)[:, None] * p + 2.0 * cross(w, p_dot)
-                + 0.5 * u[:, 0:2] * np.sign(p))
-        sin, cos = obs[:, 10], obs[:, 11]
-        a = np.stack([cos * a_bb[:, 0] - sin * a_bb[:, 1], sin * a_bb[:, 0] + cos * a_bb[:, 1]],
-                     axis=-1)
+        box = self.layout.box(obs)
+        u = pd_law(self.gains, box.center_error, box.dims_error, box.yaw_error,
+                   box.center_rate, box.dims_rate, box.yaw_rate)
+        a = eq9_from_observation(self.layout, obs, u, agent=True)
         return np.clip(a / self.unit, -1.0, 1.0).astype(np.float32)
 
     def predict(self, observation: Any, state: Any = None, episode_start: Any = None,

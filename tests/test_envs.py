@@ -144,7 +144,7 @@ def test_bad_arguments_raise():
     with pytest.raises(ValueError, match="unknown key"):
         gym.make(ENV_ID, scenario={"base": "static", "speed": 3})
     with pytest.raises(ValueError, match="random_material and random_grasp need num_envs = 1"):
-        from dbb_gym.envs.generator import RandomScenarioGenerator
+        from dbb_gym.engine.generator import RandomScenarioGenerator
 
         gym.make_vec(ENV_ID, num_envs=2, vectorization_mode="vector_entry_point",
                      scenario=RandomScenarioGenerator(random_material=True))
@@ -200,7 +200,7 @@ def test_scenario_files_load(tmp_path):
 
 
 def test_random_material_and_grasp_vary_per_episode():
-    from dbb_gym.envs.generator import RandomScenarioGenerator
+    from dbb_gym.engine.generator import RandomScenarioGenerator
 
     gen = RandomScenarioGenerator(random_material=True, random_grasp=True)
     env = gym.make(ENV_ID, scenario=gen)

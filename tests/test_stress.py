@@ -12,8 +12,8 @@ import numpy as np
 import pytest
 
 import dbb_gym
-from dbb_gym.envs.generator import RandomScenarioGenerator
-from dbb_gym.envs.task import DEFORMATION_ENVELOPE, MODEL_ERROR_MARGIN
+from dbb_gym.engine.generator import RandomScenarioGenerator
+from dbb_gym.engine.shield import DEFORMATION_ENVELOPE, MODEL_ERROR_MARGIN, shield_distances
 from dbb_gym.envs.vector_env import DeformableTransportVectorEnv
 from dbb_gym.model.dbb import rotation_2d
 from dbb_gym.policies import ObstacleSeekingPolicy
@@ -78,7 +78,7 @@ def test_shield_keeps_a_least_margin_where_a_scenario_leaves_none():
     env = gym.make(ENV_ID, scenario="static")
     env.reset(seed=0)
     task = env.unwrapped.task
-    D = task.shield_distances()
+    D = shield_distances(task)
     valid = task.core.obstacles.valid
     floor = task.core.radii + MODEL_ERROR_MARGIN * task.length
     assert np.all(D[valid] >= floor[valid] - 1e-12)

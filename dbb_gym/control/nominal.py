@@ -1,4 +1,4 @@
-"""Nominal controllers, eqs. (15)-(18) of the paper (DESIGN.md section 6).
+"""Nominal controllers, eqs. (15)-(18) of the paper (docs/design.md §6).
 
 ``G'' = -k1d e_d - k2d d'`` (x, y components), ``phi'' = -k1r e_theta - k2r theta'``
 with e_theta wrapped to (-pi, pi], and ``c_t''^BB = R^T (-k1t e_c - k2t c')`` (horizontal
@@ -95,7 +95,8 @@ class TargetBatch:
                    np.array([t.yaw for t in targets]))
 
 
-def errors(state: DBBState, target: Target | TargetBatch) -> tuple[NDArray[np.float64], ...]:
+def errors(state: DBBState, target: Target | TargetBatch
+           ) -> tuple[NDArray[np.float64], NDArray[np.float64], NDArray[np.float64]]:
     """e_c (B, 2), e_d (B, 3) and e_theta (B,) of eqs. (1)-(3), e_theta wrapped."""
     e_c = state.center[:, :2] - np.asarray(target.position)
     e_d = state.dims - np.asarray(target.dims)
@@ -115,11 +116,27 @@ class NominalController:
 
     def __call__(self, state: DBBState, target: Target | TargetBatch) -> NDArray[np.float64]:
         """``(B, 5)`` nominal control ``[G_x'', G_y'', phi'', c_tx''^BB, c_ty''^BB]``."""
-        g = self.gains
         e_c, e_d, e_theta = errors(state, target)
-        u = np.empty((state.yaw.shape[0], 5))
-        u[:, 0:2] = -g.k1d * e_d[:, :2] - g.k2d * state.dims_rate[:, :2]  # eq. (15)
-        u[:, 2] = -g.k1r * e_theta - g.k2r * state.yaw_rate  # eq. (16)
-        world = -g.k1t * e_c - g.k2t * state.center_rate[:, :2]
-        u[:, 3:5] = np.einsum("bji,bj->bi", rotation_2d(state.yaw), world)  # eq. (17): R^T
+        u = pd_law(self.gains, e_c, e_d, e_theta, state.center_rate[:, :2], state.dims_rate,
+                   state.yaw_rate)
+        u[:, 3:5] = np.einsum("bji,bj->bi", rotation_2d(state.yaw), u[:, 3:5])  # eq. (17): R^T
         return u
+
+
+def pd_law(gains: NominalGains, center_error: NDArray[np.float64],
+           dims_error: NDArray[np.float64], yaw_error: NDArray[np.float64],
+           center_rate: NDArray[np.float64], dims_rate: NDArray[np.float64],
+           yaw_rate: NDArray[np.float64]) -> NDArray[np.float64]:
+    """The PD laws of eqs. (15)-(17), stacked as u of eq. (18), ``(B, 5)``.
+
+    ``c_t''`` is returned in the frame of ``center_error`` and ``center_rate`` (``(B, 2)``
+    each): give them in BB axes for eq. (17)'s ``c_t''^BB`` (the law is linear, so rotating
+    the errors or the result is the same). ``dims_error``, ``dims_rate`` ``(B, >= 2)``;
+    ``yaw_error`` (wrapped), ``yaw_rate`` ``(B,)``.
+    """
+    g = gains
+    u = np.empty((np.shape(yaw_error)[0], 5))
+    u[:, 0:2] = -g.k1d * dims_error[:, :2] - g.k2d * dims_rate[:, :2]  # eq. (15)
+    u[:, 2] = -g.k1r * yaw_error - g.k2r * yaw_rate  # eq. (16)
+    u[:, 3:5] = -g.k1t * center_error - g.k2t * center_rate  # eq. (17) before R^T
+    return u

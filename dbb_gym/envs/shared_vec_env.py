@@ -17,11 +17,16 @@ from typing import Any
 
 import numpy as np
 from gymnasium import spaces
-from stable_baselines3.common.vec_env import VecEnv
 
-from dbb_gym.envs.parallel_env import agent_observations
-from dbb_gym.envs.task import BOX_FEATURES, OBS_LIMIT, OBSTACLE_FEATURES, TaskBatch, select
-from dbb_gym.safety.wrappers import RESIDUAL_MODES, build_filter
+from dbb_gym._extras import require
+from dbb_gym._validation import one_of
+from dbb_gym.engine.config import TaskConfig
+from dbb_gym.engine.layout import OBS_LIMIT
+from dbb_gym.engine.shield import RESIDUAL_MODES, Shield
+from dbb_gym.engine.task import TaskBatch, select
+
+require("stable_baselines3", "train", "SharedParameterVecEnv")
+from stable_baselines3.common.vec_env import VecEnv  # noqa: E402
 
 
 class SharedParameterVecEnv(VecEnv):
@@ -33,25 +38,25 @@ class SharedParameterVecEnv(VecEnv):
         shield: filter the joint action of each task through the CBF-QP.
         agent_id: append the agent's one-hot to its observation.
         residual: the shield's residual mode (``"drop"`` or ``"keep"``).
-        **kwargs: as the Gymnasium env (``scenario``, ``control_dt``, ...).
+        shield_timing: the shield reports wall-clock ``solve_time`` (else 0.0).
+        **task_args: the task arguments (:class:`~dbb_gym.engine.config.TaskConfig`:
+            ``scenario``, ``control_dt``, ``reward_weights``, ``max_episode_steps``, ...);
+            the action mode is ``"grippers"``.
     """
 
     def __init__(self, num_tasks: int, seed: int | None = None, shield: bool = False,
-                 agent_id: bool = True, residual: str = "drop", **kwargs: Any) -> None:
-        if residual not in RESIDUAL_MODES:
-            raise ValueError(f"residual must be one of {RESIDUAL_MODES}, got {residual!r}")
-        kwargs = dict(kwargs)
-        kwargs.pop("action_mode", None)
-        weights = kwargs.pop("reward_weights", None)
-        max_steps = kwargs.pop("max_episode_steps", None)
-        self.task = TaskBatch(num_envs=num_tasks, action_mode="grippers", reward=weights,
-                              **kwargs)
-        self.task.max_steps = max_steps
+                 agent_id: bool = True, residual: str = "drop", shield_timing: bool = True,
+                 **task_args: Any) -> None:
+        if task_args.get("action_mode", "grippers") != "grippers":
+            raise ValueError("the agents act in 'grippers' mode, got "
+                             f"action_mode={task_args['action_mode']!r}")
+        task_args["action_mode"] = "grippers"
+        self.task = TaskBatch(TaskConfig.of(**task_args), num_tasks)
         self.num_tasks, self.num_agents = num_tasks, self.task.num_grippers
-        self.agent_id, self.residual = agent_id, residual
-        self.shield = build_filter(self.task, None, None) if shield else None
-        dim = BOX_FEATURES + 4 + OBSTACLE_FEATURES * self.task.num_obstacles
-        dim += self.num_agents if agent_id else 0
+        self.agent_id, self.residual = agent_id, one_of("residual", residual, RESIDUAL_MODES)
+        self.shield = Shield(self.task, residual=residual, timing=shield_timing) \
+            if shield else None
+        dim = self.task.layout.agent_size(agent_id)
         self.render_mode = None
         super().__init__(num_tasks * self.num_agents,
                          spaces.Box(-OBS_LIMIT, OBS_LIMIT, (dim,), np.float32),
@@ -61,7 +66,7 @@ class SharedParameterVecEnv(VecEnv):
         self._actions: Any = None
 
     def _obs(self) -> Any:
-        return agent_observations(self.task, self.agent_id).reshape(self.num_envs, -1)
+        return self.task.agent_observations(self.agent_id).reshape(self.num_envs, -1)
 
     def reset(self) -> Any:
         if self._seed is not None:
@@ -79,8 +84,11 @@ class SharedParameterVecEnv(VecEnv):
         joint = self.task.check_actions(self._actions)
         cbf = None
         if self.shield is not None:
-            joint, cbf = self.task.shield(joint, self.shield, self.residual)
-        reward, terminated, truncated = self.task.step(joint)
+            with self.shield.armed():
+                reward, terminated, truncated = self.task.step(joint)
+            cbf = self.shield.last_results
+        else:
+            reward, terminated, truncated = self.task.step(joint)
         infos_all = self.task.infos()
         done = terminated | truncated
         obs = self._obs()
@@ -88,8 +96,8 @@ class SharedParameterVecEnv(VecEnv):
         infos = []
         for b in range(self.num_tasks):
             info = select(infos_all, b)
-            if cbf is not None:
-                info["cbf"] = cbf[b].to_dict()
+            if self.shield is not None:
+                info["cbf"] = self.shield.record_of(b, cbf)
             for i in range(n):
                 slot = dict(info)
                 if done[b]:

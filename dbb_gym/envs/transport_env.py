@@ -8,8 +8,10 @@ import gymnasium as gym
 import numpy as np
 from gymnasium import spaces
 
+from dbb_gym.engine.config import TaskConfig
+from dbb_gym.engine.layout import OBS_LIMIT
+from dbb_gym.engine.task import TaskBatch
 from dbb_gym.envs.rendering import RenderingMixin
-from dbb_gym.envs.task import OBS_LIMIT, RewardWeights, TaskBatch
 
 
 class DeformableTransportEnv(RenderingMixin, gym.Env):
@@ -81,7 +83,8 @@ class DeformableTransportEnv(RenderingMixin, gym.Env):
 
     Terminated on success (``|e_c|``, ``max |e_d,xy|``, ``|e_theta|`` within
     ``success_tolerance`` for ``hold_time`` s) and, if ``terminate_on_collision``, on a
-    step with cost 1. Truncated at the scenario's duration, or when the simulation
+    step with cost 1. Truncated at the scenario's duration (or after ``max_episode_steps``,
+    if sooner), or when the simulation
     diverges (``info["sim_diverged"] = True``).
 
     ## Info
@@ -95,14 +98,16 @@ class DeformableTransportEnv(RenderingMixin, gym.Env):
 
     ## Arguments
 
-    ``scenario`` (``"static"``, ``"dynamic"``, ``"realistic"``, ``"random"``, a
+    ``render_mode`` (``"rgb_array"``, ``"human"``), ``observation_mode`` (``"flat"``,
+    ``"dict"``), and the task arguments every face shares, each validated by
+    :class:`~dbb_gym.engine.config.TaskConfig` (which documents them): ``scenario``
+    (``"static"``, ``"dynamic"``, ``"realistic"``, ``"random"``, a
     :class:`~dbb_gym.scenarios.Scenario`, a
-    :class:`~dbb_gym.envs.generator.RandomScenarioGenerator` or a dict form),
-    ``action_mode``, ``render_mode`` (``"rgb_array"``, ``"human"``), ``control_dt`` (s),
-    ``observation_mode`` (``"flat"``, ``"dict"``), ``num_obstacles``, ``action_scale``,
-    ``success_tolerance``, ``hold_time``, ``terminate_on_collision``, ``reward_weights``,
-    ``formation_gain`` (the robots' formation keeping, 1/s^2, 0 = off as in the paper;
-    see :meth:`dbb_gym.transport.TransportCore.formation_correction`).
+    :class:`~dbb_gym.engine.generator.RandomScenarioGenerator` or a dict form),
+    ``action_mode``, ``control_dt`` (s), ``num_obstacles``, ``max_obstacles``,
+    ``action_scale``, ``success_tolerance``, ``hold_time``, ``terminate_on_collision``,
+    ``reward_weights``, ``formation_gain`` (the robots' formation keeping, 1/s^2, 0 = off
+    as in the paper), ``max_episode_steps``.
 
     ## Version History
 
@@ -111,30 +116,16 @@ class DeformableTransportEnv(RenderingMixin, gym.Env):
 
     metadata = {"render_modes": ["human", "rgb_array"], "render_fps": 20}
 
-    def __init__(
-        self,
-        scenario: Any = "static",
-        action_mode: str = "dbb",
-        render_mode: str | None = None,
-        control_dt: float | None = None,
-        observation_mode: str = "flat",
-        num_obstacles: int = 4,
-        action_scale: float | None = None,
-        success_tolerance: tuple[float, float, float] | None = None,
-        hold_time: float = 1.0,
-        terminate_on_collision: bool = False,
-        reward_weights: RewardWeights | dict[str, float] | None = None,
-        formation_gain: float = 1.0,
-    ) -> None:
+    def __init__(self, scenario: Any = "static", action_mode: str = "dbb",
+                 render_mode: str | None = None, observation_mode: str = "flat",
+                 **task_args: Any) -> None:
         if render_mode is not None and render_mode not in self.metadata["render_modes"]:
             raise ValueError(f"render_mode must be one of {self.metadata['render_modes']} or "
                              f"None, got {render_mode!r}")
         if observation_mode not in ("flat", "dict"):
             raise ValueError(f"observation_mode must be 'flat' or 'dict', got {observation_mode!r}")
-        self.task = TaskBatch(scenario, 1, action_mode, control_dt, num_obstacles,
-                              action_scale=action_scale, success_tolerance=success_tolerance,
-                              hold_time=hold_time, terminate_on_collision=terminate_on_collision,
-                              reward=reward_weights, formation_gain=formation_gain)
+        self.task = TaskBatch(TaskConfig.of(scenario=scenario, action_mode=action_mode,
+                                            **task_args))
         self.render_mode = render_mode
         self.observation_mode = observation_mode
         self.action_space = spaces.Box(-1.0, 1.0, (self.task.action_dim,), np.float32)
@@ -163,7 +154,7 @@ class DeformableTransportEnv(RenderingMixin, gym.Env):
 
     def step(self, action: Any) -> tuple[Any, float, bool, bool, dict[str, Any]]:
         actions = self.task.check_actions(action)
-        reward, terminated, truncated = self.task.step(actions)
+        reward, terminated, truncated = self.task.step(actions, np.asarray(action).dtype)
         if self.render_mode == "human":
             self.render()
         return (self._observation(), float(reward[0]), bool(terminated[0]), bool(truncated[0]),
@@ -179,8 +170,10 @@ class DeformableTransportEnv(RenderingMixin, gym.Env):
 def observation_space(task: TaskBatch, mode: str) -> spaces.Space[Any]:
     """The single-environment observation space of a task."""
     if mode == "dict":
-        sizes = {"box": 19, "grippers": 4 * task.num_grippers,
-                 "obstacles": 9 * task.num_obstacles}
+        layout = task.layout
+        sizes = {name: part.stop - part.start for name, part in (
+            ("box", layout.box_part), ("grippers", layout.grippers_part),
+            ("obstacles", layout.obstacles))}
         return spaces.Dict({k: spaces.Box(-OBS_LIMIT, OBS_LIMIT, (n,), np.float32)
                             for k, n in sizes.items()})
     return spaces.Box(-OBS_LIMIT, OBS_LIMIT, (task.observation_dim,), np.float32)

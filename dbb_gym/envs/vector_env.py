@@ -1,4 +1,4 @@
-"""Native vector environment over the batched core, and a stable-baselines3 adapter.
+"""Native vector environment over the batched engine.
 
 ``gym.make_vec("dbb_gym/DeformableTransport-v0", num_envs=B,
 vectorization_mode="vector_entry_point", ...)`` builds
@@ -10,8 +10,8 @@ trajectories. Autoreset: ``AutoresetMode.SAME_STEP`` (an ending sub-environment 
 within the step; its last observation and info are in ``infos["final_obs"]`` and
 ``infos["final_info"]``).
 
-:class:`SB3VecEnv` exposes the vector env as a stable-baselines3 ``VecEnv``
-(``terminal_observation`` and ``TimeLimit.truncated`` in the infos, as SB3 expects).
+:class:`~dbb_gym.envs.sb3.SB3VecEnv` (in its own module, which needs the ``train`` extra)
+exposes it as a stable-baselines3 ``VecEnv``.
 """
 
 from __future__ import annotations
@@ -24,7 +24,8 @@ from gymnasium import spaces
 from gymnasium.vector import AutoresetMode, VectorEnv
 from gymnasium.vector.utils import batch_space
 
-from dbb_gym.envs.task import RewardWeights, TaskBatch
+from dbb_gym.engine.config import TaskConfig
+from dbb_gym.engine.task import TaskBatch
 from dbb_gym.envs.transport_env import observation_space
 
 
@@ -34,29 +35,23 @@ class DeformableTransportVectorEnv(VectorEnv):
     Args:
         num_envs: B.
         render_mode: ``"rgb_array"`` renders sub-environment 0.
-        **kwargs: as :class:`~dbb_gym.envs.transport_env.DeformableTransportEnv`
-            (``observation_mode="flat"`` only), plus ``max_episode_steps`` (truncate
-            episodes earlier than the scenario's duration; a vector env has no TimeLimit).
+        observation_mode: ``"flat"`` only.
+        **task_args: the task arguments (:class:`~dbb_gym.engine.config.TaskConfig`), as
+            for :class:`~dbb_gym.envs.transport_env.DeformableTransportEnv`;
+            ``max_episode_steps`` truncates episodes before the scenario's duration (a
+            vector env has no TimeLimit).
     """
 
     metadata = {"render_modes": ["rgb_array"], "autoreset_mode": AutoresetMode.SAME_STEP}
 
     def __init__(self, num_envs: int = 1, render_mode: str | None = None,
-                 scenario: Any = "static", action_mode: str = "dbb",
-                 control_dt: float | None = None, num_obstacles: int = 4,
-                 action_scale: float | None = None,
-                 success_tolerance: tuple[float, float, float] | None = None,
-                 hold_time: float = 1.0, terminate_on_collision: bool = False,
-                 reward_weights: RewardWeights | dict[str, float] | None = None,
-                 observation_mode: str = "flat", max_episode_steps: int | None = None,
-                 formation_gain: float = 1.0) -> None:
+                 observation_mode: str = "flat", **task_args: Any) -> None:
         if observation_mode != "flat":
             raise ValueError("the vector env supports observation_mode='flat' only")
-        self.task = TaskBatch(scenario, num_envs, action_mode, control_dt, num_obstacles,
-                              action_scale=action_scale, success_tolerance=success_tolerance,
-                              hold_time=hold_time, terminate_on_collision=terminate_on_collision,
-                              reward=reward_weights, formation_gain=formation_gain)
-        self.task.max_steps = max_episode_steps
+        if render_mode is not None and render_mode not in self.metadata["render_modes"]:
+            raise ValueError(f"render_mode must be one of {self.metadata['render_modes']} or "
+                             f"None, got {render_mode!r}")
+        self.task = TaskBatch(TaskConfig.of(**task_args), num_envs)
         self.num_envs = num_envs
         self.render_mode = render_mode
         self.single_action_space = spaces.Box(-1.0, 1.0, (self.task.action_dim,), np.float32)
@@ -83,7 +78,7 @@ class DeformableTransportVectorEnv(VectorEnv):
     def step(self, actions: Any) -> tuple[Any, Any, Any, Any, dict[str, Any]]:
         """Step every sub-environment; ending ones are reset in the same step."""
         checked = self.task.check_actions(actions)
-        reward, terminated, truncated = self.task.step(checked)
+        reward, terminated, truncated = self.task.step(checked, np.asarray(actions).dtype)
         everyone = np.ones(self.num_envs, bool)
         infos = with_masks(self.task.infos(), everyone)
         done = terminated | truncated
@@ -138,82 +133,11 @@ def env_info(infos: dict[str, Any], i: int, skip: tuple[str, ...] = ()) -> dict[
     return out
 
 
-def make_sb3_vec_env(num_envs: int, seed: int | None = None, **kwargs: Any) -> Any:
-    """An :class:`SB3VecEnv` over a new :class:`DeformableTransportVectorEnv`."""
-    return SB3VecEnv(DeformableTransportVectorEnv(num_envs, **kwargs), seed=seed)
+def __getattr__(name: str) -> Any:
+    # The stable-baselines3 adapter lives in dbb_gym.envs.sb3 (imported on first use, so
+    # that this module, gym.make_vec's entry point, needs no extra).
+    if name in ("SB3VecEnv", "make_sb3_vec_env"):
+        from dbb_gym.envs import sb3
 
-
-def _sb3_base() -> type:
-    from stable_baselines3.common.vec_env import VecEnv
-
-    return VecEnv
-
-
-class SB3VecEnv(_sb3_base()):  # type: ignore[misc]
-    """stable-baselines3 ``VecEnv`` over a Gymnasium vector env with same-step autoreset.
-
-    Args:
-        venv: a vector env (e.g. :class:`DeformableTransportVectorEnv`, possibly wrapped by
-            :class:`~dbb_gym.safety.wrappers.CBFSafetyVectorFilter`).
-        seed: seed of the first reset.
-    """
-
-    def __init__(self, venv: VectorEnv, seed: int | None = None) -> None:
-        if venv.metadata.get("autoreset_mode") != AutoresetMode.SAME_STEP:
-            raise ValueError("SB3VecEnv needs a vector env with AutoresetMode.SAME_STEP")
-        self.venv = venv
-        self.render_mode = getattr(venv, "render_mode", None)
-        super().__init__(venv.num_envs, venv.single_observation_space,
-                         venv.single_action_space)
-        self._seed = seed
-        self._actions: Any = None
-
-    def reset(self) -> Any:
-        obs, _ = self.venv.reset(seed=self._seed)
-        self._seed = None
-        return obs
-
-    def step_async(self, actions: Any) -> None:
-        self._actions = np.asarray(actions, dtype=np.float32)
-
-    def step_wait(self) -> Any:
-        obs, reward, terminated, truncated, infos = self.venv.step(self._actions)
-        dones = terminated | truncated
-        out = []
-        for i in range(self.num_envs):
-            info = env_info(infos, i, skip=("final_obs", "final_info"))
-            if dones[i]:
-                info.update(env_info(infos["final_info"], i))
-                info["terminal_observation"] = infos["final_obs"][i]
-                info["TimeLimit.truncated"] = bool(truncated[i] and not terminated[i])
-            out.append(info)
-        return obs, reward.astype(np.float32), dones, out
-
-    def close(self) -> None:
-        self.venv.close()
-
-    def get_attr(self, attr_name: str, indices: Any = None) -> list[Any]:
-        return [getattr(self.venv.unwrapped, attr_name)] * len(self._indices(indices))
-
-    def set_attr(self, attr_name: str, value: Any, indices: Any = None) -> None:
-        setattr(self.venv.unwrapped, attr_name, value)
-
-    def env_method(self, method_name: str, *args: Any, indices: Any = None,
-                   **kwargs: Any) -> list[Any]:
-        result = getattr(self.venv.unwrapped, method_name)(*args, **kwargs)
-        return [result] * len(self._indices(indices))
-
-    def env_is_wrapped(self, wrapper_class: type, indices: Any = None) -> list[bool]:
-        return [False] * len(self._indices(indices))
-
-    def seed(self, seed: int | None = None) -> list[int | None]:
-        self._seed = seed
-        return [None if seed is None else seed + i for i in range(self.num_envs)]
-
-    def get_images(self) -> list[Any]:
-        return [self.venv.render()]
-
-    def _indices(self, indices: Any) -> list[int]:
-        if indices is None:
-            return list(range(self.num_envs))
-        return [indices] if isinstance(indices, int) else list(indices)
+        return getattr(sb3, name)
+    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")

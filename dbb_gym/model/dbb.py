@@ -19,6 +19,9 @@ from numpy.typing import NDArray
 
 from dbb_gym import _validation as check
 
+# Proposition 1 is checked where grasp layouts are defined (sim/); re-exported here.
+from dbb_gym.sim.sheet import check_proposition_1  # noqa: F401
+
 #: Columns of J that must be zero: deformations do not depend on phi'' (Section III-A).
 FREE_PARAMETERS = 9
 
@@ -37,37 +40,6 @@ def wrap_angle(angle: NDArray[np.float64] | float) -> NDArray[np.float64]:
 def _cross_z(omega: NDArray[np.float64], p: NDArray[np.float64]) -> NDArray[np.float64]:
     """``[0, 0, omega] x [p_x, p_y, 0]`` in the plane: ``omega * [-p_y, p_x]``."""
     return omega[..., None] * np.stack([-p[..., 1], p[..., 0]], -1)
-
-
-def check_proposition_1(grasp_points: NDArray[np.float64], center: NDArray[np.float64]) -> None:
-    """Raise unless consecutive grippers are less than pi apart around ``center``.
-
-    Proposition 1 of the paper: with every angular gap between neighbouring grippers
-    (sorted by angle around the BB centroid c) below pi, each BB horizontal axis has a
-    gripper on either side for any orientation, so the half-inputs of eq. (9) balance
-    (Remark 1).
-
-    Args:
-        grasp_points: ``(N, 2)`` planar gripper positions (m), N >= 3.
-        center: ``(2,)`` planar BB centroid (m).
-    """
-    points = check.finite_array("grasp_points", grasp_points, (None, 2))
-    c = check.finite_array("center", center, (2,))
-    if points.shape[0] < 3:
-        raise ValueError(f"grasp_points needs N >= 3 grippers, got N = {points.shape[0]}")
-    rel = points - c
-    if np.any(np.hypot(rel[:, 0], rel[:, 1]) < 1e-9):
-        raise ValueError("grasp_points: a gripper sits on the BB centroid (Proposition 1 "
-                         "needs every gripper at a defined angle around c)")
-    angles = np.sort(np.arctan2(rel[:, 1], rel[:, 0]))
-    gaps = np.diff(np.r_[angles, angles[0] + 2.0 * np.pi])
-    largest = float(np.max(gaps))
-    if largest >= np.pi - 1e-9:
-        raise ValueError(
-            "grasp layout violates Proposition 1: neighbouring grippers must be less than "
-            f"pi rad apart around the BB centroid, largest gap is {largest:.4f} rad "
-            "(allowed range: (0, pi))"
-        )
 
 
 @dataclass(frozen=True)
@@ -161,3 +133,40 @@ def gripper_accelerations(
         + 0.5 * u[:, None, 0:2] * np.sign(p_bb)
     )
     return np.einsum("bij,bnj->bni", R, a_bb)
+
+
+def gripper_map(
+    gripper_positions: NDArray[np.float64],
+    gripper_velocities: NDArray[np.float64],
+    center: NDArray[np.float64],
+    center_velocity: NDArray[np.float64],
+    yaw: NDArray[np.float64],
+    yaw_rate: NDArray[np.float64],
+) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
+    """Eq. (9) as the affine map it is: gripper accelerations ``= G u + f``.
+
+    Columns of G in BB axes: ``G_x''`` and ``G_y''`` move gripper i by ``sgn(p_i^BB) / 2``
+    along their axis, ``phi''`` by ``z x p_i^BB``, ``c_t''^BB`` by the unit axes; f holds
+    the centripetal and Coriolis terms. Arguments as :func:`gripper_accelerations`.
+
+    Returns:
+        ``G (B, 2N, 5)`` and ``f (B, 2N)`` in the world frame, rows ordered x0, y0, x1, ...
+    """
+    p = np.asarray(gripper_positions, dtype=np.float64)
+    pd = np.asarray(gripper_velocities, dtype=np.float64)
+    c = np.asarray(center, dtype=np.float64)[..., :2]
+    cd = np.asarray(center_velocity, dtype=np.float64)[..., :2]
+    w = np.asarray(yaw_rate, dtype=np.float64)
+    R = rotation_2d(np.asarray(yaw, dtype=np.float64))
+    p_bb = np.einsum("bji,bnj->bni", R, p - c[:, None])
+    pd_bb = np.einsum("bji,bnj->bni", R, pd - cd[:, None]) - _cross_z(w[:, None], p_bb)
+    b, n = p_bb.shape[:2]
+    G_bb = np.zeros((b, n, 2, 5))
+    G_bb[:, :, 0, 0] = 0.5 * np.sign(p_bb[..., 0])
+    G_bb[:, :, 1, 1] = 0.5 * np.sign(p_bb[..., 1])
+    G_bb[:, :, :, 2] = _cross_z(np.ones((b, n)), p_bb)
+    G_bb[:, :, 0, 3] = G_bb[:, :, 1, 4] = 1.0
+    f_bb = -(w * w)[:, None, None] * p_bb + 2.0 * _cross_z(w[:, None], pd_bb)
+    G = np.einsum("bij,bnjk->bnik", R, G_bb).reshape(b, 2 * n, 5)
+    f = np.einsum("bij,bnj->bni", R, f_bb).reshape(b, 2 * n)
+    return G, f

@@ -2,23 +2,29 @@
 
 ``CBFQPFilter`` needs no environment; ``CBFSafetyFilter`` (Gymnasium),
 ``CBFSafetyVectorFilter`` (the native vector env) and ``ParallelCBFSafetyFilter``
-(PettingZoo) shield an environment's actions with it.
+(PettingZoo) shield an environment's actions with it (they live in
+:mod:`dbb_gym.envs.shields`, over :class:`dbb_gym.engine.shield.Shield`).
 """
 
 from typing import Any
 
 from dbb_gym.safety.filter import CBFQPFilter, FilterConfig, FilterResult, SafetyLimits
-from dbb_gym.safety.wrappers import CBFSafetyFilter, CBFSafetyVectorFilter
 
 __all__ = ["CBFQPFilter", "CBFSafetyFilter", "CBFSafetyVectorFilter", "FilterConfig",
            "FilterResult", "ParallelCBFSafetyFilter", "SafetyLimits"]
 
+_SHIELDS = ("CBFSafetyFilter", "CBFSafetyVectorFilter", "ParallelCBFSafetyFilter")
+
 
 def __getattr__(name: str) -> Any:
-    # The PettingZoo shield lives with the PettingZoo env, which imports the engine that
-    # imports this package: loaded on first use to keep the import graph acyclic.
-    if name == "ParallelCBFSafetyFilter":
-        from dbb_gym.envs.parallel_env import ParallelCBFSafetyFilter
+    # The shields are wrappers of the environments, which sit above this package (the
+    # engine imports the filter from here): loaded on first use, keeping imports acyclic.
+    if name in _SHIELDS:
+        from dbb_gym.envs import shields
 
-        return ParallelCBFSafetyFilter
+        return getattr(shields, name)
     raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
+
+
+def __dir__() -> list[str]:
+    return sorted(__all__)

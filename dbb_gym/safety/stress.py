@@ -24,7 +24,7 @@ from typing import Any
 import numpy as np
 
 from dbb_gym import _validation as check
-from dbb_gym.envs.generator import RandomScenarioGenerator
+from dbb_gym.engine.generator import RandomScenarioGenerator
 from dbb_gym.envs.vector_env import DeformableTransportVectorEnv
 from dbb_gym.policies import ObstacleSeekingPolicy
 from dbb_gym.safety.wrappers import CBFSafetyVectorFilter

@@ -27,9 +27,39 @@ import scipy.sparse as sp
 from numpy.typing import NDArray
 
 from dbb_gym import _validation as check
-from dbb_gym.model.dbb import check_proposition_1
 
 GRAVITY = 9.81  # m/s^2
+
+
+def check_proposition_1(grasp_points: NDArray[np.float64], center: NDArray[np.float64]) -> None:
+    """Raise unless consecutive grippers are less than pi apart around ``center``.
+
+    Proposition 1 of the paper: with every angular gap between neighbouring grippers
+    (sorted by angle around the BB centroid c) below pi, each BB horizontal axis has a
+    gripper on either side for any orientation, so the half-inputs of eq. (9) balance
+    (Remark 1).
+
+    Args:
+        grasp_points: ``(N, 2)`` planar gripper positions (m), N >= 3.
+        center: ``(2,)`` planar BB centroid (m).
+    """
+    points = check.finite_array("grasp_points", grasp_points, (None, 2))
+    c = check.finite_array("center", center, (2,))
+    if points.shape[0] < 3:
+        raise ValueError(f"grasp_points needs N >= 3 grippers, got N = {points.shape[0]}")
+    rel = points - c
+    if np.any(np.hypot(rel[:, 0], rel[:, 1]) < 1e-9):
+        raise ValueError("grasp_points: a gripper sits on the BB centroid (Proposition 1 "
+                         "needs every gripper at a defined angle around c)")
+    angles = np.sort(np.arctan2(rel[:, 1], rel[:, 0]))
+    gaps = np.diff(np.r_[angles, angles[0] + 2.0 * np.pi])
+    largest = float(np.max(gaps))
+    if largest >= np.pi - 1e-9:
+        raise ValueError(
+            "grasp layout violates Proposition 1: neighbouring grippers must be less than "
+            f"pi rad apart around the BB centroid, largest gap is {largest:.4f} rad "
+            "(allowed range: (0, pi))"
+        )
 
 
 @dataclass(frozen=True)

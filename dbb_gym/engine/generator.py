@@ -1,0 +1,131 @@
+"""The ``random`` scenario: a seeded generator of transport tasks for learning.
+
+Each draw keeps the paper's sheet (or, optionally, a random material) held at its four
+corners and places a start pose, a target and obstacles at random:
+
+* travel distance ``6 + 6 d`` m in a random direction (d = ``difficulty`` in [0, 1]);
+* target dimensions within ``+-20 d`` % of the rest sheet, target yaw within ``+-(pi/2) d``
+  of the start yaw, start yaw uniform;
+* ``round(1 + 3 d)`` obstacles near the straight route (lateral offset below the sheet's
+  half diagonal, so the route collides), each moving with probability ``d`` at a
+  constant velocity up to ``0.05 + 0.1 d`` m/s; radii 0.2-0.6 m, safety margin 0.25-0.35 m;
+* obstacles are rejected (redrawn) while their safety sphere reaches the start or the
+  target box, moving ones over the whole duration.
+
+Duration: the time the paper's nominal translation loop needs for the distance (about
+15 s per metre) plus 60 s, capped at 240 s.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, replace
+
+import numpy as np
+
+from dbb_gym import _validation as check
+from dbb_gym.control.nominal import Target
+from dbb_gym.scenarios import Scenario, preset
+from dbb_gym.sim.obstacles import Obstacle
+
+
+@dataclass(frozen=True)
+class RandomScenarioGenerator:
+    """Draws :class:`Scenario` objects from a generator (see the module docstring).
+
+    Attributes:
+        difficulty: in [0, 1]: distance, obstacle count, share of moving obstacles, speed,
+            and target changes all grow with it.
+        base: preset whose sheet, gains and filter the tasks use.
+        random_material: also draw stiffness in [15, 200] N/m and nodal mass within
+            +-30 % (single environments only: a vector env shares one simulator).
+        random_grasp: also draw the four grasp nodes, each up to two nodes along the edges
+            from its corner (checked against Proposition 1; single environments only).
+    """
+
+    difficulty: float = 0.5
+    base: str = "dynamic"
+    random_material: bool = False
+    random_grasp: bool = False
+
+    def __post_init__(self) -> None:
+        check.in_range("difficulty", self.difficulty, 0.0, 1.0)
+
+    def __call__(self, rng: np.random.Generator) -> Scenario:
+        """One random task."""
+        d = self.difficulty
+        base = preset(self.base)
+        sheet = base.sheet
+        if self.random_material:
+            sheet = replace(sheet, stiffness=float(rng.uniform(15.0, 200.0)),
+                            nodal_mass=float(sheet.nodal_mass * rng.uniform(0.7, 1.3)))
+        grasp = base.grasp
+        if self.random_grasp:
+            nx, ny = sheet.grid
+            corners = [(0, 0, 1, 1), (nx - 1, 0, -1, 1), (nx - 1, ny - 1, -1, -1),
+                       (0, ny - 1, 1, -1)]
+            nodes = []
+            for ix, iy, sx, sy in corners:
+                along_x = bool(rng.integers(2))
+                shift = int(rng.integers(0, 3))
+                jx, jy = (ix + sx * shift, iy) if along_x else (ix, iy + sy * shift)
+                nodes.append(sheet.node_index(min(max(jx, 0), nx - 1), min(max(jy, 0), ny - 1)))
+            grasp = tuple(nodes)
+        rest_dims = np.array([sheet.size[0], sheet.size[1], base.target.dims[2]])
+        start_yaw = float(rng.uniform(-np.pi, np.pi))
+        heading = rng.uniform(-np.pi, np.pi)
+        distance = 6.0 + 6.0 * d
+        start = np.zeros(2)
+        goal = start + distance * np.array([np.cos(heading), np.sin(heading)])
+        scale = 1.0 + rng.uniform(-0.2, 0.2, size=2) * d
+        target = Target(position=tuple(goal), dims=(rest_dims[0] * scale[0],
+                                                    rest_dims[1] * scale[1], rest_dims[2]),
+                        yaw=float(start_yaw + rng.uniform(-np.pi / 2, np.pi / 2) * d))
+        duration = float(min(60.0 + 15.0 * distance, 240.0))
+        half_diag = 0.5 * float(np.hypot(*sheet.size))
+        obstacles: list[Obstacle] = []
+        for _ in range(int(round(1 + 3 * d))):
+            for _attempt in range(100):
+                candidate = self._obstacle(rng, start, goal, half_diag, sheet.gripper_height, d)
+                if self._clear(candidate, start, goal, max(target.dims[:2]) / 2 + 0.1,
+                               half_diag + 0.1, duration, obstacles):
+                    obstacles.append(candidate)
+                    break
+        return replace(base, name="random", sheet=sheet, grasp=grasp, start_position=(0.0, 0.0),
+                       start_yaw=start_yaw, target=target, obstacles=tuple(obstacles),
+                       duration=duration)
+
+    @staticmethod
+    def _obstacle(rng: np.random.Generator, start: np.ndarray, goal: np.ndarray,
+                  half_diag: float, height: float, d: float) -> Obstacle:
+        along = rng.uniform(0.3, 0.7)
+        route = goal - start
+        normal = np.array([-route[1], route[0]]) / np.linalg.norm(route)
+        xy = start + along * route + rng.uniform(-0.8, 0.8) * half_diag * normal
+        radius = float(rng.uniform(0.2, 0.6))
+        margin = float(rng.uniform(0.25, 0.35))
+        z = float(height - rng.uniform(0.3, 0.7))
+        velocity = (0.0, 0.0, 0.0)
+        if rng.uniform() < d:
+            angle = rng.uniform(-np.pi, np.pi)
+            speed = rng.uniform(0.02, 0.05 + 0.1 * d)
+            velocity = (float(speed * np.cos(angle)), float(speed * np.sin(angle)), 0.0)
+        return Obstacle((float(xy[0]), float(xy[1]), z), radius, radius + margin,
+                        velocity=velocity)
+
+    @staticmethod
+    def _clear(o: Obstacle, start: np.ndarray, goal: np.ndarray, goal_radius: float,
+               start_radius: float, duration: float, others: list[Obstacle]) -> bool:
+        """True if the obstacle's safety sphere keeps off the start and target boxes."""
+        t = np.linspace(0.0, duration, 25)
+        pos, _ = o.state_at(t)
+        to_start = np.linalg.norm(pos[:, :2] - start, axis=1).min()
+        to_goal = np.linalg.norm(pos[:, :2] - goal, axis=1).min()
+        if to_start < start_radius + o.safety_distance + 0.3:
+            return False
+        if to_goal < goal_radius * np.sqrt(2) + o.safety_distance + 0.2:
+            return False
+        for other in others:  # keep a gap the sheet can pass through, at t = 0
+            gap = np.linalg.norm(np.subtract(o.position[:2], other.position[:2]))
+            if gap < o.safety_distance + other.safety_distance:
+                return False
+        return True

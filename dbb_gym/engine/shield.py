@@ -1,0 +1,221 @@
+"""The shield: the CBF-QP in a task batch's action units, certifying what the task applies.
+
+:class:`Shield` owns everything between a policy's normalised action and the CBF-QP
+(:class:`~dbb_gym.safety.filter.CBFQPFilter`): the filter's configuration for the task
+(:func:`filter_config`), the action conversion of both action modes, the residual policy of
+``"grippers"`` mode, the per-episode warm starts and the ``info["cbf"]`` record. The
+Gymnasium, vector, PettingZoo and shared-parameter shields are thin wrappers over it.
+
+**It filters the action that reaches the task.** A wrapper *arms* its shield around the
+inner ``step`` call (:meth:`Shield.armed`); the task batch then filters, at the point
+where it applies it, whatever action arrives there, after every wrapper in between
+(``RescaleAction``, ``TransformAction``, ``ClipAction``, ...) has changed it. The
+certificate is therefore always computed for the input the robots execute, whatever the
+order of the wrappers.
+
+``info["cbf"]``:
+
+| key | meaning |
+|---|---|
+| ``status`` | ``"optimal"``, ``"relaxed"`` or ``"fallback"`` |
+| ``slack`` | largest slack of the relaxed QP (0 when optimal) |
+| ``cbf_slack`` | the CBF rows' slack alone |
+| ``correction`` | ``|u_safe - u_nominal|_2`` (physical units) |
+| ``active`` | CBF and limit rows active at the solution |
+| ``solve_time`` | seconds (0.0 with ``timing=False``: deterministic infos) |
+"""
+
+from __future__ import annotations
+
+from collections.abc import Iterator
+from contextlib import contextmanager
+from dataclasses import replace
+from typing import TYPE_CHECKING, Any
+
+import numpy as np
+from numpy.typing import NDArray
+
+from dbb_gym import _validation as check
+from dbb_gym.safety.filter import CBFQPFilter, FilterConfig, FilterResult
+
+if TYPE_CHECKING:
+    from dbb_gym.engine.task import TaskBatch
+
+RESIDUAL_MODES = ("drop", "keep")
+#: omega (1/s) of the environments' recovery rows (FilterConfig.recovery_rate).
+RECOVERY_RATE = 2.0
+#: omega_d (1/s) of the environments' deformation barrier (FilterConfig.dims_barrier_rate).
+DIMS_BARRIER_RATE = 0.5
+#: The environments' shield keeps d_x, d_y within these fractions of the rest sheet.
+DEFORMATION_ENVELOPE = (0.75, 1.3)
+#: Least margin D_j - rho_j the environments' shield keeps, as a fraction of the sheet's
+#: longer side: the mesh's swing relative to the box model reached 0.046 of it (0.14 m
+#: for the 3 m sheet; 0.052 on an earlier build) under the obstacle-seeking adversary
+#: (docs/safety.md).
+MODEL_ERROR_MARGIN = 0.07
+
+
+def filter_config(task: TaskBatch, **overrides: Any) -> FilterConfig:
+    """The scenario's CBF-QP for a task batch, with the box bound set to the action scale.
+
+    The CBF's braking deceleration is at most the bound, so that what the barrier assumes
+    the robots can do is within what the actions allow; the deformation rate |d'_x|,
+    |d'_y| is bounded by the speed limit c'^max (an addition to the paper's limits, see
+    :class:`~dbb_gym.safety.filter.SafetyLimits`); recovery rows (``recovery_rate =
+    RECOVERY_RATE`` unless the scenario sets one) push a box that model error carried
+    inside D back out, where the paper's rows are flat; d_x, d_y stay within
+    ``DEFORMATION_ENVELOPE`` of the rest sheet through exponential-CBF rows
+    (``dims_barrier_rate = DIMS_BARRIER_RATE``), out of the folded states where the box
+    model fails; and the relaxation is staged, so that the limit rows give way before the
+    CBF rows (docs/safety.md).
+    """
+    cfg = task.template.filter
+    braking = min(cfg.braking or cfg.alpha, task.scale)
+    limits = cfg.limits
+    if limits.dims_rate_max is None:
+        limits = replace(limits, dims_rate_max=limits.center_speed_max)
+    # Rotation no faster than what moves the farthest gripper at the speed limit.
+    limits = replace(limits, yaw_rate_max=min(limits.yaw_rate_max,
+                                              limits.center_speed_max / task.reach))
+    rest = np.asarray(task.template.sheet.size)
+    low, high = DEFORMATION_ENVELOPE
+    dims_min, dims_max = np.array(limits.dims_min), np.array(limits.dims_max)
+    dims_min[:2] = np.maximum(dims_min[:2], low * rest)
+    dims_max[:2] = np.minimum(dims_max[:2], high * rest)
+    limits = replace(limits, dims_min=tuple(dims_min), dims_max=tuple(dims_max))
+    recovery = cfg.recovery_rate if cfg.recovery_rate is not None else RECOVERY_RATE
+    dims_rate = cfg.dims_barrier_rate if cfg.dims_barrier_rate is not None \
+        else DIMS_BARRIER_RATE
+    return replace(cfg, input_bound=(task.scale,) * 5, braking=braking, limits=limits,
+                   recovery_rate=recovery, dims_barrier_rate=dims_rate,
+                   staged_relaxation=True, **overrides)
+
+
+def shield_distances(task: TaskBatch) -> NDArray[np.float64]:
+    """``(B, K)`` safety distances the shield keeps: ``max(D_j, rho_j + m L)``.
+
+    m = ``MODEL_ERROR_MARGIN`` and L the sheet's longer side: where a scenario leaves less
+    than m L between an obstacle's radius and its D, the shield keeps m L, the measured
+    swing of the mesh about the box model plus a reserve.
+    """
+    core = task.core
+    return np.maximum(core.safety_distances, core.radii + MODEL_ERROR_MARGIN * task.length)
+
+
+class Shield:
+    """The CBF-QP filter of one task batch, in its action units (module docstring).
+
+    Args:
+        task: the task batch whose actions are filtered.
+        form: CBF form, ``"exact"`` or ``"paper"``; ``None``: the scenario's.
+        working_set: QP working-set size; ``None``: the scenario's.
+        residual: ``"grippers"`` mode only: ``"drop"`` returns ``G u_safe + f`` (only
+            motion the DBB model describes, which the certificate covers); ``"keep"``
+            returns ``a + G (u_safe - u)`` (the part of a that u cannot express passes
+            through unfiltered).
+        timing: report the wall-clock ``solve_time`` (else 0.0, for deterministic infos).
+    """
+
+    def __init__(self, task: TaskBatch, form: str | None = None,
+                 working_set: int | None = None, residual: str = "drop",
+                 timing: bool = True) -> None:
+        self.task = task
+        self.residual = check.one_of("residual", residual, RESIDUAL_MODES)
+        self.timing = check.boolean("timing", timing)
+        self.overrides: dict[str, Any] = {}
+        if form is not None:
+            self.overrides["form"] = form
+        if working_set is not None:
+            self.overrides["working_set"] = working_set
+        self._filter = self._build()
+        self.last_results: list[FilterResult] | None = None
+
+    def _build(self) -> CBFQPFilter:
+        self._model = self.task.model
+        return CBFQPFilter(self._model, filter_config(self.task, **self.overrides))
+
+    @property
+    def filter(self) -> CBFQPFilter:
+        """The CBF-QP of the task's current sheet (rebuilt when a reset changed it)."""
+        if self.task.model is not self._model:  # random material or grasp drew a new sheet
+            self._filter = self._build()
+        return self._filter
+
+    def reset(self, env_indices: Any = None) -> None:
+        """Forget the warm starts of some (default: all) environments (new episodes)."""
+        self.filter.reset(env_indices)
+
+    # ---------------------------------------------------------------- filtering
+    def filter_actions(self, actions: NDArray[np.float64]
+                       ) -> tuple[NDArray[np.float64], list[FilterResult]]:
+        """Safe normalised actions ``(B, dim)`` for validated normalised ones.
+
+        In ``"grippers"`` mode the joint gripper action a is projected on u by least
+        squares through eq. (9) (``u = G^+ (a - f)``), filtered, and mapped back according
+        to ``residual``.
+        """
+        task = self.task
+        snap, core = task.snapshot, task.core
+        pos, vel = snap.obstacles
+        D = shield_distances(task)
+        if task.action_mode == "dbb":
+            u_n = actions * task.scale
+            u, results = self.filter(core.state, pos, vel, D, u_n, core.dt, snap.sensed)
+            return np.clip(u / task.scale, -1.0, 1.0), results
+        G, f = snap.gripper_map
+        a = actions * task.gripper_scale
+        u_n = np.einsum("bij,bj->bi", np.linalg.pinv(G), a - f)
+        u_n = np.clip(u_n, -task.scale, task.scale)
+        u, results = self.filter(core.state, pos, vel, D, u_n, core.dt, snap.sensed)
+        if self.residual == "drop":
+            safe = np.einsum("bij,bj->bi", G, u) + f
+        else:
+            safe = a + np.einsum("bij,bj->bi", G, u - u_n)
+        return np.clip(safe / task.gripper_scale, -1.0, 1.0), results
+
+    def certify(self, actions: NDArray[np.float64], dtype: Any = np.float64
+                ) -> NDArray[np.float64]:
+        """Filter the actions the task is about to apply (called by the armed task).
+
+        The safe action is rounded to ``dtype``, the dtype of the action it replaces (the
+        action space's float32 for a policy's action), as a safe action handed through the
+        wrapper stack would be; :attr:`last_results` keeps the filter's report.
+        """
+        safe, self.last_results = self.filter_actions(actions)
+        return safe.astype(dtype).astype(np.float64)
+
+    @contextmanager
+    def armed(self) -> Iterator[Shield]:
+        """Filter, inside the block, every action that reaches the task (module docstring)."""
+        task = self.task
+        if task.armed_shield is not None and task.armed_shield is not self:
+            raise RuntimeError("another shield is already armed on this task: a task takes "
+                               "one shield (wrap the environment once)")
+        self.last_results = None
+        task.armed_shield = self
+        try:
+            yield self
+        finally:
+            task.armed_shield = None
+
+    # ---------------------------------------------------------------- info["cbf"]
+    def record(self, results: list[FilterResult] | None = None) -> dict[str, NDArray[Any]]:
+        """The ``info["cbf"]`` record of a step as ``(B,)`` arrays (default: the last step)."""
+        results = self.last_results if results is None else results
+        if results is None:
+            raise RuntimeError("no action reached the task while the shield was armed")
+        out = {key: np.array([getattr(r, key) for r in results])
+               for key in FilterResult.__dataclass_fields__}
+        if not self.timing:
+            out["solve_time"] = np.zeros(len(results))
+        return out
+
+    def record_of(self, i: int, results: list[FilterResult] | None = None) -> dict[str, Any]:
+        """Environment i's ``info["cbf"]`` (plain Python values)."""
+        results = self.last_results if results is None else results
+        if results is None:
+            raise RuntimeError("no action reached the task while the shield was armed")
+        out = results[i].to_dict()
+        if not self.timing:
+            out["solve_time"] = 0.0
+        return out

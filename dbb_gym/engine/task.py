@@ -1,0 +1,426 @@
+"""The task batch: B transport tasks with their observations, rewards and episodes.
+
+:class:`TaskBatch` is what every face is a thin adapter of: the Gymnasium env (B = 1), the
+native vector env (B = n), the PettingZoo env and the shared-parameter VecEnv. It owns one
+:class:`~dbb_gym.engine.plant.TransportCore`, draws each environment's task from that
+environment's own generator, applies normalised actions (filtered by the armed
+:class:`~dbb_gym.engine.shield.Shield`, if any), and computes observations (through the
+:class:`~dbb_gym.engine.layout.ObservationLayout`), rewards, episode ends and ``info`` (the
+tables are in the Gymnasium env's docstring) from one
+:class:`~dbb_gym.engine.snapshot.StepSnapshot` per state.
+"""
+
+from __future__ import annotations
+
+import functools
+from typing import TYPE_CHECKING, Any
+
+import numpy as np
+from numpy.typing import NDArray
+
+from dbb_gym.engine.config import ACTION_MODES, RewardWeights, TaskConfig
+from dbb_gym.engine.generator import RandomScenarioGenerator
+from dbb_gym.engine.layout import (
+    BOX_FEATURES,
+    BOX_FIELDS,
+    GRIPPER_FEATURES,
+    OBS_LIMIT,
+    OBSTACLE_FEATURES,
+    ObservationLayout,
+)
+from dbb_gym.engine.plant import TransportCore
+from dbb_gym.engine.snapshot import StepSnapshot
+from dbb_gym.model.dbb import DBBModel, rotation_2d
+from dbb_gym.model.identification import identify_model
+from dbb_gym.safety.filter import FilterConfig
+from dbb_gym.scenarios import PRESET_NAMES, Scenario, preset, scenario_from_dict
+from dbb_gym.sim.sheet import GraspLayout, SheetConfig
+
+if TYPE_CHECKING:
+    from dbb_gym.engine.shield import Shield
+
+SCENARIO_NAMES = (*PRESET_NAMES, "random")
+
+__all__ = ["ACTION_MODES", "BOX_FEATURES", "OBSTACLE_FEATURES", "OBS_LIMIT", "SCENARIO_NAMES",
+           "RewardWeights", "TaskBatch", "identified_model", "resolve_scenario", "select"]
+
+
+@functools.lru_cache(maxsize=64)
+def identified_model(sheet: SheetConfig, grasp: GraspLayout, samples: int = 7,
+                     seed: int = 0) -> DBBModel:
+    """The paper's identification (O1, S samples), cached per sheet and grasp layout."""
+    return identify_model(sheet, grasp, samples, rng=np.random.default_rng(seed)).model
+
+
+def resolve_scenario(scenario: Any) -> tuple[Scenario, RandomScenarioGenerator | None]:
+    """A preset name, ``"random"``, a :class:`Scenario`, a generator or a dict form."""
+    if isinstance(scenario, RandomScenarioGenerator):
+        return scenario(np.random.default_rng(0)), scenario
+    if isinstance(scenario, str):
+        if scenario.endswith((".json", ".yaml", ".yml")):
+            from dbb_gym.scenarios import load_scenario
+
+            return load_scenario(scenario), None
+        if scenario == "random":
+            generator = RandomScenarioGenerator()
+            return generator(np.random.default_rng(0)), generator
+        return preset(scenario), None
+    if isinstance(scenario, Scenario):
+        return scenario, None
+    if isinstance(scenario, dict):
+        return scenario_from_dict(scenario), None
+    raise ValueError(f"scenario must be one of {SCENARIO_NAMES}, a Scenario, a "
+                     f"RandomScenarioGenerator or a dict, got {type(scenario).__name__}")
+
+
+class TaskBatch:
+    """B environments of one kind (see the module docstring).
+
+    Args:
+        config: the task arguments (:class:`~dbb_gym.engine.config.TaskConfig`); or give
+            them as keyword arguments.
+        num_envs: B.
+
+    A normalised ``"dbb"`` action of 1 is ``action_scale``; a normalised ``"grippers"``
+    action of 1 is ``action_scale (1.5 + r)`` m/s^2, r the largest distance of a gripper
+    from the grasp centroid, so that eq. (9) of any u within the bound fits.
+    """
+
+    def __init__(self, config: TaskConfig | None = None, num_envs: int = 1,
+                 **kwargs: Any) -> None:
+        if config is None:
+            config = TaskConfig.of(**kwargs)
+        elif kwargs:
+            config = config.replace(**kwargs)
+        from dbb_gym import _validation as check
+
+        num_envs = check.integer_at_least("num_envs", num_envs, 1)
+        self.config = config
+        template, self.generator = resolve_scenario(config.scenario)
+        if config.control_dt is not None:
+            template = template.replace(control_dt=config.control_dt)
+        varies = self.generator is not None and (self.generator.random_material
+                                                 or self.generator.random_grasp)
+        if varies and num_envs > 1:
+            raise ValueError("random_material and random_grasp need num_envs = 1: a vector env "
+                             "shares one simulated sheet")
+        self.template = template
+        self.num_envs = num_envs
+        self.action_mode = config.action_mode
+        self.num_obstacles = config.num_obstacles
+        self.max_obstacles = max(config.max_obstacles, len(template.obstacles))
+        self.hold_time = config.hold_time
+        self.terminate_on_collision = config.terminate_on_collision
+        self.weights = config.reward_weights
+        self.formation_gain = config.formation_gain
+        self.core = TransportCore(template, num_envs, seed=0, max_obstacles=self.max_obstacles,
+                                  formation_gain=self.formation_gain)
+        self.num_grippers = self.core.grasp.num_grippers
+        self.length = float(max(template.sheet.size))
+        self.speed = float(template.filter.limits.center_speed_max)
+        self.yaw_rate_scale = float(template.filter.limits.yaw_rate_max)
+        self.scale = float(min(template.filter.alpha, 1.0) if config.action_scale is None
+                           else config.action_scale)
+        rest = template.sheet.rest_positions()[list(self.core.grasp.nodes), :2]
+        self.reach = float(np.max(np.linalg.norm(rest - rest.mean(axis=0), axis=1)))
+        # A gripper action of 1 must hold what eq. (9) gives for any |u_i| <= scale, so
+        # that safe (shielded) gripper actions are never clipped: |a| <= s (1.5 + reach).
+        self.gripper_scale = self.scale * (1.5 + self.reach)
+        self.action_unit = self.scale if self.action_mode == "dbb" else self.gripper_scale
+        tolerance = config.success_tolerance
+        if tolerance is None:
+            tolerance = (0.1 * self.length / 3, 0.05 * self.length / 3, np.radians(2))
+        self.tolerance = tuple(float(v) for v in tolerance)
+        self.action_dim = 5 if self.action_mode == "dbb" else 2 * self.num_grippers
+        self.layout = ObservationLayout(self.num_grippers, self.num_obstacles, self.length,
+                                        self.speed, self.yaw_rate_scale,
+                                        float(template.sensing_range))
+        self.observation_dim = self.layout.size
+        self.armed_shield: Shield | None = None  # filters what step() applies (engine.shield)
+        self._snapshot: StepSnapshot | None = None
+        self._potential = np.zeros(num_envs)
+        self._held = np.zeros(num_envs)
+        self._steps = np.zeros(num_envs, dtype=np.int64)
+        self._horizon = np.zeros(num_envs, dtype=np.int64)
+        self.last: dict[str, Any] = {}
+
+    def __getstate__(self) -> dict[str, Any]:
+        state = self.__dict__.copy()
+        state["_snapshot"] = None  # derived; rebuilt on demand
+        state["armed_shield"] = None
+        return state
+
+    # ---------------------------------------------------------------- model and shield
+    @property
+    def model(self) -> DBBModel:
+        """The identified DBB model of the current sheet (O1, S = 7, cached)."""
+        sc = self.core.scenario
+        return identified_model(sc.sheet, self.core.grasp, sc.identification_samples)
+
+    def filter_config(self, **overrides: Any) -> FilterConfig:
+        """The shield's CBF-QP configuration (:func:`dbb_gym.engine.shield.filter_config`)."""
+        from dbb_gym.engine.shield import filter_config
+
+        return filter_config(self, **overrides)
+
+    @property
+    def snapshot(self) -> StepSnapshot:
+        """What the current state implies (obstacles, sensing, errors, eq. 9), cached."""
+        if self._snapshot is None:
+            self._snapshot = StepSnapshot(self.core)
+        return self._snapshot
+
+    # ---------------------------------------------------------------- reset
+    def reset(self, mask: NDArray[np.bool_], rngs: list[np.random.Generator]) -> None:
+        """Draw new tasks for the selected environments from their generators."""
+        chosen = np.flatnonzero(mask)
+        scenarios = []
+        for i in chosen:
+            rng = rngs[i]
+            sc = self.generator(rng) if self.generator is not None else self.template
+            if self.generator is not None and self.template.control_dt != sc.control_dt:
+                sc = sc.replace(control_dt=self.template.control_dt)
+            scenarios.append(sc)
+            self.core.rngs[i] = np.random.default_rng(int(rng.integers(2**63 - 1)))
+        if self.generator is not None and (self.generator.random_material
+                                           or self.generator.random_grasp):
+            sheet, grasp = scenarios[0].sheet, scenarios[0].grasp
+            if sheet != self.core.scenario.sheet or grasp != self.core.scenario.grasp:
+                self.template = self.template.replace(sheet=sheet, grasp=grasp)
+                self.core = TransportCore(self.template, self.num_envs, seed=0,
+                                          max_obstacles=self.max_obstacles,
+                                          formation_gain=self.formation_gain)
+        self.core.reset(mask, scenarios)
+        self._snapshot = None
+        self._potential[mask] = self._potentials()[mask]
+        self._held[mask] = 0.0
+        self._steps[mask] = 0
+        horizon = np.array([int(round(self.core.scenarios[i].duration / self.core.dt))
+                            for i in chosen], dtype=np.int64)
+        if self.config.max_episode_steps is not None:
+            horizon = np.minimum(horizon, self.config.max_episode_steps)
+        self._horizon[chosen] = horizon
+
+    # ---------------------------------------------------------------- actions
+    def check_actions(self, actions: Any) -> NDArray[np.float64]:
+        """Validate normalised actions ``(B, action_dim)``; values outside [-1, 1] clip."""
+        a = np.asarray(actions)
+        if not np.issubdtype(a.dtype, np.floating):
+            raise ValueError(f"action must be a floating-point array, got dtype {a.dtype}")
+        want = (self.num_envs, self.action_dim)
+        if a.shape != want and not (self.num_envs == 1 and a.shape == want[1:]):
+            raise ValueError(f"action must have shape {want[1:] if self.num_envs == 1 else want}"
+                             f", got {a.shape}")
+        a = a.reshape(want).astype(np.float64)
+        if not np.all(np.isfinite(a)):
+            raise ValueError("action must be finite (no NaN or inf)")
+        return np.clip(a, -1.0, 1.0)
+
+    def gripper_map(self) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
+        """Eq. (9) as an affine map: gripper accelerations ``= G u + f``.
+
+        Returns ``G (B, 2N, 5)`` and ``f (B, 2N)`` at the current state.
+        """
+        return self.snapshot.gripper_map
+
+    # ---------------------------------------------------------------- step
+    def step(self, actions: NDArray[np.float64], dtype: Any = np.float64
+             ) -> tuple[NDArray[np.float64], NDArray[np.bool_], NDArray[np.bool_]]:
+        """Apply validated normalised actions; returns reward, terminated, truncated.
+
+        With a shield armed (:meth:`dbb_gym.engine.shield.Shield.armed`) the actions are
+        filtered here, where they are applied; ``dtype`` is that of the action as the face
+        received it (the safe action is rounded to it).
+        """
+        if self.armed_shield is not None:
+            actions = self.armed_shield.certify(actions, dtype)
+        a = actions * self.action_unit
+        if self.action_mode == "dbb":
+            self.core.step(a)
+        else:
+            self.core.step_grippers(a.reshape(self.num_envs, self.num_grippers, 2))
+        self._snapshot = None
+        self._steps += 1
+        snap = self.snapshot
+        clearance, margin = snap.clearances
+        cost = (clearance < 0.0).astype(np.float64)
+        potential = self._potentials()
+        progress = self.weights.progress * (self._potential - potential)
+        self._potential = potential
+        e_c, e_d, e_theta = snap.error_norms
+        inside = (e_c < self.tolerance[0]) & (e_d < self.tolerance[1]) & \
+            (np.abs(e_theta) < self.tolerance[2])
+        self._held = np.where(inside, self._held + self.core.dt, 0.0)
+        success = self._held >= self.hold_time - 1e-9
+        diverged = self.core.sim.diverged.copy()
+        collided = self.terminate_on_collision & (cost > 0)
+        terminated = (success | collided) & ~diverged
+        truncated = ((self._steps >= self._horizon) | diverged) & ~terminated
+        self.last = {
+            "reward_progress": progress,
+            "reward_collision": -self.weights.collision * cost,
+            "reward_action": -self.weights.action * np.mean(actions**2, axis=1),
+            "reward_success": self.weights.success * success,
+            "cost": cost,
+            "is_success": success,
+            "diverged": diverged,
+        }
+        reward = sum(self.last[k] for k in ("reward_progress", "reward_collision",
+                                            "reward_action", "reward_success"))
+        return np.nan_to_num(reward), terminated, truncated
+
+    def errors(self) -> tuple[NDArray[np.float64], NDArray[np.float64], NDArray[np.float64]]:
+        """``|e_c|`` (m), ``max |e_d|`` over x, y (m) and e_theta (rad), each ``(B,)``."""
+        return self.snapshot.error_norms
+
+    def _potentials(self) -> NDArray[np.float64]:
+        e_c, e_d, e_theta = self.snapshot.errors
+        return (np.linalg.norm(e_c, axis=1) + np.linalg.norm(e_d[:, :2], axis=1)) / self.length \
+            + np.abs(e_theta) / np.pi
+
+    def infos(self, after_step: bool = True) -> dict[str, Any]:
+        """Every environment's ``info`` as a dict of ``(B,)`` arrays (keys in the env docs)."""
+        snap = self.snapshot
+        e_c, e_d, e_theta = snap.error_norms
+        clearance, margin = snap.clearances
+        out: dict[str, Any] = {
+            "min_clearance": clearance,
+            "min_safety_margin": margin,
+            "errors": {"center": e_c, "dims": e_d, "yaw": np.abs(e_theta)},
+            "time": self.core.time.copy(),
+        }
+        if after_step:
+            last = self.last
+            out.update({k: last[k] for k in ("reward_progress", "reward_collision",
+                                              "reward_action", "reward_success", "cost")})
+            out["is_success"] = last["is_success"]
+            out["sim_diverged"] = last["diverged"]
+        else:
+            b = self.num_envs
+            out.update({"cost": (clearance < 0.0).astype(np.float64),
+                        "is_success": np.zeros(b, bool), "sim_diverged": np.zeros(b, bool)})
+        return out
+
+    def info(self, i: int, after_step: bool = True) -> dict[str, Any]:
+        """Environment i's ``info`` dict (plain Python numbers)."""
+        return select(self.infos(after_step), i)
+
+    # ---------------------------------------------------------------- observation
+    def _box_features(self) -> NDArray[np.float64]:
+        """The box part ``(B, 19)`` (fields in :data:`~dbb_gym.engine.layout.BOX_FIELDS`)."""
+        core, L, V, W = self.core, self.length, self.speed, self.yaw_rate_scale
+        st = core.state
+        R = rotation_2d(st.yaw)
+        to_bb = lambda v: np.einsum("bji,b...j->b...i", R, v)  # noqa: E731  R^T v
+        e_c, e_d, e_theta = self.snapshot.errors
+        f = BOX_FIELDS
+        box = np.empty((self.num_envs, BOX_FEATURES))
+        box[:, f["center_error"]] = to_bb(e_c) / L
+        box[:, f["dims_error"]] = e_d / L
+        box[:, f["yaw_error"]] = np.stack([np.sin(e_theta), np.cos(e_theta)], axis=1)
+        box[:, f["dims"]] = st.dims / L
+        box[:, f["yaw"]] = np.stack([np.sin(st.yaw), np.cos(st.yaw)], axis=1)
+        box[:, f["center_rate"]] = to_bb(st.center_rate[:, :2]) / V
+        box[:, f["dims_rate"]] = st.dims_rate / V
+        box[:, f["yaw_rate"]] = st.yaw_rate[:, None] / W
+        box[:, f["time"]] = (self._steps * core.dt /
+                             np.array([sc.duration for sc in core.scenarios]))[:, None]
+        return box
+
+    def _gripper_features(self) -> NDArray[np.float64]:
+        """``(B, N, 4)``: each gripper's position rel. to c / L, velocity / V, BB axes."""
+        core, st = self.core, self.core.state
+        R = rotation_2d(st.yaw)
+        p_bb = np.einsum("bji,bnj->bni", R, core.grippers_measured - st.center[:, None, :2])
+        v_bb = np.einsum("bji,bnj->bni", R, core.sim.gripper_velocities)
+        return np.concatenate([p_bb / self.length, v_bb / self.speed], axis=2)
+
+    def _nearest(self, feats: NDArray[np.float64], distance: NDArray[np.float64]
+                 ) -> NDArray[np.float64]:
+        """The K slots of smallest ``distance`` (inf: not seen) along the slot axis."""
+        k, slots = self.num_obstacles, feats.shape[-2]
+        if slots < k:  # fewer slots than observed obstacles: pad
+            pad = [(0, 0)] * distance.ndim
+            pad[-1] = (0, k - slots)
+            distance = np.pad(distance, pad, constant_values=np.inf)
+            feats = np.pad(feats, [*pad, (0, 0)])
+        order = np.argsort(distance, axis=-1)[..., :k]
+        chosen = np.take_along_axis(feats, order[..., None], axis=-2)
+        chosen[~np.isfinite(np.take_along_axis(distance, order, axis=-1))] = 0.0
+        return chosen
+
+    def observation_parts(self) -> dict[str, NDArray[np.float32]]:
+        """The observation's parts, scaled to O(1) (table in the environment docstring)."""
+        snap, b = self.snapshot, self.num_envs
+        pos, vel = snap.obstacles
+        rel = pos - self.core.state.center[:, None, :]
+        distance = np.where(snap.sensed, np.linalg.norm(rel, axis=2), np.inf)
+        obstacles = self._nearest(self.obstacle_features(pos, vel), distance)
+        return {"box": self._box_features().astype(np.float32),
+                "grippers": self._gripper_features().reshape(b, -1).astype(np.float32),
+                "obstacles": obstacles.reshape(b, -1).astype(np.float32)}
+
+    def obstacle_features(self, pos: NDArray[np.float64], vel: NDArray[np.float64]
+                          ) -> NDArray[np.float64]:
+        """The 9 observation features of every obstacle slot, ``(B, K_slots, 9)``."""
+        core, L, V = self.core, self.length, self.speed
+        st, b = core.state, self.num_envs
+        R = rotation_2d(st.yaw)
+        rel = pos - st.center[:, None, :]
+        rel_v = vel - np.concatenate([st.center_rate[:, None, :2], np.zeros((b, 1, 1))], axis=2)
+        rng = self.template.sensing_range
+        return np.concatenate([
+            np.einsum("bji,bkj->bki", R, rel[..., :2]) / rng, rel[..., 2:] / rng,
+            np.einsum("bji,bkj->bki", R, rel_v[..., :2]) / V, rel_v[..., 2:] / V,
+            core.radii[..., None] / L, core.safety_distances[..., None] / L,
+            np.ones_like(core.radii)[..., None],
+        ], axis=2)
+
+    def observation(self) -> NDArray[np.float32]:
+        """Flat observation ``(B, observation_dim)``, clipped to [-OBS_LIMIT, OBS_LIMIT]."""
+        parts = self.observation_parts()
+        flat = np.concatenate([parts["box"], parts["grippers"], parts["obstacles"]], axis=1)
+        return np.clip(np.nan_to_num(flat), -OBS_LIMIT, OBS_LIMIT).astype(np.float32)
+
+    def agent_observations(self, agent_id: bool = False) -> NDArray[np.float32]:
+        """PettingZoo agent observations ``(B, N, dim)`` (:mod:`dbb_gym.envs.parallel_env`).
+
+        Each agent sees the box part, its own gripper and the K nearest obstacles within
+        its own sensing range (``|q_j - p_i| - rho_j <= R``), plus, with ``agent_id``, the
+        one-hot of its index.
+        """
+        parts = self.observation_parts()
+        b, n, k = self.num_envs, self.num_grippers, self.num_obstacles
+        core, snap = self.core, self.snapshot
+        pos, vel = snap.obstacles
+        grippers = np.concatenate([core.sim.gripper_positions,
+                                   np.full((b, n, 1), self.template.sheet.gripper_height)],
+                                  axis=2)
+        reach = np.linalg.norm(pos[:, None, :, :] - grippers[:, :, None, :], axis=-1) - \
+            core.radii[:, None, :]  # (B, N, K)
+        own_range = core.obstacles.valid[:, None, :] & (reach <= self.template.sensing_range)
+        feats = self.obstacle_features(pos, vel)  # (B, K_slots, 9)
+        distance = np.where(own_range, np.linalg.norm(pos - core.state.center[:, None, :],
+                                                      axis=2)[:, None, :], np.inf)
+        feats = np.broadcast_to(feats[:, None], (b, n, *feats.shape[1:]))
+        seen = self._nearest(feats, distance)
+        pieces: list[NDArray[Any]] = [
+            np.broadcast_to(parts["box"][:, None, :], (b, n, BOX_FEATURES)),
+            parts["grippers"].reshape(b, n, GRIPPER_FEATURES),
+            seen.reshape(b, n, k * OBSTACLE_FEATURES)]
+        if agent_id:
+            pieces.append(np.broadcast_to(np.eye(n, dtype=np.float32), (b, n, n)))
+        out = np.concatenate(pieces, axis=2)
+        return np.clip(np.nan_to_num(out), -OBS_LIMIT, OBS_LIMIT).astype(np.float32)
+
+
+def select(infos: dict[str, Any], i: int) -> dict[str, Any]:
+    """Entry i of a dict of arrays (nested dicts too), as plain Python values."""
+    out: dict[str, Any] = {}
+    for key, value in infos.items():
+        if isinstance(value, dict):
+            out[key] = select(value, i)
+        else:
+            item = np.asarray(value)[i]
+            out[key] = item.item() if item.ndim == 0 else item
+    return out

@@ -1,0 +1,144 @@
+"""The CBF-QP shield as a wrapper of each API: Gymnasium, its vector API and PettingZoo.
+
+Each wrapper is a thin face of one :class:`~dbb_gym.engine.shield.Shield` (the filter in
+the task's action units, the residual policy of ``"grippers"`` mode, the warm starts and
+the ``info["cbf"]`` record, documented there). The shield filters the action that
+*reaches the task*: the wrapper arms it around the inner ``step``, and the task filters
+whatever action arrives after the wrappers in between have changed it, so the
+certificate always covers the applied input, in either wrapper order (e.g.
+``CBFSafetyFilter(RescaleAction(env, 0, 1))`` and ``RescaleAction(CBFSafetyFilter(env),
+0, 1)`` are both safe). The safe action keeps the dtype of the action it replaces.
+
+| wrapper | wraps | ``info["cbf"]`` |
+|---|---|---|
+| :class:`CBFSafetyFilter` | any stack over ``DeformableTransportEnv`` | a dict |
+| :class:`CBFSafetyVectorFilter` | any stack over the native vector env | a dict of arrays |
+| :class:`ParallelCBFSafetyFilter` | any stack over the PettingZoo env | a dict per agent |
+
+A stack takes one shield: a second one is refused.
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+import gymnasium as gym
+import numpy as np
+from gymnasium.vector import VectorEnv, VectorWrapper
+from numpy.typing import NDArray
+from pettingzoo.utils import BaseParallelWrapper
+
+from dbb_gym.engine.shield import RESIDUAL_MODES, Shield
+from dbb_gym.engine.task import TaskBatch
+
+__all__ = ["RESIDUAL_MODES", "CBFSafetyFilter", "CBFSafetyVectorFilter",
+           "ParallelCBFSafetyFilter"]
+
+
+def _task_under(env: Any, wrapper: str, base: str) -> TaskBatch:
+    """The task batch at the bottom of a wrapper stack; refuse a stack already shielded."""
+    layer = env
+    while layer is not None:
+        if isinstance(layer, (CBFSafetyFilter, CBFSafetyVectorFilter, ParallelCBFSafetyFilter)):
+            raise ValueError(f"{wrapper}: the environment is already shielded by "
+                             f"{type(layer).__name__}; a stack takes one shield")
+        layer = getattr(layer, "env", None)
+    task = getattr(env.unwrapped, "task", None)
+    if not isinstance(task, TaskBatch):
+        raise ValueError(f"{wrapper} needs a dbb_gym {base} at the bottom of the wrapper "
+                         f"stack, got {type(env.unwrapped).__name__}")
+    return task
+
+
+class CBFSafetyFilter(gym.Wrapper, gym.utils.RecordConstructorArgs):
+    """Shield a transport environment's actions with the CBF-QP (module docstring).
+
+    Args:
+        env: an environment whose ``unwrapped`` is a ``DeformableTransportEnv``, under any
+            wrappers (action wrappers included: the action they pass on is the one
+            filtered).
+        form: CBF form, ``"exact"`` or ``"paper"``; ``None``: the scenario's.
+        working_set: QP working-set size; ``None``: the scenario's.
+        residual: ``"drop"`` or ``"keep"`` (``"grippers"`` mode only; see
+            :class:`~dbb_gym.engine.shield.Shield`).
+        timing: report the wall-clock ``solve_time`` (else 0.0, for deterministic infos).
+    """
+
+    def __init__(self, env: gym.Env[Any, Any], form: str | None = None,
+                 working_set: int | None = None, residual: str = "drop",
+                 timing: bool = True) -> None:
+        gym.utils.RecordConstructorArgs.__init__(self, form=form, working_set=working_set,
+                                                 residual=residual, timing=timing)
+        gym.Wrapper.__init__(self, env)
+        self.task = _task_under(env, "CBFSafetyFilter", "DeformableTransportEnv")
+        self.shield = Shield(self.task, form, working_set, residual, timing)
+
+    def reset(self, **kwargs: Any) -> tuple[Any, dict[str, Any]]:
+        self.shield.reset()
+        return self.env.reset(**kwargs)
+
+    def step(self, action: Any) -> tuple[Any, Any, bool, bool, dict[str, Any]]:
+        with self.shield.armed():
+            obs, reward, terminated, truncated, info = self.env.step(action)
+        info["cbf"] = self.shield.record_of(0)
+        return obs, reward, terminated, truncated, info
+
+
+class CBFSafetyVectorFilter(VectorWrapper):
+    """The shield for :class:`~dbb_gym.envs.vector_env.DeformableTransportVectorEnv`.
+
+    Arguments as :class:`CBFSafetyFilter`. ``infos["cbf"]`` holds one dict of arrays (one
+    entry per sub-environment); sub-environments that ended are autoreset by the env, and
+    their warm starts forgotten here.
+    """
+
+    def __init__(self, env: VectorEnv, form: str | None = None,
+                 working_set: int | None = None, residual: str = "drop",
+                 timing: bool = True) -> None:
+        super().__init__(env)
+        self.task = _task_under(env, "CBFSafetyVectorFilter", "DeformableTransportVectorEnv")
+        self.shield = Shield(self.task, form, working_set, residual, timing)
+
+    def reset(self, **kwargs: Any) -> tuple[Any, dict[str, Any]]:
+        self.shield.reset()
+        return self.env.reset(**kwargs)
+
+    def step(self, actions: Any) -> tuple[Any, Any, Any, Any, dict[str, Any]]:
+        with self.shield.armed():
+            obs, reward, terminated, truncated, infos = self.env.step(actions)
+        infos["cbf"] = self.shield.record()
+        self.shield.reset(np.flatnonzero(terminated | truncated))  # those were autoreset
+        return obs, reward, terminated, truncated, infos
+
+
+class ParallelCBFSafetyFilter(BaseParallelWrapper):
+    """Shields the joint action of the PettingZoo env (``DeformableTransportParallelEnv``).
+
+    The agents' accelerations form the joint gripper action, which is projected on u
+    through eq. (9), filtered by the CBF-QP and mapped back to per-agent accelerations
+    (as :class:`CBFSafetyFilter` in ``"grippers"`` mode). ``infos[agent]["cbf"]`` holds
+    the filter's record. Arguments as :class:`CBFSafetyFilter`.
+    """
+
+    def __init__(self, env: Any, form: str | None = None, working_set: int | None = None,
+                 residual: str = "drop", timing: bool = True) -> None:
+        super().__init__(env)
+        self.task = _task_under(env, "ParallelCBFSafetyFilter",
+                                "DeformableTransportParallelEnv")
+        self.shield = Shield(self.task, form, working_set, residual, timing)
+
+    def reset(self, seed: int | None = None, options: dict[str, Any] | None = None
+              ) -> tuple[dict[str, Any], dict[str, Any]]:
+        self.shield.reset()
+        return self.env.reset(seed=seed, options=options)
+
+    def step(self, actions: dict[str, Any]) -> tuple[dict[str, Any], ...]:
+        with self.shield.armed():
+            obs, rewards, terms, truncs, infos = self.env.step(actions)
+        record = self.shield.record_of(0)
+        for agent in infos:
+            infos[agent]["cbf"] = dict(record)
+        return obs, rewards, terms, truncs, infos
+
+    def state(self) -> NDArray[np.float32]:
+        return self.env.unwrapped.state()
