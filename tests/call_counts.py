@@ -22,6 +22,7 @@ WATCHED = {
     ("obstacles.py", "sensed"): "sensing test",
     ("nominal.py", "errors"): "target errors",
     ("dbb.py", "gripper_accelerations"): "eq. (9)",
+    ("dbb.py", "gripper_map"): "eq. (9)",
 }
 
 
@@ -71,7 +72,7 @@ def table() -> dict[str, Counter[str]]:
 
 
 if __name__ == "__main__":
-    names = list(WATCHED.values())
+    names = list(dict.fromkeys(WATCHED.values()))
     print("| face | " + " | ".join(names) + " |")
     print("|---|" + "---|" * len(names))
     for face, counts in table().items():

@@ -7,17 +7,19 @@ from typing import Any
 import numpy as np
 from numpy.typing import NDArray
 
+from dbb_gym._extras import require
 from dbb_gym.model.dbb import rotation_2d
 
 
 class Renderer:
-    """Draws one environment of a :class:`~dbb_gym.envs.task.TaskBatch`.
+    """Draws one environment of a :class:`~dbb_gym.engine.task.TaskBatch`.
 
     Like the paper's figures: the mesh, its bounding box, the target box, grippers,
     obstacles with their safety spheres, and the sensing range.
     """
 
     def __init__(self, width: int = 720, height: int = 560) -> None:
+        require("matplotlib", "viz", "rendering")
         from matplotlib.backends.backend_agg import FigureCanvasAgg
         from matplotlib.figure import Figure
 
@@ -98,7 +100,7 @@ class Renderer:
 class RenderingMixin:
     """``render``, ``close`` and pickling for the environments that hold a ``task``.
 
-    Expects ``self.task`` (a :class:`~dbb_gym.envs.task.TaskBatch`), ``self.render_mode``
+    Expects ``self.task`` (a :class:`~dbb_gym.engine.task.TaskBatch`), ``self.render_mode``
     and ``self._renderer`` (initially ``None``). The renderer is a matplotlib figure, so it
     is left out of pickles and rebuilt on demand.
     """

@@ -1,0 +1,367 @@
+"""The engine: one config, one layout, one snapshot, one shield that certifies what is applied."""
+
+import pickle
+
+import gymnasium as gym
+import numpy as np
+import pytest
+from gymnasium.wrappers import ClipAction, RescaleAction, TransformAction
+from gymnasium.wrappers import vector as vector_wrappers
+from pettingzoo.utils import BaseParallelWrapper
+
+import dbb_gym
+from dbb_gym import ENV_ID
+from dbb_gym.control.nominal import NominalController
+from dbb_gym.engine import ObservationLayout, Shield, StepSnapshot, TaskBatch, TaskConfig
+from dbb_gym.engine.config import RewardWeights
+from dbb_gym.engine.generator import RandomScenarioGenerator
+from dbb_gym.envs.shared_vec_env import SharedParameterVecEnv
+from dbb_gym.envs.vector_env import DeformableTransportVectorEnv
+from dbb_gym.model.dbb import gripper_accelerations, gripper_map, rotation_2d
+from dbb_gym.policies import DecentralisedNominalPolicy, NominalPolicy
+from dbb_gym.safety import (
+    CBFQPFilter,
+    CBFSafetyFilter,
+    CBFSafetyVectorFilter,
+    ParallelCBFSafetyFilter,
+)
+from tests.call_counts import table
+
+STEPS = 12
+
+
+def test_public_names_and_old_paths():
+    import dbb_gym.envs.parallel_env as old_parallel
+    import dbb_gym.envs.task as old_task
+    import dbb_gym.safety.filter as filter_module
+    import dbb_gym.safety.wrappers as old_wrappers
+    import dbb_gym.transport as old_transport
+    from dbb_gym import safety
+
+    assert old_wrappers.CBFSafetyFilter is CBFSafetyFilter
+    assert old_wrappers.CBFSafetyVectorFilter is CBFSafetyVectorFilter
+    assert old_parallel.ParallelCBFSafetyFilter is ParallelCBFSafetyFilter
+    assert filter_module.CBFQPFilter is CBFQPFilter
+    assert old_task.TaskBatch is TaskBatch
+    assert old_transport.TransportCore is dbb_gym.engine.TransportCore
+    assert set(safety.__all__) >= {"CBFSafetyFilter", "CBFSafetyVectorFilter",
+                                   "ParallelCBFSafetyFilter", "CBFQPFilter"}
+
+
+# ---------------------------------------------------------------- wrapper order
+def negate(a):
+    return -a
+
+
+SINGLE_WRAPPERS = {
+    "rescale": lambda env: RescaleAction(env, 0.0, 1.0),
+    "transform": lambda env: TransformAction(env, negate, env.action_space),
+    "clip": lambda env: ClipAction(env),
+}
+
+
+def rollout(env, actions, seed=4):
+    obs, _ = env.reset(seed=seed)
+    out = [obs]
+    for a in actions:
+        obs, reward, _, _, info = env.step(a)
+        out += [obs, np.atleast_1d(reward), np.atleast_1d(info["cbf"]["correction"])]
+    return out
+
+
+@pytest.mark.parametrize("mode", ["dbb", "grippers"])
+@pytest.mark.parametrize("name", sorted(SINGLE_WRAPPERS))
+def test_the_shield_certifies_the_action_that_reaches_the_task(name, mode):
+    """Either order of shield and action wrapper equals the shield fed what the wrapper
+    passes on: the certificate is always computed for the applied action."""
+    wrap = SINGLE_WRAPPERS[name]
+    make = lambda: gym.make(ENV_ID, scenario="random", action_mode=mode)  # noqa: E731
+    rng = np.random.default_rng(0)
+    dim = make().action_space.shape
+    low = 0.0 if name == "rescale" else -1.5
+    actions = [rng.uniform(low, 1.0, dim).astype(np.float32) for _ in range(STEPS)]
+    inner = wrap(make())
+    passed_on = [inner.action(a) for a in actions]  # what the wrapper hands to the task
+    reference = rollout(CBFSafetyFilter(make(), timing=False), passed_on)
+    below = rollout(CBFSafetyFilter(wrap(make()), timing=False), actions)
+    above = rollout(wrap(CBFSafetyFilter(make(), timing=False)), actions)
+    for ref, b, a in zip(reference, below, above, strict=True):
+        np.testing.assert_array_equal(b, ref)
+        np.testing.assert_array_equal(a, ref)
+    assert np.mean(reference[3::3]) > 0.0  # the shield did intervene
+
+
+VECTOR_WRAPPERS = {
+    "rescale": lambda env: vector_wrappers.RescaleAction(env, 0.0, 1.0),
+    "transform": lambda env: vector_wrappers.TransformAction(env, negate),
+    "clip": lambda env: vector_wrappers.ClipAction(env),
+}
+
+
+@pytest.mark.parametrize("name", sorted(VECTOR_WRAPPERS))
+def test_the_vector_shield_certifies_the_action_that_reaches_the_task(name):
+    wrap = VECTOR_WRAPPERS[name]
+    make = lambda: DeformableTransportVectorEnv(2, scenario="random")  # noqa: E731
+    rng = np.random.default_rng(1)
+    low = 0.0 if name == "rescale" else -1.5
+    actions = [rng.uniform(low, 1.0, (2, 5)).astype(np.float32) for _ in range(STEPS)]
+    passed_on = [wrap(make()).actions(a) for a in actions]
+    reference = rollout(CBFSafetyVectorFilter(make(), timing=False), passed_on)
+    below = rollout(CBFSafetyVectorFilter(wrap(make()), timing=False), actions)
+    above = rollout(wrap(CBFSafetyVectorFilter(make(), timing=False)), actions)
+    for ref, b, a in zip(reference, below, above, strict=True):
+        np.testing.assert_array_equal(b, ref)
+        np.testing.assert_array_equal(a, ref)
+
+
+class NegateAgents(BaseParallelWrapper):
+    """A PettingZoo action wrapper: every agent's action is negated."""
+
+    def step(self, actions):
+        return self.env.step({a: -np.asarray(v) for a, v in actions.items()})
+
+
+def parallel_rollout(env, actions):
+    env.reset(seed=2)
+    out = []
+    for joint in actions:
+        obs, rewards, _, _, infos = env.step({a: joint[i] for i, a in enumerate(env.agents)})
+        out += [np.stack(list(obs.values())), infos["gripper_0"]["cbf"]["correction"]]
+    return out
+
+
+def test_the_parallel_shield_certifies_the_action_that_reaches_the_task():
+    make = lambda: dbb_gym.parallel_env(scenario="random")  # noqa: E731
+    rng = np.random.default_rng(2)
+    actions = [rng.uniform(-1, 1, (4, 2)).astype(np.float32) for _ in range(STEPS)]
+    reference = parallel_rollout(ParallelCBFSafetyFilter(make(), timing=False),
+                                 [-a for a in actions])
+    below = parallel_rollout(ParallelCBFSafetyFilter(NegateAgents(make()), timing=False),
+                             actions)
+    above = parallel_rollout(NegateAgents(ParallelCBFSafetyFilter(make(), timing=False)),
+                             actions)
+    for ref, b, a in zip(reference, below, above, strict=True):
+        np.testing.assert_array_equal(b, ref)
+        np.testing.assert_array_equal(a, ref)
+
+
+def test_a_stack_takes_one_shield():
+    with pytest.raises(ValueError, match="already shielded"):
+        CBFSafetyFilter(ClipAction(CBFSafetyFilter(gym.make(ENV_ID))))
+    with pytest.raises(ValueError, match="already shielded"):
+        CBFSafetyVectorFilter(CBFSafetyVectorFilter(DeformableTransportVectorEnv(2)))
+    with pytest.raises(ValueError, match="DeformableTransportEnv"):
+        CBFSafetyFilter(gym.make("CartPole-v1"))
+
+
+def test_the_inner_env_is_unshielded_outside_the_shield():
+    shielded = CBFSafetyFilter(gym.make(ENV_ID, scenario="static"), timing=False)
+    shielded.reset(seed=0)
+    shielded.env.step(np.zeros(5, np.float32))  # bypassing the shield: nothing filters
+    assert shielded.task.armed_shield is None
+    assert shielded.shield.last_results is None
+
+
+@pytest.mark.slow
+def test_nominal_under_a_negating_transform_does_not_collide_when_shielded():
+    """The issue's case: nominal + negating TransformAction, shield outside (54 collision
+    steps in one static episode before the fix)."""
+    base = gym.make(ENV_ID, scenario="static")
+    env = CBFSafetyFilter(TransformAction(base, negate, base.action_space), timing=False)
+    policy = NominalPolicy(env)
+    obs, _ = env.reset(seed=0)
+    collisions, steps = 0, 0
+    for _ in range(2400):  # 120 s, past the obstacles
+        obs, _, terminated, truncated, info = env.step(policy.predict(obs)[0])
+        collisions += info["cost"] > 0
+        steps += 1
+        if terminated or truncated:
+            break
+    assert collisions == 0
+
+
+# ---------------------------------------------------------------- config
+@pytest.mark.parametrize(("field", "value"), [
+    ("action_mode", "joints"), ("control_dt", 0.0), ("control_dt", float("nan")),
+    ("num_obstacles", -1), ("num_obstacles", 2.5), ("max_obstacles", True),
+    ("action_scale", 0.0), ("action_scale", float("inf")), ("action_scale", "1"),
+    ("success_tolerance", (0.1, 0.1)), ("success_tolerance", (0.1, -0.1, 0.1)),
+    ("success_tolerance", (0.1, float("nan"), 0.1)), ("hold_time", -1.0),
+    ("terminate_on_collision", "no"), ("formation_gain", -1.0),
+    ("max_episode_steps", 0), ("max_episode_steps", -1),
+    ("reward_weights", {"progres": 1.0}), ("reward_weights", {"progress": float("nan")}),
+    ("reward_weights", [1.0]),
+])
+def test_task_config_names_the_bad_field(field, value):
+    with pytest.raises(ValueError, match=field):
+        TaskConfig(**{field: value})
+
+
+def test_unknown_task_arguments_are_named_on_every_face():
+    for make in (lambda: gym.make(ENV_ID, sceanrio="static"),
+                 lambda: DeformableTransportVectorEnv(2, sceanrio="static"),
+                 lambda: dbb_gym.parallel_env(sceanrio="static"),
+                 lambda: SharedParameterVecEnv(2, sceanrio="static")):
+        with pytest.raises(TypeError, match="sceanrio"):
+            make()
+
+
+def test_reward_weights_dict_works_on_every_face():
+    """Half the progress weight halves the progress reward, on every face."""
+    weights = {"progress": 5.0}
+
+    def single(w):
+        env = gym.make(ENV_ID, scenario="static", reward_weights=w)
+        env.reset(seed=0)
+        return env.step(np.full(5, 0.3, np.float32))[4]["reward_progress"]
+
+    def vector(w):
+        env = DeformableTransportVectorEnv(2, scenario="static", reward_weights=w)
+        env.reset(seed=0)
+        return env.step(np.full((2, 5), 0.3, np.float32))[4]["reward_progress"][0]
+
+    def parallel(w):
+        env = dbb_gym.parallel_env(scenario="static", reward_weights=w)
+        env.reset(seed=0)
+        infos = env.step({a: np.full(2, 0.3, np.float32) for a in env.agents})[4]
+        return infos["gripper_0"]["reward_progress"]
+
+    def shared(w):
+        env = SharedParameterVecEnv(1, seed=0, scenario="static", reward_weights=w)
+        env.reset()
+        env.step_async(np.full((env.num_envs, 2), 0.3, np.float32))
+        return env.step_wait()[3][0]["reward_progress"]
+
+    for face in (single, vector, parallel, shared):
+        full, half = face(None), face(weights)
+        assert full != 0.0
+        assert half == pytest.approx(full / 2, rel=1e-12), face.__name__
+    assert RewardWeights.of(weights) == RewardWeights(progress=5.0)
+
+
+def test_max_episode_steps_is_the_one_truncation():
+    from dbb_gym.envs.transport_env import DeformableTransportEnv
+
+    # (gym.make's own max_episode_steps adds Gymnasium's TimeLimit, as for any env.)
+    for env in (DeformableTransportEnv(scenario="static", max_episode_steps=3),
+                dbb_gym.parallel_env(scenario="static", max_cycles=3)):
+        assert env.task.config.max_episode_steps == 3
+    venv = DeformableTransportVectorEnv(2, scenario="static", max_episode_steps=3)
+    venv.reset(seed=0)
+    for step in range(3):
+        _, _, terminated, truncated, _ = venv.step(np.zeros((2, 5), np.float32))
+    assert truncated.all() and not terminated.any()
+
+
+# ---------------------------------------------------------------- layout and snapshot
+def test_layout_reads_back_the_state_it_observes():
+    env = gym.make(ENV_ID, scenario="random", action_mode="grippers")
+    obs, _ = env.reset(seed=3)
+    for _ in range(5):
+        obs, *_ = env.step(env.action_space.sample())
+    task = env.unwrapped.task
+    layout = task.layout
+    assert isinstance(layout, ObservationLayout)
+    assert layout.size == env.observation_space.shape[0] == task.observation_dim
+    box = layout.box(obs[None])
+    st = task.core.state
+    e_c, e_d, e_theta = task.snapshot.errors
+    R = rotation_2d(st.yaw[0])
+    np.testing.assert_allclose(box.center_error[0], R.T @ e_c[0], atol=1e-5)
+    np.testing.assert_allclose(box.dims_error[0], e_d[0], atol=1e-5)
+    assert box.yaw_error[0] == pytest.approx(e_theta[0], abs=1e-6)
+    np.testing.assert_allclose(box.center_rate[0], R.T @ st.center_rate[0, :2], atol=1e-5)
+    p_bb, v_bb = layout.grippers(obs[None])
+    want = (task.core.grippers_measured[0] - st.center[0, :2]) @ R
+    np.testing.assert_allclose(p_bb[0], want, atol=1e-5)
+    slot = obs[layout.obstacle_slot(0, "valid")]
+    assert slot.shape == (1,) and slot[0] in (0.0, 1.0)
+
+
+def test_snapshot_computes_each_quantity_once_per_state():
+    task = TaskBatch(TaskConfig(scenario="random", action_mode="grippers"), 2)
+    task.reset(np.ones(2, bool), [np.random.default_rng(i) for i in range(2)])
+    snap = task.snapshot
+    assert isinstance(snap, StepSnapshot)
+    assert task.snapshot is snap and snap.errors is snap.errors
+    task.step(np.zeros((2, task.action_dim)))
+    assert task.snapshot is not snap
+
+
+def test_per_step_work_is_done_once():
+    for face, counts in table().items():
+        for name, calls in counts.items():
+            assert calls <= 1, (face, name, calls)
+
+
+def test_closed_form_eq9_map_equals_eq9():
+    rng = np.random.default_rng(0)
+    b, n = 5, 4
+    args = [rng.normal(size=s) for s in [(b, n, 2), (b, n, 2), (b, 3), (b, 3), (b,), (b,)]]
+    u = rng.normal(size=(b, 5))
+    G, f = gripper_map(*args)
+    want = gripper_accelerations(*args, u).reshape(b, -1)
+    np.testing.assert_allclose(np.einsum("bij,bj->bi", G, u) + f, want, atol=1e-12)
+
+
+def test_snapshot_map_includes_the_formation_keeping():
+    task = TaskBatch(TaskConfig(scenario="random", action_mode="grippers",
+                                formation_gain=2.0), 2)
+    task.reset(np.ones(2, bool), [np.random.default_rng(i) for i in range(2)])
+    task.step(np.random.default_rng(5).uniform(-1, 1, (2, task.action_dim)))
+    G, f = task.snapshot.gripper_map
+    u = np.random.default_rng(6).normal(size=(2, 5))
+    want = task.core.gripper_accelerations(u).reshape(2, -1)
+    np.testing.assert_allclose(np.einsum("bij,bj->bi", G, u) + f, want, atol=1e-12)
+
+
+# ---------------------------------------------------------------- policies and shield
+@pytest.mark.parametrize("mode", ["dbb", "grippers"])
+def test_nominal_policy_is_the_controller_through_the_model(mode):
+    env = gym.make(ENV_ID, scenario="dynamic", action_mode=mode)
+    obs, _ = env.reset(seed=1)
+    for _ in range(10):
+        obs, *_ = env.step(env.action_space.sample() * 0.1)
+    task = env.unwrapped.task
+    u = NominalController(task.template.gains)(task.core.state, task.core.targets)
+    if mode == "dbb":
+        want = u[0] / task.scale
+    else:
+        G, f = task.snapshot.gripper_map
+        want = (G[0] @ u[0] + f[0] - task.core.formation_correction()[0].ravel()) \
+            / task.gripper_scale
+    got = NominalPolicy(env).predict(obs)[0]
+    np.testing.assert_allclose(got, np.clip(want, -1, 1), atol=2e-4)
+
+
+def test_decentralised_nominal_equals_the_centralised_one():
+    penv = dbb_gym.parallel_env(scenario="static")
+    obs, _ = penv.reset(seed=0)
+    central = NominalPolicy(gym.make(ENV_ID, scenario="static", action_mode="grippers"))
+    joint = central.predict(penv.state())[0]
+    local = DecentralisedNominalPolicy(penv)
+    got = np.concatenate([local.predict(obs[a])[0] for a in penv.possible_agents])
+    np.testing.assert_allclose(got, joint, atol=1e-6)
+
+
+def test_shield_follows_a_new_sheet():
+    """Random material redraws the sheet at reset: the shield's model follows it."""
+    generator = RandomScenarioGenerator(random_material=True)
+    env = CBFSafetyFilter(gym.make(ENV_ID, scenario=generator), timing=False)
+    models = set()
+    for seed in range(3):
+        env.reset(seed=seed)
+        env.step(np.zeros(5, np.float32))
+        assert env.shield.filter.model is env.task.model
+        models.add(id(env.task.model))
+    assert len(models) > 1
+
+
+def test_shield_pickles_and_validates():
+    env = CBFSafetyFilter(gym.make(ENV_ID, scenario="static"), timing=False)
+    env.reset(seed=0)
+    clone = pickle.loads(pickle.dumps(env))
+    a = np.full(5, 0.5, np.float32)
+    np.testing.assert_array_equal(clone.step(a)[0], env.step(a)[0])
+    with pytest.raises(ValueError, match="residual"):
+        Shield(env.task, residual="both")
