@@ -6,7 +6,7 @@ Two parts, written to ``{out}/safety.json`` and ``{out}/safety.md`` (also printe
 
 * every training run under ``--runs`` (their ``summary.json``): steps, violations (a mesh
   node inside an obstacle's radius), steps with the mesh inside a safety distance D;
-* soaks (``dbb_gym.safety.stress.soak``) of the random and the obstacle-seeking policy on
+* soaks (``dbb_gym.analysis.stress.soak``) of the random and the obstacle-seeking policy on
   random tasks of each ``--difficulties``, both action modes, with and without the
   shield, ``--num-envs`` tasks for ``--steps`` steps each.
 """
@@ -21,7 +21,7 @@ from pathlib import Path
 
 from tqdm import tqdm
 
-from dbb_gym.safety.stress import soak
+from dbb_gym.analysis.stress import soak
 from dbb_gym.training import command_line, parse_args
 
 

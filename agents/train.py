@@ -41,8 +41,9 @@ class Args:
 def make_env(args: Args):  # noqa: ANN201 - returns an SB3 VecEnv
     """The wrapper stack: native vector env -> (CBF shield) -> SB3 adapter -> VecMonitor."""
     from dbb_gym.engine.generator import RandomScenarioGenerator
-    from dbb_gym.envs.vector_env import DeformableTransportVectorEnv, SB3VecEnv
-    from dbb_gym.safety.wrappers import CBFSafetyVectorFilter
+    from dbb_gym.envs.sb3 import SB3VecEnv
+    from dbb_gym.envs.vector_env import DeformableTransportVectorEnv
+    from dbb_gym.safety import CBFSafetyVectorFilter
 
     scenario = (RandomScenarioGenerator(difficulty=args.difficulty)
                 if args.scenario == "random" else args.scenario)

@@ -90,7 +90,7 @@ def env_step_rates(steps: int = 300, repeats: int = 3) -> list[dict[str, Any]]:
     import gymnasium as gym
 
     import dbb_gym
-    from dbb_gym.safety.wrappers import CBFSafetyFilter, CBFSafetyVectorFilter
+    from dbb_gym.safety import CBFSafetyFilter, CBFSafetyVectorFilter
 
     rows = []
     for label, shield in (("env", False), ("env + shield", True)):

@@ -94,7 +94,7 @@ def _gif(args: argparse.Namespace) -> int:
 
     import dbb_gym
     from dbb_gym.policies import NominalPolicy
-    from dbb_gym.safety.wrappers import CBFSafetyFilter
+    from dbb_gym.safety import CBFSafetyFilter
 
     env = gym.make(dbb_gym.ENV_ID, scenario=args.scenario, render_mode="rgb_array")
     env = CBFSafetyFilter(env) if not args.no_shield else env
@@ -165,7 +165,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--quiet", action="store_true", help="no progress bar")
     p.set_defaults(func=_reproduce)
 
-    p = sub.add_parser("yaw-study", help="compare the yaw estimators (DESIGN.md 3, 11)")
+    p = sub.add_parser("yaw-study", help="compare the yaw estimators (docs/design.md §3, §11)")
     p.add_argument("--out", default="out/yaw", help="output folder")
     p.set_defaults(func=_yaw_study)
 

@@ -26,7 +26,7 @@ import numpy as np
 import dbb_gym
 from dbb_gym.engine.generator import RandomScenarioGenerator
 from dbb_gym.policies import DecentralisedNominalPolicy, NominalPolicy, RandomPolicy
-from dbb_gym.safety.wrappers import CBFSafetyFilter
+from dbb_gym.safety import CBFSafetyFilter
 from dbb_gym.scenarios import PRESET_NAMES, Scenario, preset
 
 

@@ -16,7 +16,7 @@ from start to target collides (``dbb-gym reproduce static --no-shield`` shows it
 Margins: every obstacle's physical radius is smaller than its safety distance D_j by at
 least the virtual points' spacing (about 0.2 m for L = 488 on the 2 x 3 x 1 m box,
 0.05 m for L = 152 on the cloth) plus a few centimetres for the model's prediction
-error, so keeping the box faces at D_j keeps the mesh out (DESIGN.md section 7).
+error, so keeping the box faces at D_j keeps the mesh out (docs/design.md §7).
 """
 
 from __future__ import annotations
@@ -88,9 +88,9 @@ class Scenario:
             of eqs. (6), (8) before the controllers use them (s); 0 = raw differences.
         rate_source: ``"mesh"``: c' and d' are the finite differences of the mesh's box
             (eqs. 6, 8, the paper); ``"grasp"``: theta', c'_xy, d'_x and d'_y come from
-            the robots' own velocities (:func:`dbb_gym.transport.grasp_rates`), which keeps
-            the sheet's swing and the position noise out of the rates (DESIGN.md section
-            11); d'_z stays the mesh's finite difference.
+            the robots' own velocities (:func:`dbb_gym.engine.plant.grasp_rates`), which
+            keeps the sheet's swing and the position noise out of the rates
+            (docs/design.md §11); d'_z stays the mesh's finite difference.
         identification_samples: S of the O1-maximising design used to identify J.
         seed: seed of the identification design and of measurement noise.
     """

@@ -98,7 +98,7 @@ def test_yaw_is_continuous_through_a_square_shape(method):
 
 
 def test_pca_yaw_breaks_when_variances_cross():
-    """DESIGN.md 3.2: the paper's PCA yaw jumps by ~90 degrees past the square shape."""
+    """docs/design.md §3.2: the paper's PCA yaw jumps by ~90 degrees past the square shape."""
     yaws, truths = deformation_run("pca", (2.8, 2.0))
     jump = np.max(np.abs(np.diff(yaws)))
     assert jump > 1.0

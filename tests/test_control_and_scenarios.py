@@ -5,10 +5,10 @@ import numpy as np
 import pytest
 
 from dbb_gym.control.nominal import NominalController, NominalGains, Target
+from dbb_gym.engine.plant import TransportCore, grasp_rates, shape_projector
 from dbb_gym.model.bbox import DBBState, procrustes_rotation
 from dbb_gym.model.dbb import rotation_2d
 from dbb_gym.scenarios import PRESET_NAMES, preset, scenario_from_dict
-from dbb_gym.transport import TransportCore, grasp_rates, shape_projector
 
 
 def test_nominal_controller_worked_value():

@@ -163,20 +163,26 @@ def test_the_inner_env_is_unshielded_outside_the_shield():
 
 
 @pytest.mark.slow
-def test_nominal_under_a_negating_transform_does_not_collide_when_shielded():
-    """The issue's case: nominal + negating TransformAction, shield outside (54 collision
-    steps in one static episode before the fix)."""
-    base = gym.make(ENV_ID, scenario="static")
-    env = CBFSafetyFilter(TransformAction(base, negate, base.action_space), timing=False)
-    policy = NominalPolicy(env)
-    obs, _ = env.reset(seed=0)
-    collisions, steps = 0, 0
-    for _ in range(2400):  # 120 s, past the obstacles
-        obs, _, terminated, truncated, info = env.step(policy.predict(obs)[0])
-        collisions += info["cost"] > 0
-        steps += 1
-        if terminated or truncated:
-            break
+@pytest.mark.parametrize("shield_outside", [True, False])
+def test_an_adversary_through_an_action_wrapper_never_collides(shield_outside):
+    """The obstacle-seeking adversary acting through RescaleAction(0, 1), the shield above
+    or below it: no collision (the shield used to certify the [0, 1] action as if applied)."""
+    from dbb_gym.policies import ObstacleSeekingPolicy
+
+    make = lambda: DeformableTransportVectorEnv(8, scenario=RandomScenarioGenerator(  # noqa: E731
+        difficulty=0.5))
+    rescale = lambda env: vector_wrappers.RescaleAction(env, 0.0, 1.0)  # noqa: E731
+    if shield_outside:
+        venv = CBFSafetyVectorFilter(rescale(make()), timing=False)
+    else:
+        venv = rescale(CBFSafetyVectorFilter(make(), timing=False))
+    policy = ObstacleSeekingPolicy(venv, seed=12)
+    obs, _ = venv.reset(seed=12)
+    collisions = 0
+    for _ in range(600):
+        action = (policy.predict(obs)[0] + 1.0) / 2.0  # its intent, in the wrapper's units
+        obs, _, _, _, info = venv.step(action.astype(np.float32))
+        collisions += int(np.sum(info["cost"] > 0))
     assert collisions == 0
 
 
@@ -248,7 +254,7 @@ def test_max_episode_steps_is_the_one_truncation():
         assert env.task.config.max_episode_steps == 3
     venv = DeformableTransportVectorEnv(2, scenario="static", max_episode_steps=3)
     venv.reset(seed=0)
-    for step in range(3):
+    for _ in range(3):
         _, _, terminated, truncated, _ = venv.step(np.zeros((2, 5), np.float32))
     assert truncated.all() and not terminated.any()
 
@@ -365,3 +371,55 @@ def test_shield_pickles_and_validates():
     np.testing.assert_array_equal(clone.step(a)[0], env.step(a)[0])
     with pytest.raises(ValueError, match="residual"):
         Shield(env.task, residual="both")
+
+
+# ---------------------------------------------------------------- import layers
+LAYERS = [
+    ("dbb_gym._validation", "dbb_gym._extras"),
+    ("dbb_gym.sim",),
+    ("dbb_gym.model",),
+    ("dbb_gym.control", "dbb_gym.safety"),
+    ("dbb_gym.scenarios",),
+    ("dbb_gym.engine",),
+    ("dbb_gym.envs", "dbb_gym.policies", "dbb_gym.marl"),
+    ("dbb_gym.evaluation", "dbb_gym.training", "dbb_gym.analysis", "dbb_gym.bench",
+     "dbb_gym.cli"),
+]
+#: Kept old import paths: they re-export names that moved up (deliberate upward arrows).
+COMPAT_SHIMS = {"dbb_gym.safety.wrappers"}
+
+
+def layer_of(module):
+    for level, prefixes in enumerate(LAYERS):
+        if any(module == p or module.startswith(p + ".") for p in prefixes):
+            return level
+    return None
+
+
+def module_level_imports(path):
+    import ast
+
+    tree = ast.parse(path.read_text())
+    for node in tree.body:  # module level only: lazy imports inside functions are local
+        if isinstance(node, ast.ImportFrom) and node.module:
+            yield node.module
+        elif isinstance(node, ast.Import):
+            yield from (alias.name for alias in node.names)
+
+
+def test_no_module_imports_a_layer_above_its_own():
+    from pathlib import Path
+
+    root = Path(dbb_gym.__file__).parent
+    upward = []
+    for path in root.rglob("*.py"):
+        module = ".".join(("dbb_gym", *path.relative_to(root).with_suffix("").parts))
+        module = module.removesuffix(".__init__")
+        own = layer_of(module)
+        if own is None or module in COMPAT_SHIMS:
+            continue
+        for target in module_level_imports(path):
+            level = layer_of(target)
+            if level is not None and level > own:
+                upward.append(f"{module} -> {target}")
+    assert not upward, upward

@@ -103,7 +103,7 @@ def test_filter_is_the_qp_optimum_and_feasible(seed):
 
 
 def test_at_rest_inside_the_safety_distance_is_relaxed_not_raised():
-    """DESIGN.md 8: at rest inside D the CBF row has zero gradient: no input can fix it."""
+    """docs/design.md §8: at rest inside D the CBF row has zero gradient: no input can fix it."""
     filt = CBFQPFilter(MODEL)
     q = np.array([[[1.3, 0.0, 1.0]]])  # closer than D = 0.55 to the x = +1 face
     u, (res,) = filt(box_state(), q, np.zeros((1, 1, 3)), [0.55], np.ones((1, 5)), DT)

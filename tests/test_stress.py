@@ -12,12 +12,12 @@ import numpy as np
 import pytest
 
 import dbb_gym
+from dbb_gym.analysis.stress import soak
 from dbb_gym.engine.generator import RandomScenarioGenerator
 from dbb_gym.engine.shield import DEFORMATION_ENVELOPE, MODEL_ERROR_MARGIN, shield_distances
 from dbb_gym.envs.vector_env import DeformableTransportVectorEnv
 from dbb_gym.model.dbb import rotation_2d
 from dbb_gym.policies import ObstacleSeekingPolicy
-from dbb_gym.safety.stress import soak
 from dbb_gym.safety.wrappers import CBFSafetyFilter, CBFSafetyVectorFilter
 
 ENV_ID = dbb_gym.ENV_ID

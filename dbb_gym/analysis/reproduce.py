@@ -18,11 +18,11 @@ import numpy as np
 from numpy.typing import NDArray
 
 from dbb_gym.control.nominal import NominalController, errors
+from dbb_gym.engine.plant import TransportCore
 from dbb_gym.model.dbb import DBBModel
 from dbb_gym.model.identification import identify_model
 from dbb_gym.safety.filter import CBFQPFilter
 from dbb_gym.scenarios import Scenario
-from dbb_gym.transport import TransportCore
 
 
 @dataclass
@@ -177,8 +177,8 @@ def longest_stall(log: RunLog, window: float = 10.0, distance: float = 0.025,
 
     A step counts as stalled when, over the preceding ``window`` seconds, the centre moved
     less than ``distance`` and was still more than ``far`` from the target, both in units
-    of the sheet's shorter side (0.05 m and 0.5 m for the 2 x 3 m sheet; DESIGN.md
-    section 11). Reported, not resolved: the paper does not discuss it.
+    of the sheet's shorter side (0.05 m and 0.5 m for the 2 x 3 m sheet; docs/design.md
+    §11). Reported, not resolved: the paper does not discuss it.
     """
     sc = log.scenario
     side = min(sc.sheet.size)

@@ -1,4 +1,4 @@
-"""Which yaw estimator should the bounding box use? A measurement (DESIGN.md 3 and 11).
+"""Which yaw estimator should the bounding box use? A measurement (docs/design.md §3 and §11).
 
 One open-loop manoeuvre of the paper's sheet (4 corner grippers) driven through eq. (9)
 from a commanded rigid-plus-deformation box whose yaw is known exactly:

@@ -1,6 +1,6 @@
 """Ground-parallel bounding box of a point set, and its yaw over time.
 
-Definitions 1-2 of the paper and DESIGN.md section 3:
+Definitions 1-2 of the paper and docs/design.md §3:
 
 * at t = 0 the yaw theta_0 comes from the minimal-area rectangle of the points projected
   on the ground plane (rotating calipers on the convex hull), with the axis order chosen
@@ -15,14 +15,14 @@ Yaw estimators (``YAW_METHODS``):
     The paper's: theta_k = theta_0 - phi_0 + phi_k with phi the principal direction of
     the points (3-D SVD of the centred points, ``atan2(V_21, V_11)``), unwrapped mod pi to
     the value nearest phi_{k-1}. It jumps by 90 degrees when the two horizontal variances
-    cross, e.g. on the way from 2 x 3 to 2.4 x 2.4 m (DESIGN.md 3.2).
+    cross, e.g. on the way from 2 x 3 to 2.4 x 2.4 m (docs/design.md §3.2).
 ``"kabsch"``
     2-D Procrustes (Kabsch) rotation of the current horizontal points against the points
     at t = 0, both centred on their means: well defined through square shapes.
 ``"grasp"``
     The same Procrustes rotation applied to the grippers' own positions (the grasp
     polygon) instead of the mesh. Default: the grippers do not swing, so the sheet's
-    pendulum motion does not enter the yaw loop (DESIGN.md section 11).
+    pendulum motion does not enter the yaw loop (docs/design.md §11).
 
 Angles are unwrapped against the previous estimate, so theta is continuous through any
 number of turns.
@@ -269,7 +269,7 @@ class BoundingBoxTracker:
         prev = self.state.yaw
         if self.method == "pca":
             phi = principal_direction(points)
-            # Unwrap mod pi to the value nearest phi_{k-1} (DESIGN.md 3.1).
+            # Unwrap mod pi to the value nearest phi_{k-1} (docs/design.md §3.1).
             phi = self._phi_prev + 0.5 * wrap_angle(2.0 * (phi - self._phi_prev))
             self._phi_prev = phi
             raw = self._theta0 - self._phi0 + phi

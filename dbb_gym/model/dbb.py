@@ -5,7 +5,7 @@ the box's dimensions and yaw through a constant interaction matrix J (eq. 4), an
 control vector ``u = [G_x'', G_y'', phi'', c_tx''^BB, c_ty''^BB]`` (eq. 18) to the
 grippers' accelerations (eqs. 9-11).
 
-Frames (DESIGN.md section 1): world z up; R = R_z(theta) (eq. 11) maps BB coordinates to
+Frames (docs/design.md §1): world z up; R = R_z(theta) (eq. 11) maps BB coordinates to
 the world; a point in BB coordinates is ``p_BB = R^T (p - c)``. Only the planar (x, y)
 part of eq. 9 is used: grippers move on a plane at fixed height.
 """
@@ -100,7 +100,7 @@ def gripper_accelerations(
     ``p_i'' = R (c_t''^BB + phi'' x p_i^BB + phi' x (phi' x p_i^BB) + 2 phi' x p_i'^BB
     + G'' o sgn(p_i^BB) / 2)`` with ``p_i^BB = R^T (p_i - c)`` (eq. 10) and ``p_i'^BB``
     the gripper's velocity relative to the rotating BB frame,
-    ``R^T (p_i' - c') - phi' x p_i^BB``; ``phi' = theta'`` (DESIGN.md section 4).
+    ``R^T (p_i' - c') - phi' x p_i^BB``; ``phi' = theta'`` (docs/design.md §4).
 
     Args:
         gripper_positions: ``(B, N, 2)`` planar positions p_i (m).

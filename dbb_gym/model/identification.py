@@ -9,7 +9,7 @@
   of the finite differences (5)-(8), which on a swinging mesh are too noisy to use raw.
 * :func:`least_squares` solves eq. (12) with the regressor (13) and measurements (14).
 * :func:`observability_indices` computes O1..O5 from A's singular values.
-* :func:`maximize_index` is Algorithm 1 at fixed experiment size S (DESIGN.md section 5:
+* :func:`maximize_index` is Algorithm 1 at fixed experiment size S (docs/design.md §5:
   the removal step keeps the design whose index is *highest*, as the text says).
 * :func:`model_mse` is eq. (36).
 """
@@ -270,7 +270,7 @@ def maximize_index(
 
     Each iteration adds the candidate whose addition gives the highest index, then
     removes the row whose removal leaves the highest index ("remove input that less
-    diminishes O"; the printed lines 19-22 keep the opposite, see DESIGN.md section 5),
+    diminishes O"; the printed lines 19-22 keep the opposite, see docs/design.md §5),
     and stops when the gain falls to ``tolerance`` or below. Since removing the row just
     added is one of the options, the index never decreases. Candidates already in the
     design are not added again.

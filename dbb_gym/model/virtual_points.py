@@ -1,4 +1,4 @@
-"""Virtual points on the faces of the bounding box (Section IV-B, DESIGN.md section 7).
+"""Virtual points on the faces of the bounding box (Section IV-B, docs/design.md §7).
 
 The points are stored as normalised BB coordinates ``s_l in [-1/2, 1/2]^3``, so that for
 dimensions d the point is ``p_vl = diag(d) s_l`` (BB frame, origin c). They are the

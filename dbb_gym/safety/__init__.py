@@ -6,9 +6,16 @@
 :mod:`dbb_gym.envs.shields`, over :class:`dbb_gym.engine.shield.Shield`).
 """
 
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 from dbb_gym.safety.filter import CBFQPFilter, FilterConfig, FilterResult, SafetyLimits
+
+if TYPE_CHECKING:  # the names type checkers see; loaded lazily at run time (below)
+    from dbb_gym.envs.shields import (
+        CBFSafetyFilter,
+        CBFSafetyVectorFilter,
+        ParallelCBFSafetyFilter,
+    )
 
 __all__ = ["CBFQPFilter", "CBFSafetyFilter", "CBFSafetyVectorFilter", "FilterConfig",
            "FilterResult", "ParallelCBFSafetyFilter", "SafetyLimits"]

@@ -1,12 +1,12 @@
 """Control barrier function rows for the virtual points, Section IV-B (eqs. 19-30).
 
-DESIGN.md section 7: the paper mixes frames (eq. 19 uses the velocity relative to the
+docs/design.md §7: the paper mixes frames (eq. 19 uses the velocity relative to the
 rotating BB frame, eq. 22 needs the inertial relative velocity). Here every quantity is
 inertial and expressed in the world frame; all are affine in u:
 
 * ``P_l = c + R diag(d) s_l`` (z: ``c_z + d_z s_z``),
 * ``P_l' = c' + R' diag(d) s_l + R diag(d') s_l`` with ``c_z' = -d_z'/2`` (the top face
-  stays at the grippers' height, DESIGN.md section 1),
+  stays at the grippers' height, docs/design.md §1),
 * ``P_l'' = M_l u + n_l`` with ``c''_xy = R [u4, u5]``, ``c_z'' = -d_z''/2``,
   ``[d'', theta''] = J u[:3]``, ``R'' = theta'' R S - theta'^2 R`` (S the planar cross
   matrix), ``n_l = -theta'^2 R D s + 2 theta' R S D' s``.

@@ -4,7 +4,7 @@
 virtual point (eq. 25, :mod:`dbb_gym.safety.cbf`), the stretch and speed limits
 (eqs. 34-35) and ``|u|_inf <= alpha``; solved with OSQP.
 
-Departures from the paper, each for a reason (DESIGN.md section 8):
+Departures from the paper, each for a reason (docs/design.md §8):
 
 * Eq. (34)/(35) bound the world velocity of the centroid with the BB-frame input; here
   the rows bound ``c' + dt R [u4, u5]`` (c' is a world velocity).

@@ -1,4 +1,4 @@
-"""Spherical obstacles, static or moving, and the sensing range (DESIGN.md section 2).
+"""Spherical obstacles, static or moving, and the sensing range (docs/design.md §2).
 
 Obstacles are not physical contacts: a collision is a mesh node inside a sphere. The
 clearance metric is the paper's (Fig. 4): ``min over nodes and obstacles of

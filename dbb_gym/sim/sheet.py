@@ -1,7 +1,7 @@
 """Batched mass-spring-damper sheet held by kinematic grippers.
 
 This is the simulated "real" object of the paper (Section V: a 2 x 3 m sheet of 77
-point masses, 20 N/m, 0.5 N s/m, 0.025 kg; DESIGN.md section 2). The package's
+point masses, 20 N/m, 0.5 N s/m, 0.025 kg; docs/design.md §2). The package's
 controllers never read its parameters: they see node positions (the measured points
 v_m of Definition 1) and the grippers' states.
 
