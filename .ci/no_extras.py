@@ -6,6 +6,9 @@ adapters that need an extra raise an ImportError naming it.
 """
 
 import importlib.util
+import subprocess
+import sys
+from pathlib import Path
 
 import gymnasium as gym
 import numpy as np
@@ -40,3 +43,16 @@ except ImportError as err:
 else:
     raise AssertionError("rendering worked without matplotlib")
 print("no-extras check passed")
+
+# The command line starts, and a figure names its extra.
+cli = Path(sys.executable).with_name("dbb-gym")
+subprocess.run([str(cli), "--help"], check=True, capture_output=True)
+from dbb_gym.analysis.reproduce import plot_run  # noqa: E402
+
+try:
+    plot_run(None, Path("unused"))  # type: ignore[arg-type]
+except ImportError as err:
+    assert "dbb-gym[viz]" in str(err), err
+else:
+    raise AssertionError("a figure was drawn without matplotlib")
+print("no-extras command line check passed")

@@ -18,6 +18,8 @@ import sys
 from pathlib import Path
 from typing import Any
 
+from dbb_gym._extras import require
+
 
 def _identify(args: argparse.Namespace) -> int:
     from dbb_gym.analysis.observability import format_identification, identify
@@ -90,6 +92,7 @@ def _yaw_study(args: argparse.Namespace) -> int:
 
 def _gif(args: argparse.Namespace) -> int:
     import gymnasium as gym
+    require("imageio", "viz", "dbb-gym gif")
     import imageio.v2 as imageio
 
     import dbb_gym

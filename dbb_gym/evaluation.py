@@ -24,6 +24,7 @@ import gymnasium as gym
 import numpy as np
 
 import dbb_gym
+from dbb_gym._extras import require
 from dbb_gym.engine.generator import RandomScenarioGenerator
 from dbb_gym.policies import DecentralisedNominalPolicy, NominalPolicy, RandomPolicy
 from dbb_gym.safety import CBFSafetyFilter
@@ -142,6 +143,7 @@ def _episode_parallel(spec: PolicySpec, scenario: Scenario, seed: int,
 
 
 def _load_model(spec: PolicySpec) -> Any:
+    require("stable_baselines3", "train", "loading trained models")
     from stable_baselines3 import PPO, SAC
 
     algo: Any = {"ppo": PPO, "sac": SAC}[spec.training_args().get("algo", "ppo")]
@@ -184,6 +186,7 @@ def run_episode(spec: PolicySpec, scenario: Scenario, seed: int,
 
 
 def _single_thread() -> None:
+    require("torch", "train", "loading trained models")
     import torch
 
     torch.set_num_threads(1)
@@ -324,6 +327,7 @@ def write_results(rows: list[dict[str, Any]], out: Path) -> list[Path]:
 
 def plot_results(rows: list[dict[str, Any]], path: Path) -> Path:
     """Bar charts of success, collision and worst clearance per policy and scenario."""
+    require("matplotlib", "viz", "the figures")
     import matplotlib
 
     matplotlib.use("Agg")
@@ -357,6 +361,7 @@ def plot_results(rows: list[dict[str, Any]], path: Path) -> Path:
 
 def plot_learning_curves(run_dirs: list[Path], path: Path) -> Path | None:
     """Episode reward and safety violations against steps, read from TensorBoard logs."""
+    require("matplotlib", "viz", "the figures")
     import matplotlib
     from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
 

@@ -15,6 +15,8 @@ from typing import Any, TypeVar
 
 import numpy as np
 
+from dbb_gym._extras import require
+
 T = TypeVar("T")
 
 
@@ -68,6 +70,7 @@ def cost_callback(slots_per_task: int = 1) -> Any:
     VecEnv, where the N agents of a task all report the task's cost) each task step
     counts once.
     """
+    require("stable_baselines3", "train", "the training callbacks")
     from stable_baselines3.common.callbacks import BaseCallback
 
     class CostCallback(BaseCallback):

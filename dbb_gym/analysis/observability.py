@@ -24,6 +24,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from dbb_gym import _validation as check
+from dbb_gym._extras import require
 from dbb_gym.model.configurations import CONFIGURATION_NAMES, paper_configuration
 from dbb_gym.model.identification import (
     INDEX_NAMES,
@@ -172,6 +173,7 @@ def observability_study(settings: StudySettings, progress: bool = True) -> dict[
 
 def plot_study(result: dict[str, Any], out_dir: Path) -> list[Path]:
     """Write ``figure2.png`` and ``figure3.png`` for a study result; returns the paths."""
+    require("matplotlib", "viz", "the figures")
     import matplotlib
 
     matplotlib.use("Agg")

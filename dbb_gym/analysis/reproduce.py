@@ -17,6 +17,7 @@ from typing import Any
 import numpy as np
 from numpy.typing import NDArray
 
+from dbb_gym._extras import require
 from dbb_gym.control.nominal import NominalController, errors
 from dbb_gym.engine.plant import TransportCore
 from dbb_gym.model.dbb import DBBModel
@@ -199,6 +200,7 @@ def longest_stall(log: RunLog, window: float = 10.0, distance: float = 0.025,
 
 def plot_run(log: RunLog, out_dir: Path) -> list[Path]:
     """Figures like the paper's Figs. 4-8: top and side views, clearance, errors."""
+    require("matplotlib", "viz", "the figures")
     import matplotlib
 
     matplotlib.use("Agg")

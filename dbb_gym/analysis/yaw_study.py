@@ -25,6 +25,7 @@ from typing import Any
 import numpy as np
 from numpy.typing import NDArray
 
+from dbb_gym._extras import require
 from dbb_gym.model.bbox import YAW_METHODS, BoundingBoxTracker
 from dbb_gym.model.configurations import paper_configuration
 from dbb_gym.model.dbb import gripper_accelerations, rotation_2d
@@ -95,6 +96,7 @@ def format_yaw_study(result: dict[str, Any]) -> str:
 
 def plot_yaw_study(result: dict[str, Any], path: str) -> None:
     """Save the yaw error of every estimator over time as a PNG."""
+    require("matplotlib", "viz", "the figures")
     import matplotlib
 
     matplotlib.use("Agg")

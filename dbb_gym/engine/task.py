@@ -18,6 +18,7 @@ from typing import TYPE_CHECKING, Any
 import numpy as np
 from numpy.typing import NDArray
 
+from dbb_gym import _validation as check
 from dbb_gym.engine.config import ACTION_MODES, RewardWeights, TaskConfig
 from dbb_gym.engine.generator import RandomScenarioGenerator
 from dbb_gym.engine.layout import (
@@ -92,8 +93,6 @@ class TaskBatch:
             config = TaskConfig.of(**kwargs)
         elif kwargs:
             config = config.replace(**kwargs)
-        from dbb_gym import _validation as check
-
         num_envs = check.integer_at_least("num_envs", num_envs, 1)
         self.config = config
         template, self.generator = resolve_scenario(config.scenario)
