@@ -423,3 +423,20 @@ def test_no_module_imports_a_layer_above_its_own():
             if level is not None and level > own:
                 upward.append(f"{module} -> {target}")
     assert not upward, upward
+
+
+def test_the_documented_observation_table_is_the_layout():
+    """The env docstring's table lists the box fields at the layout's indices, in order."""
+    import re
+
+    from dbb_gym.engine.layout import BOX_FIELDS
+    from dbb_gym.envs.transport_env import DeformableTransportEnv
+
+    documented = []
+    for match in re.finditer(r"^\s*\| (\d+)(?:-(\d+))? \|", DeformableTransportEnv.__doc__,
+                             re.M):
+        start = int(match.group(1))
+        stop = int(match.group(2) or start) + 1
+        documented.append((start, stop))
+    want = [(part.start, part.stop) for part in BOX_FIELDS.values()]
+    assert documented == want
