@@ -21,7 +21,7 @@ from numpy.typing import NDArray
 
 from dbb_gym.control.nominal import TargetBatch
 from dbb_gym.model.bbox import BoundingBoxTracker, DBBState
-from dbb_gym.model.dbb import gripper_accelerations, rotation_2d
+from dbb_gym.model.dbb import cross_z, gripper_accelerations, rotation_2d
 from dbb_gym.scenarios import Scenario
 from dbb_gym.sim.obstacles import ObstacleBatch
 from dbb_gym.sim.sheet import SheetSim
@@ -214,7 +214,7 @@ class TransportCore:
         p_bb = np.einsum("bji,bnj->bni", R, rel)
         rel_v = self.sim.gripper_velocities - st.center_rate[:, None, :2]
         v_bb = np.einsum("bji,bnj->bni", R, rel_v)
-        v_bb -= st.yaw_rate[:, None, None] * np.stack([-p_bb[..., 1], p_bb[..., 0]], -1)
+        v_bb -= cross_z(st.yaw_rate[:, None], p_bb)
         P = self._shape_projector
         e = np.einsum("ij,bj->bi", P, p_bb.reshape(p_bb.shape[0], -1)).reshape(p_bb.shape)
         e_dot = np.einsum("ij,bj->bi", P, v_bb.reshape(v_bb.shape[0], -1)).reshape(v_bb.shape)
@@ -316,10 +316,10 @@ def grasp_rates(
     yaw_rate = (np.sum(r[..., 0] * v[..., 1] - r[..., 1] * v[..., 0], axis=1)
                 / np.sum(r * r, axis=(1, 2)))
     arm = center[:, :2] - p_g
-    center_rate = v_g + yaw_rate[:, None] * np.stack([-arm[:, 1], arm[:, 0]], axis=1)
+    center_rate = v_g + cross_z(yaw_rate, arm)
     p_bb = np.einsum("bji,bnj->bni", R, positions - center[:, None, :2])
     v_bb = np.einsum("bji,bnj->bni", R, velocities - center_rate[:, None])
-    v_bb -= yaw_rate[:, None, None] * np.stack([-p_bb[..., 1], p_bb[..., 0]], axis=-1)
+    v_bb -= cross_z(yaw_rate[:, None], p_bb)
     hi = p_bb >= p_bb.max(axis=1, keepdims=True) - tolerance
     lo = p_bb <= p_bb.min(axis=1, keepdims=True) + tolerance
     dims_rate = (np.sum(v_bb * hi, axis=1) / hi.sum(axis=1)

@@ -15,7 +15,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from dbb_gym.control.nominal import errors
-from dbb_gym.model.dbb import gripper_map
+from dbb_gym.model.dbb import gripper_map, rotation_2d
 
 if TYPE_CHECKING:
     from dbb_gym.engine.plant import TransportCore
@@ -30,6 +30,11 @@ class StepSnapshot:
 
     def __init__(self, core: TransportCore) -> None:
         self.core = core
+
+    @cached_property
+    def rotation(self) -> NDArray[np.float64]:
+        """R(theta) ``(B, 2, 2)`` of the measured yaw (eq. 11)."""
+        return rotation_2d(self.core.state.yaw)
 
     @cached_property
     def obstacles(self) -> tuple[NDArray[np.float64], NDArray[np.float64]]:

@@ -31,7 +31,7 @@ from dbb_gym.engine.layout import (
 )
 from dbb_gym.engine.plant import TransportCore
 from dbb_gym.engine.snapshot import StepSnapshot
-from dbb_gym.model.dbb import DBBModel, rotation_2d
+from dbb_gym.model.dbb import DBBModel
 from dbb_gym.model.identification import identify_model
 from dbb_gym.safety.filter import FilterConfig
 from dbb_gym.scenarios import PRESET_NAMES, Scenario, preset, scenario_from_dict
@@ -309,7 +309,7 @@ class TaskBatch:
         """The box part ``(B, 19)`` (fields in :data:`~dbb_gym.engine.layout.BOX_FIELDS`)."""
         core, L, V, W = self.core, self.length, self.speed, self.yaw_rate_scale
         st = core.state
-        R = rotation_2d(st.yaw)
+        R = self.snapshot.rotation
         to_bb = lambda v: np.einsum("bji,b...j->b...i", R, v)  # noqa: E731  R^T v
         e_c, e_d, e_theta = self.snapshot.errors
         f = BOX_FIELDS
@@ -329,7 +329,7 @@ class TaskBatch:
     def _gripper_features(self) -> NDArray[np.float64]:
         """``(B, N, 4)``: each gripper's position rel. to c / L, velocity / V, BB axes."""
         core, st = self.core, self.core.state
-        R = rotation_2d(st.yaw)
+        R = self.snapshot.rotation
         p_bb = np.einsum("bji,bnj->bni", R, core.grippers_measured - st.center[:, None, :2])
         v_bb = np.einsum("bji,bnj->bni", R, core.sim.gripper_velocities)
         return np.concatenate([p_bb / self.length, v_bb / self.speed], axis=2)
@@ -364,7 +364,7 @@ class TaskBatch:
         """The 9 observation features of every obstacle slot, ``(B, K_slots, 9)``."""
         core, L, V = self.core, self.length, self.speed
         st, b = core.state, self.num_envs
-        R = rotation_2d(st.yaw)
+        R = self.snapshot.rotation
         rel = pos - st.center[:, None, :]
         rel_v = vel - np.concatenate([st.center_rate[:, None, :2], np.zeros((b, 1, 1))], axis=2)
         rng = self.template.sensing_range

@@ -29,7 +29,9 @@ FREE_PARAMETERS = 9
 def rotation_2d(theta: NDArray[np.float64] | float) -> NDArray[np.float64]:
     """Planar block of R (eq. 11), shape ``(..., 2, 2)``."""
     c, s = np.cos(theta), np.sin(theta)
-    return np.stack([np.stack([c, -s], -1), np.stack([s, c], -1)], -2)
+    R = np.empty((*np.shape(c), 2, 2))
+    R[..., 0, 0], R[..., 0, 1], R[..., 1, 0], R[..., 1, 1] = c, -s, s, c
+    return R
 
 
 def wrap_angle(angle: NDArray[np.float64] | float) -> NDArray[np.float64]:
@@ -37,9 +39,12 @@ def wrap_angle(angle: NDArray[np.float64] | float) -> NDArray[np.float64]:
     return np.pi - np.mod(np.pi - np.asarray(angle, dtype=np.float64), 2.0 * np.pi)
 
 
-def _cross_z(omega: NDArray[np.float64], p: NDArray[np.float64]) -> NDArray[np.float64]:
+def cross_z(omega: NDArray[np.float64], p: NDArray[np.float64]) -> NDArray[np.float64]:
     """``[0, 0, omega] x [p_x, p_y, 0]`` in the plane: ``omega * [-p_y, p_x]``."""
-    return omega[..., None] * np.stack([-p[..., 1], p[..., 0]], -1)
+    out = np.empty(np.broadcast_shapes(np.shape(omega) + (2,), p.shape))
+    out[..., 0] = omega * -p[..., 1]
+    out[..., 1] = omega * p[..., 0]
+    return out
 
 
 @dataclass(frozen=True)
@@ -124,12 +129,12 @@ def gripper_accelerations(
     u = np.asarray(u, dtype=np.float64)
     R = rotation_2d(yaw)  # (B, 2, 2)
     p_bb = np.einsum("bji,bnj->bni", R, p - c[:, None])  # R^T (p - c), eq. (10)
-    pd_bb = np.einsum("bji,bnj->bni", R, pd - cd[:, None]) - _cross_z(w[:, None], p_bb)
+    pd_bb = np.einsum("bji,bnj->bni", R, pd - cd[:, None]) - cross_z(w[:, None], p_bb)
     a_bb = (
         u[:, None, 3:5]
-        + _cross_z(u[:, None, 2], p_bb)
+        + cross_z(u[:, None, 2], p_bb)
         - (w * w)[:, None, None] * p_bb
-        + 2.0 * _cross_z(w[:, None], pd_bb)
+        + 2.0 * cross_z(w[:, None], pd_bb)
         + 0.5 * u[:, None, 0:2] * np.sign(p_bb)
     )
     return np.einsum("bij,bnj->bni", R, a_bb)
@@ -159,14 +164,14 @@ def gripper_map(
     w = np.asarray(yaw_rate, dtype=np.float64)
     R = rotation_2d(np.asarray(yaw, dtype=np.float64))
     p_bb = np.einsum("bji,bnj->bni", R, p - c[:, None])
-    pd_bb = np.einsum("bji,bnj->bni", R, pd - cd[:, None]) - _cross_z(w[:, None], p_bb)
+    pd_bb = np.einsum("bji,bnj->bni", R, pd - cd[:, None]) - cross_z(w[:, None], p_bb)
     b, n = p_bb.shape[:2]
     G_bb = np.zeros((b, n, 2, 5))
     G_bb[:, :, 0, 0] = 0.5 * np.sign(p_bb[..., 0])
     G_bb[:, :, 1, 1] = 0.5 * np.sign(p_bb[..., 1])
-    G_bb[:, :, :, 2] = _cross_z(np.ones((b, n)), p_bb)
+    G_bb[:, :, :, 2] = cross_z(np.ones((b, n)), p_bb)
     G_bb[:, :, 0, 3] = G_bb[:, :, 1, 4] = 1.0
-    f_bb = -(w * w)[:, None, None] * p_bb + 2.0 * _cross_z(w[:, None], pd_bb)
+    f_bb = -(w * w)[:, None, None] * p_bb + 2.0 * cross_z(w[:, None], pd_bb)
     G = np.einsum("bij,bnjk->bnik", R, G_bb).reshape(b, 2 * n, 5)
     f = np.einsum("bij,bnj->bni", R, f_bb).reshape(b, 2 * n)
     return G, f
