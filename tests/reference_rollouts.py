@@ -38,6 +38,14 @@ def _flatten(prefix: str, value: Any, out: dict[str, list[Any]]) -> None:
         out.setdefault(prefix, []).append(arr.astype(np.float64))
 
 
+def _record_step(out: dict[str, list[Any]], obs: Any, reward: Any, terminated: Any,
+                 truncated: Any, info: Any) -> None:
+    """One step's results, flattened into ``out``."""
+    for key, value in (("obs", obs), ("reward", reward), ("terminated", terminated),
+                       ("truncated", truncated), ("info", info)):
+        _flatten(key, value, out)
+
+
 def _actions(rng: np.random.Generator, shape: tuple[int, ...]) -> np.ndarray:
     # Within [-1, 1] mostly, with some values outside to exercise the clip.
     return rng.uniform(-1.2, 1.2, size=shape).astype(np.float32)
@@ -54,9 +62,7 @@ def single(mode: str, shielded: bool) -> dict[str, np.ndarray]:
     _flatten("reset_info", info, out)
     for _ in range(STEPS):
         obs, reward, term, trunc, info = env.step(_actions(rng, env.action_space.shape))
-        for key, value in (("obs", obs), ("reward", reward), ("terminated", term),
-                           ("truncated", trunc), ("info", info)):
-            _flatten(key, value, out)
+        _record_step(out, obs, reward, term, trunc, info)
         if term or trunc:
             obs, info = env.reset()
             _flatten("obs", obs, out)
@@ -74,9 +80,7 @@ def vector(mode: str, shielded: bool) -> dict[str, np.ndarray]:
     _flatten("obs", obs, out)
     for _ in range(STEPS):
         obs, reward, term, trunc, info = env.step(_actions(rng, env.action_space.shape))
-        for key, value in (("obs", obs), ("reward", reward), ("terminated", term),
-                           ("truncated", trunc), ("info", info)):
-            _flatten(key, value, out)
+        _record_step(out, obs, reward, term, trunc, info)
     return {k: np.stack(v) for k, v in out.items()}
 
 
@@ -92,9 +96,7 @@ def parallel(shielded: bool) -> dict[str, np.ndarray]:
         joint = _actions(rng, (len(env.agents), 2))
         obs, rewards, terms, truncs, infos = env.step(
             {a: joint[i] for i, a in enumerate(env.agents)})
-        for key, value in (("obs", obs), ("reward", rewards), ("terminated", terms),
-                           ("truncated", truncs), ("info", infos)):
-            _flatten(key, value, out)
+        _record_step(out, obs, rewards, terms, truncs, infos)
         _flatten("state", env.state(), out)
     return {k: np.stack(v) for k, v in out.items()}
 

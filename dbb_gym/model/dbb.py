@@ -91,6 +91,28 @@ class DBBModel:
         return self.interaction_matrix.tolist()
 
 
+def _grippers_in_box(
+    gripper_positions: NDArray[np.float64], gripper_velocities: NDArray[np.float64],
+    center: NDArray[np.float64], center_velocity: NDArray[np.float64],
+    yaw: NDArray[np.float64], yaw_rate: NDArray[np.float64],
+) -> tuple[NDArray[np.float64], NDArray[np.float64], NDArray[np.float64],
+           NDArray[np.float64]]:
+    """R ``(B, 2, 2)``, p_i^BB (eq. 10) and p_i'^BB ``(B, N, 2)``, theta' ``(B,)`` of eq. (9).
+
+    p_i'^BB is the gripper's velocity relative to the rotating BB frame,
+    ``R^T (p_i' - c') - theta' x p_i^BB``.
+    """
+    p = np.asarray(gripper_positions, dtype=np.float64)
+    pd = np.asarray(gripper_velocities, dtype=np.float64)
+    c = np.asarray(center, dtype=np.float64)[..., :2]
+    cd = np.asarray(center_velocity, dtype=np.float64)[..., :2]
+    w = np.asarray(yaw_rate, dtype=np.float64)
+    R = rotation_2d(np.asarray(yaw, dtype=np.float64))
+    p_bb = np.einsum("bji,bnj->bni", R, p - c[:, None])  # R^T (p - c)
+    pd_bb = np.einsum("bji,bnj->bni", R, pd - cd[:, None]) - cross_z(w[:, None], p_bb)
+    return R, p_bb, pd_bb, w
+
+
 def gripper_accelerations(
     gripper_positions: NDArray[np.float64],
     gripper_velocities: NDArray[np.float64],
@@ -120,16 +142,9 @@ def gripper_accelerations(
     Returns:
         ``(B, N, 2)`` gripper accelerations in the world frame (m/s^2).
     """
-    p = np.asarray(gripper_positions, dtype=np.float64)
-    pd = np.asarray(gripper_velocities, dtype=np.float64)
-    c = np.asarray(center, dtype=np.float64)[..., :2]
-    cd = np.asarray(center_velocity, dtype=np.float64)[..., :2]
-    yaw = np.asarray(yaw, dtype=np.float64)
-    w = np.asarray(yaw_rate, dtype=np.float64)
+    R, p_bb, pd_bb, w = _grippers_in_box(gripper_positions, gripper_velocities, center,
+                                         center_velocity, yaw, yaw_rate)
     u = np.asarray(u, dtype=np.float64)
-    R = rotation_2d(yaw)  # (B, 2, 2)
-    p_bb = np.einsum("bji,bnj->bni", R, p - c[:, None])  # R^T (p - c), eq. (10)
-    pd_bb = np.einsum("bji,bnj->bni", R, pd - cd[:, None]) - cross_z(w[:, None], p_bb)
     a_bb = (
         u[:, None, 3:5]
         + cross_z(u[:, None, 2], p_bb)
@@ -157,14 +172,8 @@ def gripper_map(
     Returns:
         ``G (B, 2N, 5)`` and ``f (B, 2N)`` in the world frame, rows ordered x0, y0, x1, ...
     """
-    p = np.asarray(gripper_positions, dtype=np.float64)
-    pd = np.asarray(gripper_velocities, dtype=np.float64)
-    c = np.asarray(center, dtype=np.float64)[..., :2]
-    cd = np.asarray(center_velocity, dtype=np.float64)[..., :2]
-    w = np.asarray(yaw_rate, dtype=np.float64)
-    R = rotation_2d(np.asarray(yaw, dtype=np.float64))
-    p_bb = np.einsum("bji,bnj->bni", R, p - c[:, None])
-    pd_bb = np.einsum("bji,bnj->bni", R, pd - cd[:, None]) - cross_z(w[:, None], p_bb)
+    R, p_bb, pd_bb, w = _grippers_in_box(gripper_positions, gripper_velocities, center,
+                                         center_velocity, yaw, yaw_rate)
     b, n = p_bb.shape[:2]
     G_bb = np.zeros((b, n, 2, 5))
     G_bb[:, :, 0, 0] = 0.5 * np.sign(p_bb[..., 0])
