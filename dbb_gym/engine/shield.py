@@ -131,13 +131,13 @@ class Shield:
         self.last_results: list[FilterResult] | None = None
 
     def _build(self) -> CBFQPFilter:
-        self._model = self.task.model
-        return CBFQPFilter(self._model, filter_config(self.task, **self.overrides))
+        self._core = self.task.core  # the task builds a new plant only for a new sheet
+        return CBFQPFilter(self.task.model, filter_config(self.task, **self.overrides))
 
     @property
     def filter(self) -> CBFQPFilter:
         """The CBF-QP of the task's current sheet (rebuilt when a reset changed it)."""
-        if self.task.model is not self._model:  # random material or grasp drew a new sheet
+        if self.task.core is not self._core:  # random material or grasp drew a new sheet
             self._filter = self._build()
         return self._filter
 
@@ -201,9 +201,7 @@ class Shield:
     # ---------------------------------------------------------------- info["cbf"]
     def record(self, results: list[FilterResult] | None = None) -> dict[str, NDArray[Any]]:
         """The ``info["cbf"]`` record of a step as ``(B,)`` arrays (default: the last step)."""
-        results = self.last_results if results is None else results
-        if results is None:
-            raise RuntimeError("no action reached the task while the shield was armed")
+        results = self._results(results)
         out = {key: np.array([getattr(r, key) for r in results])
                for key in FilterResult.__dataclass_fields__}
         if not self.timing:
@@ -212,10 +210,14 @@ class Shield:
 
     def record_of(self, i: int, results: list[FilterResult] | None = None) -> dict[str, Any]:
         """Environment i's ``info["cbf"]`` (plain Python values)."""
-        results = self.last_results if results is None else results
-        if results is None:
-            raise RuntimeError("no action reached the task while the shield was armed")
-        out = results[i].to_dict()
+        out = self._results(results)[i].to_dict()
         if not self.timing:
             out["solve_time"] = 0.0
         return out
+
+    def _results(self, results: list[FilterResult] | None) -> list[FilterResult]:
+        """The given results, else the last step's."""
+        results = self.last_results if results is None else results
+        if results is None:
+            raise RuntimeError("no action reached the task while the shield was armed")
+        return results

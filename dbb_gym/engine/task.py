@@ -24,7 +24,6 @@ from dbb_gym.engine.generator import RandomScenarioGenerator
 from dbb_gym.engine.layout import (
     BOX_FEATURES,
     BOX_FIELDS,
-    GRIPPER_FEATURES,
     OBS_LIMIT,
     OBSTACLE_FEATURES,
     ObservationLayout,
@@ -388,7 +387,6 @@ class TaskBatch:
         its own sensing range (``|q_j - p_i| - rho_j <= R``), plus, with ``agent_id``, the
         one-hot of its index.
         """
-        parts = self.observation_parts()
         b, n, k = self.num_envs, self.num_grippers, self.num_obstacles
         core, snap = self.core, self.snapshot
         pos, vel = snap.obstacles
@@ -404,8 +402,9 @@ class TaskBatch:
         feats = np.broadcast_to(feats[:, None], (b, n, *feats.shape[1:]))
         seen = self._nearest(feats, distance)
         pieces: list[NDArray[Any]] = [
-            np.broadcast_to(parts["box"][:, None, :], (b, n, BOX_FEATURES)),
-            parts["grippers"].reshape(b, n, GRIPPER_FEATURES),
+            np.broadcast_to(self._box_features().astype(np.float32)[:, None, :],
+                            (b, n, BOX_FEATURES)),
+            self._gripper_features().astype(np.float32),
             seen.reshape(b, n, k * OBSTACLE_FEATURES)]
         if agent_id:
             pieces.append(np.broadcast_to(np.eye(n, dtype=np.float32), (b, n, n)))
