@@ -97,9 +97,10 @@ class TaskBatch:
         template, self.generator = resolve_scenario(config.scenario)
         if config.control_dt is not None:
             template = template.replace(control_dt=config.control_dt)
-        varies = self.generator is not None and (self.generator.random_material
-                                                 or self.generator.random_grasp)
-        if varies and num_envs > 1:
+        # Random material or grasp: each reset may draw a new sheet (a new plant).
+        self.varies_sheet = self.generator is not None and (self.generator.random_material
+                                                            or self.generator.random_grasp)
+        if self.varies_sheet and num_envs > 1:
             raise ValueError("random_material and random_grasp need num_envs = 1: a vector env "
                              "shares one simulated sheet")
         self.template = template
@@ -180,8 +181,7 @@ class TaskBatch:
                 sc = sc.replace(control_dt=self.template.control_dt)
             scenarios.append(sc)
             self.core.rngs[i] = np.random.default_rng(int(rng.integers(2**63 - 1)))
-        if self.generator is not None and (self.generator.random_material
-                                           or self.generator.random_grasp):
+        if self.varies_sheet:
             sheet, grasp = scenarios[0].sheet, scenarios[0].grasp
             if sheet != self.core.scenario.sheet or grasp != self.core.scenario.grasp:
                 self.template = self.template.replace(sheet=sheet, grasp=grasp)
