@@ -8,10 +8,12 @@ from __future__ import annotations
 
 import time
 from collections.abc import Callable
+from pathlib import Path
 from typing import Any
 
 import numpy as np
 
+from dbb_gym._extras import require
 from dbb_gym.model.configurations import paper_configuration
 
 
@@ -25,31 +27,124 @@ def _median_rate(run: Callable[[], None], work: int, repeats: int) -> float:
 
 
 def physics_step_rates(
-    batch_sizes: tuple[int, ...] = (1, 64, 256), steps: int = 200, repeats: int = 5
+    batch_sizes: tuple[int, ...] = (1, 16, 64, 256, 1024), repeats: int = 5,
+    backends: tuple[str, ...] = ("numpy", "numba"),
 ) -> list[dict[str, Any]]:
     """Env-steps/s of :class:`~dbb_gym.sim.sheet.SheetSim`, one 0.05 s period per step.
 
-    The paper's sheet, four corner grippers, small random accelerations.
+    The paper's sheet, four corner grippers, small random accelerations; each backend
+    (the numpy reference and the compiled kernel, bit-identical) at each batch size.
     """
+    from dbb_gym.sim import kernels
     from dbb_gym.sim.sheet import SheetSim
 
     sheet, grasp = paper_configuration(1)
+    budget = {"numpy": 2000, "numba": 20000}  # env-steps per timed run
     rows = []
-    for b in batch_sizes:
-        sim = SheetSim(sheet, grasp, num_envs=b)
-        acc = np.random.default_rng(0).uniform(-0.05, 0.05, size=(b, grasp.num_grippers, 2))
+    for backend in backends:
+        if backend == "numba" and not kernels.AVAILABLE:
+            continue
+        for b in batch_sizes:
+            sim = SheetSim(sheet, grasp, num_envs=b, backend=backend)
+            acc = np.random.default_rng(0).uniform(-0.05, 0.05, (b, grasp.num_grippers, 2))
+            steps = max(3, budget[backend] // b)
+            sim.step(acc)  # compiled on first use: not timed here (see compile_times)
 
-        def run(sim: SheetSim = sim, acc: np.ndarray = acc) -> None:
-            sim.reset()
+            def run(sim: SheetSim = sim, acc: np.ndarray = acc, steps: int = steps) -> None:
+                sim.reset()
+                for _ in range(steps):
+                    sim.step(acc)
+
+            rows.append({
+                "benchmark": f"physics step ({backend})",
+                "batch": b,
+                "substeps": sim.num_substeps,
+                "env_steps_per_s": _median_rate(run, steps * b, repeats),
+            })
+    return rows
+
+
+def physics_node_scaling(grids: tuple[tuple[int, int], ...] = ((7, 11), (14, 21), (28, 43)),
+                         batch: int = 64, repeats: int = 3) -> list[dict[str, Any]]:
+    """Compiled physics at 77, 294 and 1204 nodes (the paper's sheet, refined), B = 64."""
+    from dataclasses import replace
+
+    from dbb_gym.sim import kernels
+    from dbb_gym.sim.sheet import GraspLayout, SheetSim
+
+    if not kernels.AVAILABLE:
+        return []
+    base, _ = paper_configuration(1)
+    rows = []
+    for grid in grids:
+        sheet = replace(base, grid=grid)
+        sim = SheetSim(sheet, GraspLayout.corners(sheet), num_envs=batch)
+        acc = np.zeros((batch, 4, 2))
+        sim.step(acc)
+        steps = max(3, 400_000 // (batch * sheet.num_nodes))  # about 0.3 s a run
+
+        def run(sim: SheetSim = sim, acc: np.ndarray = acc, steps: int = steps) -> None:
             for _ in range(steps):
                 sim.step(acc)
 
-        rows.append({
-            "benchmark": "physics step",
-            "batch": b,
-            "substeps": sim.num_substeps,
-            "env_steps_per_s": _median_rate(run, steps * b, repeats),
-        })
+        rate = _median_rate(run, steps * batch, repeats)
+        springs = sim.topology.first.size
+        rows.append({"benchmark": f"physics step (numba), {sheet.num_nodes} nodes",
+                     "batch": batch, "substeps": sim.num_substeps, "env_steps_per_s": rate,
+                     "ns_per_spring_substep": 1e9 / (rate * springs * sim.num_substeps)})
+    return rows
+
+
+def memory_per_env(batch: int = 256) -> list[dict[str, Any]]:
+    """Bytes each sub-environment of the vector env holds (tracemalloc, B = 1 vs B)."""
+    import tracemalloc
+
+    from dbb_gym.envs.vector_env import DeformableTransportVectorEnv
+
+    sizes = []
+    for b in (1, batch + 1):
+        tracemalloc.start()
+        env = DeformableTransportVectorEnv(b, scenario="random")
+        env.reset(seed=0)
+        env.step(np.zeros((b, 5), np.float32))
+        sizes.append(tracemalloc.get_traced_memory()[0])
+        tracemalloc.stop()
+        del env
+    return [{"benchmark": "vector env memory per sub-environment", "batch": batch,
+             "kib": (sizes[1] - sizes[0]) / batch / 1024}]
+
+
+_FIRST_STEP = """
+import time
+start = time.perf_counter()
+import gymnasium as gym
+import dbb_gym
+env = gym.make(dbb_gym.ENV_ID, scenario="static")
+env.reset(seed=0)
+env.step(env.action_space.sample())
+print(time.perf_counter() - start)
+"""
+
+
+def compile_times() -> list[dict[str, Any]]:
+    """Seconds from a fresh process's ``import dbb_gym`` to its first env step.
+
+    Twice, in subprocesses: with an empty numba cache (the kernel compiles) and with the
+    cache that run left (what every later process pays).
+    """
+    import os
+    import subprocess
+    import sys
+    import tempfile
+
+    rows = []
+    with tempfile.TemporaryDirectory() as cache:
+        env = {**os.environ, "NUMBA_CACHE_DIR": cache}
+        for label in ("cold numba cache (compiles)", "warm numba cache"):
+            out = subprocess.run([sys.executable, "-c", _FIRST_STEP], env=env, check=True,
+                                 capture_output=True, text=True)
+            rows.append({"benchmark": f"import + first env step, {label}", "batch": 1,
+                         "seconds": float(out.stdout.strip().splitlines()[-1])})
     return rows
 
 
@@ -127,7 +222,8 @@ def env_step_rates(steps: int = 300, repeats: int = 3) -> list[dict[str, Any]]:
 
 def run_benchmarks(repeats: int = 5) -> list[dict[str, Any]]:
     """All benchmarks, as rows of a table."""
-    return physics_step_rates(repeats=repeats) + qp_times() + env_step_rates()
+    return (compile_times() + physics_step_rates(repeats=repeats) + physics_node_scaling()
+            + memory_per_env() + qp_times() + env_step_rates())
 
 
 def _cell(value: Any) -> str:
@@ -144,3 +240,31 @@ def format_rows(rows: list[dict[str, Any]]) -> str:
         cells = [_cell(row.get(k, "")) for k in keys]
         lines.append("| " + " | ".join(cells) + " |")
     return "\n".join(lines)
+
+
+def plot_throughput(rows: list[dict[str, Any]], path: Path) -> Path:
+    """Env-steps/s against the batch size B, one line per benchmark measured at several B."""
+    require("matplotlib", "viz", "the bench plot")
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    series: dict[str, list[tuple[int, float]]] = {}
+    for row in rows:
+        if "env_steps_per_s" in row:
+            series.setdefault(row["benchmark"], []).append((row["batch"], row["env_steps_per_s"]))
+    fig, ax = plt.subplots(figsize=(7, 4.5))
+    for label, points in series.items():
+        if len(points) > 1:
+            b, rate = zip(*sorted(points), strict=True)
+            ax.plot(b, rate, marker="o", label=label)
+    ax.set(xscale="log", yscale="log", xlabel="batch size B", ylabel="env-steps / s",
+           title="dbb-gym bench: throughput against B")
+    ax.grid(True, which="both", alpha=0.3)
+    ax.legend(fontsize=8)
+    fig.tight_layout()
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(path, dpi=120)
+    plt.close(fig)
+    return path

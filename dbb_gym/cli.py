@@ -121,12 +121,14 @@ def _gif(args: argparse.Namespace) -> int:
 
 
 def _bench(args: argparse.Namespace) -> int:
-    from dbb_gym.bench import format_rows, run_benchmarks
+    from dbb_gym.bench import format_rows, plot_throughput, run_benchmarks
 
     rows = run_benchmarks(repeats=args.repeats)
     print(format_rows(rows))
     if args.json:
         Path(args.json).write_text(json.dumps(rows, indent=2))
+    if args.plot:
+        print(f"wrote {plot_throughput(rows, Path(args.plot))}")
     return 0
 
 
@@ -183,6 +185,7 @@ def build_parser() -> argparse.ArgumentParser:
     p = sub.add_parser("bench", help="benchmark the hot paths")
     p.add_argument("--repeats", type=int, default=5)
     p.add_argument("--json", metavar="FILE", help="also write the rows as JSON")
+    p.add_argument("--plot", metavar="FILE", help="also plot throughput against B (PNG)")
     p.set_defaults(func=_bench)
     return parser
 

@@ -1,19 +1,25 @@
 """Every face replays its recorded reference rollout (tests/reference_rollouts.py).
 
-The reference was recorded on the commit before the engine restructure. Every rollout is
-bit-identical to it, except the shielded ``"grippers"``-mode ones: their eq. (9) map is
-now computed in closed form (``dbb_gym.model.dbb.gripper_map``) instead of probed with six
-evaluations of eq. (9), which moves its last bits (measured: 4.4e-15 relative at most over
-the 40 steps); those are compared to 1e-12.
+History of the reference file, so that a difference is never explained away:
+
+1. Recorded on the commit before the engine restructure (issue 11, ``4cd5930``); the
+   restructured engine replayed it bit-identically except the shielded ``"grippers"``-mode
+   runs (closed-form eq. (9) map instead of six probing evaluations: at most 4.4e-15
+   relative over the 40 steps).
+2. Re-recorded with the per-environment physics layout (issue 12): the sheet's state is
+   ``(B, n, 3)`` and its spring dot products are summed x + y + z in both backends (an
+   einsum's order depends on its SIMD path), which moved the last bits (at most 1.7e-14
+   relative over the unshielded and most shielded rollouts; the shielded PettingZoo
+   rollout crossed a degenerate QP active set and moved by 1e-3). The compiled and numpy
+   physics give the same bits (``tests/test_sheet.py``), so the reference holds for both.
+
+Every rollout must replay it bit for bit.
 """
 
 import numpy as np
 import pytest
 
 from tests.reference_rollouts import PATH, record_all
-
-CLOSED_FORM_MAP = ("single-grippers-shield", "vector-grippers-shield", "parallel-shield",
-                   "shared-shield")
 
 
 @pytest.fixture(scope="module")
@@ -25,14 +31,7 @@ def test_rollouts_match_the_reference(replayed: dict[str, np.ndarray]) -> None:
     reference = np.load(PATH)
     missing = sorted(set(reference.files) - set(replayed))
     assert not missing, f"keys no longer produced: {missing[:10]}"
-    exact, close = [], []
-    for key in reference.files:
-        old, new = reference[key], replayed[key]
-        assert old.shape == new.shape, key
-        if key.split(":")[0] in CLOSED_FORM_MAP:
-            if not np.allclose(new, old, rtol=1e-12, atol=1e-12, equal_nan=True):
-                close.append(key)
-        elif not np.array_equal(new, old, equal_nan=True):
-            exact.append(key)
-    assert not exact, f"{len(exact)} arrays not bit-identical, e.g. {exact[:10]}"
-    assert not close, f"{len(close)} arrays differ beyond 1e-12, e.g. {close[:10]}"
+    differ = [key for key in reference.files
+              if reference[key].shape != replayed[key].shape
+              or not np.array_equal(replayed[key], reference[key], equal_nan=True)]
+    assert not differ, f"{len(differ)} arrays not bit-identical, e.g. {differ[:10]}"

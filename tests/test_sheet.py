@@ -4,6 +4,7 @@ import numpy as np
 import pytest
 
 from dbb_gym.model.configurations import PAPER_SHEET
+from dbb_gym.sim import kernels
 from dbb_gym.sim.sheet import GraspLayout, SheetConfig, SheetSim, settled_rest_state
 
 
@@ -150,3 +151,49 @@ def test_nan_inputs_raise():
         sim.step(np.zeros((4, 2)))
     with pytest.raises(ValueError, match="positions must be finite"):
         sim.reset(positions=np.array([[np.nan, 0.0]]))
+
+
+COMPILED_CASES = [
+    (SheetConfig(), "corners"),
+    (SheetConfig(shear=False), "corners"),  # sags onto the floor: the contact branch
+    (SheetConfig(stiffness=200.0, bending=True, air_drag=0.02), "paper_three"),
+    (SheetConfig(size=(0.40, 0.55), grid=(5, 7), stiffness=10.0, damping=0.05,
+                 nodal_mass=0.005, gripper_height=0.5), "paper_five"),
+]
+
+
+@pytest.mark.skipif(not kernels.AVAILABLE, reason="numba is not installed")
+@pytest.mark.parametrize(("config", "layout"), COMPILED_CASES)
+def test_compiled_physics_is_bit_identical_to_the_numpy_reference(config, layout):
+    grasp = getattr(GraspLayout, layout)(config)
+    sims = [SheetSim(config, grasp, num_envs=3, backend=b) for b in ("numpy", "numba")]
+    rng = np.random.default_rng(7)
+    positions, yaws = rng.uniform(-2, 2, (3, 2)), rng.uniform(-1, 1, 3)
+    for sim in sims:
+        sim.reset(positions, yaws)
+    for step in range(25):
+        acc = rng.uniform(-3.0, 3.0, (3, grasp.num_grippers, 2))
+        for sim in sims:
+            sim.step(acc)
+        if step == 10:  # a partial reset in the middle
+            for sim in sims:
+                sim.reset(positions, yaws, env_mask=np.array([False, True, False]))
+    ref, fast = (sim.get_state() for sim in sims)
+    for key in ref:
+        np.testing.assert_array_equal(fast[key], ref[key], err_msg=key)
+    np.testing.assert_array_equal(sims[1].grasp_forces, sims[0].grasp_forces)
+    assert sims[1].backend == "numba" and sims[0].backend == "numpy"
+
+
+def test_physics_backend_is_checked():
+    with pytest.raises(ValueError, match="backend"):
+        SheetSim(PAPER_SHEET, GraspLayout.corners(PAPER_SHEET), backend="fortran")
+
+
+def test_bench_rows_are_measured():
+    from dbb_gym.bench import format_rows, physics_step_rates
+
+    rows = physics_step_rates(batch_sizes=(1, 2), repeats=1)
+    assert {row["batch"] for row in rows} == {1, 2}
+    assert all(row["env_steps_per_s"] > 0 for row in rows)
+    assert "physics step" in format_rows(rows)

@@ -27,6 +27,7 @@ import scipy.sparse as sp
 from numpy.typing import NDArray
 
 from dbb_gym import _validation as check
+from dbb_gym.sim import kernels
 
 GRAVITY = 9.81  # m/s^2
 
@@ -255,6 +256,9 @@ class SheetTopology:
         return float(np.max(np.asarray(abs(lap).sum(axis=1))))  # Gershgorin
 
 
+PHYSICS_BACKENDS = ("auto", "numba", "numpy")
+
+
 def stable_substep(config: SheetConfig, topology: SheetTopology) -> float:
     """Largest stable substep of semi-implicit Euler for this sheet, times the safety.
 
@@ -287,6 +291,9 @@ class SheetSim:
         initial_state: ``"settled"`` (default) starts every env from the cached hanging
             equilibrium; ``"flat"`` from the flat, unstretched sheet at the grippers'
             height (used to compute that equilibrium).
+        backend: ``"numba"`` (the compiled kernel, :mod:`dbb_gym.sim.kernels`),
+            ``"numpy"`` (the reference path) or ``"auto"`` (numba when installed); both
+            give bit-identical states.
     """
 
     def __init__(
@@ -297,6 +304,7 @@ class SheetSim:
         control_dt: float = 0.05,
         max_speed: float = 50.0,
         initial_state: str = "settled",
+        backend: str = "auto",
     ) -> None:
         if initial_state not in ("settled", "flat"):
             raise ValueError(f"initial_state must be 'settled' or 'flat', got {initial_state!r}")
@@ -311,12 +319,20 @@ class SheetSim:
         self.num_substeps = max(1, math.ceil(self.control_dt / h_stable))
         self.substep = self.control_dt / self.num_substeps
         self._grasp_nodes = np.asarray(grasp.nodes, dtype=np.intp)
+        if backend not in PHYSICS_BACKENDS:
+            raise ValueError(f"backend must be one of {PHYSICS_BACKENDS}, got {backend!r}")
+        if backend == "numba" and not kernels.AVAILABLE:
+            raise ValueError("backend='numba' needs numba (pip install numba) and "
+                             "DBB_GYM_PHYSICS unset")
+        self.backend = "numba" if backend == "auto" and kernels.AVAILABLE else \
+            ("numpy" if backend == "auto" else backend)
         n, b, g = config.num_nodes, self.num_envs, grasp.num_grippers
-        self._x = np.zeros((n, b, 3))
-        self._v = np.zeros((n, b, 3))
-        self._gp = np.zeros((g, b, 2))
-        self._gv = np.zeros((g, b, 2))
-        self._grasp_force = np.zeros((g, b, 3))
+        # State contiguous per environment: (B, n, 3) nodes, (B, N, 2) grippers.
+        self._x = np.zeros((b, n, 3))
+        self._v = np.zeros((b, n, 3))
+        self._gp = np.zeros((b, g, 2))
+        self._gv = np.zeros((b, g, 2))
+        self._grasp_force = np.zeros((b, g, 3))
         self.time = np.zeros(b)
         self.diverged = np.zeros(b, dtype=bool)
         self._flat_start = initial_state == "flat"
@@ -335,31 +351,31 @@ class SheetSim:
 
     @property
     def nodes(self) -> NDArray[np.float64]:
-        """Node positions (m), view of shape ``(B, n, 3)``."""
-        return self._x.swapaxes(0, 1)
+        """Node positions (m), ``(B, n, 3)`` (the live state: do not write)."""
+        return self._x
 
     @property
     def node_velocities(self) -> NDArray[np.float64]:
-        """Node velocities (m/s), view of shape ``(B, n, 3)``."""
-        return self._v.swapaxes(0, 1)
+        """Node velocities (m/s), ``(B, n, 3)``."""
+        return self._v
 
     @property
     def gripper_positions(self) -> NDArray[np.float64]:
-        """Planar gripper positions (m), view of shape ``(B, N, 2)``."""
-        return self._gp.swapaxes(0, 1)
+        """Planar gripper positions (m), ``(B, N, 2)``."""
+        return self._gp
 
     @property
     def gripper_velocities(self) -> NDArray[np.float64]:
-        """Planar gripper velocities (m/s), view of shape ``(B, N, 2)``."""
-        return self._gv.swapaxes(0, 1)
+        """Planar gripper velocities (m/s), ``(B, N, 2)``."""
+        return self._gv
 
     @property
     def grasp_forces(self) -> NDArray[np.float64]:
-        """Force (N) each gripper applies to its node, view of shape ``(B, N, 3)``.
+        """Force (N) each gripper applies to its node, ``(B, N, 3)``.
 
         Balances the springs and gravity at the last substep (the node's inertia excluded).
         """
-        return self._grasp_force.swapaxes(0, 1)
+        return self._grasp_force
 
     def get_state(self) -> dict[str, NDArray[np.float64]]:
         """Copy of the full dynamic state (batch-first arrays)."""
@@ -374,10 +390,10 @@ class SheetSim:
 
     def set_state(self, state: dict[str, NDArray[np.float64]]) -> None:
         """Restore a state produced by :meth:`get_state` (same B, n, N)."""
-        self._x[...] = np.swapaxes(state["nodes"], 0, 1)
-        self._v[...] = np.swapaxes(state["node_velocities"], 0, 1)
-        self._gp[...] = np.swapaxes(state["gripper_positions"], 0, 1)
-        self._gv[...] = np.swapaxes(state["gripper_velocities"], 0, 1)
+        self._x[...] = state["nodes"]
+        self._v[...] = state["node_velocities"]
+        self._gp[...] = state["gripper_positions"]
+        self._gv[...] = state["gripper_velocities"]
         self.time[...] = state["time"]
         self.diverged[...] = state["diverged"]
 
@@ -410,13 +426,13 @@ class SheetSim:
         cos, sin = np.cos(yaw[mask]), np.sin(yaw[mask])
         x = rest[:, None, 0] * cos - rest[:, None, 1] * sin + pos[mask, 0]
         y = rest[:, None, 0] * sin + rest[:, None, 1] * cos + pos[mask, 1]
-        self._x[:, mask, 0] = x
-        self._x[:, mask, 1] = y
-        self._x[:, mask, 2] = rest[:, None, 2]
-        self._v[:, mask] = 0.0
-        self._gp[:, mask] = self._x[self._grasp_nodes][:, mask, :2]
-        self._gv[:, mask] = 0.0
-        self._grasp_force[:, mask] = 0.0
+        self._x[mask, :, 0] = x.T
+        self._x[mask, :, 1] = y.T
+        self._x[mask, :, 2] = rest[None, :, 2]
+        self._v[mask] = 0.0
+        self._gp[mask] = self._x[mask][:, self._grasp_nodes, :2]
+        self._gv[mask] = 0.0
+        self._grasp_force[mask] = 0.0
         self.time[mask] = 0.0
         self.diverged[mask] = False
 
@@ -431,30 +447,47 @@ class SheetSim:
             their last reset): a non-finite state or a node faster than ``max_speed``.
         """
         b, g = self.num_envs, self.num_grippers
-        acc = check.finite_array("gripper_accelerations", gripper_accelerations, (b, g, 2))
-        acc = np.ascontiguousarray(acc.swapaxes(0, 1))  # (N, B, 2)
+        acc = np.ascontiguousarray(
+            check.finite_array("gripper_accelerations", gripper_accelerations, (b, g, 2)))
         with np.errstate(invalid="ignore", over="ignore", divide="ignore"):
-            for _ in range(self.num_substeps):
-                self._substep(acc)
-            speed2 = np.einsum("nbk,nbk->b", self._v, self._v)
-            bad = ~np.isfinite(speed2) | (np.max(np.einsum("nbk,nbk->nb", self._v, self._v),
-                                                  axis=0) > self.max_speed**2)
+            if self.backend == "numba":
+                self._advance_compiled(acc)
+            else:
+                for _ in range(self.num_substeps):
+                    self._substep(acc)
+            speed2 = np.einsum("bnk,bnk->bn", self._v, self._v)
+            bad = ~np.all(np.isfinite(speed2), axis=1) | (np.max(speed2, axis=1)
+                                                           > self.max_speed**2)
         self.diverged |= bad
         self.time += self.control_dt
         return self.diverged.copy()
 
+    def _advance_compiled(self, acc: NDArray[np.float64]) -> None:
+        """All substeps of one control period in the compiled kernel (bit-identical)."""
+        top, cfg, inc = self.topology, self.config, self.topology.incidence
+        kernels.advance(self._x, self._v, self._gp, self._gv, self._grasp_force, acc,
+                        top.first, top.second, top.rest_length, top.stiffness, top.damping,
+                        inc.indptr, inc.indices, inc.data, self._grasp_nodes, self.substep,
+                        self.num_substeps, cfg.nodal_mass, cfg.gravity, cfg.air_drag,
+                        cfg.gripper_height, cfg.floor)
+
     def _forces(self) -> NDArray[np.float64]:
-        """Spring, damper, gravity and drag forces on every node, ``(n, B, 3)``."""
+        """Spring, damper, gravity and drag forces on every node, ``(B, n, 3)``."""
         top, x, v = self.topology, self._x, self._v
-        delta = x[top.second] - x[top.first]  # (S, B, 3)
-        length = np.sqrt(np.einsum("sbk,sbk->sb", delta, delta))
+        delta = x[:, top.second] - x[:, top.first]  # (B, S, 3)
+        # Dot products written out, summed x + y + z: the compiled kernel does the same
+        # operations in the same order (an einsum's order depends on its SIMD path).
+        length = np.sqrt(delta[..., 0] * delta[..., 0] + delta[..., 1] * delta[..., 1]
+                         + delta[..., 2] * delta[..., 2])
         unit = delta / np.maximum(length, 1e-12)[..., None]
-        rel_vel = v[top.second] - v[top.first]
-        tension = top.stiffness[:, None] * (length - top.rest_length[:, None])
-        tension += top.damping[:, None] * np.einsum("sbk,sbk->sb", rel_vel, unit)
+        rel_vel = v[:, top.second] - v[:, top.first]
+        tension = top.stiffness * (length - top.rest_length)
+        tension += top.damping * (rel_vel[..., 0] * unit[..., 0] + rel_vel[..., 1] * unit[..., 1]
+                                  + rel_vel[..., 2] * unit[..., 2])
         pull = tension[..., None] * unit  # force on `first`, towards `second`
-        s, b = pull.shape[0], self.num_envs
-        force = (top.incidence @ pull.reshape(s, 3 * b)).reshape(-1, b, 3)
+        b, s = pull.shape[:2]
+        by_spring = np.ascontiguousarray(pull.transpose(1, 0, 2)).reshape(s, 3 * b)
+        force = (top.incidence @ by_spring).reshape(-1, b, 3).transpose(1, 0, 2)
         force[..., 2] -= self.config.nodal_mass * self.config.gravity
         if self.config.air_drag > 0.0:
             force -= self.config.air_drag * v
@@ -463,15 +496,15 @@ class SheetSim:
     def _substep(self, acc: NDArray[np.float64]) -> None:
         h, cfg, grasp = self.substep, self.config, self._grasp_nodes
         force = self._forces()
-        self._grasp_force[...] = -force[grasp]
+        self._grasp_force[...] = -force[:, grasp]
         self._v += (h / cfg.nodal_mass) * force
         self._x += h * self._v
         self._gp += h * self._gv + (0.5 * h * h) * acc
         self._gv += h * acc
-        self._x[grasp, :, :2] = self._gp
-        self._x[grasp, :, 2] = cfg.gripper_height
-        self._v[grasp, :, :2] = self._gv
-        self._v[grasp, :, 2] = 0.0
+        self._x[:, grasp, :2] = self._gp
+        self._x[:, grasp, 2] = cfg.gripper_height
+        self._v[:, grasp, :2] = self._gv
+        self._v[:, grasp, 2] = 0.0
         if cfg.floor:
             below = self._x[..., 2] < 0.0
             if below.any():

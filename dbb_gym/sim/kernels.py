@@ -1,0 +1,107 @@
+"""The sheet's control period as one compiled kernel (numba), environment by environment.
+
+:func:`advance` runs every substep of :meth:`dbb_gym.sim.sheet.SheetSim.step` for B
+environments whose state is stored contiguously per environment, with no Python loop and
+no temporaries larger than one sheet. It performs the same floating-point operations in
+the same order as the numpy reference path (``SheetSim(backend="numpy")``): the spring
+forces are gathered through the incidence matrix's CSR rows exactly as scipy's sparse
+product does, so both paths give bit-identical states (``tests/test_sheet.py``).
+
+numba is optional at run time: without it (or with ``DBB_GYM_PHYSICS=numpy``) the sheet
+uses the numpy path. Compiled code is cached on disk (``cache=True``): a process pays the
+compilation (a few seconds, reported by ``dbb-gym bench``) once per installation.
+"""
+
+from __future__ import annotations
+
+import importlib.util
+import os
+from typing import Any
+
+import numpy as np
+
+AVAILABLE = importlib.util.find_spec("numba") is not None and \
+    os.environ.get("DBB_GYM_PHYSICS", "").lower() != "numpy"
+
+
+def _not_compiled(*args: Any, **kwargs: Any) -> Any:
+    """Stand-in for numba's decorator: without numba the kernel is never called."""
+    return lambda func: func
+
+
+if AVAILABLE:
+    from numba import njit
+else:
+    njit = _not_compiled
+
+
+@njit(cache=True)
+def advance(x, v, gp, gv, grasp_force, acc, first, second, rest_length, stiffness,
+            damping, indptr, indices, signs, grasp, h, num_substeps, mass, gravity,
+            air_drag, gripper_height, floor):
+    """Advance B sheets by ``num_substeps`` semi-implicit Euler substeps, in place.
+
+    Shapes: x, v ``(B, n, 3)``; gp, gv, acc ``(B, N, 2)``; grasp_force ``(B, N, 3)``;
+    first, second, rest_length, stiffness, damping ``(S,)``; indptr, indices, signs: the
+    ``(n, S)`` incidence matrix in CSR form; grasp ``(N,)`` grasped node indices.
+    """
+    num_envs, n = x.shape[0], x.shape[1]
+    s_count = first.shape[0]
+    pull = np.empty((s_count, 3))
+    force = np.empty((n, 3))
+    step_gp = 0.5 * h * h
+    inv_mass = h / mass
+    weight = mass * gravity
+    for b in range(num_envs):
+        xb, vb = x[b], v[b]
+        for _ in range(num_substeps):
+            for s in range(s_count):
+                i, j = first[s], second[s]
+                dx = xb[j, 0] - xb[i, 0]
+                dy = xb[j, 1] - xb[i, 1]
+                dz = xb[j, 2] - xb[i, 2]
+                length = np.sqrt(dx * dx + dy * dy + dz * dz)
+                scale = max(length, 1e-12)
+                ux, uy, uz = dx / scale, dy / scale, dz / scale
+                rel = ((vb[j, 0] - vb[i, 0]) * ux + (vb[j, 1] - vb[i, 1]) * uy
+                       + (vb[j, 2] - vb[i, 2]) * uz)
+                tension = stiffness[s] * (length - rest_length[s])
+                tension = tension + damping[s] * rel
+                pull[s, 0] = tension * ux
+                pull[s, 1] = tension * uy
+                pull[s, 2] = tension * uz
+            for node in range(n):  # the incidence product, row by row as scipy does it
+                fx = fy = fz = 0.0
+                for k in range(indptr[node], indptr[node + 1]):
+                    sign, s = signs[k], indices[k]
+                    fx += sign * pull[s, 0]
+                    fy += sign * pull[s, 1]
+                    fz += sign * pull[s, 2]
+                force[node, 0] = fx
+                force[node, 1] = fy
+                force[node, 2] = fz - weight
+                if air_drag > 0.0:
+                    for c in range(3):
+                        force[node, c] -= air_drag * vb[node, c]
+            for g in range(grasp.shape[0]):
+                for c in range(3):
+                    grasp_force[b, g, c] = -force[grasp[g], c]
+            for node in range(n):
+                for c in range(3):
+                    vb[node, c] += inv_mass * force[node, c]
+                    xb[node, c] += h * vb[node, c]
+            for g in range(grasp.shape[0]):
+                node = grasp[g]
+                for c in range(2):
+                    gp[b, g, c] += h * gv[b, g, c] + step_gp * acc[b, g, c]
+                    gv[b, g, c] += h * acc[b, g, c]
+                    xb[node, c] = gp[b, g, c]
+                    vb[node, c] = gv[b, g, c]
+                xb[node, 2] = gripper_height
+                vb[node, 2] = 0.0
+            if floor:
+                for node in range(n):
+                    if xb[node, 2] < 0.0:
+                        xb[node, 2] = 0.0
+                        if vb[node, 2] < 0.0:
+                            vb[node, 2] = 0.0
