@@ -53,15 +53,15 @@ def _add(J: Any, R: Any, d: Any, iq: int) -> None:
 
 
 @njit(cache=True)
-def _drop(J: Any, R: Any, iq: int, l: int) -> None:
-    """Remove active row l (of iq): shift R's columns, restore triangularity."""
+def _drop(J: Any, R: Any, iq: int, leaving: int) -> None:
+    """Remove active row ``leaving`` (of iq): shift R's columns, restore triangularity."""
     n = J.shape[0]
-    for col in range(l, iq - 1):
+    for col in range(leaving, iq - 1):
         for k in range(n):
             R[k, col] = R[k, col + 1]
     for k in range(n):
         R[k, iq - 1] = 0.0
-    for k in range(l, iq - 1):
+    for k in range(leaving, iq - 1):
         c, s, h = _givens(R[k, k], R[k + 1, k])
         R[k, k], R[k + 1, k] = h, 0.0
         for col in range(k + 1, iq - 1):
