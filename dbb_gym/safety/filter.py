@@ -53,9 +53,11 @@ from dbb_gym import _validation as check
 from dbb_gym.model.bbox import DBBState
 from dbb_gym.model.dbb import DBBModel, rotation_2d
 from dbb_gym.model.virtual_points import face_points
+from dbb_gym.safety import dense_qp
 from dbb_gym.safety.cbf import CBF_FORMS, ClassK, cbf_rows
 
 STATUSES = ("optimal", "relaxed", "fallback")
+QP_BACKENDS = ("osqp", "active-set")
 _FEASIBILITY_TOL = 1e-5  # accepted row violation after a solve (normalised units)
 _ACTIVE_TOL = 1e-4  # a row within this of its bound counts as active
 _LIMIT_ROWS = 8  # d'' (3), theta'' (1), world c'' (2), d''_xy for the d' bound (2)
@@ -124,6 +126,9 @@ class FilterConfig:
             ``d'' <= -2 omega_d d' + omega_d^2 (d^max - d)``, which brake the deformation
             before the limit instead of within one horizon; ``None``: eq. (34) (the
             paper). Not in the paper: the environments' shield sets it (docs/safety.md).
+        backend: the QP solver: ``"osqp"`` (the paper's; set up once, updated and
+            warm-started) or ``"active-set"`` (:mod:`dbb_gym.safety.dense_qp`, exact, for
+            these small dense QPs); both agree to 1e-6.
         staged_relaxation: when the hard QP is infeasible, first relax only the limit
             rows, keeping the CBF rows hard, and relax those too only if that fails;
             ``False``: one relaxed QP with slacks on both (the presets, whose paper
@@ -146,8 +151,10 @@ class FilterConfig:
     recovery_rate: float | None = None
     dims_barrier_rate: float | None = None
     staged_relaxation: bool = False
+    backend: str = "osqp"
 
     def __post_init__(self) -> None:
+        check.one_of("backend", self.backend, QP_BACKENDS)
         check.positive("alpha", self.alpha)
         if self.braking is not None:
             check.positive("braking", self.braking)
@@ -219,6 +226,21 @@ class _Workspace:
         return np.asarray(result.x, dtype=np.float64)
 
 
+class _DenseWorkspace:
+    """The same QP solved exactly by the dense active-set method (no state to keep)."""
+
+    def __init__(self, p_diag: NDArray[np.float64], num_rows: int) -> None:
+        self.p_diag = np.asarray(p_diag, dtype=np.float64)
+
+    def solve(self, q: NDArray[np.float64], A: NDArray[np.float64], lo: NDArray[np.float64],
+              hi: NDArray[np.float64]) -> NDArray[np.float64] | None:
+        return dense_qp.solve(self.p_diag, q, A, lo, hi)
+
+
+_WORKSPACES: dict[str, type[_Workspace] | type[_DenseWorkspace]] = {
+    "osqp": _Workspace, "active-set": _DenseWorkspace}
+
+
 class CBFQPFilter:
     """Safety filter: the closest input to u_n that satisfies the CBF and limit rows.
 
@@ -235,7 +257,7 @@ class CBFQPFilter:
         self.model = model
         self.config = config or FilterConfig()
         self.points = face_points(self.config.num_points, self.config.box_dims)
-        self._workspaces: list[tuple[_Workspace, ...]] = []
+        self._workspaces: list[tuple[_Workspace | _DenseWorkspace, ...]] = []
         J_ext = model.extended_matrix
         self._limit_matrix = np.zeros((_LIMIT_ROWS, 5))
         self._limit_matrix[:4] = J_ext[:4]  # d'' (3 rows), theta'' (1 row)
@@ -250,7 +272,7 @@ class CBFQPFilter:
         """Number L of virtual points."""
         return int(self.points.shape[0])
 
-    def _new_workspaces(self) -> tuple[_Workspace, ...]:
+    def _new_workspaces(self) -> tuple[_Workspace | _DenseWorkspace, ...]:
         """The hard QP's workspace, the relaxed QP's, and (staged) the limit-relaxed QP's.
 
         Each stage has its own: an infeasible solve leaves OSQP's step size adapted to the
@@ -258,16 +280,17 @@ class CBFQPFilter:
         iteration limit.
         """
         cfg = self.config
+        workspace = _WORKSPACES[cfg.backend]
         w = 2.0 * np.asarray(cfg.weights)
-        hard = _Workspace(w, cfg.working_set + _LIMIT_ROWS + 5)
+        hard = workspace(w, cfg.working_set + _LIMIT_ROWS + 5)
         p_relaxed, m_relaxed = np.r_[w, cfg.slack_penalty, cfg.slack_penalty], \
             cfg.working_set + 2 * _LIMIT_ROWS + 5 + 2
-        relaxed = _Workspace(p_relaxed, m_relaxed)
+        relaxed = workspace(p_relaxed, m_relaxed)
         if not cfg.staged_relaxation:
             return hard, relaxed
-        return hard, relaxed, _Workspace(p_relaxed, m_relaxed)
+        return hard, relaxed, workspace(p_relaxed, m_relaxed)
 
-    def _workspace(self, k: int) -> tuple[_Workspace, ...]:
+    def _workspace(self, k: int) -> tuple[_Workspace | _DenseWorkspace, ...]:
         while len(self._workspaces) <= k:
             self._workspaces.append(self._new_workspaces())
         return self._workspaces[k]
@@ -465,7 +488,7 @@ class CBFQPFilter:
                     and np.all(lim_val >= lo) and np.all(lim_val <= hi))
 
     def _screened(
-        self, ws: _Workspace, a: NDArray[np.float64], b: NDArray[np.float64],
+        self, ws: _Workspace | _DenseWorkspace, a: NDArray[np.float64], b: NDArray[np.float64],
         norm: NDArray[np.float64], A_lim: NDArray[np.float64], lo: NDArray[np.float64],
         hi: NDArray[np.float64], u_nominal: NDArray[np.float64], relax: str | None,
         max_rounds: int = 8,
