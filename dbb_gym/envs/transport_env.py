@@ -84,8 +84,7 @@ class DeformableTransportEnv(RenderingMixin, gym.Env):
     Terminated on success (``|e_c|``, ``max |e_d,xy|``, ``|e_theta|`` within
     ``success_tolerance`` for ``hold_time`` s) and, if ``terminate_on_collision``, on a
     step with cost 1. Truncated at the scenario's duration (or after ``max_episode_steps``,
-    if sooner), or when the simulation
-    diverges (``info["sim_diverged"] = True``).
+    if sooner), or when the simulation diverges (``info["sim_diverged"] = True``).
 
     ## Info
 
