@@ -50,3 +50,71 @@ def test_active_set_backend_equals_osqp_along_adversarial_rollouts(seed):
 def test_backend_is_validated():
     with pytest.raises(ValueError, match="backend"):
         FilterConfig(backend="cvxpy")
+
+
+def test_compiled_active_set_path_equals_its_numpy_logic(monkeypatch):
+    """The compiled rows + QP logic give the numpy path's answers (same dense solver)."""
+    import dbb_gym.safety.filter as filter_module
+    from dbb_gym.sim import kernels
+
+    if not kernels.AVAILABLE:
+        pytest.skip("numba is not installed")
+    env = CBFSafetyFilter(gym.make(ENV_ID, scenario=RandomScenarioGenerator(difficulty=1.0)),
+                          timing=False)
+    task = env.task
+    policy = ObstacleSeekingPolicy(env, seed=4)
+    obs, _ = env.reset(seed=4)
+    dense = CBFQPFilter(task.model, replace(env.shield.filter.config, backend="active-set"))
+    statuses: Counter[str] = Counter()
+    for _ in range(300):
+        action = policy.predict(obs)[0]
+        snap, core = task.snapshot, task.core
+        pos, vel = snap.obstacles
+        args = (core.state, pos, vel, shield_distances(task),
+                task.check_actions(action) * task.scale, core.dt, snap.sensed)
+        u_fast, (r_fast,) = dense(*args)
+        monkeypatch.setattr(filter_module.kernels, "AVAILABLE", False)
+        u_ref, (r_ref,) = dense(*args)
+        monkeypatch.setattr(filter_module.kernels, "AVAILABLE", True)
+        assert (r_fast.status, r_fast.active) == (r_ref.status, r_ref.active)
+        np.testing.assert_allclose(u_fast, u_ref, atol=1e-9)
+        assert r_fast.slack == pytest.approx(r_ref.slack, abs=1e-9)
+        statuses[r_ref.status] += 1
+        obs, *_ = env.step(action)
+    assert statuses["optimal"] > 0
+
+
+def test_compiled_path_equals_numpy_logic_on_hard_instances(monkeypatch):
+    """Random boxes squeezed, fast and close to (or inside) obstacles: relaxed and
+    fallback answers too."""
+    import dbb_gym.safety.filter as filter_module
+    from dbb_gym.model.bbox import DBBState
+    from dbb_gym.sim import kernels
+
+    if not kernels.AVAILABLE:
+        pytest.skip("numba is not installed")
+    env = CBFSafetyFilter(gym.make(ENV_ID, scenario="static"), timing=False)
+    dense = CBFQPFilter(env.task.model, replace(env.shield.filter.config, backend="active-set"))
+    rng = np.random.default_rng(11)
+    statuses: Counter[str] = Counter()
+    for _ in range(300):
+        state = DBBState(
+            center=np.array([[0.0, 0.0, 1.2]]), dims=np.array([[2.0, 3.0, 0.95]])
+            * rng.uniform(0.7, 1.35, (1, 3)), yaw=rng.uniform(-3, 3, 1),
+            center_rate=rng.normal(size=(1, 3)) * 0.3, dims_rate=rng.normal(size=(1, 3)) * 0.1,
+            yaw_rate=rng.normal(size=1) * 0.5)
+        k = int(rng.integers(1, 4))
+        angle = rng.uniform(0, 2 * np.pi, k)
+        radius = rng.uniform(1.0, 4.0, k)
+        pos = np.c_[radius * np.cos(angle), radius * np.sin(angle), np.full(k, 1.2)][None]
+        vel = rng.normal(size=(1, k, 3)) * 0.3
+        D = rng.uniform(0.5, 1.2, (1, k))
+        u_n = rng.uniform(-1, 1, (1, 5))
+        u_fast, (r_fast,) = dense(state, pos, vel, D, u_n, 0.05)
+        monkeypatch.setattr(filter_module.kernels, "AVAILABLE", False)
+        u_ref, (r_ref,) = dense(state, pos, vel, D, u_n, 0.05)
+        monkeypatch.setattr(filter_module.kernels, "AVAILABLE", True)
+        assert r_fast.status == r_ref.status
+        np.testing.assert_allclose(u_fast, u_ref, atol=1e-7)
+        statuses[r_ref.status] += 1
+    assert statuses["relaxed"] > 10 and statuses["optimal"] > 10, statuses

@@ -53,8 +53,9 @@ from dbb_gym import _validation as check
 from dbb_gym.model.bbox import DBBState
 from dbb_gym.model.dbb import DBBModel, rotation_2d
 from dbb_gym.model.virtual_points import face_points
-from dbb_gym.safety import dense_qp
+from dbb_gym.safety import compiled_filter, compiled_rows, dense_qp
 from dbb_gym.safety.cbf import CBF_FORMS, ClassK, cbf_rows
+from dbb_gym.sim import kernels
 
 STATUSES = ("optimal", "relaxed", "fallback")
 QP_BACKENDS = ("osqp", "active-set")
@@ -435,6 +436,9 @@ class CBFQPFilter:
         ``q``, ``qd`` and ``D`` hold the sensed obstacles only.
         """
         start = time.perf_counter()
+        if self.config.backend == "active-set" and kernels.AVAILABLE:
+            return self._solve_compiled(center, dims, yaw, center_rate, dims_rate, yaw_rate,
+                                        q, qd, D, u_nominal, dt, start)
         a, b, _ = self.constraint_rows(center, dims, yaw, center_rate, dims_rate, yaw_rate,
                                        q, qd, D)
         norm = np.sqrt(np.einsum("ij,ij->i", a, a))
@@ -476,6 +480,35 @@ class CBFQPFilter:
         active += int(np.sum((lim_val <= lo + _ACTIVE_TOL) | (lim_val >= hi - _ACTIVE_TOL)))
         result = FilterResult(status, slack, float(np.linalg.norm(u - u_nominal)), active,
                               time.perf_counter() - start, cbf_slack)
+        return u, result
+
+    def _solve_compiled(
+        self, center: NDArray[np.float64], dims: NDArray[np.float64], yaw: float,
+        center_rate: NDArray[np.float64], dims_rate: NDArray[np.float64], yaw_rate: float,
+        q: NDArray[np.float64], qd: NDArray[np.float64], D: NDArray[np.float64],
+        u_nominal: NDArray[np.float64], dt: float, start: float,
+    ) -> tuple[NDArray[np.float64], FilterResult]:
+        """:meth:`solve` with the rows and the QP logic compiled (``backend="active-set"``)."""
+        cfg = self.config
+        f64 = lambda x: np.ascontiguousarray(x, dtype=np.float64)  # noqa: E731
+        K = q.shape[0]
+        if K:
+            a, b, _ = compiled_rows.constraint_rows(
+                f64(center), f64(dims), float(yaw), f64(center_rate), f64(dims_rate),
+                float(yaw_rate), self.points, self.model.interaction_matrix, f64(q), f64(qd),
+                f64(D).reshape(-1), float(cfg.braking or cfg.alpha), cfg.form == "exact",
+                cfg.class_k.kind == "cubic", float(cfg.class_k.gain),
+                float(cfg.recovery_rate or 0.0))
+        else:
+            a, b = np.zeros((0, 5)), np.zeros(0)
+        A_lim, lo, hi = self.limit_rows(dims, yaw, center_rate, dims_rate, yaw_rate, dt)
+        braking = self.braking_input(yaw, center_rate, dims_rate, yaw_rate, dt)
+        u, code, slack, cbf_slack, active = compiled_filter.filter_rows(
+            a, b, A_lim, lo, hi, f64(u_nominal), self._bound, 2.0 * np.asarray(cfg.weights),
+            float(cfg.slack_penalty), cfg.working_set, cfg.staged_relaxation, braking,
+            _FEASIBILITY_TOL, _ACTIVE_TOL)
+        result = FilterResult(STATUSES[code], float(slack), float(np.linalg.norm(u - u_nominal)),
+                              int(active), time.perf_counter() - start, float(cbf_slack))
         return u, result
 
     # ------------------------------------------------------------------ internals

@@ -1,0 +1,201 @@
+"""The filter's per-environment QP logic in one compiled function (numba).
+
+:func:`filter_rows` is :meth:`~dbb_gym.safety.filter.CBFQPFilter.solve` after the rows are
+built: normalise and prune the CBF rows, accept u_n when it is feasible, else solve the
+screened hard QP, then (staged) the limit-relaxed and the fully relaxed QPs, else brake —
+with the dense active-set solver (:mod:`dbb_gym.safety.dense_qp`) and the same
+tolerances, so that its answers are those of the numpy path with ``backend="active-set"``
+(``tests/test_compiled_filter.py``).
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+import numpy as np
+
+from dbb_gym.safety.dense_qp import SOLVED, solve_dense
+from dbb_gym.sim.kernels import njit
+
+OPTIMAL, RELAXED, FALLBACK = 0, 1, 2
+_HARD, _LIMITS, _ALL = 0, 1, 2
+
+
+@njit(cache=True)
+def _assemble(a: Any, b: Any, norm: Any, working: Any, count: int, A_lim: Any, lo: Any,
+              hi: Any, n: int, K: int, bound: Any, hold_cbf_slack: bool
+              ) -> tuple[Any, Any, Any]:
+    """The QP's rows: as ``CBFQPFilter._assemble`` (working set, limits, box, slacks)."""
+    M = A_lim.shape[0]
+    relax = n == 7
+    m = K + (2 * M if relax else M) + 5 + (2 if relax else 0)
+    A = np.zeros((m, n))
+    low, high = np.full(m, -np.inf), np.full(m, np.inf)
+    for i in range(count):
+        k = working[i]
+        A[i, :5] = a[k]
+        high[i] = b[k]
+        if relax:
+            A[i, 5] = -1.0 / norm[k]
+    if relax:
+        for i in range(M):
+            A[K + i, :5], A[K + i, 6], low[K + i] = A_lim[i], 1.0, lo[i]
+            A[K + M + i, :5], A[K + M + i, 6], high[K + M + i] = A_lim[i], -1.0, hi[i]
+        row = K + 2 * M
+    else:
+        for i in range(M):
+            A[K + i, :5], low[K + i], high[K + i] = A_lim[i], lo[i], hi[i]
+        row = K + M
+    for i in range(5):
+        A[row + i, i] = 1.0
+        low[row + i], high[row + i] = -bound[i], bound[i]
+    if relax:
+        A[row + 5, 5] = A[row + 6, 6] = 1.0
+        low[row + 5] = low[row + 6] = 0.0
+        if hold_cbf_slack:
+            high[row + 5] = 0.0
+    return A, low, high
+
+
+@njit(cache=True)
+def _screened(a: Any, b: Any, norm: Any, A_lim: Any, lo: Any, hi: Any, u_n: Any, bound: Any,
+              w: Any, slack_penalty: float, K: int, stage: int, feas_tol: float,
+              active_tol: float) -> tuple[Any, bool]:
+    """The QP over all rows with a working set of K CBF rows (``CBFQPFilter._screened``)."""
+    n = 5 if stage == _HARD else 7
+    p = np.empty(n)
+    p[:5] = w
+    if n == 7:
+        p[5] = p[6] = slack_penalty
+    q = np.zeros(n)
+    q[:5] = -w * u_n
+    r = a.shape[0]
+    margin = b - a @ u_n if r > 0 else np.empty(0)
+    order = np.argsort(margin)
+    count = min(K, r)
+    working = np.empty(K, np.int64)
+    working[:count] = order[:count]
+    for _ in range(8):
+        A, low, high = _assemble(a, b, norm, working, count, A_lim, lo, hi, n, K, bound,
+                                 stage == _LIMITS)
+        x, status = solve_dense(p, q, A, low, high)
+        if status != SOLVED:
+            return x, False
+        u = x[:5]
+        for i in range(5):
+            if abs(u[i]) > bound[i] + feas_tol:
+                return x, False
+        if stage == _HARD:
+            lim_val = A_lim @ u
+            for i in range(lim_val.shape[0]):
+                if lim_val[i] < lo[i] - feas_tol or lim_val[i] > hi[i] + feas_tol:
+                    return x, False
+        if r == 0:
+            return x, True
+        violation = a @ u - b
+        if stage == _ALL:
+            violation = violation - x[5] / norm
+        worst = -np.inf
+        for i in range(r):
+            worst = max(worst, violation[i])
+        if worst <= feas_tol:
+            return x, True
+        # Keep the working rows still (nearly) active, then the most violated others.
+        in_set = np.zeros(r, np.bool_)
+        kept = 0
+        new = np.empty(K, np.int64)
+        for i in range(count):
+            k = working[i]
+            if violation[k] > -active_tol:
+                new[kept] = k
+                in_set[k] = True
+                kept += 1
+        by_violation = np.argsort(-violation)
+        for k in by_violation:
+            if kept == K:
+                break
+            if not in_set[k]:
+                new[kept] = k
+                in_set[k] = True
+                kept += 1
+        working, count = new, kept
+    return np.zeros(n), False
+
+
+@njit(cache=True)
+def filter_rows(a_raw: Any, b_raw: Any, A_lim: Any, lo: Any, hi: Any, u_n: Any,
+                bound: Any, w: Any, slack_penalty: float, K: int, staged: bool,
+                braking: Any, feas_tol: float, active_tol: float
+                ) -> tuple[Any, int, float, float, int]:
+    """``(u, status, slack, cbf_slack, active)`` for one environment's rows."""
+    norm_all = np.sqrt(np.sum(a_raw * a_raw, axis=1))
+    stuck = 0.0
+    keep = np.zeros(a_raw.shape[0], np.bool_)
+    for i in range(a_raw.shape[0]):
+        if norm_all[i] < 1e-9:
+            stuck = max(stuck, -b_raw[i])
+        else:
+            row_reach = 0.0
+            for j in range(5):
+                row_reach += abs(a_raw[i, j] / norm_all[i]) * bound[j]
+            keep[i] = row_reach > b_raw[i] / norm_all[i]
+    idx = np.flatnonzero(keep)
+    a = np.empty((idx.shape[0], 5))
+    b = np.empty(idx.shape[0])
+    norm = np.empty(idx.shape[0])
+    for i in range(idx.shape[0]):
+        k = idx[i]
+        norm[i] = norm_all[k]
+        a[i] = a_raw[k] / norm_all[k]
+        b[i] = b_raw[k] / norm_all[k]
+    u = u_n.copy()
+    solved = False
+    if staged or stuck <= feas_tol:
+        feasible = True
+        for j in range(5):
+            feasible &= abs(u_n[j]) <= bound[j]
+        lim_val = A_lim @ u_n
+        for i in range(lim_val.shape[0]):
+            feasible &= lo[i] <= lim_val[i] <= hi[i]
+        if a.shape[0] > 0:
+            values = a @ u_n
+            for i in range(values.shape[0]):
+                feasible &= values[i] <= b[i]
+        if feasible:
+            solved = True
+        else:
+            x, solved = _screened(a, b, norm, A_lim, lo, hi, u_n, bound, w, slack_penalty, K,
+                                  _HARD, feas_tol, active_tol)
+            if solved:
+                u = x[:5].copy()
+    status = OPTIMAL
+    slack = stuck if staged else 0.0
+    cbf_slack = 0.0
+    if not solved:
+        status = RELAXED
+        ok, stage = False, _ALL
+        x = np.zeros(7)
+        if staged:
+            x, ok = _screened(a, b, norm, A_lim, lo, hi, u_n, bound, w, slack_penalty, K,
+                              _LIMITS, feas_tol, active_tol)
+            stage = _LIMITS if ok else _ALL
+        if not ok:
+            x, ok = _screened(a, b, norm, A_lim, lo, hi, u_n, bound, w, slack_penalty, K,
+                              _ALL, feas_tol, active_tol)
+        if not ok:
+            status = FALLBACK
+            u = braking.copy()
+        else:
+            u = x[:5].copy()
+            slack = max(max(x[5], x[6], 0.0), stuck)
+            cbf_slack = max(x[5] if stage == _ALL else 0.0, stuck)
+    if status == OPTIMAL and stuck > feas_tol:
+        status, cbf_slack = RELAXED, stuck
+    active = 0
+    if a.shape[0] > 0:
+        active += int(np.sum(a @ u >= b - active_tol))
+    lim_val = A_lim @ u
+    for i in range(lim_val.shape[0]):
+        if lim_val[i] <= lo[i] + active_tol or lim_val[i] >= hi[i] - active_tol:
+            active += 1
+    return u, status, slack, cbf_slack, active
