@@ -14,6 +14,7 @@ from typing import Any
 
 import numpy as np
 
+from dbb_gym.safety.compiled_rows import constraint_rows
 from dbb_gym.safety.dense_qp import SOLVED, solve_dense
 from dbb_gym.sim.kernels import njit
 
@@ -199,3 +200,89 @@ def filter_rows(a_raw: Any, b_raw: Any, A_lim: Any, lo: Any, hi: Any, u_n: Any,
         if lim_val[i] <= lo[i] + active_tol or lim_val[i] >= hi[i] - active_tol:
             active += 1
     return u, status, slack, cbf_slack, active
+
+
+@njit(cache=True)
+def limit_rows(limit_matrix: Any, dims: Any, yaw: float, center_rate: Any, dims_rate: Any,
+               yaw_rate: float, h: float, dims_min: Any, dims_max: Any, yaw_rate_max: float,
+               center_speed_max: float, dims_rate_max: float, dims_barrier_rate: float
+               ) -> tuple[Any, Any, Any]:
+    """``CBFQPFilter.limit_rows`` (eqs. 34-35 with the frame fix); a rate <= 0 means none."""
+    A = limit_matrix.copy()
+    c, s = np.cos(yaw), np.sin(yaw)
+    A[4, 3], A[4, 4], A[5, 3], A[5, 4] = c, -s, s, c
+    M = A.shape[0]
+    lo, hi = np.full(M, -np.inf), np.full(M, np.inf)
+    w = dims_barrier_rate
+    for i in range(3):
+        if w <= 0.0:  # eq. (34): d + d' h + d'' h^2 / 2 within the limits
+            drift = 2.0 * (dims[i] / h**2 + dims_rate[i] / h)
+            lo[i] = 2.0 * dims_min[i] / h**2 - drift
+            hi[i] = 2.0 * dims_max[i] / h**2 - drift
+        else:
+            lo[i] = -2.0 * w * dims_rate[i] - w * w * (dims[i] - dims_min[i])
+            hi[i] = -2.0 * w * dims_rate[i] + w * w * (dims_max[i] - dims[i])
+    lo[3], hi[3] = (-yaw_rate_max - yaw_rate) / h, (yaw_rate_max - yaw_rate) / h
+    for i in range(2):
+        lo[4 + i] = (-center_speed_max - center_rate[i]) / h
+        hi[4 + i] = (center_speed_max - center_rate[i]) / h
+        if dims_rate_max > 0.0:
+            lo[6 + i] = (-dims_rate_max - dims_rate[i]) / h
+            hi[6 + i] = (dims_rate_max - dims_rate[i]) / h
+    return A, lo, hi
+
+
+@njit(cache=True)
+def braking_input(yaw: float, center_rate: Any, dims_rate: Any, yaw_rate: float, h: float,
+                  j32: float, bound: Any) -> Any:
+    """``CBFQPFilter.braking_input``: decelerate d_x, d_y, theta and c within h."""
+    u = np.empty(5)
+    u[0], u[1] = -dims_rate[0] / h, -dims_rate[1] / h
+    u[2] = -yaw_rate / (h * j32) if abs(j32) > 1e-6 else -yaw_rate / h
+    c, s = np.cos(yaw), np.sin(yaw)
+    vx, vy = -center_rate[0] / h, -center_rate[1] / h
+    u[3], u[4] = c * vx + s * vy, -s * vx + c * vy
+    for i in range(5):
+        u[i] = min(max(u[i], -bound[i]), bound[i])
+    return u
+
+
+@njit(cache=True)
+def filter_batch(center: Any, dims: Any, yaw: Any, center_rate: Any, dims_rate: Any,
+                 yaw_rate: Any, q: Any, qd: Any, D: Any, sensed: Any, u_n: Any, points: Any,
+                 J: Any, limit_matrix: Any, h: float, dims_min: Any, dims_max: Any,
+                 yaw_rate_max: float, center_speed_max: float, dims_rate_max: float,
+                 dims_barrier_rate: float, alpha: float, exact: bool, cubic: bool,
+                 gain: float, recovery_rate: float, bound: Any, w: Any, slack_penalty: float,
+                 K: int, staged: bool, feas_tol: float, active_tol: float
+                 ) -> tuple[Any, Any, Any, Any, Any]:
+    """The whole filter for B environments in one call: rows, limits, QPs, fallback.
+
+    Returns ``u (B, 5)`` and per environment the status code, slack, CBF slack and the
+    number of active rows.
+    """
+    B = center.shape[0]
+    u_out = np.empty((B, 5))
+    status = np.empty(B, np.int64)
+    slack, cbf_slack = np.empty(B), np.empty(B)
+    active = np.empty(B, np.int64)
+    for e in range(B):
+        sel = np.flatnonzero(sensed[e])
+        qe, qde, De = q[e][sel], qd[e][sel], D[e][sel]
+        if sel.shape[0] > 0:
+            a, b, _ = constraint_rows(center[e], dims[e], yaw[e], center_rate[e], dims_rate[e],
+                                      yaw_rate[e], points, J, qe, qde, De, alpha, exact,
+                                      cubic, gain, recovery_rate)
+        else:
+            a, b = np.zeros((0, 5)), np.zeros(0)
+        A_lim, lo, hi = limit_rows(limit_matrix, dims[e], yaw[e], center_rate[e],
+                                   dims_rate[e], yaw_rate[e], h, dims_min, dims_max,
+                                   yaw_rate_max, center_speed_max, dims_rate_max,
+                                   dims_barrier_rate)
+        braking = braking_input(yaw[e], center_rate[e], dims_rate[e], yaw_rate[e], h,
+                                J[3, 2], bound)
+        u, status[e], slack[e], cbf_slack[e], active[e] = filter_rows(
+            a, b, A_lim, lo, hi, u_n[e], bound, w, slack_penalty, K, staged, braking,
+            feas_tol, active_tol)
+        u_out[e] = u
+    return u_out, status, slack, cbf_slack, active

@@ -347,6 +347,8 @@ class CBFQPFilter:
         D = np.broadcast_to(check.finite_array("safety_distances", safety_distances), (b, k))
         mask = np.ones((b, k), bool) if sensed is None else np.asarray(sensed, bool)
         dt = check.positive("dt", dt)
+        if self.config.backend == "active-set" and kernels.AVAILABLE:
+            return self._filter_batch(state, q, qd, D, mask, u_n, dt)
         u_out = np.empty((b, 5))
         results = []
         for e in range(b):
@@ -481,6 +483,35 @@ class CBFQPFilter:
         result = FilterResult(status, slack, float(np.linalg.norm(u - u_nominal)), active,
                               time.perf_counter() - start, cbf_slack)
         return u, result
+
+    def _filter_batch(
+        self, state: DBBState, q: NDArray[np.float64], qd: NDArray[np.float64],
+        D: NDArray[np.float64], sensed: NDArray[np.bool_], u_n: NDArray[np.float64], dt: float,
+    ) -> tuple[NDArray[np.float64], list[FilterResult]]:
+        """:meth:`__call__` for every environment in one compiled call (``"active-set"``).
+
+        Each environment's ``solve_time`` is its share of the batch's time.
+        """
+        start = time.perf_counter()
+        cfg, lim = self.config, self.config.limits
+        f64 = lambda x: np.ascontiguousarray(x, dtype=np.float64)  # noqa: E731
+        u, codes, slack, cbf_slack, active = compiled_filter.filter_batch(
+            f64(state.center), f64(state.dims), f64(state.yaw), f64(state.center_rate),
+            f64(state.dims_rate), f64(state.yaw_rate), f64(q), f64(qd), f64(D),
+            np.ascontiguousarray(sensed), f64(u_n), self.points, self.model.interaction_matrix,
+            self._limit_matrix, float(cfg.limit_horizon or dt), f64(lim.dims_min),
+            f64(lim.dims_max), float(lim.yaw_rate_max), float(lim.center_speed_max),
+            float(lim.dims_rate_max or 0.0), float(cfg.dims_barrier_rate or 0.0),
+            float(cfg.braking or cfg.alpha), cfg.form == "exact", cfg.class_k.kind == "cubic",
+            float(cfg.class_k.gain), float(cfg.recovery_rate or 0.0), self._bound,
+            2.0 * np.asarray(cfg.weights), float(cfg.slack_penalty), cfg.working_set,
+            cfg.staged_relaxation, _FEASIBILITY_TOL, _ACTIVE_TOL)
+        share = (time.perf_counter() - start) / max(len(codes), 1)
+        results = [FilterResult(STATUSES[int(c)], float(s), float(np.linalg.norm(ui - un)),
+                                int(n), share, float(cs))
+                   for c, s, ui, un, n, cs in zip(codes, slack, u, u_n, active, cbf_slack,
+                                                  strict=True)]
+        return u, results
 
     def _solve_compiled(
         self, center: NDArray[np.float64], dims: NDArray[np.float64], yaw: float,
