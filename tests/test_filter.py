@@ -141,7 +141,7 @@ def test_contradicting_limits_are_relaxed():
 
 
 def test_solver_failure_falls_back_to_braking(monkeypatch):
-    filt = CBFQPFilter(MODEL)
+    filt = CBFQPFilter(MODEL, FilterConfig(backend="osqp"))  # its workspaces can be broken
     for workspace in filt._workspace(0):
         monkeypatch.setattr(workspace, "solve", lambda *args: None)
     state = box_state(center_rate=(0.4, 0.0, 0.0), dims_rate=(0.1, 0, 0), yaw_rate=0.2)

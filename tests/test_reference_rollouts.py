@@ -12,6 +12,8 @@ History of the reference file, so that a difference is never explained away:
    relative over the unshielded and most shielded rollouts; the shielded PettingZoo
    rollout crossed a degenerate QP active set and moved by 1e-3). The compiled and numpy
    physics give the same bits (``tests/test_sheet.py``), so the reference holds for both.
+3. Re-recorded when the filter's default QP backend became the exact active-set solver
+   (``FilterConfig.backend="auto"``): the shielded rollouts moved by OSQP's tolerance.
 
 Every rollout must replay it bit for bit.
 """

@@ -58,7 +58,7 @@ from dbb_gym.safety.cbf import CBF_FORMS, ClassK, cbf_rows
 from dbb_gym.sim import kernels
 
 STATUSES = ("optimal", "relaxed", "fallback")
-QP_BACKENDS = ("osqp", "active-set")
+QP_BACKENDS = ("auto", "osqp", "active-set")
 _FEASIBILITY_TOL = 1e-5  # accepted row violation after a solve (normalised units)
 _ACTIVE_TOL = 1e-4  # a row within this of its bound counts as active
 _LIMIT_ROWS = 8  # d'' (3), theta'' (1), world c'' (2), d''_xy for the d' bound (2)
@@ -128,8 +128,11 @@ class FilterConfig:
             before the limit instead of within one horizon; ``None``: eq. (34) (the
             paper). Not in the paper: the environments' shield sets it (docs/safety.md).
         backend: the QP solver: ``"osqp"`` (the paper's; set up once, updated and
-            warm-started) or ``"active-set"`` (:mod:`dbb_gym.safety.dense_qp`, exact, for
-            these small dense QPs); both agree to 1e-6.
+            warm-started), ``"active-set"`` (:mod:`dbb_gym.safety.dense_qp`, exact, for
+            these small dense QPs; with numba the rows and the QP logic of all B
+            environments run compiled in one call) or ``"auto"`` (the default:
+            ``"active-set"`` when numba is installed, else ``"osqp"``). Both agree to 1e-6
+            (``tests/test_filter_backends.py``).
         staged_relaxation: when the hard QP is infeasible, first relax only the limit
             rows, keeping the CBF rows hard, and relax those too only if that fails;
             ``False``: one relaxed QP with slacks on both (the presets, whose paper
@@ -152,7 +155,7 @@ class FilterConfig:
     recovery_rate: float | None = None
     dims_barrier_rate: float | None = None
     staged_relaxation: bool = False
-    backend: str = "osqp"
+    backend: str = "auto"
 
     def __post_init__(self) -> None:
         check.one_of("backend", self.backend, QP_BACKENDS)
@@ -257,6 +260,10 @@ class CBFQPFilter:
     def __init__(self, model: DBBModel, config: FilterConfig | None = None) -> None:
         self.model = model
         self.config = config or FilterConfig()
+        backend = self.config.backend
+        if backend == "auto":
+            backend = "active-set" if kernels.AVAILABLE else "osqp"
+        self.backend = backend  # the one used
         self.points = face_points(self.config.num_points, self.config.box_dims)
         self._workspaces: list[tuple[_Workspace | _DenseWorkspace, ...]] = []
         J_ext = model.extended_matrix
@@ -281,7 +288,7 @@ class CBFQPFilter:
         iteration limit.
         """
         cfg = self.config
-        workspace = _WORKSPACES[cfg.backend]
+        workspace = _WORKSPACES[self.backend]
         w = 2.0 * np.asarray(cfg.weights)
         hard = workspace(w, cfg.working_set + _LIMIT_ROWS + 5)
         p_relaxed, m_relaxed = np.r_[w, cfg.slack_penalty, cfg.slack_penalty], \
@@ -347,7 +354,7 @@ class CBFQPFilter:
         D = np.broadcast_to(check.finite_array("safety_distances", safety_distances), (b, k))
         mask = np.ones((b, k), bool) if sensed is None else np.asarray(sensed, bool)
         dt = check.positive("dt", dt)
-        if self.config.backend == "active-set" and kernels.AVAILABLE:
+        if self.backend == "active-set" and kernels.AVAILABLE:
             return self._filter_batch(state, q, qd, D, mask, u_n, dt)
         u_out = np.empty((b, 5))
         results = []
@@ -438,7 +445,7 @@ class CBFQPFilter:
         ``q``, ``qd`` and ``D`` hold the sensed obstacles only.
         """
         start = time.perf_counter()
-        if self.config.backend == "active-set" and kernels.AVAILABLE:
+        if self.backend == "active-set" and kernels.AVAILABLE:
             return self._solve_compiled(center, dims, yaw, center_rate, dims_rate, yaw_rate,
                                         q, qd, D, u_nominal, dt, start)
         a, b, _ = self.constraint_rows(center, dims, yaw, center_rate, dims_rate, yaw_rate,

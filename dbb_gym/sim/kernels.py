@@ -20,8 +20,10 @@ from typing import Any
 
 import numpy as np
 
-AVAILABLE = importlib.util.find_spec("numba") is not None and \
-    os.environ.get("DBB_GYM_PHYSICS", "").lower() != "numpy"
+#: numba is installed: the compiled kernels (physics, filter) can run.
+AVAILABLE = importlib.util.find_spec("numba") is not None
+#: ``SheetSim(backend="auto")`` uses the kernel unless ``DBB_GYM_PHYSICS=numpy``.
+PHYSICS_COMPILED = AVAILABLE and os.environ.get("DBB_GYM_PHYSICS", "").lower() != "numpy"
 
 
 def _not_compiled(*args: Any, **kwargs: Any) -> Any:

@@ -322,10 +322,10 @@ class SheetSim:
         if backend not in PHYSICS_BACKENDS:
             raise ValueError(f"backend must be one of {PHYSICS_BACKENDS}, got {backend!r}")
         if backend == "numba" and not kernels.AVAILABLE:
-            raise ValueError("backend='numba' needs numba (pip install numba) and "
-                             "DBB_GYM_PHYSICS unset")
-        self.backend = "numba" if backend == "auto" and kernels.AVAILABLE else \
-            ("numpy" if backend == "auto" else backend)
+            raise ValueError("backend='numba' needs numba (pip install numba)")
+        if backend == "auto":
+            backend = "numba" if kernels.PHYSICS_COMPILED else "numpy"
+        self.backend = backend
         n, b, g = config.num_nodes, self.num_envs, grasp.num_grippers
         # State contiguous per environment: (B, n, 3) nodes, (B, N, 2) grippers.
         self._x = np.zeros((b, n, 3))
