@@ -177,6 +177,56 @@ def qp_times(duration: float = 150.0) -> list[dict[str, Any]]:
     return rows
 
 
+def filter_times(obstacle_counts: tuple[int, ...] = (1, 3, 6, 12, 24), instances: int = 200,
+                 repeats: int = 3) -> list[dict[str, Any]]:
+    """The environments' filter per env-step, each backend, with K obstacles in range.
+
+    Box states from a random-action episode of the paper's sheet (L = 488 virtual points);
+    K obstacles drawn around the box within the sensing range, all sensed; random nominal
+    inputs within the action box. Median over repeats of the mean time per call.
+    """
+    from dataclasses import replace
+
+    import gymnasium as gym
+
+    import dbb_gym
+    from dbb_gym.engine.shield import filter_config
+    from dbb_gym.safety.filter import CBFQPFilter
+
+    env = gym.make(dbb_gym.ENV_ID, scenario="static")
+    task = env.unwrapped.task
+    rng = np.random.default_rng(0)
+    env.reset(seed=0)
+    states = []
+    for _ in range(instances):
+        env.step(rng.uniform(-0.3, 0.3, 5).astype(np.float32))
+        states.append(task.core.state)
+    config = filter_config(task)
+    rows = []
+    for k in obstacle_counts:
+        cases = []
+        for st in states:
+            angle, radius = rng.uniform(0, 2 * np.pi, k), rng.uniform(2.0, 4.0, k)
+            c = st.center[0]
+            pos = np.c_[c[0] + radius * np.cos(angle), c[1] + radius * np.sin(angle),
+                        np.full(k, 1.2)][None]
+            vel = rng.normal(size=(1, k, 3)) * 0.1
+            cases.append((st, pos, vel, np.full((1, k), 0.6),
+                          rng.uniform(-1, 1, (1, 5)) * task.scale, task.core.dt))
+        for backend in ("osqp", "active-set"):
+            shield = CBFQPFilter(task.model, replace(config, backend=backend))
+            shield(*cases[0])  # compile / set up outside the timing
+
+            def run(shield: CBFQPFilter = shield, cases: list[Any] = cases) -> None:
+                for case in cases:
+                    shield(*case)
+
+            rate = _median_rate(run, len(cases), repeats)
+            rows.append({"benchmark": f"filter per env-step ({backend}), {k} obstacles in range",
+                         "batch": 1, "median_ms": 1e3 / rate})
+    return rows
+
+
 def env_step_rates(steps: int = 300, repeats: int = 3) -> list[dict[str, Any]]:
     """Env-steps/s of ``dbb_gym/DeformableTransport-v0``, random scenario and actions.
 
@@ -202,13 +252,13 @@ def env_step_rates(steps: int = 300, repeats: int = 3) -> list[dict[str, Any]]:
 
         rows.append({"benchmark": label, "batch": 1,
                      "env_steps_per_s": _median_rate(run, steps, repeats)})
-    for b in (64, 256):
+    for b in (1, 16, 64, 256, 1024):
         for label, shield in (("vector env", False), ("vector env + shield", True)):
             venv = gym.make_vec(dbb_gym.ENV_ID, num_envs=b, vectorization_mode="vector_entry_point",
                                 scenario="random")
             venv = CBFSafetyVectorFilter(venv) if shield else venv
             venv.reset(seed=0)
-            n = max(10, steps // 10)
+            n = max(5, min(steps, 20_000 // b))
             acts = np.random.default_rng(0).uniform(-1, 1, (n, b, 5)).astype(np.float32)
 
             def run_vec(venv: Any = venv, acts: np.ndarray = acts) -> None:
@@ -223,7 +273,7 @@ def env_step_rates(steps: int = 300, repeats: int = 3) -> list[dict[str, Any]]:
 def run_benchmarks(repeats: int = 5) -> list[dict[str, Any]]:
     """All benchmarks, as rows of a table."""
     return (compile_times() + physics_step_rates(repeats=repeats) + physics_node_scaling()
-            + memory_per_env() + qp_times() + env_step_rates())
+            + memory_per_env() + qp_times() + filter_times() + env_step_rates())
 
 
 def _cell(value: Any) -> str:
