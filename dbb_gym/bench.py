@@ -194,7 +194,7 @@ def filter_times(obstacle_counts: tuple[int, ...] = (1, 3, 6, 12, 24), instances
     from dbb_gym.safety.filter import CBFQPFilter
 
     env = gym.make(dbb_gym.ENV_ID, scenario="static")
-    task = env.unwrapped.task
+    task: Any = env.unwrapped.task  # type: ignore[attr-defined]
     rng = np.random.default_rng(0)
     env.reset(seed=0)
     states = []
