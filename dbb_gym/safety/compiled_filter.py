@@ -1,11 +1,13 @@
-"""The filter's per-environment QP logic in one compiled function (numba).
+"""The CBF-QP filter of B environments in one compiled call (numba).
 
 :func:`filter_rows` is :meth:`~dbb_gym.safety.filter.CBFQPFilter.solve` after the rows are
 built: normalise and prune the CBF rows, accept u_n when it is feasible, else solve the
 screened hard QP, then (staged) the limit-relaxed and the fully relaxed QPs, else brake —
 with the dense active-set solver (:mod:`dbb_gym.safety.dense_qp`) and the same
-tolerances, so that its answers are those of the numpy path with ``backend="active-set"``
-(``tests/test_compiled_filter.py``).
+tolerances, so that its answers are those of the numpy path with ``backend="active-set"``.
+:func:`limit_rows` and :func:`braking_input` are the filter's methods of the same names;
+:func:`filter_batch` runs rows, limits and QP logic for every environment
+(``tests/test_filter_backends.py``).
 """
 
 from __future__ import annotations
