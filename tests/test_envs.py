@@ -105,6 +105,38 @@ def test_vector_env_matches_independent_envs(mode):
     assert pickle.loads(pickle.dumps(native)).num_envs == 3
 
 
+@pytest.mark.parametrize("mode", MODES)
+def test_batched_shield_on_random_sheets_matches_independent_shielded_envs(mode):
+    """Random material and grasp per sub-environment, one batch, one batched shield: each
+    sub-environment steps exactly as its own shielded single env."""
+    from dbb_gym.engine.generator import RandomScenarioGenerator
+
+    gen = RandomScenarioGenerator(difficulty=0.8, random_material=True, random_grasp=True)
+    kwargs = {"scenario": gen, "action_mode": mode, "max_episode_steps": 30}
+    native = CBFSafetyVectorFilter(gym.make_vec(ENV_ID, num_envs=3,
+                                                vectorization_mode="vector_entry_point",
+                                                **kwargs))
+    sync = SyncVectorEnv([lambda: CBFSafetyFilter(gym.make(ENV_ID, **kwargs))
+                          for _ in range(3)], autoreset_mode=AutoresetMode.SAME_STEP)
+    o1, _ = native.reset(seed=11)
+    o2, _ = sync.reset(seed=11)
+    np.testing.assert_array_equal(o1, o2)
+    task = native.unwrapped.task
+    assert len({(sc.sheet, sc.grasp) for sc in task.core.scenarios}) == 3
+    assert len({m.interaction_matrix.tobytes() for m in task.models}) == 3
+    rng = np.random.default_rng(1)
+    sheets = set()
+    for _ in range(70):  # two autoresets: new sheets mid-batch
+        a = rng.uniform(-1, 1, native.action_space.shape).astype(np.float32)
+        o1, r1, t1, u1, i1 = native.step(a)
+        o2, r2, t2, u2, i2 = sync.step(a)
+        np.testing.assert_array_equal(o1, o2)
+        np.testing.assert_allclose(r1, r2, rtol=0, atol=1e-12)
+        assert len(i1["cbf"]["status"]) == 3
+        sheets |= {(sc.sheet.stiffness, sc.grasp) for sc in task.core.scenarios}
+    assert len(sheets) >= 6
+
+
 def test_sb3_vec_env_adapter_and_batched_shield():
     native = gym.make_vec(ENV_ID, num_envs=4, vectorization_mode="vector_entry_point",
                           scenario="random", hold_time=0.05)
@@ -143,11 +175,6 @@ def test_bad_arguments_raise():
         gym.make(ENV_ID, scenario="nowhere")
     with pytest.raises(ValueError, match="unknown key"):
         gym.make(ENV_ID, scenario={"base": "static", "speed": 3})
-    with pytest.raises(ValueError, match="random_material and random_grasp need num_envs = 1"):
-        from dbb_gym.engine.generator import RandomScenarioGenerator
-
-        gym.make_vec(ENV_ID, num_envs=2, vectorization_mode="vector_entry_point",
-                     scenario=RandomScenarioGenerator(random_material=True))
 
 
 def test_info_keys_and_reward_terms():

@@ -151,3 +151,20 @@ def test_reward_weights_dict_works_on_the_shared_parameter_vec_env():
     venv.step_async(np.zeros((venv.num_envs, 2), np.float32))
     _, rewards, _, infos = venv.step_wait()
     assert rewards.shape == (venv.num_envs,) and "reward_progress" in infos[0]
+
+
+def test_shared_parameter_vec_env_batches_random_sheets():
+    """Domain randomisation keeps batching: every task draws its own material and grasp."""
+    from dbb_gym.engine.generator import RandomScenarioGenerator
+
+    gen = RandomScenarioGenerator(random_material=True, random_grasp=True)
+    venv = SharedParameterVecEnv(3, seed=0, shield=True, scenario=gen, max_episode_steps=15)
+    obs = venv.reset()
+    sheets = {(sc.sheet, sc.grasp) for sc in venv.task.core.scenarios}
+    assert len(sheets) == 3
+    policy = DecentralisedNominalPolicy(venv)
+    for _ in range(40):  # past two episode ends: new sheets drawn at the autoresets
+        obs, rewards, dones, infos = venv.step(policy.predict(obs)[0])
+        assert np.all(np.isfinite(obs)) and infos[0]["cbf"]["status"] in ("optimal", "relaxed")
+        sheets |= {(sc.sheet, sc.grasp) for sc in venv.task.core.scenarios}
+    assert len(sheets) >= 6

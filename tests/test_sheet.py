@@ -185,6 +185,50 @@ def test_compiled_physics_is_bit_identical_to_the_numpy_reference(config, layout
     assert sims[1].backend == "numba" and sims[0].backend == "numpy"
 
 
+BACKENDS = ["numpy", pytest.param("numba", marks=pytest.mark.skipif(
+    not kernels.AVAILABLE, reason="numba is not installed"))]
+
+
+@pytest.mark.parametrize("backend", BACKENDS)
+def test_each_environment_of_a_batch_may_have_its_own_material_and_grasp(backend):
+    """A batch of three different sheets steps each exactly as a single sim of it."""
+    base = PAPER_SHEET
+    soft = replace(base, stiffness=15.0, nodal_mass=0.03)
+    stiff = replace(base, stiffness=180.0, nodal_mass=0.02, damping=0.8)
+    shifted = GraspLayout.from_nodes((1, base.node_index(6, 1), base.node_index(5, 10),
+                                      base.node_index(0, 9)))
+    sheets = [(base, GraspLayout.corners(base)), (soft, shifted), (stiff, GraspLayout.corners(base))]
+    batch = SheetSim(base, GraspLayout.corners(base), num_envs=3, backend=backend)
+    for i, (config, grasp) in enumerate(sheets):
+        batch.assign(i, config, grasp)
+    assert len(set(batch.env_substeps.tolist())) == 3  # three substep counts
+    singles = [SheetSim(c, g, num_envs=1, backend=backend) for c, g in sheets]
+    rng = np.random.default_rng(3)
+    positions, yaws = rng.uniform(-2, 2, (3, 2)), rng.uniform(-1, 1, 3)
+    batch.reset(positions, yaws)
+    for i, sim in enumerate(singles):
+        sim.reset(positions[i:i + 1], yaws[i:i + 1])
+    for _ in range(20):
+        acc = rng.uniform(-2.0, 2.0, (3, 4, 2))
+        batch.step(acc)
+        for i, sim in enumerate(singles):
+            sim.step(acc[i:i + 1])
+    for i, sim in enumerate(singles):
+        np.testing.assert_array_equal(batch.nodes[i], sim.nodes[0])
+        np.testing.assert_array_equal(batch.gripper_positions[i], sim.gripper_positions[0])
+        np.testing.assert_array_equal(batch.grasp_forces[i], sim.grasp_forces[0])
+
+
+def test_assign_refuses_what_cannot_share_a_batch():
+    sim = SheetSim(PAPER_SHEET, GraspLayout.corners(PAPER_SHEET), num_envs=2)
+    with pytest.raises(ValueError, match=r"config.grid must equal"):
+        sim.assign(0, replace(PAPER_SHEET, grid=(5, 5)), GraspLayout.corners(PAPER_SHEET))
+    with pytest.raises(ValueError, match="grippers"):
+        sim.assign(0, PAPER_SHEET, GraspLayout.paper_three(PAPER_SHEET))
+    with pytest.raises(ValueError, match=r"env must lie in \[0, 1\]"):
+        sim.assign(2, PAPER_SHEET, GraspLayout.corners(PAPER_SHEET))
+
+
 def test_physics_backend_is_checked():
     with pytest.raises(ValueError, match="backend"):
         SheetSim(PAPER_SHEET, GraspLayout.corners(PAPER_SHEET), backend="fortran")

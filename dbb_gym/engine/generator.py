@@ -18,6 +18,7 @@ Duration: the time the paper's nominal translation loop needs for the distance (
 
 from __future__ import annotations
 
+import itertools
 from dataclasses import dataclass, replace
 
 import numpy as np
@@ -26,6 +27,7 @@ from dbb_gym import _validation as check
 from dbb_gym.control.nominal import Target
 from dbb_gym.scenarios import Scenario, preset
 from dbb_gym.sim.obstacles import Obstacle
+from dbb_gym.sim.sheet import GraspLayout, SheetConfig, grasp_reach
 
 
 @dataclass(frozen=True)
@@ -37,9 +39,9 @@ class RandomScenarioGenerator:
             and target changes all grow with it.
         base: preset whose sheet, gains and filter the tasks use.
         random_material: also draw stiffness in [15, 200] N/m and nodal mass within
-            +-30 % (single environments only: a vector env shares one simulator).
+            +-30 % (in a vector env each sub-environment draws its own).
         random_grasp: also draw the four grasp nodes, each up to two nodes along the edges
-            from its corner (checked against Proposition 1; single environments only).
+            from its corner (checked against Proposition 1).
     """
 
     difficulty: float = 0.5
@@ -60,16 +62,9 @@ class RandomScenarioGenerator:
                             nodal_mass=float(sheet.nodal_mass * rng.uniform(0.7, 1.3)))
         grasp = base.grasp
         if self.random_grasp:
-            nx, ny = sheet.grid
-            corners = [(0, 0, 1, 1), (nx - 1, 0, -1, 1), (nx - 1, ny - 1, -1, -1),
-                       (0, ny - 1, 1, -1)]
-            nodes = []
-            for ix, iy, sx, sy in corners:
-                along_x = bool(rng.integers(2))
-                shift = int(rng.integers(0, 3))
-                jx, jy = (ix + sx * shift, iy) if along_x else (ix, iy + sy * shift)
-                nodes.append(sheet.node_index(min(max(jx, 0), nx - 1), min(max(jy, 0), ny - 1)))
-            grasp = tuple(nodes)
+            options = self._grasp_options(sheet)
+            grasp = tuple(corner[int(rng.integers(2))][int(rng.integers(0, 3))]
+                          for corner in options)
         rest_dims = np.array([sheet.size[0], sheet.size[1], base.target.dims[2]])
         start_yaw = float(rng.uniform(-np.pi, np.pi))
         heading = rng.uniform(-np.pi, np.pi)
@@ -93,6 +88,28 @@ class RandomScenarioGenerator:
         return replace(base, name="random", sheet=sheet, grasp=grasp, start_position=(0.0, 0.0),
                        start_yaw=start_yaw, target=target, obstacles=tuple(obstacles),
                        duration=duration)
+
+    @staticmethod
+    def _grasp_options(sheet: SheetConfig) -> list[list[list[int]]]:
+        """For each corner, ``[along y, along x][shift]``: the node ``shift`` (0-2) nodes from it."""
+        nx, ny = sheet.grid
+        corners = [(0, 0, 1, 1), (nx - 1, 0, -1, 1), (nx - 1, ny - 1, -1, -1),
+                   (0, ny - 1, 1, -1)]
+        clamp = lambda j, n: min(max(j, 0), n - 1)  # noqa: E731
+        return [[[sheet.node_index(ix, clamp(iy + sy * k, ny)) for k in range(3)],
+                 [sheet.node_index(clamp(ix + sx * k, nx), iy) for k in range(3)]]
+                for ix, iy, sx, sy in corners]
+
+    def largest_reach(self) -> float:
+        """Largest rest distance (m) of a gripper from the grasp centroid over the layouts
+        this generator draws (the base grasp without ``random_grasp``)."""
+        base = preset(self.base)
+        if not self.random_grasp:
+            return grasp_reach(base.sheet, base.grasp_layout())
+        options = [sorted({n for axis in corner for n in axis})
+                   for corner in self._grasp_options(base.sheet)]
+        return max(grasp_reach(base.sheet, GraspLayout.from_nodes(nodes))
+                   for nodes in itertools.product(*options))
 
     @staticmethod
     def _obstacle(rng: np.random.Generator, start: np.ndarray, goal: np.ndarray,

@@ -24,15 +24,16 @@ from dbb_gym.model.bbox import BoundingBoxTracker, DBBState
 from dbb_gym.model.dbb import cross_z, gripper_accelerations, rotation_2d
 from dbb_gym.scenarios import Scenario
 from dbb_gym.sim.obstacles import ObstacleBatch
-from dbb_gym.sim.sheet import SheetSim
+from dbb_gym.sim.sheet import GraspLayout, SheetConfig, SheetSim
 
 
 class TransportCore:
     """B transport tasks on one kind of sheet, stepped at once.
 
-    Every environment may have its own start pose, target and obstacles (the
-    ``scenarios`` given to :meth:`reset`); the sheet, grasp layout, robots, rates and
-    control period are those of the template scenario and shared by all.
+    Every environment may have its own start pose, target, obstacles, sheet material and
+    grasp nodes (the ``scenarios`` given to :meth:`reset`); the sheet's geometry, the
+    number of grippers, the robots, rates and control period are those of the template
+    scenario and shared by all.
 
     Args:
         scenario: the template task (and every environment's task until reset otherwise).
@@ -61,9 +62,8 @@ class TransportCore:
         self.rngs = [np.random.default_rng(None if seed is None else seed + i)
                      for i in range(num_envs)]
         n = self.grasp.num_grippers
-        rest = scenario.sheet.rest_positions()[list(self.grasp.nodes), :2]
-        self._layout = rest - rest.mean(axis=0)
-        self._shape_projector = shape_projector(self._layout)
+        self._shape_projector = np.tile(_grasp_shape_projector(scenario.sheet, self.grasp),
+                                        (num_envs, 1, 1))  # (B, 2N, 2N)
         self.heading = np.zeros((num_envs, n))  # unicycle headings psi (rad)
         self._grippers_measured = np.zeros((num_envs, n, 2))
         self._state: DBBState | None = None
@@ -158,6 +158,10 @@ class TransportCore:
                                  f"got {len(scenarios)}")
             for i, sc in zip(chosen, scenarios, strict=True):
                 self._check_compatible(sc)
+                if sc.sheet != self.scenarios[i].sheet or sc.grasp != self.scenarios[i].grasp:
+                    grasp = sc.grasp_layout()
+                    self.sim.assign(int(i), sc.sheet, grasp)
+                    self._shape_projector[i] = _grasp_shape_projector(sc.sheet, grasp)
                 self.scenarios[i] = sc
         for i in chosen:
             sc = self.scenarios[i]
@@ -176,8 +180,10 @@ class TransportCore:
         return self._state
 
     def _check_compatible(self, sc: Scenario) -> None:
+        """Refuse a task that cannot share the simulator (the sheet's material and the grasp
+        nodes may differ: :meth:`dbb_gym.sim.sheet.SheetSim.assign` checks those)."""
         t = self.scenario
-        for name in ("sheet", "grasp", "robot", "control_dt", "yaw_method", "rate_source",
+        for name in ("robot", "control_dt", "yaw_method", "rate_source",
                      "rate_time_constant", "sensing_range"):
             if getattr(sc, name) != getattr(t, name):
                 raise ValueError(f"scenario.{name} must equal the batch's ({getattr(t, name)!r}) "
@@ -216,8 +222,8 @@ class TransportCore:
         v_bb = np.einsum("bji,bnj->bni", R, rel_v)
         v_bb -= cross_z(st.yaw_rate[:, None], p_bb)
         P = self._shape_projector
-        e = np.einsum("ij,bj->bi", P, p_bb.reshape(p_bb.shape[0], -1)).reshape(p_bb.shape)
-        e_dot = np.einsum("ij,bj->bi", P, v_bb.reshape(v_bb.shape[0], -1)).reshape(v_bb.shape)
+        e = np.einsum("bij,bj->bi", P, p_bb.reshape(p_bb.shape[0], -1)).reshape(p_bb.shape)
+        e_dot = np.einsum("bij,bj->bi", P, v_bb.reshape(v_bb.shape[0], -1)).reshape(v_bb.shape)
         corr_bb = -k * e - 2.0 * np.sqrt(k) * e_dot
         return np.einsum("bij,bnj->bni", R, corr_bb)
 
@@ -277,6 +283,12 @@ class TransportCore:
         v_point = np.stack([v * c - l_omega * s, v * s + l_omega * c], axis=-1)
         self.heading = self.heading + omega * self.dt
         return (v_point - self.sim.gripper_velocities) / self.dt
+
+
+def _grasp_shape_projector(sheet: SheetConfig, grasp: GraspLayout) -> NDArray[np.float64]:
+    """:func:`shape_projector` of a grasp layout's rest positions (centred)."""
+    rest = sheet.rest_positions()[list(grasp.nodes), :2]
+    return shape_projector(rest - rest.mean(axis=0))
 
 
 def shape_projector(layout: NDArray[np.float64]) -> NDArray[np.float64]:

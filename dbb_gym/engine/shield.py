@@ -131,15 +131,21 @@ class Shield:
         self.last_results: list[FilterResult] | None = None
 
     def _build(self) -> CBFQPFilter:
-        self._core = self.task.core  # the task builds a new plant only for a new sheet
         return CBFQPFilter(self.task.model, filter_config(self.task, **self.overrides))
 
     @property
     def filter(self) -> CBFQPFilter:
-        """The CBF-QP of the task's current sheet (rebuilt when a reset changed it)."""
-        if self.task.core is not self._core:  # random material or grasp drew a new sheet
-            self._filter = self._build()
+        """The task's CBF-QP (with random sheets, each environment's model is given per call)."""
         return self._filter
+
+    def _filter_batch(self, u_n: NDArray[np.float64]) -> tuple[NDArray[np.float64],
+                                                                list[FilterResult]]:
+        task = self.task
+        snap, core = task.snapshot, task.core
+        pos, vel = snap.obstacles
+        models = task.models if task.varies_sheet else None
+        return self.filter(core.state, pos, vel, shield_distances(task), u_n, core.dt,
+                           snap.sensed, models)
 
     def reset(self, env_indices: Any = None) -> None:
         """Forget the warm starts of some (default: all) environments (new episodes)."""
@@ -155,18 +161,14 @@ class Shield:
         to ``residual``.
         """
         task = self.task
-        snap, core = task.snapshot, task.core
-        pos, vel = snap.obstacles
-        D = shield_distances(task)
         if task.action_mode == "dbb":
-            u_n = actions * task.scale
-            u, results = self.filter(core.state, pos, vel, D, u_n, core.dt, snap.sensed)
+            u, results = self._filter_batch(actions * task.scale)
             return np.clip(u / task.scale, -1.0, 1.0), results
-        G, f = snap.gripper_map
+        G, f = task.snapshot.gripper_map
         a = actions * task.gripper_scale
         u_n = np.einsum("bij,bj->bi", np.linalg.pinv(G), a - f)
         u_n = np.clip(u_n, -task.scale, task.scale)
-        u, results = self.filter(core.state, pos, vel, D, u_n, core.dt, snap.sensed)
+        u, results = self._filter_batch(u_n)
         if self.residual == "drop":
             safe = np.einsum("bij,bj->bi", G, u) + f
         else:

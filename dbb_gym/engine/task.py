@@ -34,7 +34,7 @@ from dbb_gym.model.dbb import DBBModel
 from dbb_gym.model.identification import identify_model
 from dbb_gym.safety.filter import FilterConfig
 from dbb_gym.scenarios import PRESET_NAMES, Scenario, preset, scenario_from_dict
-from dbb_gym.sim.sheet import GraspLayout, SheetConfig
+from dbb_gym.sim.sheet import GraspLayout, SheetConfig, grasp_reach
 
 if TYPE_CHECKING:
     from dbb_gym.engine.shield import Shield
@@ -97,12 +97,9 @@ class TaskBatch:
         template, self.generator = resolve_scenario(config.scenario)
         if config.control_dt is not None:
             template = template.replace(control_dt=config.control_dt)
-        # Random material or grasp: each reset may draw a new sheet (a new plant).
+        # Random material or grasp: each reset may give an environment a new sheet.
         self.varies_sheet = self.generator is not None and (self.generator.random_material
                                                             or self.generator.random_grasp)
-        if self.varies_sheet and num_envs > 1:
-            raise ValueError("random_material and random_grasp need num_envs = 1: a vector env "
-                             "shares one simulated sheet")
         self.template = template
         self.num_envs = num_envs
         self.action_mode = config.action_mode
@@ -120,8 +117,9 @@ class TaskBatch:
         self.yaw_rate_scale = float(template.filter.limits.yaw_rate_max)
         self.scale = float(min(template.filter.alpha, 1.0) if config.action_scale is None
                            else config.action_scale)
-        rest = template.sheet.rest_positions()[list(self.core.grasp.nodes), :2]
-        self.reach = float(np.max(np.linalg.norm(rest - rest.mean(axis=0), axis=1)))
+        self.reach = grasp_reach(template.sheet, self.core.grasp)
+        if self.generator is not None and self.generator.random_grasp:
+            self.reach = max(self.reach, self.generator.largest_reach())
         # A gripper action of 1 must hold what eq. (9) gives for any |u_i| <= scale, so
         # that safe (shielded) gripper actions are never clipped: |a| <= s (1.5 + reach).
         self.gripper_scale = self.scale * (1.5 + self.reach)
@@ -136,6 +134,7 @@ class TaskBatch:
                                         float(template.sensing_range))
         self.observation_dim = self.layout.size
         self.armed_shield: Shield | None = None  # filters what step() applies (engine.shield)
+        self._models: list[DBBModel | None] = [None] * num_envs  # identified on first use
         self._snapshot: StepSnapshot | None = None
         self._potential = np.zeros(num_envs)
         self._held = np.zeros(num_envs)
@@ -152,9 +151,19 @@ class TaskBatch:
     # ---------------------------------------------------------------- model and shield
     @property
     def model(self) -> DBBModel:
-        """The identified DBB model of the current sheet (O1, S = 7, cached)."""
-        sc = self.core.scenario
-        return identified_model(sc.sheet, self.core.grasp, sc.identification_samples)
+        """The identified DBB model of environment 0's sheet (O1, S = 7, cached)."""
+        return self.models[0]
+
+    @property
+    def models(self) -> list[DBBModel]:
+        """Each environment's identified DBB model (O1, S = 7, cached per sheet and grasp)."""
+        models = self._models
+        for i, model in enumerate(models):
+            if model is None:
+                sc = self.core.scenarios[i]
+                models[i] = identified_model(sc.sheet, sc.grasp_layout(),
+                                             sc.identification_samples)
+        return models  # type: ignore[return-value]
 
     def filter_config(self, **overrides: Any) -> FilterConfig:
         """The shield's CBF-QP configuration (:func:`dbb_gym.engine.shield.filter_config`)."""
@@ -181,14 +190,10 @@ class TaskBatch:
                 sc = sc.replace(control_dt=self.template.control_dt)
             scenarios.append(sc)
             self.core.rngs[i] = np.random.default_rng(int(rng.integers(2**63 - 1)))
-        if self.varies_sheet:
-            sheet, grasp = scenarios[0].sheet, scenarios[0].grasp
-            if sheet != self.core.scenario.sheet or grasp != self.core.scenario.grasp:
-                self.template = self.template.replace(sheet=sheet, grasp=grasp)
-                self.core = TransportCore(self.template, self.num_envs, seed=0,
-                                          max_obstacles=self.max_obstacles,
-                                          formation_gain=self.formation_gain)
         self.core.reset(mask, scenarios)
+        if self.varies_sheet:
+            for i in chosen:
+                self._models[i] = None
         self._snapshot = None
         self._potential[mask] = self._potentials()[mask]
         self._held[mask] = 0.0

@@ -260,6 +260,7 @@ def filter_batch(center: Any, dims: Any, yaw: Any, center_rate: Any, dims_rate: 
                  ) -> tuple[Any, Any, Any, Any, Any]:
     """The whole filter for B environments in one call: rows, limits, QPs, fallback.
 
+    Each environment has its own model: J ``(B, 4, 3)`` and limit_matrix ``(B, 8, 5)``.
     Returns ``u (B, 5)`` and per environment the status code, slack, CBF slack and the
     number of active rows.
     """
@@ -273,16 +274,16 @@ def filter_batch(center: Any, dims: Any, yaw: Any, center_rate: Any, dims_rate: 
         qe, qde, De = q[e][sel], qd[e][sel], D[e][sel]
         if sel.shape[0] > 0:
             a, b, _ = constraint_rows(center[e], dims[e], yaw[e], center_rate[e], dims_rate[e],
-                                      yaw_rate[e], points, J, qe, qde, De, alpha, exact,
+                                      yaw_rate[e], points, J[e], qe, qde, De, alpha, exact,
                                       cubic, gain, recovery_rate)
         else:
             a, b = np.zeros((0, 5)), np.zeros(0)
-        A_lim, lo, hi = limit_rows(limit_matrix, dims[e], yaw[e], center_rate[e],
+        A_lim, lo, hi = limit_rows(limit_matrix[e], dims[e], yaw[e], center_rate[e],
                                    dims_rate[e], yaw_rate[e], h, dims_min, dims_max,
                                    yaw_rate_max, center_speed_max, dims_rate_max,
                                    dims_barrier_rate)
         braking = braking_input(yaw[e], center_rate[e], dims_rate[e], yaw_rate[e], h,
-                                J[3, 2], bound)
+                                J[e, 3, 2], bound)
         u, status[e], slack[e], cbf_slack[e], active[e] = filter_rows(
             a, b, A_lim, lo, hi, u_n[e], bound, w, slack_penalty, K, staged, braking,
             feas_tol, active_tol)

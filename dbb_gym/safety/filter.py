@@ -42,6 +42,7 @@ from __future__ import annotations
 
 import time
 from dataclasses import asdict, dataclass, field
+from collections.abc import Sequence
 from typing import Any
 
 import numpy as np
@@ -200,6 +201,15 @@ class FilterResult:
         return asdict(self)
 
 
+def _limit_matrix(model: DBBModel) -> NDArray[np.float64]:
+    """The model's rows of the limits' matrix (eqs. 34-35); the c'' rows are set per yaw."""
+    J_ext = model.extended_matrix
+    A = np.zeros((_LIMIT_ROWS, 5))
+    A[:4] = J_ext[:4]  # d'' (3 rows), theta'' (1 row)
+    A[6:8] = J_ext[:2]  # d''_x, d''_y (rate bound)
+    return A
+
+
 def _dense_csc(A: NDArray[np.float64]) -> sp.csc_matrix:
     """CSC matrix that stores every entry, zeros included (a fixed OSQP pattern)."""
     m, n = A.shape
@@ -266,10 +276,8 @@ class CBFQPFilter:
         self.backend = backend  # the one used
         self.points = face_points(self.config.num_points, self.config.box_dims)
         self._workspaces: list[tuple[_Workspace | _DenseWorkspace, ...]] = []
-        J_ext = model.extended_matrix
-        self._limit_matrix = np.zeros((_LIMIT_ROWS, 5))
-        self._limit_matrix[:4] = J_ext[:4]  # d'' (3 rows), theta'' (1 row)
-        self._limit_matrix[6:8] = J_ext[:2]  # d''_x, d''_y (rate bound)
+        self._limit_matrix = _limit_matrix(model)
+        self._batch_matrices: tuple[NDArray[np.float64], NDArray[np.float64]] | None = None
         cfg = self.config
         self._bound = np.asarray(cfg.input_bound if cfg.input_bound else (cfg.alpha,) * 5)
         self._dims_min_scaled = 2.0 * np.asarray(self.config.limits.dims_min)
@@ -331,6 +339,7 @@ class CBFQPFilter:
         u_nominal: NDArray[np.float64],
         dt: float,
         sensed: NDArray[np.bool_] | None = None,
+        models: Sequence[DBBModel] | None = None,
     ) -> tuple[NDArray[np.float64], list[FilterResult]]:
         """Filter a batch of nominal inputs.
 
@@ -342,6 +351,8 @@ class CBFQPFilter:
             u_nominal: ``(B, 5)`` nominal inputs (eq. 18).
             dt: control period (s); the default horizon of eqs. (34)-(35).
             sensed: ``(B, K)`` obstacles within the sensing range (default: all).
+            models: each environment's DBB model (B of them; default: this filter's
+                model for all), for batches of different sheets or grasps.
 
         Returns:
             ``(u_safe (B, 5), results)`` with one :class:`FilterResult` per environment.
@@ -354,8 +365,10 @@ class CBFQPFilter:
         D = np.broadcast_to(check.finite_array("safety_distances", safety_distances), (b, k))
         mask = np.ones((b, k), bool) if sensed is None else np.asarray(sensed, bool)
         dt = check.positive("dt", dt)
+        if models is not None and len(models) != b:
+            raise ValueError(f"models: need one per environment ({b}), got {len(models)}")
         if self.backend == "active-set" and kernels.AVAILABLE:
-            return self._filter_batch(state, q, qd, D, mask, u_n, dt)
+            return self._filter_batch(state, q, qd, D, mask, u_n, dt, models)
         u_out = np.empty((b, 5))
         results = []
         for e in range(b):
@@ -363,7 +376,7 @@ class CBFQPFilter:
             u_out[e], res = self.solve(
                 state.center[e], state.dims[e], float(state.yaw[e]), state.center_rate[e],
                 state.dims_rate[e], float(state.yaw_rate[e]), q[e, sel], qd[e, sel], D[e, sel],
-                u_n[e], dt, env_index=e,
+                u_n[e], dt, env_index=e, model=None if models is None else models[e],
             )
             results.append(res)
         return u_out, results
@@ -372,6 +385,7 @@ class CBFQPFilter:
         self, center: NDArray[np.float64], dims: NDArray[np.float64], yaw: float,
         center_rate: NDArray[np.float64], dims_rate: NDArray[np.float64], yaw_rate: float,
         q: NDArray[np.float64], qd: NDArray[np.float64], D: NDArray[np.float64],
+        model: DBBModel | None = None,
     ) -> tuple[NDArray[np.float64], NDArray[np.float64], NDArray[np.float64]]:
         """CBF rows as ``a u <= b`` for one box: ``(a (R, 5), b (R,), h (R,))``, unnormalised.
 
@@ -383,7 +397,7 @@ class CBFQPFilter:
             return np.zeros((0, 5)), np.zeros(0), np.zeros(0)
         cfg = self.config
         rows = cbf_rows(center, dims, yaw, center_rate, dims_rate, yaw_rate, self.points,
-                        self.model, q, qd, D, cfg.braking or cfg.alpha, cfg.form)
+                        model or self.model, q, qd, D, cfg.braking or cfg.alpha, cfg.form)
         a, b, h = -rows.lg, rows.lf + cfg.class_k(rows.h), rows.h
         if cfg.recovery_rate is None:
             return a, b, h
@@ -397,10 +411,11 @@ class CBFQPFilter:
     def limit_rows(
         self, dims: NDArray[np.float64], yaw: float, center_rate: NDArray[np.float64],
         dims_rate: NDArray[np.float64], yaw_rate: float, dt: float,
+        model: DBBModel | None = None,
     ) -> tuple[NDArray[np.float64], NDArray[np.float64], NDArray[np.float64]]:
         """Rows of eqs. (34)-(35), ``lo <= A u <= hi``, with the frame fix for c'."""
         lim, h = self.config.limits, self.config.limit_horizon or dt
-        A = self._limit_matrix.copy()
+        A = self._limit_matrix.copy() if model is None else _limit_matrix(model)
         c, s = np.cos(yaw), np.sin(yaw)
         A[4, 3], A[4, 4], A[5, 3], A[5, 4] = c, -s, s, c  # world c'' = R [u4, u5]
         lo, hi = np.full(_LIMIT_ROWS, -np.inf), np.full(_LIMIT_ROWS, np.inf)
@@ -424,10 +439,10 @@ class CBFQPFilter:
 
     def braking_input(
         self, yaw: float, center_rate: NDArray[np.float64], dims_rate: NDArray[np.float64],
-        yaw_rate: float, dt: float,
+        yaw_rate: float, dt: float, model: DBBModel | None = None,
     ) -> NDArray[np.float64]:
         """Fallback: decelerate d_x, d_y, theta and c to rest within the horizon, |u| <= alpha."""
-        h, J = self.config.limit_horizon or dt, self.model.interaction_matrix
+        h, J = self.config.limit_horizon or dt, (model or self.model).interaction_matrix
         u = np.empty(5)
         u[0:2] = -np.asarray(dims_rate)[:2] / h
         u[2] = -yaw_rate / (h * J[3, 2]) if abs(J[3, 2]) > 1e-6 else -yaw_rate / h
@@ -439,17 +454,19 @@ class CBFQPFilter:
         center_rate: NDArray[np.float64], dims_rate: NDArray[np.float64], yaw_rate: float,
         q: NDArray[np.float64], qd: NDArray[np.float64], D: NDArray[np.float64],
         u_nominal: NDArray[np.float64], dt: float, env_index: int = 0,
+        model: DBBModel | None = None,
     ) -> tuple[NDArray[np.float64], FilterResult]:
         """Filter one nominal input (see :meth:`__call__`).
 
-        ``q``, ``qd`` and ``D`` hold the sensed obstacles only.
+        ``q``, ``qd`` and ``D`` hold the sensed obstacles only; ``model``: this box's DBB
+        model (default: the filter's).
         """
         start = time.perf_counter()
         if self.backend == "active-set" and kernels.AVAILABLE:
             return self._solve_compiled(center, dims, yaw, center_rate, dims_rate, yaw_rate,
-                                        q, qd, D, u_nominal, dt, start)
+                                        q, qd, D, u_nominal, dt, start, model or self.model)
         a, b, _ = self.constraint_rows(center, dims, yaw, center_rate, dims_rate, yaw_rate,
-                                       q, qd, D)
+                                       q, qd, D, model)
         norm = np.sqrt(np.einsum("ij,ij->i", a, a))
         flat = norm < 1e-9
         stuck = float(np.max(-b[flat], initial=0.0))  # violated rows no input can change
@@ -457,7 +474,7 @@ class CBFQPFilter:
         a, b = a[~flat] / norm[:, None], b[~flat] / norm
         reachable = np.abs(a) @ self._bound > b  # prune rows inactive on the box
         a, b, norm = a[reachable], b[reachable], norm[reachable]
-        A_lim, lo, hi = self.limit_rows(dims, yaw, center_rate, dims_rate, yaw_rate, dt)
+        A_lim, lo, hi = self.limit_rows(dims, yaw, center_rate, dims_rate, yaw_rate, dt, model)
         hard, relaxed, *limits_relaxed = self._workspace(env_index)
         staged = self.config.staged_relaxation
         u: NDArray[np.float64] | None = None
@@ -478,7 +495,7 @@ class CBFQPFilter:
                 x = self._screened(relaxed, a, b, norm, A_lim, lo, hi, u_nominal, relax="all")
             if x is None:
                 status = "fallback"
-                u = self.braking_input(yaw, center_rate, dims_rate, yaw_rate, dt)
+                u = self.braking_input(yaw, center_rate, dims_rate, yaw_rate, dt, model)
             else:
                 u, slack = x[:5], max(float(np.max(x[5:], initial=0.0)), stuck)
                 cbf_slack = max(float(x[5]) if stage == "all" else 0.0, stuck)
@@ -494,6 +511,7 @@ class CBFQPFilter:
     def _filter_batch(
         self, state: DBBState, q: NDArray[np.float64], qd: NDArray[np.float64],
         D: NDArray[np.float64], sensed: NDArray[np.bool_], u_n: NDArray[np.float64], dt: float,
+        models: Sequence[DBBModel] | None,
     ) -> tuple[NDArray[np.float64], list[FilterResult]]:
         """:meth:`__call__` for every environment in one compiled call (``"active-set"``).
 
@@ -501,12 +519,13 @@ class CBFQPFilter:
         """
         start = time.perf_counter()
         cfg, lim = self.config, self.config.limits
+        J, limit_matrix = self._matrices(u_n.shape[0], models)
         f64 = lambda x: np.ascontiguousarray(x, dtype=np.float64)  # noqa: E731
         u, codes, slack, cbf_slack, active = compiled_filter.filter_batch(
             f64(state.center), f64(state.dims), f64(state.yaw), f64(state.center_rate),
             f64(state.dims_rate), f64(state.yaw_rate), f64(q), f64(qd), f64(D),
-            np.ascontiguousarray(sensed), f64(u_n), self.points, self.model.interaction_matrix,
-            self._limit_matrix, float(cfg.limit_horizon or dt), f64(lim.dims_min),
+            np.ascontiguousarray(sensed), f64(u_n), self.points, J, limit_matrix,
+            float(cfg.limit_horizon or dt), f64(lim.dims_min),
             f64(lim.dims_max), float(lim.yaw_rate_max), float(lim.center_speed_max),
             float(lim.dims_rate_max or 0.0), float(cfg.dims_barrier_rate or 0.0),
             float(cfg.braking or cfg.alpha), cfg.form == "exact", cfg.class_k.kind == "cubic",
@@ -520,11 +539,22 @@ class CBFQPFilter:
                                                   strict=True)]
         return u, results
 
+    def _matrices(self, b: int, models: Sequence[DBBModel] | None
+                  ) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
+        """J ``(B, 4, 3)`` and the limit matrices ``(B, 8, 5)`` of every environment."""
+        if models is not None:
+            return (np.stack([m.interaction_matrix for m in models]),
+                    np.stack([_limit_matrix(m) for m in models]))
+        if self._batch_matrices is None or self._batch_matrices[0].shape[0] != b:
+            self._batch_matrices = (np.tile(self.model.interaction_matrix, (b, 1, 1)),
+                                    np.tile(self._limit_matrix, (b, 1, 1)))
+        return self._batch_matrices
+
     def _solve_compiled(
         self, center: NDArray[np.float64], dims: NDArray[np.float64], yaw: float,
         center_rate: NDArray[np.float64], dims_rate: NDArray[np.float64], yaw_rate: float,
         q: NDArray[np.float64], qd: NDArray[np.float64], D: NDArray[np.float64],
-        u_nominal: NDArray[np.float64], dt: float, start: float,
+        u_nominal: NDArray[np.float64], dt: float, start: float, model: DBBModel,
     ) -> tuple[NDArray[np.float64], FilterResult]:
         """:meth:`solve` with the rows and the QP logic compiled (``backend="active-set"``)."""
         cfg = self.config
@@ -533,14 +563,14 @@ class CBFQPFilter:
         if K:
             a, b, _ = compiled_rows.constraint_rows(
                 f64(center), f64(dims), float(yaw), f64(center_rate), f64(dims_rate),
-                float(yaw_rate), self.points, self.model.interaction_matrix, f64(q), f64(qd),
+                float(yaw_rate), self.points, model.interaction_matrix, f64(q), f64(qd),
                 f64(D).reshape(-1), float(cfg.braking or cfg.alpha), cfg.form == "exact",
                 cfg.class_k.kind == "cubic", float(cfg.class_k.gain),
                 float(cfg.recovery_rate or 0.0))
         else:
             a, b = np.zeros((0, 5)), np.zeros(0)
-        A_lim, lo, hi = self.limit_rows(dims, yaw, center_rate, dims_rate, yaw_rate, dt)
-        braking = self.braking_input(yaw, center_rate, dims_rate, yaw_rate, dt)
+        A_lim, lo, hi = self.limit_rows(dims, yaw, center_rate, dims_rate, yaw_rate, dt, model)
+        braking = self.braking_input(yaw, center_rate, dims_rate, yaw_rate, dt, model)
         u, code, slack, cbf_slack, active = compiled_filter.filter_rows(
             a, b, A_lim, lo, hi, f64(u_nominal), self._bound, 2.0 * np.asarray(cfg.weights),
             float(cfg.slack_penalty), cfg.working_set, cfg.staged_relaxation, braking,

@@ -41,22 +41,23 @@ else:
 def advance(x, v, gp, gv, grasp_force, acc, first, second, rest_length, stiffness,
             damping, indptr, indices, signs, grasp, h, num_substeps, mass, gravity,
             air_drag, gripper_height, floor):
-    """Advance B sheets by ``num_substeps`` semi-implicit Euler substeps, in place.
+    """Advance B sheets by their ``num_substeps`` semi-implicit Euler substeps, in place.
 
     Shapes: x, v ``(B, n, 3)``; gp, gv, acc ``(B, N, 2)``; grasp_force ``(B, N, 3)``;
-    first, second, rest_length, stiffness, damping ``(S,)``; indptr, indices, signs: the
-    ``(n, S)`` incidence matrix in CSR form; grasp ``(N,)`` grasped node indices.
+    first, second, rest_length ``(S,)``; stiffness, damping ``(B, S)``; indptr, indices,
+    signs: the ``(n, S)`` incidence matrix in CSR form; grasp ``(B, N)`` grasped node
+    indices; h, mass ``(B,)`` substep (s) and nodal mass (kg); num_substeps ``(B,)``.
     """
     num_envs, n = x.shape[0], x.shape[1]
     s_count = first.shape[0]
     pull = np.empty((s_count, 3))
     force = np.empty((n, 3))
-    step_gp = 0.5 * h * h
-    inv_mass = h / mass
-    weight = mass * gravity
     for b in range(num_envs):
-        xb, vb = x[b], v[b]
-        for _ in range(num_substeps):
+        xb, vb, kb, cb, hb = x[b], v[b], stiffness[b], damping[b], h[b]
+        step_gp = 0.5 * hb * hb
+        inv_mass = hb / mass[b]
+        weight = mass[b] * gravity
+        for _ in range(num_substeps[b]):
             for s in range(s_count):
                 i, j = first[s], second[s]
                 dx = xb[j, 0] - xb[i, 0]
@@ -67,8 +68,8 @@ def advance(x, v, gp, gv, grasp_force, acc, first, second, rest_length, stiffnes
                 ux, uy, uz = dx / scale, dy / scale, dz / scale
                 rel = ((vb[j, 0] - vb[i, 0]) * ux + (vb[j, 1] - vb[i, 1]) * uy
                        + (vb[j, 2] - vb[i, 2]) * uz)
-                tension = stiffness[s] * (length - rest_length[s])
-                tension = tension + damping[s] * rel
+                tension = kb[s] * (length - rest_length[s])
+                tension = tension + cb[s] * rel
                 pull[s, 0] = tension * ux
                 pull[s, 1] = tension * uy
                 pull[s, 2] = tension * uz
@@ -85,18 +86,18 @@ def advance(x, v, gp, gv, grasp_force, acc, first, second, rest_length, stiffnes
                 if air_drag > 0.0:
                     for c in range(3):
                         force[node, c] -= air_drag * vb[node, c]
-            for g in range(grasp.shape[0]):
+            for g in range(grasp.shape[1]):
                 for c in range(3):
-                    grasp_force[b, g, c] = -force[grasp[g], c]
+                    grasp_force[b, g, c] = -force[grasp[b, g], c]
             for node in range(n):
                 for c in range(3):
                     vb[node, c] += inv_mass * force[node, c]
-                    xb[node, c] += h * vb[node, c]
-            for g in range(grasp.shape[0]):
-                node = grasp[g]
+                    xb[node, c] += hb * vb[node, c]
+            for g in range(grasp.shape[1]):
+                node = grasp[b, g]
                 for c in range(2):
-                    gp[b, g, c] += h * gv[b, g, c] + step_gp * acc[b, g, c]
-                    gv[b, g, c] += h * acc[b, g, c]
+                    gp[b, g, c] += hb * gv[b, g, c] + step_gp * acc[b, g, c]
+                    gv[b, g, c] += hb * acc[b, g, c]
                     xb[node, c] = gp[b, g, c]
                     vb[node, c] = gv[b, g, c]
                 xb[node, 2] = gripper_height

@@ -11,9 +11,11 @@ Conventions
 * Nodes form an ``nx x ny`` grid; node ``(ix, iy)`` has index ``iy * nx + ix`` and rest
   position ``(-Lx/2 + ix Lx/(nx-1), -Ly/2 + iy Ly/(ny-1), z_g)``: the sheet's nominal
   x side (length ``Lx``) lies along the world x axis at zero yaw.
-* Every public array carries a leading batch axis ``B``; internally node arrays are
-  stored node-major ``(n, B, 3)`` so that the spring scatter is one sparse product
-  without copies. The public properties return batch-first views.
+* Every array carries a leading batch axis ``B``; the state is stored contiguously per
+  environment, ``(B, n, 3)``, which is what the compiled kernel walks.
+* Environments of one batch share the grid, geometry, gravity and grippers' height; each
+  may have its own material (stiffness, damping, nodal mass, hence substep) and its own
+  grasp nodes (:meth:`SheetSim.assign`), so that domain randomisation keeps batching.
 """
 
 from __future__ import annotations
@@ -203,6 +205,12 @@ class GraspLayout:
         check_proposition_1(rest, np.zeros(2))
 
 
+def grasp_reach(config: SheetConfig, grasp: GraspLayout) -> float:
+    """Largest distance (m) of a grasped node from the grasp centroid, at rest."""
+    rest = config.rest_positions()[list(grasp.nodes), :2]
+    return float(np.max(np.linalg.norm(rest - rest.mean(axis=0), axis=1)))
+
+
 @dataclass(frozen=True)
 class SheetTopology:
     """Springs of a sheet and their constants, derived once from a :class:`SheetConfig`."""
@@ -258,6 +266,10 @@ class SheetTopology:
 
 PHYSICS_BACKENDS = ("auto", "numba", "numpy")
 
+#: SheetConfig fields every environment of one batch shares (the rest is material).
+SHARED_FIELDS = ("size", "grid", "air_drag", "shear", "bending", "gravity", "floor",
+                 "gripper_height")
+
 
 def stable_substep(config: SheetConfig, topology: SheetTopology) -> float:
     """Largest stable substep of semi-implicit Euler for this sheet, times the safety.
@@ -274,16 +286,26 @@ def stable_substep(config: SheetConfig, topology: SheetTopology) -> float:
     return config.substep_safety * h_max
 
 
+@functools.lru_cache(maxsize=256)
+def _material(config: SheetConfig, control_dt: float
+              ) -> tuple[NDArray[np.float64], NDArray[np.float64], int]:
+    """Per-spring stiffness and damping ``(S,)`` and the substep count of a material."""
+    topology = SheetTopology.build(config)
+    substeps = max(1, math.ceil(control_dt / stable_substep(config, topology)))
+    return topology.stiffness, topology.damping, substeps
+
+
 class SheetSim:
     """B sheets, each held by N double-integrator grippers, stepped at once.
 
     Each call to :meth:`step` advances every environment by one control period
-    ``control_dt`` with constant planar gripper accelerations, in ``num_substeps``
-    semi-implicit Euler substeps. Grasped nodes are kinematic: every substep their
-    position and velocity are overwritten with their gripper's (z = z_g, vz = 0).
+    ``control_dt`` with constant planar gripper accelerations, in semi-implicit Euler
+    substeps (``num_substeps`` for the template's material; each environment uses its own
+    material's count, :attr:`env_substeps`). Grasped nodes are kinematic: every substep
+    their position and velocity are overwritten with their gripper's (z = z_g, vz = 0).
 
     Args:
-        config: material and geometry.
+        config: material and geometry (every environment's until :meth:`assign`).
         grasp: grasp layout (validated, including Proposition 1).
         num_envs: batch size B >= 1.
         control_dt: control period (s).
@@ -318,7 +340,6 @@ class SheetSim:
         h_stable = stable_substep(config, self.topology)
         self.num_substeps = max(1, math.ceil(self.control_dt / h_stable))
         self.substep = self.control_dt / self.num_substeps
-        self._grasp_nodes = np.asarray(grasp.nodes, dtype=np.intp)
         if backend not in PHYSICS_BACKENDS:
             raise ValueError(f"backend must be one of {PHYSICS_BACKENDS}, got {backend!r}")
         if backend == "numba" and not kernels.AVAILABLE:
@@ -327,6 +348,17 @@ class SheetSim:
             backend = "numba" if kernels.PHYSICS_COMPILED else "numpy"
         self.backend = backend
         n, b, g = config.num_nodes, self.num_envs, grasp.num_grippers
+        # Each environment's material and grasp nodes (assign() changes them).
+        self.configs = [config] * b
+        self.grasps = [grasp] * b
+        springs = self.topology.first.size
+        self._stiffness = np.tile(self.topology.stiffness, (b, 1))  # (B, S) N/m
+        self._damping = np.tile(self.topology.damping, (b, 1))  # (B, S) N s/m
+        self._mass = np.full(b, config.nodal_mass)  # (B,) kg
+        self.env_substeps = np.full(b, self.num_substeps, dtype=np.int64)
+        self._h = np.full(b, self.substep)  # (B,) s
+        self._grasp_nodes = np.tile(np.asarray(grasp.nodes, dtype=np.intp), (b, 1))  # (B, N)
+        assert self._stiffness.shape == (b, springs)
         # State contiguous per environment: (B, n, 3) nodes, (B, N, 2) grippers.
         self._x = np.zeros((b, n, 3))
         self._v = np.zeros((b, n, 3))
@@ -397,6 +429,36 @@ class SheetSim:
         self.time[...] = state["time"]
         self.diverged[...] = state["diverged"]
 
+    # ------------------------------------------------------------------ per-env sheets
+    def assign(self, env: int, config: SheetConfig, grasp: GraspLayout) -> None:
+        """Give environment ``env`` its own material and grasp nodes (from its next reset).
+
+        ``config`` may differ from the template's in material only (stiffness, bending
+        stiffness, damping, nodal mass, substep safety: fields outside
+        :data:`SHARED_FIELDS`); ``grasp`` must hold as many grippers.
+        """
+        env = check.integer_at_least("env", env, 0)
+        if env >= self.num_envs:
+            raise ValueError(f"env must lie in [0, {self.num_envs - 1}], got {env}")
+        for name in SHARED_FIELDS:
+            if getattr(config, name) != getattr(self.config, name):
+                raise ValueError(f"config.{name} must equal the batch's "
+                                 f"({getattr(self.config, name)!r}) to share one simulator, "
+                                 f"got {getattr(config, name)!r}")
+        if grasp.num_grippers != self.num_grippers:
+            raise ValueError(f"grasp: the batch has {self.num_grippers} grippers, got "
+                             f"{grasp.num_grippers}")
+        if config == self.configs[env] and grasp == self.grasps[env]:
+            return
+        grasp.validate(config)
+        stiffness, damping, substeps = _material(config, self.control_dt)
+        self.configs[env], self.grasps[env] = config, grasp
+        self._stiffness[env], self._damping[env] = stiffness, damping
+        self._mass[env] = config.nodal_mass
+        self.env_substeps[env] = substeps
+        self._h[env] = self.control_dt / substeps
+        self._grasp_nodes[env] = grasp.nodes
+
     # ------------------------------------------------------------------ reset / step
     def reset(
         self,
@@ -419,18 +481,18 @@ class SheetSim:
         mask = np.ones(b, dtype=bool) if env_mask is None else np.asarray(env_mask, dtype=bool)
         if mask.shape != (b,):
             raise ValueError(f"env_mask must have shape ({b},), got {mask.shape}")
+        chosen = np.flatnonzero(mask)
         if self._flat_start:
-            rest = self.config.rest_positions()
-        else:
-            rest = settled_rest_state(self.config, self.grasp)  # (n, 3), centred, yaw 0
-        cos, sin = np.cos(yaw[mask]), np.sin(yaw[mask])
-        x = rest[:, None, 0] * cos - rest[:, None, 1] * sin + pos[mask, 0]
-        y = rest[:, None, 0] * sin + rest[:, None, 1] * cos + pos[mask, 1]
-        self._x[mask, :, 0] = x.T
-        self._x[mask, :, 1] = y.T
-        self._x[mask, :, 2] = rest[None, :, 2]
+            rest = np.broadcast_to(self.config.rest_positions(), (chosen.size, self.num_nodes, 3))
+        else:  # (n, 3) each, centred, yaw 0
+            rest = np.stack([settled_rest_state(self.configs[i], self.grasps[i])
+                             for i in chosen])
+        cos, sin = np.cos(yaw[mask])[:, None], np.sin(yaw[mask])[:, None]
+        self._x[mask, :, 0] = rest[..., 0] * cos - rest[..., 1] * sin + pos[mask, 0, None]
+        self._x[mask, :, 1] = rest[..., 0] * sin + rest[..., 1] * cos + pos[mask, 1, None]
+        self._x[mask, :, 2] = rest[..., 2]
         self._v[mask] = 0.0
-        self._gp[mask] = self._x[mask][:, self._grasp_nodes, :2]
+        self._gp[mask] = self._x[chosen[:, None], self._grasp_nodes[chosen], :2]
         self._gv[mask] = 0.0
         self._grasp_force[mask] = 0.0
         self.time[mask] = 0.0
@@ -453,8 +515,7 @@ class SheetSim:
             if self.backend == "numba":
                 self._advance_compiled(acc)
             else:
-                for _ in range(self.num_substeps):
-                    self._substep(acc)
+                self._advance_numpy(acc)
             speed2 = np.einsum("bnk,bnk->bn", self._v, self._v)
             bad = ~np.all(np.isfinite(speed2), axis=1) | (np.max(speed2, axis=1)
                                                            > self.max_speed**2)
@@ -466,14 +527,31 @@ class SheetSim:
         """All substeps of one control period in the compiled kernel (bit-identical)."""
         top, cfg, inc = self.topology, self.config, self.topology.incidence
         kernels.advance(self._x, self._v, self._gp, self._gv, self._grasp_force, acc,
-                        top.first, top.second, top.rest_length, top.stiffness, top.damping,
-                        inc.indptr, inc.indices, inc.data, self._grasp_nodes, self.substep,
-                        self.num_substeps, cfg.nodal_mass, cfg.gravity, cfg.air_drag,
+                        top.first, top.second, top.rest_length, self._stiffness,
+                        self._damping, inc.indptr, inc.indices, inc.data, self._grasp_nodes,
+                        self._h, self.env_substeps, self._mass, cfg.gravity, cfg.air_drag,
                         cfg.gripper_height, cfg.floor)
 
-    def _forces(self) -> NDArray[np.float64]:
-        """Spring, damper, gravity and drag forces on every node, ``(B, n, 3)``."""
-        top, x, v = self.topology, self._x, self._v
+    def _advance_numpy(self, acc: NDArray[np.float64]) -> None:
+        """All substeps of one control period, the environments of each substep count at once."""
+        counts = np.unique(self.env_substeps)
+        for count in counts:
+            whole = counts.size == 1
+            envs = slice(None) if whole else np.flatnonzero(self.env_substeps == count)
+            # A view of the whole batch, else copies written back below.
+            x, v, gp, gv = self._x[envs], self._v[envs], self._gp[envs], self._gv[envs]
+            grasp_force = self._grasp_force[envs]
+            for _ in range(int(count)):
+                self._substep(envs, x, v, gp, gv, grasp_force, acc[envs])
+            if not whole:
+                self._x[envs], self._v[envs], self._gp[envs], self._gv[envs] = x, v, gp, gv
+                self._grasp_force[envs] = grasp_force
+
+    def _forces(self, envs: slice | NDArray[np.intp], x: NDArray[np.float64],
+                v: NDArray[np.float64]) -> NDArray[np.float64]:
+        """Spring, damper, gravity and drag forces on every node, ``(b, n, 3)``."""
+        top = self.topology
+        stiffness, damping = self._stiffness[envs], self._damping[envs]
         delta = x[:, top.second] - x[:, top.first]  # (B, S, 3)
         # Dot products written out, summed x + y + z: the compiled kernel does the same
         # operations in the same order (an einsum's order depends on its SIMD path).
@@ -481,35 +559,39 @@ class SheetSim:
                          + delta[..., 2] * delta[..., 2])
         unit = delta / np.maximum(length, 1e-12)[..., None]
         rel_vel = v[:, top.second] - v[:, top.first]
-        tension = top.stiffness * (length - top.rest_length)
-        tension += top.damping * (rel_vel[..., 0] * unit[..., 0] + rel_vel[..., 1] * unit[..., 1]
+        tension = stiffness * (length - top.rest_length)
+        tension += damping * (rel_vel[..., 0] * unit[..., 0] + rel_vel[..., 1] * unit[..., 1]
                                   + rel_vel[..., 2] * unit[..., 2])
         pull = tension[..., None] * unit  # force on `first`, towards `second`
         b, s = pull.shape[:2]
         by_spring = np.ascontiguousarray(pull.transpose(1, 0, 2)).reshape(s, 3 * b)
         force = (top.incidence @ by_spring).reshape(-1, b, 3).transpose(1, 0, 2)
-        force[..., 2] -= self.config.nodal_mass * self.config.gravity
+        force[..., 2] -= (self._mass[envs] * self.config.gravity)[:, None]
         if self.config.air_drag > 0.0:
             force -= self.config.air_drag * v
         return force
 
-    def _substep(self, acc: NDArray[np.float64]) -> None:
-        h, cfg, grasp = self.substep, self.config, self._grasp_nodes
-        force = self._forces()
-        self._grasp_force[...] = -force[:, grasp]
-        self._v += (h / cfg.nodal_mass) * force
-        self._x += h * self._v
-        self._gp += h * self._gv + (0.5 * h * h) * acc
-        self._gv += h * acc
-        self._x[:, grasp, :2] = self._gp
-        self._x[:, grasp, 2] = cfg.gripper_height
-        self._v[:, grasp, :2] = self._gv
-        self._v[:, grasp, 2] = 0.0
+    def _substep(self, envs: slice | NDArray[np.intp], x: NDArray[np.float64],
+                 v: NDArray[np.float64], gp: NDArray[np.float64], gv: NDArray[np.float64],
+                 grasp_force: NDArray[np.float64], acc: NDArray[np.float64]) -> None:
+        """One substep of the environments ``envs`` (their state arrays, in place)."""
+        cfg, h = self.config, self._h[envs][:, None, None]
+        rows, grasp = np.arange(x.shape[0])[:, None], self._grasp_nodes[envs]
+        force = self._forces(envs, x, v)
+        grasp_force[...] = -force[rows, grasp]
+        v += (h / self._mass[envs][:, None, None]) * force
+        x += h * v
+        gp += h * gv + (0.5 * h * h) * acc
+        gv += h * acc
+        x[rows, grasp, :2] = gp
+        x[rows, grasp, 2] = cfg.gripper_height
+        v[rows, grasp, :2] = gv
+        v[rows, grasp, 2] = 0.0
         if cfg.floor:
-            below = self._x[..., 2] < 0.0
+            below = x[..., 2] < 0.0
             if below.any():
-                self._x[..., 2][below] = 0.0
-                vz = self._v[..., 2]
+                x[..., 2][below] = 0.0
+                vz = v[..., 2]
                 vz[below] = np.maximum(vz[below], 0.0)
 
 
