@@ -183,7 +183,9 @@ def filter_times(obstacle_counts: tuple[int, ...] = (1, 3, 6, 12, 24), instances
 
     Box states from a random-action episode of the paper's sheet (L = 488 virtual points);
     K obstacles drawn around the box within the sensing range, all sensed; random nominal
-    inputs within the action box. Median over repeats of the mean time per call.
+    inputs within the action box. Median over repeats of the mean time per call. With
+    cvxpy installed (``pip install -e .[bench]``), the same QPs at K = 3 modelled and solved
+    by cvxpy each step, and the ratio of its time to the default backend's.
     """
     from dataclasses import replace
 
@@ -224,7 +226,47 @@ def filter_times(obstacle_counts: tuple[int, ...] = (1, 3, 6, 12, 24), instances
             rate = _median_rate(run, len(cases), repeats)
             rows.append({"benchmark": f"filter per env-step ({backend}), {k} obstacles in range",
                          "batch": 1, "median_ms": 1e3 / rate})
+        if k == 3:
+            rows += cvxpy_times(CBFQPFilter(task.model, config), cases[:40], 1e3 / rate)
     return rows
+
+
+def cvxpy_times(shield: Any, cases: list[Any], reference_ms: float) -> list[dict[str, Any]]:
+    """The filter's hard QP modelled in cvxpy and solved from scratch, per call (ms).
+
+    The rows are the filter's own (CBF rows of the sensed obstacles, limits, input box);
+    ``ratio``: cvxpy's time over ``reference_ms`` (the default backend on the same cases).
+    Empty without cvxpy.
+    """
+    try:
+        import cvxpy as cp
+    except ImportError:
+        return []
+    weights = np.asarray(shield.config.weights)
+
+    def solve(case: Any) -> None:
+        st, pos, vel, D, u_n, dt = case
+        a, b, _ = shield.constraint_rows(st.center[0], st.dims[0], float(st.yaw[0]),
+                                         st.center_rate[0], st.dims_rate[0],
+                                         float(st.yaw_rate[0]), pos[0], vel[0], D[0])
+        A, lo, hi = shield.limit_rows(st.dims[0], float(st.yaw[0]), st.center_rate[0],
+                                      st.dims_rate[0], float(st.yaw_rate[0]), dt)
+        u = cp.Variable(5)
+        low, high = np.isfinite(lo), np.isfinite(hi)
+        constraints = [a @ u <= b, A[low] @ u >= lo[low], A[high] @ u <= hi[high],
+                       cp.abs(u) <= shield._bound]
+        cp.Problem(cp.Minimize(cp.sum(cp.multiply(weights, cp.square(u - u_n[0])))),
+                   constraints).solve()
+
+    solve(cases[0])  # cvxpy's own first-call set-up outside the timing
+    times = []
+    for case in cases:
+        start = time.perf_counter()
+        solve(case)
+        times.append(time.perf_counter() - start)
+    ms = float(np.median(times) * 1e3)
+    return [{"benchmark": "filter per env-step (cvxpy, rebuilt each step), 3 obstacles in range",
+             "batch": 1, "median_ms": ms, "ratio": ms / reference_ms}]
 
 
 def env_step_rates(steps: int = 300, repeats: int = 3) -> list[dict[str, Any]]:

@@ -350,17 +350,27 @@ def test_decentralised_nominal_equals_the_centralised_one():
     np.testing.assert_allclose(got, joint, atol=1e-6)
 
 
-def test_shield_follows_a_new_sheet():
-    """Random material redraws the sheet at reset: the shield's model follows it."""
+def test_shield_follows_a_new_sheet(monkeypatch):
+    """Random material redraws the sheet at reset: the shield filters with its model."""
+    from dbb_gym.safety.filter import CBFQPFilter
+
+    given = []
+    original = CBFQPFilter.__call__
+
+    def spy(self, *args, **kwargs):
+        given.append(args[7] if len(args) > 7 else kwargs.get("models"))
+        return original(self, *args, **kwargs)
+
+    monkeypatch.setattr(CBFQPFilter, "__call__", spy)
     generator = RandomScenarioGenerator(random_material=True)
     env = CBFSafetyFilter(gym.make(ENV_ID, scenario=generator), timing=False)
     models = set()
     for seed in range(3):
         env.reset(seed=seed)
         env.step(np.zeros(5, np.float32))
-        assert env.shield.filter.model is env.task.model
-        models.add(id(env.task.model))
-    assert len(models) > 1
+        assert given[-1] == [env.task.model]
+        models.add(env.task.model.interaction_matrix.tobytes())
+    assert len(models) == 3
 
 
 def test_shield_pickles_and_validates():

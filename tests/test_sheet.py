@@ -197,7 +197,8 @@ def test_each_environment_of_a_batch_may_have_its_own_material_and_grasp(backend
     stiff = replace(base, stiffness=180.0, nodal_mass=0.02, damping=0.8)
     shifted = GraspLayout.from_nodes((1, base.node_index(6, 1), base.node_index(5, 10),
                                       base.node_index(0, 9)))
-    sheets = [(base, GraspLayout.corners(base)), (soft, shifted), (stiff, GraspLayout.corners(base))]
+    corners = GraspLayout.corners(base)
+    sheets = [(base, corners), (soft, shifted), (stiff, corners)]
     batch = SheetSim(base, GraspLayout.corners(base), num_envs=3, backend=backend)
     for i, (config, grasp) in enumerate(sheets):
         batch.assign(i, config, grasp)

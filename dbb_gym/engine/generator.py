@@ -91,7 +91,7 @@ class RandomScenarioGenerator:
 
     @staticmethod
     def _grasp_options(sheet: SheetConfig) -> list[list[list[int]]]:
-        """For each corner, ``[along y, along x][shift]``: the node ``shift`` (0-2) nodes from it."""
+        """Per corner, ``[along y, along x][shift]``: the node ``shift`` (0-2) nodes away."""
         nx, ny = sheet.grid
         corners = [(0, 0, 1, 1), (nx - 1, 0, -1, 1), (nx - 1, ny - 1, -1, -1),
                    (0, ny - 1, 1, -1)]
@@ -101,8 +101,7 @@ class RandomScenarioGenerator:
                 for ix, iy, sx, sy in corners]
 
     def largest_reach(self) -> float:
-        """Largest rest distance (m) of a gripper from the grasp centroid over the layouts
-        this generator draws (the base grasp without ``random_grasp``)."""
+        """Largest rest distance (m) of a gripper from its grasp centroid, over the layouts."""
         base = preset(self.base)
         if not self.random_grasp:
             return grasp_reach(base.sheet, base.grasp_layout())

@@ -180,8 +180,7 @@ class TransportCore:
         return self._state
 
     def _check_compatible(self, sc: Scenario) -> None:
-        """Refuse a task that cannot share the simulator (the sheet's material and the grasp
-        nodes may differ: :meth:`dbb_gym.sim.sheet.SheetSim.assign` checks those)."""
+        """Refuse a task that cannot share the simulator (material and grasp may differ)."""
         t = self.scenario
         for name in ("robot", "control_dt", "yaw_method", "rate_source",
                      "rate_time_constant", "sensing_range"):

@@ -140,6 +140,7 @@ class TaskBatch:
         self._held = np.zeros(num_envs)
         self._steps = np.zeros(num_envs, dtype=np.int64)
         self._horizon = np.zeros(num_envs, dtype=np.int64)
+        self._duration = np.ones(num_envs)  # each task's duration (s), set at reset
         self.last: dict[str, Any] = {}
 
     def __getstate__(self) -> dict[str, Any]:
@@ -203,6 +204,7 @@ class TaskBatch:
         if self.config.max_episode_steps is not None:
             horizon = np.minimum(horizon, self.config.max_episode_steps)
         self._horizon[chosen] = horizon
+        self._duration[chosen] = [self.core.scenarios[i].duration for i in chosen]
 
     # ---------------------------------------------------------------- actions
     def check_actions(self, actions: Any) -> NDArray[np.float64]:
@@ -309,25 +311,25 @@ class TaskBatch:
         return select(self.infos(after_step), i)
 
     # ---------------------------------------------------------------- observation
-    def _box_features(self) -> NDArray[np.float64]:
+    def _box_features(self, out: NDArray[np.float64] | None = None) -> NDArray[np.float64]:
         """The box part ``(B, 19)`` (fields in :data:`~dbb_gym.engine.layout.BOX_FIELDS`)."""
         core, L, V, W = self.core, self.length, self.speed, self.yaw_rate_scale
         st = core.state
         R = self.snapshot.rotation
-        to_bb = lambda v: np.einsum("bji,b...j->b...i", R, v)  # noqa: E731  R^T v
         e_c, e_d, e_theta = self.snapshot.errors
         f = BOX_FIELDS
-        box = np.empty((self.num_envs, BOX_FEATURES))
-        box[:, f["center_error"]] = to_bb(e_c) / L
+        box = np.empty((self.num_envs, BOX_FEATURES)) if out is None else out
+        box[:, f["center_error"]] = np.einsum("bji,bj->bi", R, e_c) / L  # R^T e_c
         box[:, f["dims_error"]] = e_d / L
-        box[:, f["yaw_error"]] = np.stack([np.sin(e_theta), np.cos(e_theta)], axis=1)
+        sin_cos = f["yaw_error"].start
+        box[:, sin_cos], box[:, sin_cos + 1] = np.sin(e_theta), np.cos(e_theta)
         box[:, f["dims"]] = st.dims / L
-        box[:, f["yaw"]] = np.stack([np.sin(st.yaw), np.cos(st.yaw)], axis=1)
-        box[:, f["center_rate"]] = to_bb(st.center_rate[:, :2]) / V
+        sin_cos = f["yaw"].start
+        box[:, sin_cos], box[:, sin_cos + 1] = np.sin(st.yaw), np.cos(st.yaw)
+        box[:, f["center_rate"]] = np.einsum("bji,bj->bi", R, st.center_rate[:, :2]) / V
         box[:, f["dims_rate"]] = st.dims_rate / V
-        box[:, f["yaw_rate"]] = st.yaw_rate[:, None] / W
-        box[:, f["time"]] = (self._steps * core.dt /
-                             np.array([sc.duration for sc in core.scenarios]))[:, None]
+        box[:, f["yaw_rate"].start] = st.yaw_rate / W
+        box[:, f["time"].start] = self._steps * core.dt / self._duration
         return box
 
     def _gripper_features(self) -> NDArray[np.float64]:
@@ -342,6 +344,8 @@ class TaskBatch:
                  ) -> NDArray[np.float64]:
         """The K slots of smallest ``distance`` (inf: not seen) along the slot axis."""
         k, slots = self.num_obstacles, feats.shape[-2]
+        if not np.isfinite(distance).any():  # nothing seen
+            return np.zeros((*feats.shape[:-2], k, feats.shape[-1]))
         if slots < k:  # fewer slots than observed obstacles: pad
             pad = [(0, 0)] * distance.ndim
             pad[-1] = (0, k - slots)
@@ -352,16 +356,20 @@ class TaskBatch:
         chosen[~np.isfinite(np.take_along_axis(distance, order, axis=-1))] = 0.0
         return chosen
 
-    def observation_parts(self) -> dict[str, NDArray[np.float32]]:
-        """The observation's parts, scaled to O(1) (table in the environment docstring)."""
-        snap, b = self.snapshot, self.num_envs
+    def _obstacle_part(self) -> NDArray[np.float64]:
+        """The K nearest sensed obstacles' features, ``(B, K, 9)``."""
+        snap = self.snapshot
         pos, vel = snap.obstacles
         rel = pos - self.core.state.center[:, None, :]
         distance = np.where(snap.sensed, np.linalg.norm(rel, axis=2), np.inf)
-        obstacles = self._nearest(self.obstacle_features(pos, vel), distance)
+        return self._nearest(self.obstacle_features(pos, vel), distance)
+
+    def observation_parts(self) -> dict[str, NDArray[np.float32]]:
+        """The observation's parts, scaled to O(1) (table in the environment docstring)."""
+        b = self.num_envs
         return {"box": self._box_features().astype(np.float32),
                 "grippers": self._gripper_features().reshape(b, -1).astype(np.float32),
-                "obstacles": obstacles.reshape(b, -1).astype(np.float32)}
+                "obstacles": self._obstacle_part().reshape(b, -1).astype(np.float32)}
 
     def obstacle_features(self, pos: NDArray[np.float64], vel: NDArray[np.float64]
                           ) -> NDArray[np.float64]:
@@ -381,9 +389,15 @@ class TaskBatch:
 
     def observation(self) -> NDArray[np.float32]:
         """Flat observation ``(B, observation_dim)``, clipped to [-OBS_LIMIT, OBS_LIMIT]."""
-        parts = self.observation_parts()
-        flat = np.concatenate([parts["box"], parts["grippers"], parts["obstacles"]], axis=1)
-        return np.clip(np.nan_to_num(flat), -OBS_LIMIT, OBS_LIMIT).astype(np.float32)
+        # Written in float64 and rounded once: clipping to OBS_LIMIT (a float32 number)
+        # commutes with the rounding, so this equals the float32 parts concatenated.
+        b, layout = self.num_envs, self.layout
+        flat = np.empty((b, layout.size))
+        self._box_features(flat[:, layout.box_part])
+        flat[:, layout.grippers_part] = self._gripper_features().reshape(b, -1)
+        flat[:, layout.obstacles] = self._obstacle_part().reshape(b, -1)
+        np.nan_to_num(flat, copy=False)
+        return np.clip(flat, -OBS_LIMIT, OBS_LIMIT, out=flat).astype(np.float32)
 
     def agent_observations(self, agent_id: bool = False) -> NDArray[np.float32]:
         """PettingZoo agent observations ``(B, N, dim)`` (:mod:`dbb_gym.envs.parallel_env`).

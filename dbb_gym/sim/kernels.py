@@ -40,8 +40,11 @@ else:
 @njit(cache=True)
 def advance(x, v, gp, gv, grasp_force, acc, first, second, rest_length, stiffness,
             damping, indptr, indices, signs, grasp, h, num_substeps, mass, gravity,
-            air_drag, gripper_height, floor):
+            air_drag, gripper_height, floor, max_speed, bad):
     """Advance B sheets by their ``num_substeps`` semi-implicit Euler substeps, in place.
+
+    ``bad (B,)`` is set where, at the end, a node is faster than ``max_speed`` or not
+    finite (the numpy path's divergence test).
 
     Shapes: x, v ``(B, n, 3)``; gp, gv, acc ``(B, N, 2)``; grasp_force ``(B, N, 3)``;
     first, second, rest_length ``(S,)``; stiffness, damping ``(B, S)``; indptr, indices,
@@ -108,3 +111,10 @@ def advance(x, v, gp, gv, grasp_force, acc, first, second, rest_length, stiffnes
                         xb[node, 2] = 0.0
                         if vb[node, 2] < 0.0:
                             vb[node, 2] = 0.0
+        limit = max_speed * max_speed
+        bad[b] = False
+        for node in range(n):
+            speed2 = vb[node, 0] * vb[node, 0] + vb[node, 1] * vb[node, 1] \
+                + vb[node, 2] * vb[node, 2]
+            if not speed2 <= limit:  # faster, inf or NaN
+                bad[b] = True

@@ -513,24 +513,26 @@ class SheetSim:
             check.finite_array("gripper_accelerations", gripper_accelerations, (b, g, 2)))
         with np.errstate(invalid="ignore", over="ignore", divide="ignore"):
             if self.backend == "numba":
-                self._advance_compiled(acc)
+                bad = self._advance_compiled(acc)
             else:
                 self._advance_numpy(acc)
-            speed2 = np.einsum("bnk,bnk->bn", self._v, self._v)
-            bad = ~np.all(np.isfinite(speed2), axis=1) | (np.max(speed2, axis=1)
-                                                           > self.max_speed**2)
+                speed2 = np.einsum("bnk,bnk->bn", self._v, self._v)
+                bad = ~np.all(np.isfinite(speed2), axis=1) | (np.max(speed2, axis=1)
+                                                               > self.max_speed**2)
         self.diverged |= bad
         self.time += self.control_dt
         return self.diverged.copy()
 
-    def _advance_compiled(self, acc: NDArray[np.float64]) -> None:
-        """All substeps of one control period in the compiled kernel (bit-identical)."""
+    def _advance_compiled(self, acc: NDArray[np.float64]) -> NDArray[np.bool_]:
+        """All substeps of one period, compiled (bit-identical); returns the diverged envs."""
         top, cfg, inc = self.topology, self.config, self.topology.incidence
+        bad = np.empty(self.num_envs, dtype=bool)
         kernels.advance(self._x, self._v, self._gp, self._gv, self._grasp_force, acc,
                         top.first, top.second, top.rest_length, self._stiffness,
                         self._damping, inc.indptr, inc.indices, inc.data, self._grasp_nodes,
                         self._h, self.env_substeps, self._mass, cfg.gravity, cfg.air_drag,
-                        cfg.gripper_height, cfg.floor)
+                        cfg.gripper_height, cfg.floor, self.max_speed, bad)
+        return bad
 
     def _advance_numpy(self, acc: NDArray[np.float64]) -> None:
         """All substeps of one control period, the environments of each substep count at once."""
