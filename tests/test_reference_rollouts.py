@@ -14,6 +14,10 @@ History of the reference file, so that a difference is never explained away:
    physics give the same bits (``tests/test_sheet.py``), so the reference holds for both.
 3. Re-recorded when the filter's default QP backend became the exact active-set solver
    (``FilterConfig.backend="auto"``): the shielded rollouts moved by OSQP's tolerance.
+4. Re-recorded when the per-step measurements were compiled (``dbb_gym/model/kernels.py``:
+   box tracking, grasp rates, eq. (9) with the formation keeping, clearances, the
+   observation's obstacle slots; a few sums in another order): every observation
+   replayed bit for bit, rewards and ``info`` floats moved by at most 3e-12 relative.
 
 Every rollout must replay it bit for bit.
 """

@@ -20,6 +20,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from dbb_gym.control.nominal import TargetBatch
+from dbb_gym.model import kernels as compiled
 from dbb_gym.model.bbox import BoundingBoxTracker, DBBState
 from dbb_gym.model.dbb import cross_z, gripper_accelerations, rotation_2d
 from dbb_gym.scenarios import Scenario
@@ -100,6 +101,11 @@ class TransportCore:
         return self.sim.time
 
     @property
+    def shape_projectors(self) -> NDArray[np.float64]:
+        """``(B, 2N, 2N)`` each environment's :func:`shape_projector` (formation keeping)."""
+        return self._shape_projector
+
+    @property
     def grippers_measured(self) -> NDArray[np.float64]:
         """``(B, N, 2)`` the grippers' measured positions (m; with the robots' noise)."""
         return self._grippers_measured
@@ -129,6 +135,10 @@ class TransportCore:
         if not valid.any():
             inf = np.full(self.num_envs, np.inf)
             return inf, inf.copy()
+        if compiled.ENABLED:
+            out = compiled.clearances(self.sim.nodes, np.ascontiguousarray(pos), valid,
+                                      self.radii, self.safety_distances)
+            return out[0], out[1]
         rows = valid.any(axis=1)
         nodes = self.sim.nodes[rows]
         diff = nodes[:, :, None, :] - pos[rows][:, None, :, :]
@@ -194,6 +204,12 @@ class TransportCore:
         With ``formation_gain > 0`` the robots' formation keeping is added.
         """
         state = self.state
+        if compiled.ENABLED:  # eq. (9) and the formation keeping in one pass
+            return compiled.gripper_accelerations(
+                self._grippers_measured, self.sim.gripper_velocities, state.center,
+                state.center_rate, state.yaw, state.yaw_rate,
+                np.ascontiguousarray(u, dtype=np.float64), self._shape_projector,
+                self.formation_gain)
         acc = gripper_accelerations(self._grippers_measured, self.sim.gripper_velocities,
                                     state.center, state.center_rate, state.yaw,
                                     state.yaw_rate, u)
@@ -321,6 +337,10 @@ def grasp_rates(
     rotating BB frame, of the grippers at the largest BB x (y) coordinate minus that of
     the grippers at the smallest (those within ``tolerance`` m of the extreme averaged).
     """
+    if compiled.ENABLED:
+        f64 = lambda a: np.ascontiguousarray(a, dtype=np.float64)  # noqa: E731
+        return compiled.grasp_rates(f64(positions), f64(velocities), f64(center), f64(yaw),
+                                    float(tolerance))
     R = rotation_2d(yaw)
     p_g, v_g = positions.mean(axis=1), velocities.mean(axis=1)
     r, v = positions - p_g[:, None], velocities - v_g[:, None]

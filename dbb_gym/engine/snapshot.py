@@ -15,6 +15,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from dbb_gym.control.nominal import errors
+from dbb_gym.model import kernels as compiled
 from dbb_gym.model.dbb import gripper_map, rotation_2d
 
 if TYPE_CHECKING:
@@ -72,6 +73,10 @@ class StepSnapshot:
         ``G (B, 2N, 5)``, ``f (B, 2N)``, at the measured state (what the plant applies).
         """
         core, st = self.core, self.core.state
+        if compiled.ENABLED:
+            return compiled.gripper_map(core.grippers_measured, core.sim.gripper_velocities,
+                                        st.center, st.center_rate, st.yaw, st.yaw_rate,
+                                        core.shape_projectors, core.formation_gain)
         G, f = gripper_map(core.grippers_measured, core.sim.gripper_velocities, st.center,
                            st.center_rate, st.yaw, st.yaw_rate)
         if core.formation_gain > 0.0:

@@ -30,6 +30,7 @@ from dbb_gym.engine.layout import (
 )
 from dbb_gym.engine.plant import TransportCore
 from dbb_gym.engine.snapshot import StepSnapshot
+from dbb_gym.model import kernels as compiled
 from dbb_gym.model.dbb import DBBModel
 from dbb_gym.model.identification import identify_model
 from dbb_gym.safety.filter import FilterConfig
@@ -272,7 +273,9 @@ class TaskBatch:
         }
         reward = sum(self.last[k] for k in ("reward_progress", "reward_collision",
                                             "reward_action", "reward_success"))
-        return np.nan_to_num(reward), terminated, truncated
+        if not np.isfinite(reward).all():
+            reward = np.nan_to_num(reward)
+        return reward, terminated, truncated
 
     def errors(self) -> tuple[NDArray[np.float64], NDArray[np.float64], NDArray[np.float64]]:
         """``|e_c|`` (m), ``max |e_d|`` over x, y (m) and e_theta (rad), each ``(B,)``."""
@@ -358,10 +361,16 @@ class TaskBatch:
 
     def _obstacle_part(self) -> NDArray[np.float64]:
         """The K nearest sensed obstacles' features, ``(B, K, 9)``."""
-        snap = self.snapshot
+        snap, core = self.snapshot, self.core
         pos, vel = snap.obstacles
-        rel = pos - self.core.state.center[:, None, :]
-        distance = np.where(snap.sensed, np.linalg.norm(rel, axis=2), np.inf)
+        st = core.state
+        if compiled.ENABLED:
+            return compiled.nearest_obstacles(
+                np.ascontiguousarray(pos), np.ascontiguousarray(vel), st.center,
+                st.center_rate, st.yaw, snap.sensed, core.radii, core.safety_distances,
+                self.num_obstacles, float(self.template.sensing_range), self.speed, self.length)
+        distance = np.where(snap.sensed, np.linalg.norm(pos - st.center[:, None, :], axis=2),
+                            np.inf)
         return self._nearest(self.obstacle_features(pos, vel), distance)
 
     def observation_parts(self) -> dict[str, NDArray[np.float32]]:
@@ -396,7 +405,8 @@ class TaskBatch:
         self._box_features(flat[:, layout.box_part])
         flat[:, layout.grippers_part] = self._gripper_features().reshape(b, -1)
         flat[:, layout.obstacles] = self._obstacle_part().reshape(b, -1)
-        np.nan_to_num(flat, copy=False)
+        if not np.isfinite(flat).all():
+            np.nan_to_num(flat, copy=False)
         return np.clip(flat, -OBS_LIMIT, OBS_LIMIT, out=flat).astype(np.float32)
 
     def agent_observations(self, agent_id: bool = False) -> NDArray[np.float32]:

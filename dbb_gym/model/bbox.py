@@ -37,6 +37,7 @@ from numpy.typing import NDArray
 from scipy.spatial import ConvexHull, QhullError
 
 from dbb_gym import _validation as check
+from dbb_gym.model import kernels as compiled
 from dbb_gym.model.dbb import rotation_2d, wrap_angle
 
 YAW_METHODS = ("grasp", "kabsch", "pca")
@@ -79,6 +80,9 @@ def box_with_yaw(points: NDArray[np.float64], yaw: NDArray[np.float64]) -> Bound
     """
     pts = np.asarray(points, dtype=np.float64)
     yaw = np.asarray(yaw, dtype=np.float64)
+    if compiled.ENABLED:
+        center, dims = compiled.box_with_yaw(np.ascontiguousarray(pts), np.ascontiguousarray(yaw))
+        return BoundingBox(center=center, dims=dims, yaw=yaw.copy())
     R = rotation_2d(yaw)  # (B, 2, 2)
     local = np.einsum("bji,bmj->bmi", R, pts[..., :2])  # R^T p (about the origin)
     lo = np.concatenate([local.min(axis=1), pts[..., 2].min(axis=1)[:, None]], axis=1)
@@ -163,6 +167,9 @@ def procrustes_rotation(
     2-D Kabsch: both sets ``(B, M, 2)`` are centred on their means; the optimal angle is
     ``atan2(sum r x q, sum r . q)``. Returns ``(B,)`` in (-pi, pi].
     """
+    if compiled.ENABLED:
+        return compiled.procrustes_rotation(np.ascontiguousarray(points_xy, dtype=np.float64),
+                                            np.ascontiguousarray(reference_xy, dtype=np.float64))
     q = points_xy - points_xy.mean(axis=1, keepdims=True)
     r = reference_xy - reference_xy.mean(axis=1, keepdims=True)
     cross = np.sum(r[..., 0] * q[..., 1] - r[..., 1] * q[..., 0], axis=1)

@@ -18,6 +18,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from dbb_gym import _validation as check
+from dbb_gym.model import kernels as compiled
 
 # Proposition 1 is checked where grasp layouts are defined (sim/); re-exported here.
 from dbb_gym.sim.sheet import check_proposition_1  # noqa: F401
@@ -91,6 +92,14 @@ class DBBModel:
         return self.interaction_matrix.tolist()
 
 
+_NO_PROJECTOR = np.zeros((0, 0, 0))  # the kernels' formation projector, unused at gain 0
+
+
+def _contiguous(*arrays: NDArray[np.float64] | float) -> list[NDArray[np.float64]]:
+    """The arguments as C-contiguous float64 arrays (what the kernels take)."""
+    return [np.ascontiguousarray(a, dtype=np.float64) for a in arrays]
+
+
 def _grippers_in_box(
     gripper_positions: NDArray[np.float64], gripper_velocities: NDArray[np.float64],
     center: NDArray[np.float64], center_velocity: NDArray[np.float64],
@@ -142,6 +151,10 @@ def gripper_accelerations(
     Returns:
         ``(B, N, 2)`` gripper accelerations in the world frame (m/s^2).
     """
+    if compiled.ENABLED:
+        return compiled.gripper_accelerations(
+            *_contiguous(gripper_positions, gripper_velocities, center, center_velocity, yaw,
+                         yaw_rate, u), _NO_PROJECTOR, 0.0)
     R, p_bb, pd_bb, w = _grippers_in_box(gripper_positions, gripper_velocities, center,
                                          center_velocity, yaw, yaw_rate)
     u = np.asarray(u, dtype=np.float64)
@@ -172,6 +185,10 @@ def gripper_map(
     Returns:
         ``G (B, 2N, 5)`` and ``f (B, 2N)`` in the world frame, rows ordered x0, y0, x1, ...
     """
+    if compiled.ENABLED:
+        return compiled.gripper_map(
+            *_contiguous(gripper_positions, gripper_velocities, center, center_velocity, yaw,
+                         yaw_rate), _NO_PROJECTOR, 0.0)
     R, p_bb, pd_bb, w = _grippers_in_box(gripper_positions, gripper_velocities, center,
                                          center_velocity, yaw, yaw_rate)
     b, n = p_bb.shape[:2]

@@ -42,7 +42,7 @@ from __future__ import annotations
 
 import time
 from collections.abc import Sequence
-from dataclasses import asdict, dataclass, field
+from dataclasses import dataclass, field
 from typing import Any
 
 import numpy as np
@@ -198,7 +198,9 @@ class FilterResult:
 
     def to_dict(self) -> dict[str, Any]:
         """The ``info["cbf"]`` form."""
-        return asdict(self)
+        return {"status": self.status, "slack": self.slack, "correction": self.correction,
+                "active": self.active, "solve_time": self.solve_time,
+                "cbf_slack": self.cbf_slack}
 
 
 def _limit_matrix(model: DBBModel) -> NDArray[np.float64]:
