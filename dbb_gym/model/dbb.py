@@ -152,9 +152,9 @@ def gripper_accelerations(
         ``(B, N, 2)`` gripper accelerations in the world frame (m/s^2).
     """
     if compiled.ENABLED:
-        return compiled.gripper_accelerations(
-            *_contiguous(gripper_positions, gripper_velocities, center, center_velocity, yaw,
-                         yaw_rate, u), _NO_PROJECTOR, 0.0)
+        p, pd, c, cd, th, w, uu = _contiguous(gripper_positions, gripper_velocities, center,
+                                              center_velocity, yaw, yaw_rate, u)
+        return compiled.gripper_accelerations(p, pd, c, cd, th, w, uu, _NO_PROJECTOR, 0.0)
     R, p_bb, pd_bb, w = _grippers_in_box(gripper_positions, gripper_velocities, center,
                                          center_velocity, yaw, yaw_rate)
     u = np.asarray(u, dtype=np.float64)
@@ -186,9 +186,9 @@ def gripper_map(
         ``G (B, 2N, 5)`` and ``f (B, 2N)`` in the world frame, rows ordered x0, y0, x1, ...
     """
     if compiled.ENABLED:
-        return compiled.gripper_map(
-            *_contiguous(gripper_positions, gripper_velocities, center, center_velocity, yaw,
-                         yaw_rate), _NO_PROJECTOR, 0.0)
+        p, pd, c, cd, th, w = _contiguous(gripper_positions, gripper_velocities, center,
+                                          center_velocity, yaw, yaw_rate)
+        return compiled.gripper_map(p, pd, c, cd, th, w, _NO_PROJECTOR, 0.0)
     R, p_bb, pd_bb, w = _grippers_in_box(gripper_positions, gripper_velocities, center,
                                          center_velocity, yaw, yaw_rate)
     b, n = p_bb.shape[:2]

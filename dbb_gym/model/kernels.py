@@ -21,8 +21,8 @@ from dbb_gym.sim.kernels import AVAILABLE, njit
 #: The numpy functions hand over to these kernels (numba installed; tests switch it off).
 ENABLED = AVAILABLE
 
-__all__ = ["ENABLED", "box_with_yaw", "clearances", "nearest_obstacles", "gripper_accelerations", "gripper_map",
-           "grasp_rates", "procrustes_rotation"]
+__all__ = ["ENABLED", "box_with_yaw", "clearances", "gripper_accelerations", "gripper_map",
+           "grasp_rates", "nearest_obstacles", "procrustes_rotation"]
 
 
 @njit(cache=True)
@@ -149,9 +149,11 @@ def _formation(p_bb: Any, pd_bb: Any, projector: Any, gain: float, out: Any) -> 
 def gripper_accelerations(positions: Any, velocities: Any, center: Any, center_rate: Any,
                           yaw: Any, yaw_rate: Any, u: Any, projector: Any,
                           gain: float) -> Any:
-    """Eq. (9) (:func:`dbb_gym.model.dbb.gripper_accelerations`) plus, for ``gain > 0``,
-    the formation keeping (``TransportCore.formation_correction``; projector
-    ``(B, 2N, 2N)``): ``(B, N, 2)`` world accelerations."""
+    """Eq. (9) plus, for ``gain > 0``, the formation keeping: ``(B, N, 2)``.
+
+    :func:`dbb_gym.model.dbb.gripper_accelerations` and
+    ``TransportCore.formation_correction`` (projector ``(B, 2N, 2N)``), world frame.
+    """
     B, N = positions.shape[0], positions.shape[1]
     out = np.empty((B, N, 2))
     p_bb, pd_bb, keep = np.empty((N, 2)), np.empty((N, 2)), np.zeros(2 * N)
@@ -173,8 +175,10 @@ def gripper_accelerations(positions: Any, velocities: Any, center: Any, center_r
 @njit(cache=True)
 def gripper_map(positions: Any, velocities: Any, center: Any, center_rate: Any, yaw: Any,
                 yaw_rate: Any, projector: Any, gain: float) -> tuple[Any, Any]:
-    """Eq. (9) as ``G u + f`` (:func:`dbb_gym.model.dbb.gripper_map`), the formation keeping
-    in f for ``gain > 0``: ``G (B, 2N, 5)``, ``f (B, 2N)``."""
+    """Eq. (9) as ``G u + f``: ``G (B, 2N, 5)``, ``f (B, 2N)``.
+
+    :func:`dbb_gym.model.dbb.gripper_map`, with the formation keeping in f for ``gain > 0``.
+    """
     B, N = positions.shape[0], positions.shape[1]
     G, f = np.zeros((B, 2 * N, 5)), np.empty((B, 2 * N))
     p_bb, pd_bb, keep = np.empty((N, 2)), np.empty((N, 2)), np.zeros(2 * N)
@@ -201,8 +205,11 @@ def gripper_map(positions: Any, velocities: Any, center: Any, center_rate: Any, 
 @njit(cache=True)
 def clearances(nodes: Any, centers: Any, valid: Any, radii: Any,
                safety_distances: Any) -> Any:
-    """``(2, B)``: min over nodes and valid obstacles of ``|node - q| - rho`` and
-    ``- D`` (``TransportCore.clearances``; +inf without obstacles)."""
+    """``(2, B)`` clearances from the radii and from the safety distances.
+
+    ``TransportCore.clearances``: min over nodes and valid obstacles of ``|node - q| - rho``
+    and of ``|node - q| - D`` (+inf without obstacles).
+    """
     B, n, K = nodes.shape[0], nodes.shape[1], centers.shape[1]
     out = np.full((2, B), np.inf)
     for b in range(B):
@@ -224,9 +231,11 @@ def clearances(nodes: Any, centers: Any, valid: Any, radii: Any,
 def nearest_obstacles(centers: Any, velocities: Any, box_center: Any, box_rate: Any,
                       yaw: Any, sensed: Any, radii: Any, safety_distances: Any, count: int,
                       sensing_range: float, speed: float, length: float) -> Any:
-    """The observation's obstacle part ``(B, count, 9)``: the ``count`` sensed obstacles
-    nearest the box centre, features as ``TaskBatch.obstacle_features`` (zeros when fewer
-    are sensed)."""
+    """The observation's obstacle part ``(B, count, 9)``.
+
+    The ``count`` sensed obstacles nearest the box centre, with the features of
+    ``TaskBatch.obstacle_features`` (zeros when fewer are sensed).
+    """
     B, K = centers.shape[0], centers.shape[1]
     out = np.zeros((B, count, 9))
     distance = np.empty(K)
