@@ -272,11 +272,13 @@ def cvxpy_times(shield: Any, cases: list[Any], reference_ms: float) -> list[dict
 def env_step_rates(steps: int = 300, repeats: int = 3) -> list[dict[str, Any]]:
     """Env-steps/s of ``dbb_gym/DeformableTransport-v0``, random scenario and actions.
 
-    Single env raw and shielded, native vector env raw and shielded.
+    Single env raw and shielded, native vector env raw and shielded; and at B = 64 every
+    sub-environment with its own random material and grasp (shielded).
     """
     import gymnasium as gym
 
     import dbb_gym
+    from dbb_gym.engine.generator import RandomScenarioGenerator
     from dbb_gym.safety import CBFSafetyFilter, CBFSafetyVectorFilter
 
     rows = []
@@ -294,22 +296,46 @@ def env_step_rates(steps: int = 300, repeats: int = 3) -> list[dict[str, Any]]:
 
         rows.append({"benchmark": label, "batch": 1,
                      "env_steps_per_s": _median_rate(run, steps, repeats)})
-    for b in (1, 16, 64, 256, 1024):
-        for label, shield in (("vector env", False), ("vector env + shield", True)):
-            venv = gym.make_vec(dbb_gym.ENV_ID, num_envs=b, vectorization_mode="vector_entry_point",
-                                scenario="random")
-            venv = CBFSafetyVectorFilter(venv) if shield else venv
-            venv.reset(seed=0)
-            n = max(5, min(steps, 20_000 // b))
-            acts = np.random.default_rng(0).uniform(-1, 1, (n, b, 5)).astype(np.float32)
+    randomised = RandomScenarioGenerator(random_material=True, random_grasp=True)
+    cases = [(b, label, shield, "random") for b in (1, 16, 64, 256, 1024)
+             for label, shield in (("vector env", False), ("vector env + shield", True))]
+    cases.append((64, "vector env + shield, random material and grasp", True, randomised))
+    for b, label, shield, scenario in cases:
+        venv = gym.make_vec(dbb_gym.ENV_ID, num_envs=b, vectorization_mode="vector_entry_point",
+                            scenario=scenario)
+        venv = CBFSafetyVectorFilter(venv) if shield else venv
+        venv.reset(seed=0)
+        n = max(5, min(steps, 20_000 // b))
+        acts = np.random.default_rng(0).uniform(-1, 1, (n, b, 5)).astype(np.float32)
 
-            def run_vec(venv: Any = venv, acts: np.ndarray = acts) -> None:
-                for a in acts:
-                    venv.step(a)
+        def run_vec(venv: Any = venv, acts: np.ndarray = acts) -> None:
+            for a in acts:
+                venv.step(a)
 
-            rows.append({"benchmark": label, "batch": b,
-                         "env_steps_per_s": _median_rate(run_vec, n * b, repeats)})
+        rows.append({"benchmark": label, "batch": b,
+                     "env_steps_per_s": _median_rate(run_vec, n * b, repeats)})
+    rows.append(random_sheet_reset_time())
     return rows
+
+
+def random_sheet_reset_time(draws: int = 10) -> dict[str, Any]:
+    """Seconds of a reset that draws a new random material and grasp (median over draws).
+
+    It settles the new sheet and identifies its J (S = 7).
+    """
+    from dbb_gym.engine.generator import RandomScenarioGenerator
+    from dbb_gym.engine.task import TaskBatch
+
+    task = TaskBatch(num_envs=1, scenario=RandomScenarioGenerator(random_material=True,
+                                                                   random_grasp=True))
+    times = []
+    for seed in range(draws):
+        start = time.perf_counter()
+        task.reset(np.ones(1, bool), [np.random.default_rng(1000 + seed)])
+        task.models  # noqa: B018 - identified on first use
+        times.append(time.perf_counter() - start)
+    return {"benchmark": "reset drawing a new random sheet (settle, identify J)", "batch": 1,
+            "seconds": float(np.median(times))}
 
 
 def run_benchmarks(repeats: int = 5) -> list[dict[str, Any]]:
