@@ -297,8 +297,9 @@ def env_step_rates(steps: int = 300, repeats: int = 3) -> list[dict[str, Any]]:
         rows.append({"benchmark": label, "batch": 1,
                      "env_steps_per_s": _median_rate(run, steps, repeats)})
     randomised = RandomScenarioGenerator(random_material=True, random_grasp=True)
-    cases = [(b, label, shield, "random") for b in (1, 16, 64, 256, 1024)
-             for label, shield in (("vector env", False), ("vector env + shield", True))]
+    cases: list[tuple[int, str, bool, Any]] = [
+        (b, label, shield, "random") for b in (1, 16, 64, 256, 1024)
+        for label, shield in (("vector env", False), ("vector env + shield", True))]
     cases.append((64, "vector env + shield, random material and grasp", True, randomised))
     for b, label, shield, scenario in cases:
         venv = gym.make_vec(dbb_gym.ENV_ID, num_envs=b, vectorization_mode="vector_entry_point",
