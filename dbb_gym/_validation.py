@@ -68,7 +68,7 @@ def finite_array(
         if not ok:
             shown = tuple("*" if s is None else s for s in shape)
             raise ValueError(f"{name} must have shape {shown}, got {array.shape}")
-    if not np.all(np.isfinite(array)):
+    if not np.isfinite(array).all():
         raise ValueError(f"{name} must be finite (no NaN or inf)")
     return array
 

@@ -12,6 +12,7 @@ from dbb_gym.engine.generator import RandomScenarioGenerator
 from dbb_gym.engine.shield import shield_distances
 from dbb_gym.policies import ObstacleSeekingPolicy
 from dbb_gym.safety import CBFQPFilter, CBFSafetyFilter, FilterConfig
+from dbb_gym.sim import kernels
 
 
 @pytest.mark.parametrize("seed", [0, 1, 2])
@@ -118,3 +119,16 @@ def test_compiled_path_equals_numpy_logic_on_hard_instances(monkeypatch):
         np.testing.assert_allclose(u_fast, u_ref, atol=1e-7)
         statuses[r_ref.status] += 1
     assert statuses["relaxed"] > 10 and statuses["optimal"] > 10, statuses
+
+
+@pytest.mark.skipif(not kernels.AVAILABLE, reason="numba is not installed")
+def test_working_set_selection_is_the_stable_argsort_prefix():
+    from dbb_gym.safety.compiled_filter import smallest
+
+    rng = np.random.default_rng(4)
+    for n, k in [(0, 3), (5, 32), (100, 32), (2000, 32), (50, 1)]:
+        values = rng.normal(size=n)
+        if n > 10:
+            values[::7] = values[3]  # ties
+        expect = np.argsort(values, kind="stable")[:k]
+        np.testing.assert_array_equal(smallest(values, k), expect)

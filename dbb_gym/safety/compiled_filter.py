@@ -61,6 +61,32 @@ def _assemble(a: Any, b: Any, norm: Any, working: Any, count: int, A_lim: Any, l
 
 
 @njit(cache=True)
+def smallest(values: Any, count: int) -> Any:
+    """Indices of the ``count`` smallest values, ascending, ties by index.
+
+    The first ``count`` entries of ``np.argsort(values, kind="stable")``, by insertion into
+    a sorted list of ``count`` (one pass; most values are rejected at one comparison).
+    """
+    n = values.shape[0]
+    count = min(count, n)
+    best = np.empty(count, np.int64)
+    size = 0
+    for i in range(n):
+        v = values[i]
+        if size == count:
+            if not v < values[best[size - 1]]:
+                continue
+            size -= 1  # the largest kept value leaves
+        pos = size
+        while pos > 0 and values[best[pos - 1]] > v:
+            best[pos] = best[pos - 1]
+            pos -= 1
+        best[pos] = i
+        size += 1
+    return best
+
+
+@njit(cache=True)
 def _screened(a: Any, b: Any, norm: Any, A_lim: Any, lo: Any, hi: Any, u_n: Any, bound: Any,
               w: Any, slack_penalty: float, K: int, stage: int, feas_tol: float,
               active_tol: float) -> tuple[Any, bool]:
@@ -74,10 +100,9 @@ def _screened(a: Any, b: Any, norm: Any, A_lim: Any, lo: Any, hi: Any, u_n: Any,
     q[:5] = -w * u_n
     r = a.shape[0]
     margin = b - a @ u_n if r > 0 else np.empty(0)
-    order = np.argsort(margin)
     count = min(K, r)
     working = np.empty(K, np.int64)
-    working[:count] = order[:count]
+    working[:count] = smallest(margin, count)
     for _ in range(8):
         A, low, high = _assemble(a, b, norm, working, count, A_lim, lo, hi, n, K, bound,
                                  stage == _LIMITS)
@@ -113,8 +138,7 @@ def _screened(a: Any, b: Any, norm: Any, A_lim: Any, lo: Any, hi: Any, u_n: Any,
                 new[kept] = k
                 in_set[k] = True
                 kept += 1
-        by_violation = np.argsort(-violation)
-        for k in by_violation:
+        for k in smallest(-violation, K):  # enough: at most `kept` of them are in the set
             if kept == K:
                 break
             if not in_set[k]:
@@ -131,26 +155,27 @@ def filter_rows(a_raw: Any, b_raw: Any, A_lim: Any, lo: Any, hi: Any, u_n: Any,
                 braking: Any, feas_tol: float, active_tol: float
                 ) -> tuple[Any, int, float, float, int]:
     """``(u, status, slack, cbf_slack, active)`` for one environment's rows."""
-    norm_all = np.sqrt(np.sum(a_raw * a_raw, axis=1))
+    # Normalise, and prune the rows no input in the box can make active, in one pass.
+    rows = a_raw.shape[0]
+    a, b, norm = np.empty((rows, 5)), np.empty(rows), np.empty(rows)
     stuck = 0.0
-    keep = np.zeros(a_raw.shape[0], np.bool_)
-    for i in range(a_raw.shape[0]):
-        if norm_all[i] < 1e-9:
+    count = 0
+    for i in range(rows):
+        length = np.sqrt(a_raw[i, 0] * a_raw[i, 0] + a_raw[i, 1] * a_raw[i, 1]
+                         + a_raw[i, 2] * a_raw[i, 2] + a_raw[i, 3] * a_raw[i, 3]
+                         + a_raw[i, 4] * a_raw[i, 4])
+        if length < 1e-9:
             stuck = max(stuck, -b_raw[i])
-        else:
-            row_reach = 0.0
+            continue
+        row_reach = 0.0
+        for j in range(5):
+            row_reach += abs(a_raw[i, j] / length) * bound[j]
+        if row_reach > b_raw[i] / length:
             for j in range(5):
-                row_reach += abs(a_raw[i, j] / norm_all[i]) * bound[j]
-            keep[i] = row_reach > b_raw[i] / norm_all[i]
-    idx = np.flatnonzero(keep)
-    a = np.empty((idx.shape[0], 5))
-    b = np.empty(idx.shape[0])
-    norm = np.empty(idx.shape[0])
-    for i in range(idx.shape[0]):
-        k = idx[i]
-        norm[i] = norm_all[k]
-        a[i] = a_raw[k] / norm_all[k]
-        b[i] = b_raw[k] / norm_all[k]
+                a[count, j] = a_raw[i, j] / length
+            b[count], norm[count] = b_raw[i] / length, length
+            count += 1
+    a, b, norm = a[:count], b[:count], norm[:count]
     u = u_n.copy()
     solved = False
     if staged or stuck <= feas_tol:

@@ -612,7 +612,8 @@ class CBFQPFilter:
         w = 2.0 * np.asarray(cfg.weights)
         q = np.zeros(n)
         q[:5] = -w * u_nominal
-        working = np.argsort(b - a @ u_nominal)[:K]  # most violated (or nearest) first
+        # Most violated (or nearest) first; stable, as the compiled path's selection.
+        working = np.argsort(b - a @ u_nominal, kind="stable")[:K]
         for _ in range(max_rounds):
             A, low, high = self._assemble(a[working], b[working], norm[working], A_lim, lo, hi,
                                           n, K, bound, hold_cbf_slack=relax == "limits")
@@ -632,7 +633,7 @@ class CBFQPFilter:
             if not np.any(violation > _FEASIBILITY_TOL):
                 return x
             keep = working[violation[working] > -_ACTIVE_TOL]
-            order = np.argsort(-violation)
+            order = np.argsort(-violation, kind="stable")
             fresh = order[~np.isin(order, keep)]
             working = np.r_[keep, fresh][:K]
         return None
