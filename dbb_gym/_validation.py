@@ -62,9 +62,11 @@ def finite_array(
     """
     array = np.asarray(value, dtype=np.float64)
     if shape is not None:
-        ok = array.ndim == len(shape) and all(
-            want is None or want == got for want, got in zip(shape, array.shape, strict=True)
-        )
+        ok = array.ndim == len(shape)
+        if ok:
+            for want, got in zip(shape, array.shape, strict=True):
+                if want is not None and want != got:
+                    ok = False
         if not ok:
             shown = tuple("*" if s is None else s for s in shape)
             raise ValueError(f"{name} must have shape {shown}, got {array.shape}")

@@ -17,7 +17,8 @@ History of the reference file, so that a difference is never explained away:
 4. Re-recorded when the per-step measurements were compiled (``dbb_gym/model/kernels.py``:
    box tracking, grasp rates, eq. (9) with the formation keeping, clearances, the
    observation's obstacle slots; a few sums in another order): every observation
-   replayed bit for bit, rewards and ``info`` floats moved by at most 3e-12 relative.
+   replayed bit for bit, rewards and ``info`` floats moved by at most 3e-12 relative; the
+   reported ``info["cbf"]["correction"]`` is now one batched norm (last bits).
 
 Every rollout must replay it bit for bit.
 """

@@ -280,6 +280,7 @@ class CBFQPFilter:
         self._workspaces: list[tuple[_Workspace | _DenseWorkspace, ...]] = []
         self._limit_matrix = _limit_matrix(model)
         self._batch_matrices: tuple[NDArray[np.float64], NDArray[np.float64]] | None = None
+        self._kernel_constants: tuple[Any, ...] | None = None
         cfg = self.config
         self._bound = np.asarray(cfg.input_bound if cfg.input_bound else (cfg.alpha,) * 5)
         self._dims_min_scaled = 2.0 * np.asarray(self.config.limits.dims_min)
@@ -364,7 +365,9 @@ class CBFQPFilter:
         q = check.finite_array("obstacle_positions", obstacle_positions, (b, None, 3))
         k = q.shape[1]
         qd = check.finite_array("obstacle_velocities", obstacle_velocities, (b, k, 3))
-        D = np.broadcast_to(check.finite_array("safety_distances", safety_distances), (b, k))
+        D = check.finite_array("safety_distances", safety_distances)
+        if D.shape != (b, k):
+            D = np.broadcast_to(D, (b, k))
         mask = np.ones((b, k), bool) if sensed is None else np.asarray(sensed, bool)
         dt = check.positive("dt", dt)
         if models is not None and len(models) != b:
@@ -522,23 +525,33 @@ class CBFQPFilter:
         start = time.perf_counter()
         cfg, lim = self.config, self.config.limits
         J, limit_matrix = self._matrices(u_n.shape[0], models)
-        f64 = lambda x: np.ascontiguousarray(x, dtype=np.float64)  # noqa: E731
+        if self._kernel_constants is None:  # the configuration's part of the arguments
+            self._kernel_constants = (
+                np.asarray(lim.dims_min, dtype=np.float64),
+                np.asarray(lim.dims_max, dtype=np.float64), float(lim.yaw_rate_max),
+                float(lim.center_speed_max), float(lim.dims_rate_max or 0.0),
+                float(cfg.dims_barrier_rate or 0.0), float(cfg.braking or cfg.alpha),
+                cfg.form == "exact", cfg.class_k.kind == "cubic", float(cfg.class_k.gain),
+                float(cfg.recovery_rate or 0.0), self._bound, 2.0 * np.asarray(cfg.weights),
+                float(cfg.slack_penalty), cfg.working_set, cfg.staged_relaxation,
+                _FEASIBILITY_TOL, _ACTIVE_TOL)
+        (dims_min, dims_max, yaw_rate_max, speed_max, dims_rate_max, dims_barrier_rate, alpha,
+         exact, cubic, gain, recovery_rate, bound, weights, slack_penalty, working_set,
+         staged, feasibility_tol, active_tol) = self._kernel_constants
+        c = np.ascontiguousarray
         u, codes, slack, cbf_slack, active = compiled_filter.filter_batch(
-            f64(state.center), f64(state.dims), f64(state.yaw), f64(state.center_rate),
-            f64(state.dims_rate), f64(state.yaw_rate), f64(q), f64(qd), f64(D),
-            np.ascontiguousarray(sensed), f64(u_n), self.points, J, limit_matrix,
-            float(cfg.limit_horizon or dt), f64(lim.dims_min),
-            f64(lim.dims_max), float(lim.yaw_rate_max), float(lim.center_speed_max),
-            float(lim.dims_rate_max or 0.0), float(cfg.dims_barrier_rate or 0.0),
-            float(cfg.braking or cfg.alpha), cfg.form == "exact", cfg.class_k.kind == "cubic",
-            float(cfg.class_k.gain), float(cfg.recovery_rate or 0.0), self._bound,
-            2.0 * np.asarray(cfg.weights), float(cfg.slack_penalty), cfg.working_set,
-            cfg.staged_relaxation, _FEASIBILITY_TOL, _ACTIVE_TOL)
+            c(state.center), c(state.dims), c(state.yaw), c(state.center_rate),
+            c(state.dims_rate), c(state.yaw_rate), c(q), c(qd), c(D), c(sensed), c(u_n),
+            self.points, J, limit_matrix, float(cfg.limit_horizon or dt), dims_min, dims_max,
+            yaw_rate_max, speed_max, dims_rate_max, dims_barrier_rate, alpha, exact, cubic,
+            gain, recovery_rate, bound, weights, slack_penalty, working_set, staged,
+            feasibility_tol, active_tol)
         share = (time.perf_counter() - start) / max(len(codes), 1)
-        results = [FilterResult(STATUSES[int(c)], float(s), float(np.linalg.norm(ui - un)),
-                                int(n), share, float(cs))
-                   for c, s, ui, un, n, cs in zip(codes, slack, u, u_n, active, cbf_slack,
-                                                  strict=True)]
+        corrections = np.sqrt(np.sum((u - u_n) ** 2, axis=1))
+        results = [FilterResult(STATUSES[code], s, corr, n, share, cs)
+                   for code, s, corr, n, cs in zip(codes.tolist(), slack.tolist(),
+                                                   corrections.tolist(), active.tolist(),
+                                                   cbf_slack.tolist(), strict=True)]
         return u, results
 
     def _matrices(self, b: int, models: Sequence[DBBModel] | None
