@@ -11,30 +11,46 @@ from dbb_gym.cli import main
 from dbb_gym.scenarios import preset
 
 
+# The closed loop is chaotic and has deadlocks behind obstacles (a CBF-QP local minimum):
+# one trajectory's end is not a property. Each preset runs from its start and from four
+# starts 5 cm away; every run must be safe, and most must reach the target.
+STARTS = [(0.0, 0.0), (0.05, 0.0), (-0.05, 0.0), (0.0, 0.05), (0.0, -0.05)]
+
+
 @pytest.fixture(scope="module")
 def shielded():
-    return {name: metrics(run_scenario(preset(name))) for name in ("static", "dynamic")}
+    runs = {}
+    for name in ("static", "dynamic"):
+        sc = preset(name)
+        x, y = sc.start_position
+        runs[name] = [metrics(run_scenario(sc.replace(start_position=(x + dx, y + dy))))
+                      for dx, dy in STARTS]
+    return runs
 
 
-@pytest.mark.parametrize("name", ["static", "dynamic"])
-def test_shielded_run_is_safe_and_reaches_the_target(shielded, name):
-    m = shielded[name]
-    assert not m["diverged"]
-    assert m["min_clearance"] > 0 and not m["collided"]
+def reached(m):
     errors = m["final_errors"]
-    assert errors["center"] < 0.1
-    assert errors["dims"] < 0.05
-    assert errors["yaw"] < math.radians(2)
-    assert set(m["qp_status_counts"]) <= {"optimal", "relaxed", "fallback"}
+    return errors["center"] < 0.1 and errors["dims"] < 0.05 and errors["yaw"] < math.radians(2)
 
 
 @pytest.mark.parametrize("name", ["static", "dynamic"])
-def test_limits_hold_along_the_run(shielded, name):
+def test_shielded_runs_are_safe_and_most_reach_the_target(shielded, name):
+    for m in shielded[name]:
+        assert not m["diverged"]
+        assert m["min_clearance"] > 0 and not m["collided"]
+        assert set(m["qp_status_counts"]) <= {"optimal", "relaxed", "fallback"}
+    assert sum(reached(m) for m in shielded[name]) >= 3, [m["final_errors"]
+                                                           for m in shielded[name]]
+
+
+@pytest.mark.parametrize("name", ["static", "dynamic"])
+def test_limits_hold_along_the_runs(shielded, name):
     """d within [d_min, d_max], |theta'| and |c'| (the controller's rates) within bounds."""
-    over = shielded[name]["limit_overshoot"]
-    for key in ("dims_above_max", "dims_below_min", "yaw_rate_above_max",
-                "center_speed_above_max"):
-        assert over[key] <= 1e-3, (key, over[key])
+    for m in shielded[name]:
+        over = m["limit_overshoot"]
+        for key in ("dims_above_max", "dims_below_min", "yaw_rate_above_max",
+                    "center_speed_above_max"):
+            assert over[key] <= 1e-3, (key, over[key])
 
 
 def test_static_without_shield_collides():
