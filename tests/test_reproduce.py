@@ -10,7 +10,6 @@ from dbb_gym.analysis.reproduce import metrics, run_scenario
 from dbb_gym.cli import main
 from dbb_gym.scenarios import preset
 
-
 # The closed loop is chaotic and has deadlocks behind obstacles (a CBF-QP local minimum):
 # one trajectory's end is not a property. Each preset runs from its start and from four
 # starts 5 cm away; every run must be safe, and most must reach the target.
