@@ -115,11 +115,14 @@ def memory_per_env(batch: int = 256) -> list[dict[str, Any]]:
 
 
 _FIRST_STEP = """
-import time
+import sys, time
 start = time.perf_counter()
 import gymnasium as gym
 import dbb_gym
 env = gym.make(dbb_gym.ENV_ID, scenario="static")
+if sys.argv[1] == "shield":
+    from dbb_gym.safety import CBFSafetyFilter
+    env = CBFSafetyFilter(env)
 env.reset(seed=0)
 env.step(env.action_space.sample())
 print(time.perf_counter() - start)
@@ -127,10 +130,11 @@ print(time.perf_counter() - start)
 
 
 def compile_times() -> list[dict[str, Any]]:
-    """Seconds from a fresh process's ``import dbb_gym`` to its first env step.
+    """Seconds from a fresh process's ``import dbb_gym`` to its first (shielded) env step.
 
-    Twice, in subprocesses: with an empty numba cache (the kernel compiles) and with the
-    cache that run left (what every later process pays).
+    In subprocesses: with an empty numba cache (the plain step compiles the physics and
+    measurement kernels, the shielded one then the filter's), and with the cache those
+    runs left (what every later process pays).
     """
     import os
     import subprocess
@@ -141,10 +145,11 @@ def compile_times() -> list[dict[str, Any]]:
     with tempfile.TemporaryDirectory() as cache:
         env = {**os.environ, "NUMBA_CACHE_DIR": cache}
         for label in ("cold numba cache (compiles)", "warm numba cache"):
-            out = subprocess.run([sys.executable, "-c", _FIRST_STEP], env=env, check=True,
-                                 capture_output=True, text=True)
-            rows.append({"benchmark": f"import + first env step, {label}", "batch": 1,
-                         "seconds": float(out.stdout.strip().splitlines()[-1])})
+            for kind, face in (("plain", "env"), ("shield", "shielded env")):
+                out = subprocess.run([sys.executable, "-c", _FIRST_STEP, kind], env=env,
+                                     check=True, capture_output=True, text=True)
+                rows.append({"benchmark": f"import + first {face} step, {label}", "batch": 1,
+                             "seconds": float(out.stdout.strip().splitlines()[-1])})
     return rows
 
 
