@@ -40,4 +40,4 @@ figures:
 		$(VENV)/bin/dbb-gym reproduce $$s --out docs/reproduce/$$s --quiet; \
 		$(VENV)/bin/dbb-gym reproduce $$s --out docs/reproduce/$$s-no-shield --no-shield --quiet; \
 	done
-	$(VENV)/bin/dbb-gym bench --json docs/bench.json
+	$(VENV)/bin/dbb-gym bench --json docs/bench.json --plot docs/bench.png

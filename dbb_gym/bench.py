@@ -157,8 +157,8 @@ def qp_times(duration: float = 150.0) -> list[dict[str, Any]]:
     """CBF-QP filter time per step along the shielded ``static`` run (L = 488, J = 3).
 
     Rows: every step with at least one obstacle sensed (all 488 x J rows assembled and
-    checked), and the subset where u_n violated a row so OSQP was solved. Times include
-    assembling the rows.
+    checked), and the subset where u_n violated a row so a QP was solved (the default
+    backend's). Times include assembling the rows.
     """
     from dbb_gym.analysis.reproduce import run_scenario
     from dbb_gym.scenarios import preset
@@ -173,7 +173,7 @@ def qp_times(duration: float = 150.0) -> list[dict[str, Any]]:
     corrected = np.linalg.norm(log.array("u")[1:] - log.array("u_nominal")[1:], axis=1) > 1e-12
     rows = []
     for label, sel in (("steps with obstacles sensed", sensed[:-1]),
-                       ("steps where OSQP solved", sensed[:-1] & corrected)):
+                       ("steps where a QP was solved", sensed[:-1] & corrected)):
         t = times[sel]
         rows.append({"benchmark": f"CBF-QP, L = 488, J = 3: {label}", "batch": 1,
                      "steps": int(sel.sum()),
