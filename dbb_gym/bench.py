@@ -96,17 +96,29 @@ def physics_node_scaling(grids: tuple[tuple[int, int], ...] = ((7, 11), (14, 21)
 
 
 def memory_per_env(batch: int = 256) -> list[dict[str, Any]]:
-    """Bytes each sub-environment of the vector env holds (tracemalloc, B = 1 vs B)."""
+    """Bytes each sub-environment of the vector env holds (tracemalloc, B = 1 vs B + 1).
+
+    A first env fills the process-wide caches (identified model, settled sheet, compiled
+    code) outside the measurement, so that the difference is what the extra B hold.
+    """
+    import gc
     import tracemalloc
 
     from dbb_gym.envs.vector_env import DeformableTransportVectorEnv
 
-    sizes = []
-    for b in (1, batch + 1):
-        tracemalloc.start()
+    def build(b: int) -> Any:
         env = DeformableTransportVectorEnv(b, scenario="random")
         env.reset(seed=0)
         env.step(np.zeros((b, 5), np.float32))
+        return env
+
+    build(2)  # the caches, outside the measurement
+    sizes = []
+    for b in (1, batch + 1):
+        gc.collect()
+        tracemalloc.start()
+        env = build(b)
+        gc.collect()
         sizes.append(tracemalloc.get_traced_memory()[0])
         tracemalloc.stop()
         del env
