@@ -3,9 +3,11 @@
     python agents/evaluate.py --out results            # the default set (a few minutes)
     python agents/evaluate.py --models runs/*/model.zip --marl-models runs/*shared*/model.zip
 
-Default policies: random + shield, nominal, nominal + shield (the paper's method),
-decentralised nominal + shield, each ``--models`` / ``--marl-models`` path with and
-without the shield, and the models shipped in ``agents/models/`` with the shield
+Default policies: random + shield, nominal, nominal + shield (the paper's method), fast
+nominal + shield (the fast translation gains), decentralised nominal + shield, each
+``--models`` / ``--marl-models`` path with and without the shield (a residual model with
+the nominal controller it corrects, a VecNormalize model with its saved statistics), and
+the models shipped in ``agents/models/`` with the shield
 (``--no-shipped`` leaves them out). Writes ``results.json`` (one row per
 policy and scenario), ``results.csv``, ``results.md``, ``results.png``, the per-policy
 ``summary.json`` / ``summary.md`` (also printed) and, with
@@ -56,7 +58,7 @@ def main(argv: list[str] | None = None) -> list[dict]:
     args = parse_args(Args, argv, __doc__ or "")
     torch.set_num_threads(1)
     specs = [PolicySpec("random", shield=True), PolicySpec("nominal"),
-             PolicySpec("nominal", shield=True),
+             PolicySpec("nominal", shield=True), PolicySpec("fast-nominal", shield=True),
              PolicySpec("decentralised-nominal", shield=True)]
     models = list(args.models)
     marl_models = list(args.marl_models)

@@ -3,9 +3,11 @@ CBF shield. Reads top to bottom: arguments, environment, model, training, summar
 
     python agents/train.py --total-timesteps 200000 --shield --action-mode dbb
 
-Outputs in ``{out}/{run}/``: TensorBoard logs (``tb/``), checkpoints, ``model.zip`` and
-``summary.json`` (arguments, safety violations = sum of ``info["cost"]`` during training,
-shield interventions, wall time).
+Outputs in ``{out}/{run}/``: TensorBoard logs (``tb/``), checkpoints, ``model.zip``
+(``vecnormalize.pkl`` with ``--vec-normalize``) and ``summary.json`` (arguments, the exact
+command, safety violations = sum of ``info["cost"]`` during training, shield
+interventions, wall time). ``--residual fast`` trains a correction of the fast nominal
+controller (``dbb_gym.envs.residual``).
 """
 
 from __future__ import annotations
@@ -21,9 +23,10 @@ from dbb_gym.training import command_line, cost_callback, parse_args, run_name, 
 
 @dataclass
 class Args:
-    algo: str = field(default="ppo", metadata={"help": "ppo or sac"})
+    algo: str = field(default="ppo", metadata={"help": "algorithm", "choices": ("ppo", "sac")})
     scenario: str = field(default="random", metadata={"help": "preset, 'random' or a file"})
-    action_mode: str = field(default="dbb", metadata={"help": "dbb or grippers"})
+    action_mode: str = field(default="dbb", metadata={"help": "action mode",
+                                                      "choices": ("dbb", "grippers")})
     shield: bool = field(default=False, metadata={"help": "filter actions with the CBF-QP"})
     difficulty: float = field(default=0.5, metadata={"help": "random scenario difficulty"})
     num_envs: int = field(default=16, metadata={"help": "parallel environments (one batch)"})
@@ -31,6 +34,21 @@ class Args:
     control_dt: float = field(default=0.05, metadata={"help": "control period (s)"})
     max_episode_seconds: float = field(default=60.0, metadata={"help": "episode cap (s)"})
     learning_rate: float = field(default=3e-4, metadata={"help": "optimiser step size"})
+    gamma: float = field(default=0.99, metadata={"help": "discount factor"})
+    n_steps: int = field(default=0, metadata={
+        "help": "PPO rollout steps per env (0: 2048 / num_envs, at least 64)"})
+    batch_size: int = field(default=256, metadata={"help": "minibatch size"})
+    ent_coef: float = field(default=0.0, metadata={"help": "PPO entropy bonus"})
+    log_std_init: float = field(default=0.0, metadata={
+        "help": "initial log std of the Gaussian policy (PPO exploration noise)"})
+    vec_normalize: bool = field(default=False, metadata={
+        "help": "normalise observations and rewards (VecNormalize; its statistics are "
+                "saved as vecnormalize.pkl and used by agents/evaluate.py)"})
+    residual: str = field(default="none", metadata={
+        "help": "none, or the nominal gains the policy corrects (dbb_gym.envs.residual)",
+        "choices": ("none", "fast", "paper")})
+    residual_scale: float = field(default=0.3, metadata={
+        "help": "weight of the policy's action in residual mode"})
     seed: int = field(default=0, metadata={"help": "seed of everything"})
     checkpoint_every: int = field(default=50_000, metadata={"help": "steps between checkpoints"})
     out: str = field(default="runs", metadata={"help": "output folder"})
@@ -53,9 +71,14 @@ def make_env(args: Args):  # noqa: ANN201 - returns an SB3 VecEnv
         max_episode_steps=int(round(args.max_episode_seconds / args.control_dt)))
     if args.shield:
         venv = CBFSafetyVectorFilter(venv)
-    from stable_baselines3.common.vec_env import VecMonitor
+    if args.residual != "none":
+        from dbb_gym.envs.residual import ResidualVectorAction
 
-    return VecMonitor(SB3VecEnv(venv, seed=args.seed))  # episode returns for the logs
+        venv = ResidualVectorAction(venv, gains=args.residual, scale=args.residual_scale)
+    from stable_baselines3.common.vec_env import VecMonitor, VecNormalize
+
+    env = VecMonitor(SB3VecEnv(venv, seed=args.seed))  # episode returns for the logs
+    return VecNormalize(env, gamma=args.gamma) if args.vec_normalize else env
 
 
 def main(argv: list[str] | None = None) -> dict:
@@ -71,9 +94,12 @@ def main(argv: list[str] | None = None) -> dict:
     from stable_baselines3.common.callbacks import CallbackList, CheckpointCallback
 
     algo = {"ppo": PPO, "sac": SAC}[args.algo]
-    extra = {"n_steps": max(64, 2048 // args.num_envs), "batch_size": 256} \
+    extra: dict = {"n_steps": args.n_steps or max(64, 2048 // args.num_envs),
+                   "ent_coef": args.ent_coef,
+                   "policy_kwargs": {"log_std_init": args.log_std_init}} \
         if args.algo == "ppo" else {"learning_starts": 1000}
     model = algo("MlpPolicy", env, learning_rate=args.learning_rate, seed=args.seed,
+                 gamma=args.gamma, batch_size=args.batch_size,
                  tensorboard_log=str(run_dir / "tb"), verbose=0, **extra)
     costs = cost_callback()
     checkpoints = CheckpointCallback(max(args.checkpoint_every // args.num_envs, 1),
@@ -82,6 +108,8 @@ def main(argv: list[str] | None = None) -> dict:
     model.learn(args.total_timesteps, callback=CallbackList([costs, checkpoints]),
                 progress_bar=args.progress, tb_log_name="run")
     model.save(run_dir / "model")
+    if args.vec_normalize:
+        env.save(str(run_dir / "vecnormalize.pkl"))
     summary = {"args": asdict(args), "command": command_line("agents/train.py", argv),
                "run": name, "model": str(run_dir / "model.zip"),
                "safety_violations": costs.violations,

@@ -32,6 +32,16 @@ class Args:
     max_episode_seconds: float = field(default=60.0, metadata={"help": "episode cap (s)"})
     agent_id: bool = field(default=True, metadata={"help": "one-hot agent identity feature"})
     learning_rate: float = field(default=3e-4, metadata={"help": "optimiser step size"})
+    gamma: float = field(default=0.99, metadata={"help": "discount factor"})
+    n_steps: int = field(default=0, metadata={
+        "help": "rollout steps per slot (0: 2048 / slots, at least 64)"})
+    batch_size: int = field(default=256, metadata={"help": "minibatch size"})
+    ent_coef: float = field(default=0.0, metadata={"help": "entropy bonus"})
+    log_std_init: float = field(default=0.0, metadata={
+        "help": "initial log std of the Gaussian policy (exploration noise)"})
+    vec_normalize: bool = field(default=False, metadata={
+        "help": "normalise observations and rewards (VecNormalize; saved as "
+                "vecnormalize.pkl and used by agents/evaluate.py)"})
     seed: int = field(default=0, metadata={"help": "seed of everything"})
     checkpoint_every: int = field(default=50_000, metadata={"help": "steps between checkpoints"})
     out: str = field(default="runs", metadata={"help": "output folder"})
@@ -45,12 +55,13 @@ def make_env(args: Args):  # noqa: ANN201 - returns an SB3 VecEnv
 
     scenario = (RandomScenarioGenerator(difficulty=args.difficulty)
                 if args.scenario == "random" else args.scenario)
-    from stable_baselines3.common.vec_env import VecMonitor
+    from stable_baselines3.common.vec_env import VecMonitor, VecNormalize
 
-    return VecMonitor(SharedParameterVecEnv(  # VecMonitor: episode returns for the logs
+    env = VecMonitor(SharedParameterVecEnv(  # VecMonitor: episode returns for the logs
         args.num_tasks, seed=args.seed, shield=args.shield, agent_id=args.agent_id,
         scenario=scenario, control_dt=args.control_dt,
         max_episode_steps=int(round(args.max_episode_seconds / args.control_dt))))
+    return VecNormalize(env, gamma=args.gamma) if args.vec_normalize else env
 
 
 def main(argv: list[str] | None = None) -> dict:
@@ -66,7 +77,9 @@ def main(argv: list[str] | None = None) -> dict:
     from stable_baselines3.common.callbacks import CallbackList, CheckpointCallback
 
     model = PPO("MlpPolicy", env, learning_rate=args.learning_rate, seed=args.seed,
-                n_steps=max(64, 2048 // env.num_envs), batch_size=256,
+                n_steps=args.n_steps or max(64, 2048 // env.num_envs),
+                batch_size=args.batch_size, gamma=args.gamma, ent_coef=args.ent_coef,
+                policy_kwargs={"log_std_init": args.log_std_init},
                 tensorboard_log=str(run_dir / "tb"), verbose=0)
     costs = cost_callback(slots_per_task=env.num_envs // args.num_tasks)
     checkpoints = CheckpointCallback(max(args.checkpoint_every // env.num_envs, 1),
@@ -75,6 +88,8 @@ def main(argv: list[str] | None = None) -> dict:
     model.learn(args.total_timesteps, callback=CallbackList([costs, checkpoints]),
                 progress_bar=args.progress, tb_log_name="run")
     model.save(run_dir / "model")
+    if args.vec_normalize:
+        env.save(str(run_dir / "vecnormalize.pkl"))
     violations = costs.violations  # counted once per task step
     summary = {"args": asdict(args), "command": command_line("agents/train_marl.py", argv),
                "run": name, "model": str(run_dir / "model.zip"),

@@ -26,6 +26,7 @@ import numpy as np
 import dbb_gym
 from dbb_gym._extras import require
 from dbb_gym.engine.generator import RandomScenarioGenerator
+from dbb_gym.envs.residual import ResidualAction
 from dbb_gym.policies import DecentralisedNominalPolicy, NominalPolicy, RandomPolicy
 from dbb_gym.safety import CBFSafetyFilter
 from dbb_gym.scenarios import PRESET_NAMES, Scenario, preset
@@ -36,9 +37,12 @@ class PolicySpec:
     """One policy to evaluate.
 
     Attributes:
-        kind: ``"random"``, ``"nominal"``, ``"decentralised-nominal"``, ``"model"`` (an SB3
-            model on the Gymnasium env) or ``"marl-model"`` (a shared-parameter model on the
-            PettingZoo env).
+        kind: ``"random"``, ``"nominal"`` (the paper's gains), ``"fast-nominal"`` (the fast
+            translation gains, :meth:`~dbb_gym.control.nominal.NominalGains.fast`),
+            ``"decentralised-nominal"``, ``"model"`` (an SB3 model on the Gymnasium env; a
+            residual model corrects the nominal controller it was trained on, and a model
+            trained with VecNormalize sees observations normalised by its saved
+            statistics) or ``"marl-model"`` (a shared-parameter model on the PettingZoo env).
         shield: filter its actions with the CBF-QP.
         path: the model's ``.zip`` (its ``summary.json`` beside it gives the action mode and
             control period it was trained with).
@@ -102,10 +106,13 @@ def _episode_single(spec: PolicySpec, scenario: Scenario, seed: int,
         env = CBFSafetyFilter(env)
     if spec.kind == "random":
         policy: Any = RandomPolicy(env, seed=seed)
-    elif spec.kind == "nominal":
-        policy = NominalPolicy(env)
+    elif spec.kind in ("nominal", "fast-nominal"):
+        policy = NominalPolicy(env, gains="fast" if spec.kind == "fast-nominal" else None)
     elif spec.kind == "model":
         policy = _load_model(spec)
+        if args.get("residual", "none") != "none":
+            env = ResidualAction(env, gains=args["residual"],
+                                 scale=float(args.get("residual_scale", 0.3)))
     else:
         raise ValueError(f"policy kind {spec.kind!r} does not run on the Gymnasium env")
     obs, info = env.reset(seed=seed)
@@ -147,7 +154,26 @@ def _load_model(spec: PolicySpec) -> Any:
     from stable_baselines3 import PPO, SAC
 
     algo: Any = {"ppo": PPO, "sac": SAC}[spec.training_args().get("algo", "ppo")]
-    return algo.load(spec.path, device="cpu")
+    model = algo.load(spec.path, device="cpu")
+    stats = Path(str(spec.path)).with_name("vecnormalize.pkl")
+    return _Normalised(model, stats) if stats.exists() else model
+
+
+class _Normalised:
+    """A model trained under VecNormalize: observations normalised by its saved statistics."""
+
+    def __init__(self, model: Any, stats: Path) -> None:
+        import pickle
+
+        self.model = model
+        with stats.open("rb") as f:
+            self.normaliser = pickle.load(f)  # VecNormalize without its env
+        self.normaliser.training = False
+
+    def predict(self, observation: Any, state: Any = None, episode_start: Any = None,
+                deterministic: bool = True) -> Any:
+        obs = self.normaliser.normalize_obs(np.asarray(observation, dtype=np.float32))
+        return self.model.predict(obs, state, episode_start, deterministic)
 
 
 class _Recorder:

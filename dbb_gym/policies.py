@@ -14,7 +14,7 @@ from typing import Any
 import numpy as np
 from numpy.typing import NDArray
 
-from dbb_gym.control.nominal import NominalGains, pd_law
+from dbb_gym.control.nominal import GAIN_PRESETS, NominalGains, pd_law
 from dbb_gym.engine.task import TaskBatch
 from dbb_gym.model.dbb import gripper_accelerations, rotation_2d
 
@@ -54,12 +54,15 @@ class NominalPolicy:
     Args:
         env: the environment (any wrapper stack over ``DeformableTransportEnv`` or the
             vector env); its scales, gains, gripper count and action mode are read once.
-        gains: PD gains; ``None``: the scenario's.
+        gains: PD gains: a :class:`~dbb_gym.control.nominal.NominalGains`, ``None`` or
+            ``"paper"`` (the scenario's), ``"fast"`` (the scenario's with the fast
+            translation loop, :meth:`~dbb_gym.control.nominal.NominalGains.fast`), or a
+            preset name (``"static"``, ``"dynamic"``, ``"realistic"``).
     """
 
-    def __init__(self, env: Any, gains: NominalGains | None = None) -> None:
+    def __init__(self, env: Any, gains: NominalGains | str | None = None) -> None:
         task = task_of(env)
-        self.gains = gains or task.template.gains
+        self.gains = resolve_gains(gains, task.template.gains)
         self.action_mode = task.action_mode
         self.layout = task.layout
         self.num_grippers = task.num_grippers
@@ -87,6 +90,22 @@ class NominalPolicy:
         physical = u if self.action_mode == "dbb" else self._grippers(obs, u)
         action = np.clip(physical / self.unit, -1.0, 1.0).astype(np.float32)
         return (action[0] if single else action), state
+
+
+GAIN_CHOICES = ("paper", "fast", *GAIN_PRESETS)
+
+
+def resolve_gains(gains: NominalGains | str | None, scenario: NominalGains) -> NominalGains:
+    """The gains a policy's ``gains`` argument names (see :class:`NominalPolicy`)."""
+    if gains is None or gains == "paper":
+        return scenario
+    if gains == "fast":
+        return scenario.fast()
+    if isinstance(gains, NominalGains):
+        return gains
+    if isinstance(gains, str) and gains in GAIN_PRESETS:
+        return NominalGains.preset(gains)
+    raise ValueError(f"gains must be a NominalGains or one of {GAIN_CHOICES}, got {gains!r}")
 
 
 class RandomPolicy:
@@ -150,12 +169,12 @@ class DecentralisedNominalPolicy:
 
     Args:
         env: the ParallelEnv (possibly shielded) or the SharedParameterVecEnv.
-        gains: PD gains; ``None``: the scenario's.
+        gains: PD gains, as for :class:`NominalPolicy` (``"fast"``, a preset name, ...).
     """
 
-    def __init__(self, env: Any, gains: NominalGains | None = None) -> None:
+    def __init__(self, env: Any, gains: NominalGains | str | None = None) -> None:
         task = task_of(env)
-        self.gains = gains or task.template.gains
+        self.gains = resolve_gains(gains, task.template.gains)
         self.layout, self.unit = task.layout, task.gripper_scale
 
     def act(self, obs: NDArray[np.float64]) -> NDArray[np.float32]:

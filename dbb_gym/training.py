@@ -23,8 +23,8 @@ T = TypeVar("T")
 def parse_args(cls: type[T], argv: list[str] | None = None, description: str = "") -> T:
     """Fill a dataclass from the command line: ``--field value`` per field.
 
-    The help string of a field is its ``metadata["help"]``; booleans take
-    ``--flag/--no-flag``.
+    The help string of a field is its ``metadata["help"]`` (``metadata["choices"]``, if
+    given, are the allowed values); booleans take ``--flag/--no-flag``.
     """
     parser = argparse.ArgumentParser(description=description,
                                      formatter_class=argparse.ArgumentDefaultsHelpFormatter)
@@ -42,7 +42,8 @@ def parse_args(cls: type[T], argv: list[str] | None = None, description: str = "
             parser.add_argument(name, nargs="*", default=default, help=help_text)
         else:
             kind = {"int": int, "float": float, "str": str}.get(str(f.type), str)
-            parser.add_argument(name, type=kind, default=default, help=help_text)
+            parser.add_argument(name, type=kind, default=default, help=help_text,
+                                choices=f.metadata.get("choices"))
     return cls(**vars(parser.parse_args(argv)))
 
 

@@ -67,7 +67,7 @@ def test_evaluate_writes_the_documented_results(trained, tmp_path):
     assert "| policy |" in stdout
     rows = json.loads((tmp_path / "results.json").read_text())
     names = {r["policy"] for r in rows}
-    assert {"random+shield", "nominal", "nominal+shield",
+    assert {"random+shield", "nominal", "nominal+shield", "fast-nominal+shield",
             "decentralised-nominal+shield"} <= names
     assert "ppo-dbb(shield-trained 256)+shield" in names  # algorithm, mode, shield, budget
     assert any(n.startswith("ppo-shared") for n in names)
@@ -84,6 +84,32 @@ def test_evaluate_writes_the_documented_results(trained, tmp_path):
     assert summary["nominal"]["scenarios"] == len(nominal) == 4
     assert summary["nominal"]["collision_rate"] == pytest.approx(
         sum(r["collision_rate"] for r in nominal) / len(nominal))
+
+
+def test_residual_training_with_normalised_observations(tmp_path):
+    """The learning options reach PPO, and the evaluation rebuilds what the model saw."""
+    run("train.py", "--total-timesteps", "128", "--num-envs", "2", "--shield", "--residual",
+        "fast", "--residual-scale", "0.2", "--vec-normalize", "--gamma", "0.995",
+        "--n-steps", "64", "--batch-size", "64", "--ent-coef", "0.01", "--log-std-init", "-1",
+        "--max-episode-seconds", "2", "--out", str(tmp_path / "runs"), "--no-progress")
+    (run_dir,) = (tmp_path / "runs").iterdir()
+    assert (run_dir / "vecnormalize.pkl").exists()
+    args = json.loads((run_dir / "summary.json").read_text())["args"]
+    assert (args["residual"], args["gamma"], args["log_std_init"]) == ("fast", 0.995, -1.0)
+    import torch
+    from stable_baselines3 import PPO
+
+    torch.set_num_threads(1)
+    model = PPO.load(run_dir / "model.zip", device="cpu")
+    assert model.gamma == 0.995 and model.n_steps == 64 and model.ent_coef == 0.01
+    assert float(model.policy.log_std.detach().mean()) == pytest.approx(-1.0, abs=0.05)
+    run("evaluate.py", "--num-random", "1", "--max-seconds", "2", "--out",
+        str(tmp_path / "eval"), "--no-progress", "--no-shipped", "--models",
+        str(run_dir / "model.zip"))
+    rows = json.loads((tmp_path / "eval" / "results.json").read_text())
+    assert {"ppo-dbb(shield-trained 128)", "fast-nominal+shield"} <= {r["policy"] for r in rows}
+    with pytest.raises(AssertionError, match="invalid choice"):
+        run("train.py", "--residual", "slow", "--total-timesteps", "1")
 
 
 def test_parallel_evaluation_gives_the_same_rows():

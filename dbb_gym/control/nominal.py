@@ -7,7 +7,7 @@ components; the target's z is ignored, eq. 1). Stacked as u_n (eq. 18).
 
 from __future__ import annotations
 
-from dataclasses import asdict, dataclass
+from dataclasses import asdict, dataclass, replace
 from typing import Any
 
 import numpy as np
@@ -40,10 +40,22 @@ class NominalGains:
             raise ValueError(f"gain preset must be one of {sorted(GAIN_PRESETS)}, got {name!r}")
         return GAIN_PRESETS[name]
 
+    def fast(self) -> NominalGains:
+        """These gains with the translation loop sped up (``k1t = 0.1``, ``k2t = 0.6``).
+
+        The paper's ``k1t = 0.01`` needs 140-195 s for a 6-12 m trip; 0.1 with
+        ``k2t = 0.6`` (near critical damping, ``k2t^2 ~ 4 k1t``) covers it in under 60 s,
+        and the shield keeps it safe (not in the paper; docs/design.md §6).
+        """
+        return replace(self, k1t=FAST_TRANSLATION[0], k2t=FAST_TRANSLATION[1])
+
     def to_dict(self) -> dict[str, Any]:
         """Plain-dict form."""
         return asdict(self)
 
+
+#: ``(k1t, k2t)`` of :meth:`NominalGains.fast`.
+FAST_TRANSLATION = (0.1, 0.6)
 
 GAIN_PRESETS = {
     "static": NominalGains(0.4, 1.0, 1.0, 2.5, 0.01, 0.3),

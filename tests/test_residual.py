@@ -1,0 +1,63 @@
+"""Residual policies (dbb_gym.envs.residual) and the fast nominal gains."""
+
+import gymnasium as gym
+import numpy as np
+import pytest
+
+from dbb_gym import ENV_ID
+from dbb_gym.control.nominal import FAST_TRANSLATION, NominalGains
+from dbb_gym.envs.residual import ResidualAction, ResidualVectorAction
+from dbb_gym.policies import DecentralisedNominalPolicy, NominalPolicy
+from dbb_gym.safety import CBFSafetyFilter, CBFSafetyVectorFilter
+
+
+def test_fast_gains_keep_deformation_and_rotation_gains():
+    base = NominalGains.preset("dynamic")
+    fast = base.fast()
+    assert (fast.k1t, fast.k2t) == FAST_TRANSLATION
+    assert (fast.k1d, fast.k2d, fast.k1r, fast.k2r) == (base.k1d, base.k2d, base.k1r, base.k2r)
+
+
+def test_policies_take_a_gain_name():
+    env = gym.make(ENV_ID, scenario="static")
+    scenario = env.unwrapped.task.template.gains
+    assert NominalPolicy(env).gains == scenario == NominalPolicy(env, gains="paper").gains
+    assert NominalPolicy(env, gains="fast").gains == scenario.fast()
+    assert NominalPolicy(env, gains="realistic").gains == NominalGains.preset("realistic")
+    with pytest.raises(ValueError, match="gains must be"):
+        NominalPolicy(env, gains="slow")
+    from dbb_gym import marl
+
+    penv = marl.parallel_env(scenario="static")
+    assert DecentralisedNominalPolicy(penv, gains="fast").gains == scenario.fast()
+
+
+@pytest.mark.parametrize("mode", ["dbb", "grippers"])
+def test_a_zero_residual_is_the_nominal_controller(mode):
+    """Shielded both ways round: ResidualAction(shield(env)) with zero actions steps as the
+    fast nominal policy through the shield does."""
+    make = lambda: CBFSafetyFilter(gym.make(ENV_ID, scenario="random", action_mode=mode))  # noqa: E731
+    residual, plain = ResidualAction(make(), gains="fast", scale=0.5), make()
+    policy = NominalPolicy(plain, gains="fast")
+    o1, _ = residual.reset(seed=3)
+    o2, _ = plain.reset(seed=3)
+    zero = np.zeros(residual.action_space.shape, np.float32)
+    for _ in range(30):
+        o1, r1, *_ = residual.step(zero)
+        o2, r2, *_ = plain.step(policy.predict(o2)[0])
+        np.testing.assert_array_equal(o1, o2)
+        assert r1 == r2
+
+
+def test_residual_vector_wrapper_adds_the_scaled_action():
+    venv = gym.make_vec(ENV_ID, num_envs=3, vectorization_mode="vector_entry_point")
+    wrapped = ResidualVectorAction(CBFSafetyVectorFilter(venv), gains="paper", scale=0.25)
+    obs, _ = wrapped.reset(seed=0)
+    a = np.full((3, 5), 0.4, np.float32)
+    expect = np.clip(NominalPolicy(venv).predict(obs)[0] + 0.25 * a, -1, 1)
+    np.testing.assert_allclose(wrapped._applied(a), expect, atol=1e-6)
+    wrapped.step(a)
+    with pytest.raises(ValueError, match="scale"):
+        ResidualAction(gym.make(ENV_ID), scale=-1.0)
+    with pytest.raises(RuntimeError, match="reset"):
+        ResidualAction(gym.make(ENV_ID)).step(np.zeros(5, np.float32))
