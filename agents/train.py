@@ -33,6 +33,14 @@ class Args:
     total_timesteps: int = field(default=200_000, metadata={"help": "environment steps"})
     control_dt: float = field(default=0.05, metadata={"help": "control period (s)"})
     max_episode_seconds: float = field(default=60.0, metadata={"help": "episode cap (s)"})
+    time_feature: str = field(default="scenario", metadata={
+        "help": "the observation's elapsed time over the scenario's duration, over the "
+                "episode's own limit, or none (TaskConfig.time_feature)",
+        "choices": ("scenario", "episode", "none")})
+    reward_precision: float = field(default=0.0, metadata={
+        "help": "weight of the per-step precision bonus (RewardWeights.precision)"})
+    reward_correction: float = field(default=0.0, metadata={
+        "help": "weight of the shield-correction penalty (RewardWeights.correction)"})
     learning_rate: float = field(default=3e-4, metadata={"help": "optimiser step size"})
     gamma: float = field(default=0.99, metadata={"help": "discount factor"})
     n_steps: int = field(default=0, metadata={
@@ -68,7 +76,10 @@ def make_env(args: Args):  # noqa: ANN201 - returns an SB3 VecEnv
     venv = DeformableTransportVectorEnv(
         args.num_envs, scenario=scenario, action_mode=args.action_mode,
         control_dt=args.control_dt,
-        max_episode_steps=int(round(args.max_episode_seconds / args.control_dt)))
+        max_episode_steps=int(round(args.max_episode_seconds / args.control_dt)),
+        time_feature=args.time_feature,
+        reward_weights={"precision": args.reward_precision,
+                        "correction": args.reward_correction})
     if args.shield:
         venv = CBFSafetyVectorFilter(venv)
     if args.residual != "none":

@@ -101,7 +101,8 @@ def _episode_single(spec: PolicySpec, scenario: Scenario, seed: int,
         scenario = scenario.replace(control_dt=float(control_dt))
     if max_seconds is not None:
         scenario = scenario.replace(duration=min(scenario.duration, max_seconds))
-    env: gym.Env[Any, Any] = gym.make(dbb_gym.ENV_ID, scenario=scenario, action_mode=mode)
+    env: gym.Env[Any, Any] = gym.make(dbb_gym.ENV_ID, scenario=scenario, action_mode=mode,
+                                      time_feature=args.get("time_feature", "scenario"))
     if spec.shield:
         env = CBFSafetyFilter(env)
     if spec.kind == "random":
@@ -136,7 +137,8 @@ def _episode_parallel(spec: PolicySpec, scenario: Scenario, seed: int,
     if max_seconds is not None:
         scenario = scenario.replace(duration=min(scenario.duration, max_seconds))
     penv = marl.parallel_env(scenario=scenario, shield=spec.shield,
-                             agent_id=bool(args.get("agent_id", spec.kind == "marl-model")))
+                             agent_id=bool(args.get("agent_id", spec.kind == "marl-model")),
+                             time_feature=args.get("time_feature", "scenario"))
     policy: Any = _load_model(spec) if spec.kind == "marl-model" \
         else DecentralisedNominalPolicy(penv)
     obs, infos = penv.reset(seed=seed)

@@ -91,11 +91,13 @@ def test_residual_training_with_normalised_observations(tmp_path):
     run("train.py", "--total-timesteps", "128", "--num-envs", "2", "--shield", "--residual",
         "fast", "--residual-scale", "0.2", "--vec-normalize", "--gamma", "0.995",
         "--n-steps", "64", "--batch-size", "64", "--ent-coef", "0.01", "--log-std-init", "-1",
+        "--time-feature", "episode", "--reward-precision", "1", "--reward-correction", "0.5",
         "--max-episode-seconds", "2", "--out", str(tmp_path / "runs"), "--no-progress")
     (run_dir,) = (tmp_path / "runs").iterdir()
     assert (run_dir / "vecnormalize.pkl").exists()
     args = json.loads((run_dir / "summary.json").read_text())["args"]
     assert (args["residual"], args["gamma"], args["log_std_init"]) == ("fast", 0.995, -1.0)
+    assert (args["time_feature"], args["reward_precision"]) == ("episode", 1.0)
     import torch
     from stable_baselines3 import PPO
 

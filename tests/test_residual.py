@@ -61,3 +61,41 @@ def test_residual_vector_wrapper_adds_the_scaled_action():
         ResidualAction(gym.make(ENV_ID), scale=-1.0)
     with pytest.raises(RuntimeError, match="reset"):
         ResidualAction(gym.make(ENV_ID)).step(np.zeros(5, np.float32))
+
+
+def test_time_feature_options():
+    from dbb_gym.engine.task import TaskBatch
+
+    index = None
+    for kind, expect in [("scenario", 10 * 0.05 / 300.0), ("episode", 10 / 40), ("none", 0.0)]:
+        task = TaskBatch(scenario="static", max_episode_steps=40, time_feature=kind)
+        task.reset(np.ones(1, bool), [np.random.default_rng(0)])
+        for _ in range(10):
+            task.step(np.zeros((1, 5)))
+        index = task.layout.box_part.start + 18
+        assert task.observation()[0, index] == pytest.approx(expect, rel=1e-6)
+    with pytest.raises(ValueError, match="time_feature"):
+        TaskBatch(scenario="static", time_feature="wall")
+
+
+def test_precision_and_correction_rewards():
+    """Both terms are off by default; on, they pay precision and charge the shield's change."""
+    env = CBFSafetyFilter(gym.make(ENV_ID, scenario="static"))
+    weighted = CBFSafetyFilter(gym.make(ENV_ID, scenario="static",
+                                        reward_weights={"precision": 2.0, "correction": 5.0}))
+    env.reset(seed=0)
+    weighted.reset(seed=0)
+    push = np.array([0, 0, 0, 1, 1], np.float32)  # full translation: the shield steps in
+    seen_correction, best_precision = False, 0.0
+    for _ in range(400):
+        _, r, *_, info = env.step(push)
+        _, rw, *_, info_w = weighted.step(push)
+        assert info["reward_precision"] == 0.0 and info["reward_correction"] == 0.0
+        assert info_w["reward_precision"] in (0.0, pytest.approx(2 / 3), pytest.approx(4 / 3),
+                                              pytest.approx(2.0))
+        assert info_w["reward_correction"] <= 0.0
+        seen_correction |= info_w["reward_correction"] < 0.0
+        best_precision = max(best_precision, info_w["reward_precision"])
+        terms = sum(v for k, v in info_w.items() if k.startswith("reward_"))
+        assert rw == pytest.approx(terms)
+    assert seen_correction and best_precision > 0.0

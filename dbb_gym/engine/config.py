@@ -16,16 +16,25 @@ from typing import Any
 from dbb_gym import _validation as check
 
 ACTION_MODES = ("dbb", "grippers")
+#: What the observation's time feature divides the elapsed time by (:class:`TaskConfig`).
+TIME_FEATURES = ("scenario", "episode", "none")
 
 
 @dataclass(frozen=True)
 class RewardWeights:
-    """Weights of the reward terms (see the environment's docstring)."""
+    """Weights of the reward terms (see the environment's docstring).
+
+    ``precision`` (default 0, off) pays, per step, the fraction of the three error terms
+    (centre, dims, yaw) inside the success tolerance; ``correction`` (default 0, off)
+    charges the mean squared change the shield made to the action (normalised units).
+    """
 
     progress: float = 10.0
     collision: float = 1.0
     action: float = 0.01
     success: float = 10.0
+    precision: float = 0.0
+    correction: float = 0.0
 
     def __post_init__(self) -> None:
         for f in dataclasses.fields(self):
@@ -79,6 +88,10 @@ class TaskConfig:
         max_episode_steps: truncate episodes after this many steps (>= 1) when that comes
             before the scenario's duration; ``None``: the duration. The one truncation of
             the engine (``max_cycles`` of the PettingZoo env is this argument).
+        time_feature: the observation's elapsed-time feature divided by the scenario's
+            duration (``"scenario"``), by the episode's own limit (``"episode"``: the
+            duration or ``max_episode_steps``, whichever ends it, so the feature spans
+            [0, 1] whatever the horizon), or left at 0 (``"none"``).
     """
 
     scenario: Any = "static"
@@ -93,6 +106,7 @@ class TaskConfig:
     reward_weights: RewardWeights = field(default_factory=RewardWeights)
     formation_gain: float = 1.0
     max_episode_steps: int | None = None
+    time_feature: str = "scenario"
 
     def __post_init__(self) -> None:
         put = lambda name, value: object.__setattr__(self, name, value)  # noqa: E731
@@ -117,6 +131,7 @@ class TaskConfig:
         if self.max_episode_steps is not None:
             put("max_episode_steps",
                 check.integer_at_least("max_episode_steps", self.max_episode_steps, 1))
+        check.one_of("time_feature", self.time_feature, TIME_FEATURES)
 
     @classmethod
     def of(cls, **kwargs: Any) -> TaskConfig:

@@ -41,6 +41,9 @@ if TYPE_CHECKING:
     from dbb_gym.engine.shield import Shield
 
 SCENARIO_NAMES = (*PRESET_NAMES, "random")
+#: The reward's terms, each in ``info`` as ``reward_<term>`` (the env docstring).
+REWARD_TERMS = ("reward_progress", "reward_collision", "reward_action", "reward_success",
+                "reward_precision", "reward_correction")
 
 __all__ = ["ACTION_MODES", "BOX_FEATURES", "OBSTACLE_FEATURES", "OBS_LIMIT", "SCENARIO_NAMES",
            "RewardWeights", "TaskBatch", "identified_model", "resolve_scenario", "select"]
@@ -238,8 +241,12 @@ class TaskBatch:
         filtered here, where they are applied; ``dtype`` is that of the action as the face
         received it (the safe action is rounded to it).
         """
+        correction = np.zeros(self.num_envs)
         if self.armed_shield is not None:
+            proposed = actions
             actions = self.armed_shield.certify(actions, dtype)
+            if self.weights.correction != 0.0:
+                correction = np.mean((actions - proposed) ** 2, axis=1)
         a = actions * self.action_unit
         if self.action_mode == "dbb":
             self.core.step(a)
@@ -262,17 +269,20 @@ class TaskBatch:
         collided = self.terminate_on_collision & (cost > 0)
         terminated = (success | collided) & ~diverged
         truncated = ((self._steps >= self._horizon) | diverged) & ~terminated
+        within = ((e_c < self.tolerance[0]).astype(np.float64) + (e_d < self.tolerance[1])
+                  + (np.abs(e_theta) < self.tolerance[2])) / 3.0
         self.last = {
             "reward_progress": progress,
             "reward_collision": -self.weights.collision * cost,
             "reward_action": -self.weights.action * np.mean(actions**2, axis=1),
             "reward_success": self.weights.success * success,
+            "reward_precision": self.weights.precision * within,
+            "reward_correction": -self.weights.correction * correction,
             "cost": cost,
             "is_success": success,
             "diverged": diverged,
         }
-        reward = sum(self.last[k] for k in ("reward_progress", "reward_collision",
-                                            "reward_action", "reward_success"))
+        reward = sum(self.last[k] for k in REWARD_TERMS)
         if not np.isfinite(reward).all():
             reward = np.nan_to_num(reward)
         return reward, terminated, truncated
@@ -299,8 +309,7 @@ class TaskBatch:
         }
         if after_step:
             last = self.last
-            out.update({k: last[k] for k in ("reward_progress", "reward_collision",
-                                              "reward_action", "reward_success", "cost")})
+            out.update({k: last[k] for k in (*REWARD_TERMS, "cost")})
             out["is_success"] = last["is_success"]
             out["sim_diverged"] = last["diverged"]
         else:
@@ -332,8 +341,16 @@ class TaskBatch:
         box[:, f["center_rate"]] = np.einsum("bji,bj->bi", R, st.center_rate[:, :2]) / V
         box[:, f["dims_rate"]] = st.dims_rate / V
         box[:, f["yaw_rate"].start] = st.yaw_rate / W
-        box[:, f["time"].start] = self._steps * core.dt / self._duration
+        box[:, f["time"].start] = self._elapsed_fraction()
         return box
+
+    def _elapsed_fraction(self) -> NDArray[np.float64]:
+        """The observation's time feature (``TaskConfig.time_feature``), ``(B,)``."""
+        kind = self.config.time_feature
+        if kind == "none":
+            return np.zeros(self.num_envs)
+        limit = self._duration if kind == "scenario" else self._horizon * self.core.dt
+        return self._steps * self.core.dt / limit
 
     def _gripper_features(self) -> NDArray[np.float64]:
         """``(B, N, 4)``: each gripper's position rel. to c / L, velocity / V, BB axes."""

@@ -55,7 +55,7 @@ class DeformableTransportEnv(RenderingMixin, gym.Env):
     | 12-13 | c' in BB axes | / V |
     | 14-16 | d' | / V |
     | 17 | theta' | / W |
-    | 18 | elapsed fraction of the episode | |
+    | 18 | elapsed time / the scenario's duration (``time_feature``) | |
     | 19 + 4i .. | gripper i: position rel. to c, BB axes (2) | / L |
     | 21 + 4i .. | gripper i: velocity, BB axes (2) | / V |
     | 19 + 4N + 9k .. | k-th nearest sensed obstacle: q - c (x, y in BB axes; z) | / R |
@@ -67,11 +67,14 @@ class DeformableTransportEnv(RenderingMixin, gym.Env):
 
     ## Rewards
 
-    ``reward = reward_progress + reward_collision + reward_action + reward_success``,
-    each also in ``info``: progress ``10 (Phi_prev - Phi)`` with
-    ``Phi = (|e_c| + |e_d,xy|) / L + |e_theta| / pi``; collision ``-1`` on a step with
-    ``cost = 1``; action ``-0.01 mean(a^2)``; success ``+10`` on the step that succeeds.
-    Weights: ``reward_weights``.
+    ``reward = reward_progress + reward_collision + reward_action + reward_success
+    + reward_precision + reward_correction``, each also in ``info``: progress
+    ``10 (Phi_prev - Phi)`` with ``Phi = (|e_c| + |e_d,xy|) / L + |e_theta| / pi``;
+    collision ``-1`` on a step with ``cost = 1``; action ``-0.01 mean(a^2)``; success
+    ``+10`` on the step that succeeds; precision ``w_p`` times the fraction of the three
+    error terms within ``success_tolerance`` (off: ``w_p = 0``); correction
+    ``-w_c mean((a_safe - a)^2)``, the shield's change to the action (off: ``w_c = 0``; 0
+    unshielded). Weights: ``reward_weights``.
 
     ## Starting State
 
@@ -106,7 +109,8 @@ class DeformableTransportEnv(RenderingMixin, gym.Env):
     ``action_mode``, ``control_dt`` (s), ``num_obstacles``, ``max_obstacles``,
     ``action_scale``, ``success_tolerance``, ``hold_time``, ``terminate_on_collision``,
     ``reward_weights``, ``formation_gain`` (the robots' formation keeping, 1/s^2, 0 = off
-    as in the paper), ``max_episode_steps``.
+    as in the paper), ``max_episode_steps``, ``time_feature`` (``"scenario"``,
+    ``"episode"``: elapsed time over the episode's own limit, ``"none"``).
 
     ## Version History
 
