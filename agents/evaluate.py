@@ -22,12 +22,12 @@ from pathlib import Path
 import torch
 
 from dbb_gym.evaluation import (
-    SUMMARY_COLUMNS,
     PolicySpec,
     evaluate,
     evaluation_scenarios,
     plot_learning_curves,
     summarise,
+    summary_columns,
     to_markdown,
     write_results,
 )
@@ -44,6 +44,9 @@ class Args:
     seed: int = field(default=0, metadata={"help": "episode seed"})
     scenario_seed: int = field(default=1234, metadata={"help": "seed of the random scenarios"})
     max_seconds: float = field(default=0.0, metadata={"help": "cap episodes (s); 0: none"})
+    horizon: float = field(default=0.0, metadata={
+        "help": "also report success within this many seconds (e.g. the training episodes' "
+                "60 s); 0: no"})
     models: list[str] = field(default_factory=list,
                               metadata={"help": "SB3 models (Gymnasium env)"})
     marl_models: list[str] = field(default_factory=list,
@@ -71,11 +74,12 @@ def main(argv: list[str] | None = None) -> list[dict]:
             kind = "marl-model" if "parallel" in path.parent.name else "model"
             specs.append(PolicySpec(kind, True, str(path)))
     scenarios = evaluation_scenarios(args.num_random, args.scenario_seed)
-    rows = evaluate(specs, scenarios, args.episodes, args.seed,
-                    args.max_seconds or None, progress=args.progress, jobs=args.jobs)
+    rows = evaluate(specs, scenarios, args.episodes, args.seed, args.max_seconds or None,
+                    progress=args.progress, jobs=args.jobs, horizon=args.horizon or None)
     print(to_markdown(rows))
     print()
-    print(to_markdown(summarise(rows), SUMMARY_COLUMNS))
+    summary = summarise(rows)
+    print(to_markdown(summary, summary_columns(summary)))
     out = Path(args.out)
     for path in write_results(rows, out):
         print(f"wrote {path}")

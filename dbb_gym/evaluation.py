@@ -222,12 +222,15 @@ def _single_thread() -> None:
 
 def evaluate(specs: list[PolicySpec], scenarios: list[tuple[str, Scenario]],
              episodes: int = 1, seed: int = 0, max_seconds: float | None = None,
-             progress: bool = True, jobs: int = 1) -> list[dict[str, Any]]:
+             progress: bool = True, jobs: int = 1,
+             horizon: float | None = None) -> list[dict[str, Any]]:
     """Evaluate every policy on every scenario: one row per pair.
 
     Rows are ``{"policy", "scenario", "episodes", "success_rate", "collision_rate",
-    "min_clearance", ...}``. ``jobs > 1`` runs the episodes in that many processes: the
-    rows are the same except ``wall_time_per_step``, which then includes their contention.
+    "min_clearance", ...}``; with ``horizon`` (s), ``success_at_horizon`` is the share of
+    episodes that succeeded within it (e.g. the training episodes' length), else None.
+    ``jobs > 1`` runs the episodes in that many processes: the rows are the same except
+    ``wall_time_per_step``, which then includes their contention.
     """
     from concurrent.futures import ProcessPoolExecutor
 
@@ -248,11 +251,12 @@ def evaluate(specs: list[PolicySpec], scenarios: list[tuple[str, Scenario]],
             for task in tasks:
                 done.append(run_episode(*task))
                 bar.update()
-    return [_row(spec.name, name, done[k * episodes:(k + 1) * episodes])
+    return [_row(spec.name, name, done[k * episodes:(k + 1) * episodes], horizon)
             for k, (spec, name, _) in enumerate(pairs)]
 
 
-def _row(policy: str, scenario: str, results: list[dict[str, Any]]) -> dict[str, Any]:
+def _row(policy: str, scenario: str, results: list[dict[str, Any]],
+         horizon: float | None = None) -> dict[str, Any]:
     """The table row of one (policy, scenario) pair from its episodes."""
     statuses: Counter[str] = Counter()
     for r in results:
@@ -272,7 +276,20 @@ def _row(policy: str, scenario: str, results: list[dict[str, Any]]) -> dict[str,
         "qp_status_counts": dict(statuses),
         "wall_time_per_step": float(np.mean([r["wall_per_step"] for r in results])),
         "steps": int(np.mean([r["steps"] for r in results])),
+        "success_at_horizon": None if horizon is None else float(np.mean(
+            [r["success"] and r["time_to_target"] <= horizon + 1e-9 for r in results])),
     }
+
+
+def wilson_interval(successes: float, trials: int, z: float = 1.96) -> tuple[float, float]:
+    """95 % Wilson score interval of a success rate (``(0, 1)`` without trials)."""
+    if trials == 0:
+        return 0.0, 1.0
+    p = successes / trials
+    centre = (p + z * z / (2 * trials)) / (1 + z * z / trials)
+    half = z * math.sqrt(p * (1 - p) / trials + z * z / (4 * trials * trials)) \
+        / (1 + z * z / trials)
+    return max(0.0, centre - half), min(1.0, centre + half)
 
 
 def _finite(value: float) -> float | None:
@@ -298,6 +315,8 @@ def to_markdown(rows: list[dict[str, Any]],
             return "—"
         if key == "wall_time_per_step":
             return f"{1e3 * value:.2f}"
+        if isinstance(value, list):
+            return "[" + ", ".join(f"{v:.2f}" for v in value) + "]"
         if isinstance(value, float):
             return f"{value:.3f}" if abs(value) < 1e3 else f"{value:.3g}"
         return str(value)
@@ -309,27 +328,55 @@ def to_markdown(rows: list[dict[str, Any]],
 
 
 SUMMARY_COLUMNS = [("policy", "policy"), ("scenarios", "scenarios"),
-                   ("success_rate", "success"), ("collision_rate", "collision"),
+                   ("success_rate", "success"), ("success_ci", "success 95 % CI"),
+                   ("collision_rate", "collision"),
                    ("worst_clearance", "worst clear. (m)"), ("error_center", "mean e_c (m)"),
-                   ("error_yaw", "mean e_θ (rad)"),
+                   ("error_center_ci", "± 95 %"), ("error_yaw", "mean e_θ (rad)"),
                    ("interventions_per_step", "interventions/step")]
+#: The summary's column of success within the horizon (``evaluate(horizon=...)``).
+HORIZON_COLUMNS = [("success_at_horizon", "success ≤ horizon"),
+                   ("success_at_horizon_ci", "95 % CI")]
+
+
+def summary_columns(summary: list[dict[str, Any]]) -> list[tuple[str, str]]:
+    """The summary's columns: with the horizon's when the rows have it."""
+    if any(r.get("success_at_horizon") is not None for r in summary):
+        return SUMMARY_COLUMNS[:4] + HORIZON_COLUMNS + SUMMARY_COLUMNS[4:]
+    return SUMMARY_COLUMNS
 
 
 def summarise(rows: list[dict[str, Any]]) -> list[dict[str, Any]]:
-    """One row per policy over all its scenarios (every scenario weighs the same)."""
+    """One row per policy over all its scenarios (every scenario weighs the same).
+
+    Rows of the same policy name pool (e.g. one model per training seed). Success comes
+    with its 95 % Wilson interval over the episodes; the mean centre error with the
+    half-width of its 95 % normal interval over the scenarios (None below two).
+    """
     out = []
     for policy in dict.fromkeys(r["policy"] for r in rows):
         sel = [r for r in rows if r["policy"] == policy]
         clear = [r["worst_clearance"] for r in sel if r["worst_clearance"] is not None]
-        out.append({
-            "policy": policy, "scenarios": len(sel),
+        episodes = sum(r["episodes"] for r in sel)
+        successes = sum(r["success_rate"] * r["episodes"] for r in sel)
+        centre = np.array([r["error_center"] for r in sel])
+        summary: dict[str, Any] = {
+            "policy": policy, "scenarios": len(sel), "episodes": episodes,
             "success_rate": float(np.mean([r["success_rate"] for r in sel])),
+            "success_ci": list(wilson_interval(successes, episodes)),
             "collision_rate": float(np.mean([r["collision_rate"] for r in sel])),
             "worst_clearance": float(min(clear)) if clear else None,
-            "error_center": float(np.mean([r["error_center"] for r in sel])),
+            "error_center": float(centre.mean()),
+            "error_center_ci": float(1.96 * centre.std(ddof=1) / math.sqrt(centre.size))
+            if centre.size > 1 else None,
             "error_yaw": float(np.mean([r["error_yaw"] for r in sel])),
             "interventions_per_step": float(np.mean([r["interventions_per_step"] for r in sel])),
-        })
+            "success_at_horizon": None, "success_at_horizon_ci": None,
+        }
+        if all(r.get("success_at_horizon") is not None for r in sel):
+            within = sum(r["success_at_horizon"] * r["episodes"] for r in sel)
+            summary["success_at_horizon"] = within / episodes
+            summary["success_at_horizon_ci"] = list(wilson_interval(within, episodes))
+        out.append(summary)
     return out
 
 
@@ -349,7 +396,7 @@ def write_results(rows: list[dict[str, Any]], out: Path) -> list[Path]:
     summary = summarise(rows)
     paths += [out / "summary.json", out / "summary.md"]
     paths[-2].write_text(json.dumps(summary, indent=2))
-    paths[-1].write_text(to_markdown(summary, SUMMARY_COLUMNS) + "\n")
+    paths[-1].write_text(to_markdown(summary, summary_columns(summary)) + "\n")
     return paths
 
 

@@ -99,3 +99,31 @@ def test_precision_and_correction_rewards():
         terms = sum(v for k, v in info_w.items() if k.startswith("reward_"))
         assert rw == pytest.approx(terms)
     assert seen_correction and best_precision > 0.0
+
+
+def test_wilson_interval_worked_values():
+    from dbb_gym.evaluation import wilson_interval
+
+    assert wilson_interval(19, 32) == pytest.approx((0.4226, 0.7448), abs=1e-3)
+    assert wilson_interval(0, 32) == pytest.approx((0.0, 0.1072), abs=1e-3)
+    assert wilson_interval(32, 32)[1] == 1.0 and wilson_interval(0, 0) == (0.0, 1.0)
+
+
+def test_summary_pools_seeds_and_reports_success_within_the_horizon():
+    from dbb_gym.evaluation import PolicySpec, evaluate, evaluation_scenarios, summarise
+
+    scenarios = evaluation_scenarios(2, seed=5)[-2:]
+    specs = [PolicySpec("fast-nominal", shield=True), PolicySpec("nominal", shield=True,
+                                                                 label="twin"),
+             PolicySpec("nominal", shield=True, label="twin")]  # two "seeds" of one row
+    rows = evaluate(specs, scenarios, max_seconds=60.0, progress=False, horizon=30.0)
+    summary = {r["policy"]: r for r in summarise(rows)}
+    assert summary["twin+shield"]["scenarios"] == 4 and summary["twin+shield"]["episodes"] == 4
+    fast = summary["fast-nominal+shield"]
+    lo, hi = fast["success_ci"]
+    assert lo <= fast["success_rate"] <= hi
+    assert fast["success_at_horizon"] <= fast["success_rate"]
+    for r in rows:
+        assert r["success_at_horizon"] <= r["success_rate"]
+        if r["success_rate"] and r["time_to_target"] <= 30.0:
+            assert r["success_at_horizon"] == r["success_rate"]
