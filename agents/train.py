@@ -18,11 +18,19 @@ from pathlib import Path
 
 import torch
 
-from dbb_gym.training import command_line, cost_callback, parse_args, run_name, write_summary
+from dbb_gym.training import (
+    LearnerOptions,
+    TaskOptions,
+    command_line,
+    cost_callback,
+    parse_args,
+    run_name,
+    write_summary,
+)
 
 
 @dataclass
-class Args:
+class Args(TaskOptions, LearnerOptions):
     algo: str = field(default="ppo", metadata={"help": "algorithm", "choices": ("ppo", "sac")})
     scenario: str = field(default="random", metadata={"help": "preset, 'random' or a file"})
     action_mode: str = field(default="dbb", metadata={"help": "action mode",
@@ -33,25 +41,7 @@ class Args:
     total_timesteps: int = field(default=200_000, metadata={"help": "environment steps"})
     control_dt: float = field(default=0.05, metadata={"help": "control period (s)"})
     max_episode_seconds: float = field(default=60.0, metadata={"help": "episode cap (s)"})
-    time_feature: str = field(default="scenario", metadata={
-        "help": "the observation's elapsed time over the scenario's duration, over the "
-                "episode's own limit, or none (TaskConfig.time_feature)",
-        "choices": ("scenario", "episode", "none")})
-    reward_precision: float = field(default=0.0, metadata={
-        "help": "weight of the per-step precision bonus (RewardWeights.precision)"})
-    reward_correction: float = field(default=0.0, metadata={
-        "help": "weight of the shield-correction penalty (RewardWeights.correction)"})
     learning_rate: float = field(default=3e-4, metadata={"help": "optimiser step size"})
-    gamma: float = field(default=0.99, metadata={"help": "discount factor"})
-    n_steps: int = field(default=0, metadata={
-        "help": "PPO rollout steps per env (0: 2048 / num_envs, at least 64)"})
-    batch_size: int = field(default=256, metadata={"help": "minibatch size"})
-    ent_coef: float = field(default=0.0, metadata={"help": "PPO entropy bonus"})
-    log_std_init: float = field(default=0.0, metadata={
-        "help": "initial log std of the Gaussian policy (PPO exploration noise)"})
-    vec_normalize: bool = field(default=False, metadata={
-        "help": "normalise observations and rewards (VecNormalize; its statistics are "
-                "saved as vecnormalize.pkl and used by agents/evaluate.py)"})
     residual: str = field(default="none", metadata={
         "help": "none, or the nominal gains the policy corrects (dbb_gym.envs.residual)",
         "choices": ("none", "fast", "paper")})
@@ -77,19 +67,17 @@ def make_env(args: Args):  # noqa: ANN201 - returns an SB3 VecEnv
         args.num_envs, scenario=scenario, action_mode=args.action_mode,
         control_dt=args.control_dt,
         max_episode_steps=int(round(args.max_episode_seconds / args.control_dt)),
-        time_feature=args.time_feature,
-        reward_weights={"precision": args.reward_precision,
-                        "correction": args.reward_correction})
+        **args.task_kwargs())
     if args.shield:
         venv = CBFSafetyVectorFilter(venv)
     if args.residual != "none":
         from dbb_gym.envs.residual import ResidualVectorAction
 
         venv = ResidualVectorAction(venv, gains=args.residual, scale=args.residual_scale)
-    from stable_baselines3.common.vec_env import VecMonitor, VecNormalize
+    from stable_baselines3.common.vec_env import VecMonitor
 
-    env = VecMonitor(SB3VecEnv(venv, seed=args.seed))  # episode returns for the logs
-    return VecNormalize(env, gamma=args.gamma) if args.vec_normalize else env
+    # VecMonitor: episode returns for the logs
+    return args.normalised(VecMonitor(SB3VecEnv(venv, seed=args.seed)))
 
 
 def main(argv: list[str] | None = None) -> dict:
@@ -105,7 +93,7 @@ def main(argv: list[str] | None = None) -> dict:
     from stable_baselines3.common.callbacks import CallbackList, CheckpointCallback
 
     algo = {"ppo": PPO, "sac": SAC}[args.algo]
-    extra: dict = {"n_steps": args.n_steps or max(64, 2048 // args.num_envs),
+    extra: dict = {"n_steps": args.rollout_steps(args.num_envs),
                    "ent_coef": args.ent_coef,
                    "policy_kwargs": {"log_std_init": args.log_std_init}} \
         if args.algo == "ppo" else {"learning_starts": 1000}
@@ -119,8 +107,7 @@ def main(argv: list[str] | None = None) -> dict:
     model.learn(args.total_timesteps, callback=CallbackList([costs, checkpoints]),
                 progress_bar=args.progress, tb_log_name="run")
     model.save(run_dir / "model")
-    if args.vec_normalize:
-        env.save(str(run_dir / "vecnormalize.pkl"))
+    args.save_normalisation(env, run_dir)
     summary = {"args": asdict(args), "command": command_line("agents/train.py", argv),
                "run": name, "model": str(run_dir / "model.zip"),
                "safety_violations": costs.violations,

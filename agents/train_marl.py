@@ -18,11 +18,19 @@ from pathlib import Path
 
 import torch
 
-from dbb_gym.training import command_line, cost_callback, parse_args, run_name, write_summary
+from dbb_gym.training import (
+    LearnerOptions,
+    TaskOptions,
+    command_line,
+    cost_callback,
+    parse_args,
+    run_name,
+    write_summary,
+)
 
 
 @dataclass
-class Args:
+class Args(TaskOptions, LearnerOptions):
     scenario: str = field(default="random", metadata={"help": "preset, 'random' or a file"})
     shield: bool = field(default=False, metadata={"help": "filter the joint action (CBF-QP)"})
     difficulty: float = field(default=0.5, metadata={"help": "random scenario difficulty"})
@@ -30,26 +38,8 @@ class Args:
     total_timesteps: int = field(default=200_000, metadata={"help": "slot steps"})
     control_dt: float = field(default=0.05, metadata={"help": "control period (s)"})
     max_episode_seconds: float = field(default=60.0, metadata={"help": "episode cap (s)"})
-    time_feature: str = field(default="scenario", metadata={
-        "help": "the observation's elapsed time over the scenario's duration, over the "
-                "episode's own limit, or none (TaskConfig.time_feature)",
-        "choices": ("scenario", "episode", "none")})
-    reward_precision: float = field(default=0.0, metadata={
-        "help": "weight of the per-step precision bonus (RewardWeights.precision)"})
-    reward_correction: float = field(default=0.0, metadata={
-        "help": "weight of the shield-correction penalty (RewardWeights.correction)"})
     agent_id: bool = field(default=True, metadata={"help": "one-hot agent identity feature"})
     learning_rate: float = field(default=3e-4, metadata={"help": "optimiser step size"})
-    gamma: float = field(default=0.99, metadata={"help": "discount factor"})
-    n_steps: int = field(default=0, metadata={
-        "help": "rollout steps per slot (0: 2048 / slots, at least 64)"})
-    batch_size: int = field(default=256, metadata={"help": "minibatch size"})
-    ent_coef: float = field(default=0.0, metadata={"help": "entropy bonus"})
-    log_std_init: float = field(default=0.0, metadata={
-        "help": "initial log std of the Gaussian policy (exploration noise)"})
-    vec_normalize: bool = field(default=False, metadata={
-        "help": "normalise observations and rewards (VecNormalize; saved as "
-                "vecnormalize.pkl and used by agents/evaluate.py)"})
     seed: int = field(default=0, metadata={"help": "seed of everything"})
     checkpoint_every: int = field(default=50_000, metadata={"help": "steps between checkpoints"})
     out: str = field(default="runs", metadata={"help": "output folder"})
@@ -63,16 +53,13 @@ def make_env(args: Args):  # noqa: ANN201 - returns an SB3 VecEnv
 
     scenario = (RandomScenarioGenerator(difficulty=args.difficulty)
                 if args.scenario == "random" else args.scenario)
-    from stable_baselines3.common.vec_env import VecMonitor, VecNormalize
+    from stable_baselines3.common.vec_env import VecMonitor
 
-    env = VecMonitor(SharedParameterVecEnv(  # VecMonitor: episode returns for the logs
+    return args.normalised(VecMonitor(SharedParameterVecEnv(  # VecMonitor: episode returns
         args.num_tasks, seed=args.seed, shield=args.shield, agent_id=args.agent_id,
         scenario=scenario, control_dt=args.control_dt,
         max_episode_steps=int(round(args.max_episode_seconds / args.control_dt)),
-        time_feature=args.time_feature,
-        reward_weights={"precision": args.reward_precision,
-                        "correction": args.reward_correction}))
-    return VecNormalize(env, gamma=args.gamma) if args.vec_normalize else env
+        **args.task_kwargs())))
 
 
 def main(argv: list[str] | None = None) -> dict:
@@ -88,7 +75,7 @@ def main(argv: list[str] | None = None) -> dict:
     from stable_baselines3.common.callbacks import CallbackList, CheckpointCallback
 
     model = PPO("MlpPolicy", env, learning_rate=args.learning_rate, seed=args.seed,
-                n_steps=args.n_steps or max(64, 2048 // env.num_envs),
+                n_steps=args.rollout_steps(env.num_envs),
                 batch_size=args.batch_size, gamma=args.gamma, ent_coef=args.ent_coef,
                 policy_kwargs={"log_std_init": args.log_std_init},
                 tensorboard_log=str(run_dir / "tb"), verbose=0)
@@ -99,8 +86,7 @@ def main(argv: list[str] | None = None) -> dict:
     model.learn(args.total_timesteps, callback=CallbackList([costs, checkpoints]),
                 progress_bar=args.progress, tb_log_name="run")
     model.save(run_dir / "model")
-    if args.vec_normalize:
-        env.save(str(run_dir / "vecnormalize.pkl"))
+    args.save_normalisation(env, run_dir)
     violations = costs.violations  # counted once per task step
     summary = {"args": asdict(args), "command": command_line("agents/train_marl.py", argv),
                "run": name, "model": str(run_dir / "model.zip"),

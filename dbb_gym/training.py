@@ -1,7 +1,7 @@
 """What the training scripts in ``agents/`` share.
 
-Argument parsing from dataclasses, run names, a safety-violation counter and the run
-summary.
+Argument parsing from dataclasses, the task and learner options both scripts take, run
+names, a safety-violation counter and the run summary.
 """
 
 from __future__ import annotations
@@ -18,6 +18,59 @@ import numpy as np
 from dbb_gym._extras import require
 
 T = TypeVar("T")
+
+
+@dataclasses.dataclass
+class TaskOptions:
+    """Task options of both training scripts (``--time-feature``, ``--reward-*``)."""
+
+    time_feature: str = dataclasses.field(default="scenario", metadata={
+        "help": "the observation's elapsed time over the scenario's duration, over the "
+                "episode's own limit, or none (TaskConfig.time_feature)",
+        "choices": ("scenario", "episode", "none")})
+    reward_precision: float = dataclasses.field(default=0.0, metadata={
+        "help": "weight of the per-step precision bonus (RewardWeights.precision)"})
+    reward_correction: float = dataclasses.field(default=0.0, metadata={
+        "help": "weight of the shield-correction penalty (RewardWeights.correction)"})
+
+    def task_kwargs(self) -> dict[str, Any]:
+        """These options as task arguments (``TaskConfig``)."""
+        return {"time_feature": self.time_feature,
+                "reward_weights": {"precision": self.reward_precision,
+                                   "correction": self.reward_correction}}
+
+
+@dataclasses.dataclass
+class LearnerOptions:
+    """PPO's options of both training scripts, and the optional VecNormalize."""
+
+    gamma: float = dataclasses.field(default=0.99, metadata={"help": "discount factor"})
+    n_steps: int = dataclasses.field(default=0, metadata={
+        "help": "PPO rollout steps per env slot (0: 2048 / slots, at least 64)"})
+    batch_size: int = dataclasses.field(default=256, metadata={"help": "minibatch size"})
+    ent_coef: float = dataclasses.field(default=0.0, metadata={"help": "PPO entropy bonus"})
+    log_std_init: float = dataclasses.field(default=0.0, metadata={
+        "help": "initial log std of the Gaussian policy (PPO exploration noise)"})
+    vec_normalize: bool = dataclasses.field(default=False, metadata={
+        "help": "normalise observations and rewards (VecNormalize; its statistics are "
+                "saved as vecnormalize.pkl and used by agents/evaluate.py)"})
+
+    def rollout_steps(self, slots: int) -> int:
+        """PPO's ``n_steps`` for a VecEnv of ``slots`` environments."""
+        return self.n_steps or max(64, 2048 // slots)
+
+    def normalised(self, env: Any) -> Any:
+        """``env`` under VecNormalize when asked for, else itself."""
+        if not self.vec_normalize:
+            return env
+        from stable_baselines3.common.vec_env import VecNormalize
+
+        return VecNormalize(env, gamma=self.gamma)
+
+    def save_normalisation(self, env: Any, run_dir: Path) -> None:
+        """The VecNormalize statistics beside the model (``vecnormalize.pkl``), if any."""
+        if self.vec_normalize:
+            env.save(str(run_dir / "vecnormalize.pkl"))
 
 
 def parse_args(cls: type[T], argv: list[str] | None = None, description: str = "") -> T:

@@ -24,7 +24,12 @@ from dbb_gym.policies import NominalPolicy
 
 
 class _Residual:
-    """The nominal part and the sum, shared by the single and vector wrappers."""
+    """The nominal part, the sum and the stepping, shared by the single and vector wrappers.
+
+    It comes first in each wrapper's bases, so its ``reset`` and ``step`` are the ones used.
+    """
+
+    env: Any
 
     def _setup(self, env: Any, gains: NominalGains | str, scale: float) -> None:
         self.scale = check.in_range("scale", scale, 0.0, 2.0)
@@ -37,6 +42,15 @@ class _Residual:
         a = np.asarray(action, dtype=np.float64)
         base = self.nominal.predict(self._obs)[0].astype(np.float64)
         return np.clip(base + self.scale * a, -1.0, 1.0).astype(np.float32)
+
+    def reset(self, **kwargs: Any) -> tuple[Any, dict[str, Any]]:
+        self._obs, info = self.env.reset(**kwargs)
+        return self._obs, info
+
+    def step(self, action: Any) -> tuple[Any, Any, Any, Any, dict[str, Any]]:
+        """Apply the nominal action plus the scaled agent's one (``(B, ...)`` batched)."""
+        self._obs, reward, terminated, truncated, info = self.env.step(self._applied(action))
+        return self._obs, reward, terminated, truncated, info
 
 
 class ResidualAction(_Residual, gym.Wrapper[Any, Any, Any, Any],
@@ -55,14 +69,6 @@ class ResidualAction(_Residual, gym.Wrapper[Any, Any, Any, Any],
         gym.Wrapper.__init__(self, env)
         self._setup(env, gains, scale)
 
-    def reset(self, **kwargs: Any) -> tuple[Any, dict[str, Any]]:
-        self._obs, info = self.env.reset(**kwargs)
-        return self._obs, info
-
-    def step(self, action: Any) -> tuple[Any, Any, bool, bool, dict[str, Any]]:
-        self._obs, reward, terminated, truncated, info = self.env.step(self._applied(action))
-        return self._obs, reward, terminated, truncated, info
-
 
 class ResidualVectorAction(_Residual, VectorWrapper):
     """:class:`ResidualAction` for a vector env (actions and observations ``(B, ...)``)."""
@@ -71,11 +77,3 @@ class ResidualVectorAction(_Residual, VectorWrapper):
                  ) -> None:
         VectorWrapper.__init__(self, env)
         self._setup(env, gains, scale)
-
-    def reset(self, **kwargs: Any) -> tuple[Any, dict[str, Any]]:
-        self._obs, info = self.env.reset(**kwargs)
-        return self._obs, info
-
-    def step(self, actions: Any) -> tuple[Any, Any, Any, Any, dict[str, Any]]:
-        self._obs, reward, terminated, truncated, info = self.env.step(self._applied(actions))
-        return self._obs, reward, terminated, truncated, info

@@ -1,4 +1,5 @@
-"""Residual policies (dbb_gym.envs.residual) and the fast nominal gains."""
+"""Options for learning: residual policies, the fast nominal gains, the time feature, the
+precision and correction rewards, and the evaluation's intervals."""
 
 import gymnasium as gym
 import numpy as np
