@@ -269,8 +269,10 @@ class TaskBatch:
         collided = self.terminate_on_collision & (cost > 0)
         terminated = (success | collided) & ~diverged
         truncated = ((self._steps >= self._horizon) | diverged) & ~terminated
-        within = ((e_c < self.tolerance[0]).astype(np.float64) + (e_d < self.tolerance[1])
-                  + (np.abs(e_theta) < self.tolerance[2])) / 3.0
+        within = np.zeros(self.num_envs)  # share of the error terms within tolerance
+        if self.weights.precision != 0.0:
+            within = ((e_c < self.tolerance[0]).astype(np.float64) + (e_d < self.tolerance[1])
+                      + (np.abs(e_theta) < self.tolerance[2])) / 3.0
         self.last = {
             "reward_progress": progress,
             "reward_collision": -self.weights.collision * cost,

@@ -280,6 +280,7 @@ class CBFQPFilter:
         self._workspaces: list[tuple[_Workspace | _DenseWorkspace, ...]] = []
         self._limit_matrix = _limit_matrix(model)
         self._batch_matrices: tuple[NDArray[np.float64], NDArray[np.float64]] | None = None
+        self._batch_models: tuple[DBBModel, ...] = ()  # the models _batch_matrices hold
         self._kernel_constants: tuple[Any, ...] | None = None
         cfg = self.config
         self._bound = np.asarray(cfg.input_bound if cfg.input_bound else (cfg.alpha,) * 5)
@@ -556,13 +557,17 @@ class CBFQPFilter:
 
     def _matrices(self, b: int, models: Sequence[DBBModel] | None
                   ) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
-        """J ``(B, 4, 3)`` and the limit matrices ``(B, 8, 5)`` of every environment."""
-        if models is not None:
-            return (np.stack([m.interaction_matrix for m in models]),
-                    np.stack([_limit_matrix(m) for m in models]))
-        if self._batch_matrices is None or self._batch_matrices[0].shape[0] != b:
-            self._batch_matrices = (np.tile(self.model.interaction_matrix, (b, 1, 1)),
-                                    np.tile(self._limit_matrix, (b, 1, 1)))
+        """J ``(B, 4, 3)`` and the limit matrices ``(B, 8, 5)`` of every environment.
+
+        Built again only when the models change (at resets that draw new sheets).
+        """
+        given = tuple(models) if models is not None else (self.model,) * b
+        held = self._batch_models
+        if len(held) != b or any(m is not h for m, h in zip(given, held, strict=True)):
+            self._batch_models = given
+            self._batch_matrices = (np.stack([m.interaction_matrix for m in given]),
+                                    np.stack([_limit_matrix(m) for m in given]))
+        assert self._batch_matrices is not None
         return self._batch_matrices
 
     def _solve_compiled(
