@@ -39,7 +39,8 @@ SHIPPED = Path(__file__).parent / "models"
 @dataclass
 class Args:
     out: str = field(default="results", metadata={"help": "output folder"})
-    num_random: int = field(default=3, metadata={"help": "random scenarios besides presets"})
+    num_random: int = field(default=32, metadata={
+        "help": "held-out random tasks besides the presets (dbb_gym.evaluation.HELD_OUT_KEY)"})
     episodes: int = field(default=1, metadata={"help": "episodes per policy and scenario"})
     seed: int = field(default=0, metadata={"help": "episode seed"})
     scenario_seed: int = field(default=1234, metadata={"help": "seed of the random scenarios"})

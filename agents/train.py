@@ -20,6 +20,7 @@ import torch
 
 from dbb_gym.training import (
     LearnerOptions,
+    ResidualOptions,
     TaskOptions,
     command_line,
     cost_callback,
@@ -30,7 +31,7 @@ from dbb_gym.training import (
 
 
 @dataclass
-class Args(TaskOptions, LearnerOptions):
+class Args(TaskOptions, LearnerOptions, ResidualOptions):
     algo: str = field(default="ppo", metadata={"help": "algorithm", "choices": ("ppo", "sac")})
     scenario: str = field(default="random", metadata={"help": "preset, 'random' or a file"})
     action_mode: str = field(default="dbb", metadata={"help": "action mode",
@@ -39,14 +40,7 @@ class Args(TaskOptions, LearnerOptions):
     difficulty: float = field(default=0.5, metadata={"help": "random scenario difficulty"})
     num_envs: int = field(default=16, metadata={"help": "parallel environments (one batch)"})
     total_timesteps: int = field(default=200_000, metadata={"help": "environment steps"})
-    control_dt: float = field(default=0.05, metadata={"help": "control period (s)"})
-    max_episode_seconds: float = field(default=60.0, metadata={"help": "episode cap (s)"})
     learning_rate: float = field(default=3e-4, metadata={"help": "optimiser step size"})
-    residual: str = field(default="none", metadata={
-        "help": "none, or the nominal gains the policy corrects (dbb_gym.envs.residual)",
-        "choices": ("none", "fast", "paper")})
-    residual_scale: float = field(default=0.3, metadata={
-        "help": "weight of the policy's action in residual mode"})
     seed: int = field(default=0, metadata={"help": "seed of everything"})
     checkpoint_every: int = field(default=50_000, metadata={"help": "steps between checkpoints"})
     out: str = field(default="runs", metadata={"help": "output folder"})
@@ -65,23 +59,19 @@ def make_env(args: Args):  # noqa: ANN201 - returns an SB3 VecEnv
                 if args.scenario == "random" else args.scenario)
     venv = DeformableTransportVectorEnv(
         args.num_envs, scenario=scenario, action_mode=args.action_mode,
-        control_dt=args.control_dt,
-        max_episode_steps=int(round(args.max_episode_seconds / args.control_dt)),
         **args.task_kwargs())
     if args.shield:
         venv = CBFSafetyVectorFilter(venv)
-    if args.residual != "none":
-        from dbb_gym.envs.residual import ResidualVectorAction
-
-        venv = ResidualVectorAction(venv, gains=args.residual, scale=args.residual_scale)
     from stable_baselines3.common.vec_env import VecMonitor
 
     # VecMonitor: episode returns for the logs
-    return args.normalised(VecMonitor(SB3VecEnv(venv, seed=args.seed)))
+    return args.normalised(VecMonitor(args.residual_env(SB3VecEnv(venv, seed=args.seed))))
 
 
 def main(argv: list[str] | None = None) -> dict:
     args = parse_args(Args, argv, __doc__ or "")
+    if args.train_on_applied and args.algo != "ppo":
+        raise SystemExit("--train-on-applied is a PPO option (the rollout's log-probabilities)")
     torch.set_num_threads(1)  # on 2 shared cores more threads made PPO 10-25x slower
     torch.manual_seed(args.seed)  # SB3 seeds numpy, torch and the env from args.seed too
     name = run_name("DeformableTransport-v0", f"{args.exp_name}_{args.algo}_{args.action_mode}"
@@ -104,7 +94,8 @@ def main(argv: list[str] | None = None) -> dict:
     checkpoints = CheckpointCallback(max(args.checkpoint_every // args.num_envs, 1),
                                      str(run_dir / "checkpoints"), name_prefix="model")
     start = time.time()
-    model.learn(args.total_timesteps, callback=CallbackList([costs, checkpoints]),
+    model.learn(args.total_timesteps,
+                callback=CallbackList([*args.callbacks(), costs, checkpoints]),
                 progress_bar=args.progress, tb_log_name="run")
     model.save(run_dir / "model")
     args.save_normalisation(env, run_dir)

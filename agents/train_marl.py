@@ -20,6 +20,7 @@ import torch
 
 from dbb_gym.training import (
     LearnerOptions,
+    ResidualOptions,
     TaskOptions,
     command_line,
     cost_callback,
@@ -30,14 +31,12 @@ from dbb_gym.training import (
 
 
 @dataclass
-class Args(TaskOptions, LearnerOptions):
+class Args(TaskOptions, LearnerOptions, ResidualOptions):
     scenario: str = field(default="random", metadata={"help": "preset, 'random' or a file"})
     shield: bool = field(default=False, metadata={"help": "filter the joint action (CBF-QP)"})
     difficulty: float = field(default=0.5, metadata={"help": "random scenario difficulty"})
     num_tasks: int = field(default=4, metadata={"help": "tasks per batch (slots = tasks x N)"})
     total_timesteps: int = field(default=200_000, metadata={"help": "slot steps"})
-    control_dt: float = field(default=0.05, metadata={"help": "control period (s)"})
-    max_episode_seconds: float = field(default=60.0, metadata={"help": "episode cap (s)"})
     agent_id: bool = field(default=True, metadata={"help": "one-hot agent identity feature"})
     learning_rate: float = field(default=3e-4, metadata={"help": "optimiser step size"})
     seed: int = field(default=0, metadata={"help": "seed of everything"})
@@ -55,11 +54,11 @@ def make_env(args: Args):  # noqa: ANN201 - returns an SB3 VecEnv
                 if args.scenario == "random" else args.scenario)
     from stable_baselines3.common.vec_env import VecMonitor
 
-    return args.normalised(VecMonitor(SharedParameterVecEnv(  # VecMonitor: episode returns
-        args.num_tasks, seed=args.seed, shield=args.shield, agent_id=args.agent_id,
-        scenario=scenario, control_dt=args.control_dt,
-        max_episode_steps=int(round(args.max_episode_seconds / args.control_dt)),
-        **args.task_kwargs())))
+    slots = SharedParameterVecEnv(args.num_tasks, seed=args.seed, shield=args.shield,
+                                  agent_id=args.agent_id, scenario=scenario,
+                                  **args.task_kwargs())
+    # VecMonitor: episode returns for the logs
+    return args.normalised(VecMonitor(args.residual_env(slots)))
 
 
 def main(argv: list[str] | None = None) -> dict:
@@ -83,7 +82,8 @@ def main(argv: list[str] | None = None) -> dict:
     checkpoints = CheckpointCallback(max(args.checkpoint_every // env.num_envs, 1),
                                      str(run_dir / "checkpoints"), name_prefix="model")
     start = time.time()
-    model.learn(args.total_timesteps, callback=CallbackList([costs, checkpoints]),
+    model.learn(args.total_timesteps,
+                callback=CallbackList([*args.callbacks(), costs, checkpoints]),
                 progress_bar=args.progress, tb_log_name="run")
     model.save(run_dir / "model")
     args.save_normalisation(env, run_dir)

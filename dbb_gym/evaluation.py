@@ -24,9 +24,10 @@ import gymnasium as gym
 import numpy as np
 
 import dbb_gym
+from dbb_gym import _validation as check
 from dbb_gym._extras import require
 from dbb_gym.engine.generator import RandomScenarioGenerator
-from dbb_gym.envs.residual import ResidualAction
+from dbb_gym.envs.residual import ResidualAction, ResidualPolicy
 from dbb_gym.policies import DecentralisedNominalPolicy, NominalPolicy, RandomPolicy
 from dbb_gym.safety import CBFSafetyFilter
 from dbb_gym.scenarios import PRESET_NAMES, Scenario, preset
@@ -82,10 +83,21 @@ class PolicySpec:
         return json.loads(summary.read_text())["args"] if summary.exists() else {}
 
 
-def evaluation_scenarios(num_random: int = 3, seed: int = 1234,
+#: Spawn key of the held-out task stream. Environments seeded with an integer (training,
+#: ``reset(seed=...)``) draw from ``SeedSequence(seed)`` streams, whose spawn key is empty,
+#: so no training environment can draw the evaluation's tasks, whatever its seed.
+HELD_OUT_KEY = 0xE7A1
+
+
+def evaluation_scenarios(num_random: int = 32, seed: int = 1234,
                          difficulty: float = 0.5) -> list[tuple[str, Scenario]]:
-    """The presets plus ``num_random`` random tasks drawn from a fixed seed."""
-    rng = np.random.default_rng(seed)
+    """The presets plus ``num_random`` held-out random tasks drawn from a fixed seed.
+
+    The random tasks come from ``SeedSequence(seed, spawn_key=(HELD_OUT_KEY,))``, a stream
+    disjoint from every integer-seeded environment's (:data:`HELD_OUT_KEY`).
+    """
+    num_random = check.integer_at_least("num_random", num_random, 0)
+    rng = np.random.default_rng(np.random.SeedSequence(seed, spawn_key=(HELD_OUT_KEY,)))
     generator = RandomScenarioGenerator(difficulty=difficulty)
     tasks = [(name, preset(name)) for name in PRESET_NAMES]
     tasks += [(f"random-{k}", generator(rng)) for k in range(num_random)]
@@ -102,7 +114,7 @@ def _episode_single(spec: PolicySpec, scenario: Scenario, seed: int,
     if max_seconds is not None:
         scenario = scenario.replace(duration=min(scenario.duration, max_seconds))
     env: gym.Env[Any, Any] = gym.make(dbb_gym.ENV_ID, scenario=scenario, action_mode=mode,
-                                      time_feature=args.get("time_feature", "scenario"))
+                                      **_observation_options(args))
     if spec.shield:
         env = CBFSafetyFilter(env)
     if spec.kind == "random":
@@ -113,7 +125,8 @@ def _episode_single(spec: PolicySpec, scenario: Scenario, seed: int,
         policy = _load_model(spec)
         if args.get("residual", "none") != "none":
             env = ResidualAction(env, gains=args["residual"],
-                                 scale=float(args.get("residual_scale", 0.3)))
+                                 scale=float(args.get("residual_scale", 0.3)),
+                                 fade=float(args.get("residual_fade", 0.0)))
     else:
         raise ValueError(f"policy kind {spec.kind!r} does not run on the Gymnasium env")
     obs, info = env.reset(seed=seed)
@@ -138,9 +151,16 @@ def _episode_parallel(spec: PolicySpec, scenario: Scenario, seed: int,
         scenario = scenario.replace(duration=min(scenario.duration, max_seconds))
     penv = marl.parallel_env(scenario=scenario, shield=spec.shield,
                              agent_id=bool(args.get("agent_id", spec.kind == "marl-model")),
-                             time_feature=args.get("time_feature", "scenario"))
-    policy: Any = _load_model(spec) if spec.kind == "marl-model" \
-        else DecentralisedNominalPolicy(penv)
+                             **_observation_options(args))
+    if spec.kind == "marl-model":
+        policy: Any = _load_model(spec)
+        if args.get("residual", "none") != "none":
+            nominal = DecentralisedNominalPolicy(penv, gains=args["residual"])
+            policy = ResidualPolicy(policy, nominal,
+                                    scale=float(args.get("residual_scale", 0.3)),
+                                    fade=float(args.get("residual_fade", 0.0)))
+    else:
+        policy = DecentralisedNominalPolicy(penv)
     obs, infos = penv.reset(seed=seed)
     first = penv.possible_agents[0]
     record = _Recorder(infos[first])
@@ -149,6 +169,12 @@ def _episode_parallel(spec: PolicySpec, scenario: Scenario, seed: int,
         obs, _, _, _, infos = penv.step(actions)
         record.step(infos[first])
     return record.result(infos[first], penv.unwrapped.task.core.dt)
+
+
+def _observation_options(args: dict[str, Any]) -> dict[str, Any]:
+    """The observation a model was trained on (runs before these options: ``"scenario"``)."""
+    return {"time_feature": args.get("time_feature", "scenario"),
+            "observe_correction": bool(args.get("observe_correction", False))}
 
 
 def _load_model(spec: PolicySpec) -> Any:

@@ -22,9 +22,12 @@ T = TypeVar("T")
 
 @dataclasses.dataclass
 class TaskOptions:
-    """Task options of both training scripts (``--time-feature``, ``--reward-*``)."""
+    """Task options of both training scripts (horizon, control period, observation, reward)."""
 
-    time_feature: str = dataclasses.field(default="scenario", metadata={
+    control_dt: float = dataclasses.field(default=0.05, metadata={"help": "control period (s)"})
+    max_episode_seconds: float = dataclasses.field(default=0.0, metadata={
+        "help": "episode cap (s); 0: the scenario's duration, the horizon of the evaluation"})
+    time_feature: str = dataclasses.field(default="episode", metadata={
         "help": "the observation's elapsed time over the scenario's duration, over the "
                 "episode's own limit, or none (TaskConfig.time_feature)",
         "choices": ("scenario", "episode", "none")})
@@ -32,12 +35,45 @@ class TaskOptions:
         "help": "weight of the per-step precision bonus (RewardWeights.precision)"})
     reward_correction: float = dataclasses.field(default=0.0, metadata={
         "help": "weight of the shield-correction penalty (RewardWeights.correction)"})
+    observe_correction: bool = dataclasses.field(default=False, metadata={
+        "help": "the shield's last correction in the observation "
+                "(TaskConfig.observe_correction)"})
 
     def task_kwargs(self) -> dict[str, Any]:
         """These options as task arguments (``TaskConfig``)."""
-        return {"time_feature": self.time_feature,
+        if self.max_episode_seconds < 0 or self.max_episode_seconds != self.max_episode_seconds:
+            raise ValueError("max_episode_seconds must be >= 0 (0: the scenario's duration), "
+                             f"got {self.max_episode_seconds}")
+        steps = int(round(self.max_episode_seconds / self.control_dt))
+        return {"control_dt": self.control_dt,
+                "max_episode_steps": max(steps, 1) if self.max_episode_seconds else None,
+                "time_feature": self.time_feature,
+                "observe_correction": self.observe_correction,
                 "reward_weights": {"precision": self.reward_precision,
                                    "correction": self.reward_correction}}
+
+
+@dataclasses.dataclass
+class ResidualOptions:
+    """Residual policies in both training scripts (:mod:`dbb_gym.envs.residual`)."""
+
+    residual: str = dataclasses.field(default="none", metadata={
+        "help": "none, or the nominal gains the policy corrects (centralised or, in "
+                "train_marl.py, decentralised)", "choices": ("none", "fast", "paper")})
+    residual_scale: float = dataclasses.field(default=0.3, metadata={
+        "help": "weight of the policy's action in residual mode"})
+    residual_fade: float = dataclasses.field(default=0.0, metadata={
+        "help": "residual mode: no correction within this centre error (m), full from "
+                "twice it; 0: everywhere"})
+
+    def residual_env(self, venv: Any) -> Any:
+        """``venv`` (an SB3 VecEnv) with the residual wrapper when asked for, else itself."""
+        if self.residual == "none":
+            return venv
+        from dbb_gym.envs.sb3 import ResidualVecEnv
+
+        return ResidualVecEnv(venv, gains=self.residual, scale=self.residual_scale,
+                              fade=self.residual_fade)
 
 
 @dataclasses.dataclass
@@ -54,6 +90,13 @@ class LearnerOptions:
     vec_normalize: bool = dataclasses.field(default=False, metadata={
         "help": "normalise observations and rewards (VecNormalize; its statistics are "
                 "saved as vecnormalize.pkl and used by agents/evaluate.py)"})
+    train_on_applied: bool = dataclasses.field(default=False, metadata={
+        "help": "PPO learns from the applied (safe) action instead of the proposed one "
+                "(applied_action_callback)"})
+
+    def callbacks(self) -> list[Any]:
+        """The learner's own callbacks (:func:`applied_action_callback` when asked for)."""
+        return [applied_action_callback()] if self.train_on_applied else []
 
     def rollout_steps(self, slots: int) -> int:
         """PPO's ``n_steps`` for a VecEnv of ``slots`` environments."""
@@ -151,6 +194,39 @@ def cost_callback(slots_per_task: int = 1) -> Any:
             return True
 
     return CostCallback()
+
+
+def applied_action_callback() -> Any:
+    """An SB3 callback that makes PPO learn from the action the environment applied.
+
+    After each step it replaces, in the rollout about to be stored, the sampled action by
+    ``info["applied_action"]`` (the shield's safe action, in the policy's action space)
+    and its log-probability by the current policy's log-probability of that action, so
+    that the PPO ratio and advantage refer to what was executed. The policy does not change
+    during a rollout, so this is the log-probability a behaviour policy would have given.
+    """
+    require("stable_baselines3", "train", "the training callbacks")
+    import torch
+    from stable_baselines3.common.callbacks import BaseCallback
+
+    class AppliedActionCallback(BaseCallback):
+        def _on_step(self) -> bool:
+            infos = self.locals["infos"]
+            actions, log_probs = self.locals["actions"], self.locals["log_probs"]
+            if any("applied_action" not in info for info in infos):
+                raise KeyError("train_on_applied needs info['applied_action'] from every "
+                               "environment (a dbb_gym env, or a wrapper that maps it)")
+            applied = np.stack([np.asarray(info["applied_action"], dtype=actions.dtype)
+                                for info in infos]).reshape(actions.shape)
+            actions[...] = applied  # the array the rollout buffer stores next
+            policy: Any = self.model.policy
+            with torch.no_grad():
+                _, new_log_prob, _ = policy.evaluate_actions(  # the rollout's observation
+                    self.locals["obs_tensor"], torch.as_tensor(applied, device=policy.device))
+            log_probs.copy_(new_log_prob.reshape(log_probs.shape))
+            return True
+
+    return AppliedActionCallback()
 
 
 def write_summary(path: Path, record: dict[str, Any]) -> None:

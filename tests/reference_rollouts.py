@@ -22,7 +22,8 @@ from dbb_gym.safety import CBFSafetyFilter, CBFSafetyVectorFilter
 PATH = Path(__file__).parent / "data" / "reference_rollouts.npz"
 STEPS = 40
 EPISODE = 15  # steps per episode, so that every rollout resets twice
-KWARGS: dict[str, Any] = {"scenario": "random", "num_obstacles": 3}
+# recorded before the "episode" default of time_feature
+KWARGS: dict[str, Any] = {"scenario": "random", "num_obstacles": 3, "time_feature": "scenario"}
 
 
 def _flatten(prefix: str, value: Any, out: dict[str, list[Any]]) -> None:

@@ -112,7 +112,8 @@ def test_batched_shield_on_random_sheets_matches_independent_shielded_envs(mode)
     from dbb_gym.engine.generator import RandomScenarioGenerator
 
     gen = RandomScenarioGenerator(difficulty=0.8, random_material=True, random_grasp=True)
-    kwargs = {"scenario": gen, "action_mode": mode, "max_episode_steps": 30}
+    kwargs = {"scenario": gen, "action_mode": mode, "max_episode_steps": 30,
+              "time_feature": "scenario"}  # gym.make: the cap is TimeLimit, outside the env
     native = CBFSafetyVectorFilter(gym.make_vec(ENV_ID, num_envs=3,
                                                 vectorization_mode="vector_entry_point",
                                                 **kwargs))

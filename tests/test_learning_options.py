@@ -128,3 +128,168 @@ def test_summary_pools_seeds_and_reports_success_within_the_horizon():
         assert r["success_at_horizon"] <= r["success_rate"]
         if r["success_rate"] and r["time_to_target"] <= 30.0:
             assert r["success_at_horizon"] == r["success_rate"]
+
+
+def test_default_time_feature_spans_the_episode():
+    from dbb_gym.engine.config import TaskConfig
+
+    assert TaskConfig().time_feature == "episode"
+
+
+@pytest.mark.parametrize("mode", ["dbb", "grippers"])
+def test_observed_correction_is_the_shields_last_change(mode):
+    """With observe_correction the flat observation ends with a_safe - a of the last step
+    (0 after a reset and without a shield), and info["applied_action"] is a_safe."""
+    plain = gym.make(ENV_ID, scenario="static", action_mode=mode)
+    env = CBFSafetyFilter(gym.make(ENV_ID, scenario="static", action_mode=mode,
+                                   observe_correction=True))
+    dim = env.action_space.shape[0]
+    assert env.observation_space.shape[0] == plain.observation_space.shape[0] + dim
+    layout = env.unwrapped.task.layout
+    obs, _ = env.reset(seed=0)
+    assert env.observation_space.contains(obs)
+    np.testing.assert_array_equal(obs[layout.correction], 0.0)
+    rng = np.random.default_rng(1)
+    changed = False
+    for _ in range(60):
+        a = rng.uniform(-1, 1, dim).astype(np.float32)
+        obs, *_, info = env.step(a)
+        expect = np.asarray(info["applied_action"]) - a
+        np.testing.assert_allclose(obs[layout.correction], expect, atol=1e-6)
+        changed |= np.abs(expect).max() > 1e-3
+    assert changed  # random actions get corrected
+    obs, _ = env.reset(seed=1)
+    np.testing.assert_array_equal(obs[layout.correction], 0.0)
+    plain.reset(seed=0)
+    _, *_, info = plain.step(np.full(dim, 3.0, np.float32))  # unshielded: the clipped action
+    np.testing.assert_array_equal(info["applied_action"], 1.0)
+    parts = gym.make(ENV_ID, scenario="static", observe_correction=True,
+                     observation_mode="dict")
+    assert parts.observation_space["correction"].shape == (5,)
+    assert parts.observation_space.contains(parts.reset(seed=0)[0])
+    with pytest.raises(ValueError, match="observe_correction"):
+        gym.make(ENV_ID, observe_correction="yes")
+
+
+def test_agents_observe_their_own_correction():
+    from dbb_gym import marl
+
+    penv = marl.parallel_env(scenario="static", shield=True, observe_correction=True)
+    base = marl.parallel_env(scenario="static", shield=True)
+    agent = penv.possible_agents[1]
+    assert penv.observation_space(agent).shape[0] == base.observation_space(agent).shape[0] + 2
+    obs, _ = penv.reset(seed=0)
+    rng = np.random.default_rng(2)
+    for _ in range(30):
+        actions = {a: rng.uniform(-1, 1, 2).astype(np.float32) for a in penv.agents}
+        obs, _, _, _, infos = penv.step(actions)
+        own = infos[agent]["applied_action"] - actions[agent]
+        layout = penv.unwrapped.task.layout
+        size = layout.agent_size() - 2  # box, own gripper, K slots, then the correction
+        np.testing.assert_allclose(obs[agent][size:size + 2], own, atol=1e-6)
+
+
+def test_residual_reports_the_applied_action_in_its_own_space():
+    """Unshielded, the applied action maps back to the agent's own where nothing clipped."""
+    env = ResidualAction(gym.make(ENV_ID, scenario="static"), gains="fast", scale=0.5)
+    obs, _ = env.reset(seed=0)
+    base = NominalPolicy(env, gains="fast").predict(obs)[0]
+    a = np.array([0.1, -0.2, 0.05, 0.3, -0.1], np.float32)
+    *_, info = env.step(a)
+    free = np.abs(base + 0.5 * a) < 1.0
+    assert free.sum() >= 3
+    np.testing.assert_allclose(info["applied_action"][free], a[free], atol=1e-6)
+    np.testing.assert_allclose(info["applied_action"],
+                               (np.clip(base + 0.5 * a, -1, 1) - base) / 0.5, atol=1e-6)
+    venv = ResidualVectorAction(gym.make_vec(ENV_ID, num_envs=2,
+                                             vectorization_mode="vector_entry_point"),
+                                gains="fast", scale=0.5)
+    obs, _ = venv.reset(seed=0)
+    base = NominalPolicy(venv, gains="fast").predict(obs)[0]
+    both = np.stack([a, -a])
+    *_, infos = venv.step(both)
+    np.testing.assert_allclose(infos["applied_action"],
+                               (np.clip(base + 0.5 * both, -1, 1) - base) / 0.5, atol=1e-6)
+
+
+def test_training_on_the_applied_action():
+    """The rollout PPO learns from holds the shield's safe actions and their log-probs."""
+    pytest.importorskip("stable_baselines3")
+    import torch
+    from stable_baselines3 import PPO
+    from stable_baselines3.common.callbacks import BaseCallback, CallbackList
+
+    from dbb_gym.envs.sb3 import SB3VecEnv
+    from dbb_gym.envs.vector_env import DeformableTransportVectorEnv
+    from dbb_gym.training import applied_action_callback
+
+    torch.set_num_threads(1)
+    venv = SB3VecEnv(CBFSafetyVectorFilter(DeformableTransportVectorEnv(2, scenario="static")),
+                     seed=0)
+
+    class Record(BaseCallback):
+        applied: list = []
+
+        def _on_step(self) -> bool:
+            self.applied.append(np.stack([i["applied_action"] for i in self.locals["infos"]]))
+            return True
+
+    record = Record()
+    # learning rate 0: the policy after training is the one that collected the rollout
+    model = PPO("MlpPolicy", venv, n_steps=32, batch_size=32, n_epochs=1, learning_rate=0.0,
+                seed=0, policy_kwargs={"log_std_init": 0.5})
+    model.learn(64, callback=CallbackList([applied_action_callback(), record]))
+    buffer = model.rollout_buffer  # flattened by training: env-major
+    applied = np.stack(record.applied[-32:]).swapaxes(0, 1).reshape(64, 5)
+    np.testing.assert_allclose(buffer.actions, applied, atol=1e-6)
+    assert np.abs(buffer.actions).max() <= 1.0  # sampled actions exceed 1, safe ones do not
+    with torch.no_grad():
+        _, log_prob, _ = model.policy.evaluate_actions(
+            torch.as_tensor(buffer.observations.reshape(64, -1)),
+            torch.as_tensor(buffer.actions.reshape(64, -1)))
+    np.testing.assert_allclose(buffer.log_probs.reshape(-1), log_prob.numpy(), rtol=1e-4,
+                               atol=1e-4)
+
+
+def test_residual_over_shared_parameter_slots_corrects_the_decentralised_controller():
+    """Zero corrections step as the decentralised fast nominal controller does; a
+    ResidualPolicy gives the action the wrapper applies."""
+    pytest.importorskip("stable_baselines3")
+    from dbb_gym.envs.residual import ResidualPolicy
+    from dbb_gym.envs.sb3 import ResidualVecEnv
+    from dbb_gym.envs.shared_vec_env import SharedParameterVecEnv
+
+    make = lambda: SharedParameterVecEnv(2, seed=4, shield=True, scenario="random")  # noqa: E731
+    wrapped, plain = ResidualVecEnv(make(), gains="fast", scale=0.4, fade=0.5), make()
+    nominal = DecentralisedNominalPolicy(plain, gains="fast")
+    o1, o2 = wrapped.reset(), plain.reset()
+    zero = np.zeros((wrapped.num_envs, 2), np.float32)
+    for _ in range(20):
+        o1, r1, *_ = wrapped.step(zero)
+        o2, r2, *_ = plain.step(nominal.predict(o2)[0])
+        np.testing.assert_array_equal(o1, o2)
+        np.testing.assert_array_equal(r1, r2)
+
+    class Constant:
+        def predict(self, obs, state=None, episode_start=None, deterministic=True):
+            return np.full((len(obs), 2), 0.5, np.float32), state
+
+    policy = ResidualPolicy(Constant(), DecentralisedNominalPolicy(wrapped.venv, gains="fast"),
+                            scale=0.4, fade=0.5)
+    expect = policy.predict(o1)[0]
+    np.testing.assert_allclose(wrapped._applied(np.full((len(o1), 2), 0.5)), expect)
+    far = wrapped.authority(o1) == 1.0
+    near_nominal = nominal.predict(o1)[0]
+    np.testing.assert_allclose(expect[~far & (wrapped.authority(o1) == 0.0)],
+                               near_nominal[~far & (wrapped.authority(o1) == 0.0)])
+
+
+def test_residual_fade_leaves_the_last_approach_to_the_nominal_controller():
+    env = ResidualAction(gym.make(ENV_ID, scenario="static"), gains="fast", scale=1.0, fade=1.0)
+    layout = env.unwrapped.task.layout
+    obs = np.zeros((4, layout.size), np.float32)
+    for k, distance in enumerate([0.0, 0.9, 1.5, 3.0]):  # |e_c| in metres, along x
+        obs[k, layout.box_part.start] = distance / layout.length
+    np.testing.assert_allclose(env.authority(obs), [0.0, 0.0, 0.5, 1.0])
+    with pytest.raises(ValueError, match="fade"):
+        ResidualAction(gym.make(ENV_ID), fade=-1.0)

@@ -91,7 +91,11 @@ class TaskConfig:
         time_feature: the observation's elapsed-time feature divided by the scenario's
             duration (``"scenario"``), by the episode's own limit (``"episode"``: the
             duration or ``max_episode_steps``, whichever ends it, so the feature spans
-            [0, 1] whatever the horizon), or left at 0 (``"none"``).
+            [0, 1] whatever the horizon, the default), or left at 0 (``"none"``).
+        observe_correction: append the shield's last correction (safe minus proposed
+            action, normalised units, 0 when unshielded or after a reset) to the
+            observation (:class:`~dbb_gym.engine.layout.ObservationLayout`), so that a
+            policy can see what the shield did to its previous action.
     """
 
     scenario: Any = "static"
@@ -106,7 +110,8 @@ class TaskConfig:
     reward_weights: RewardWeights = field(default_factory=RewardWeights)
     formation_gain: float = 1.0
     max_episode_steps: int | None = None
-    time_feature: str = "scenario"
+    time_feature: str = "episode"
+    observe_correction: bool = False
 
     def __post_init__(self) -> None:
         put = lambda name, value: object.__setattr__(self, name, value)  # noqa: E731
@@ -132,6 +137,7 @@ class TaskConfig:
             put("max_episode_steps",
                 check.integer_at_least("max_episode_steps", self.max_episode_steps, 1))
         check.one_of("time_feature", self.time_feature, TIME_FEATURES)
+        check.boolean("observe_correction", self.observe_correction)
 
     @classmethod
     def of(cls, **kwargs: Any) -> TaskConfig:

@@ -65,6 +65,9 @@ class ObservationLayout:
         speed: V, the speed limit c'^max (m/s).
         yaw_rate_scale: W, theta'^max (rad/s).
         sensing_range: R (m).
+        correction_dim: length of the shield's last correction at the end of the flat
+            observation (the action's length with ``observe_correction``, else 0); an
+            agent observation holds its own gripper's 2 components of it.
     """
 
     num_grippers: int
@@ -73,11 +76,12 @@ class ObservationLayout:
     speed: float
     yaw_rate_scale: float
     sensing_range: float
+    correction_dim: int = 0
 
     @property
     def size(self) -> int:
-        """Length of the flat observation, ``19 + 4N + 9K``."""
-        return self.obstacles.stop
+        """Length of the flat observation, ``19 + 4N + 9K`` (+ the correction's length)."""
+        return self.correction.stop
 
     @property
     def box_part(self) -> slice:
@@ -95,6 +99,12 @@ class ObservationLayout:
         start = self.grippers_part.stop
         return slice(start, start + OBSTACLE_FEATURES * self.num_obstacles)
 
+    @property
+    def correction(self) -> slice:
+        """The shield's last correction (empty unless ``observe_correction``)."""
+        start = self.obstacles.stop
+        return slice(start, start + self.correction_dim)
+
     def obstacle_slot(self, k: int, field: str | None = None) -> slice:
         """Slot k (0 = nearest sensed), or one of its :data:`OBSTACLE_FIELDS`."""
         start = self.obstacles.start + OBSTACLE_FEATURES * k
@@ -104,8 +114,13 @@ class ObservationLayout:
         return slice(start + part.start, start + part.stop)
 
     def agent_size(self, agent_id: bool = False) -> int:
-        """Length of a PettingZoo agent observation: box, own gripper, K slots (+ one-hot)."""
+        """Length of a PettingZoo agent observation.
+
+        Box, own gripper, K slots, then (with ``observe_correction``) the agent's own 2
+        components of the correction and (with ``agent_id``) its one-hot.
+        """
         size = BOX_FEATURES + GRIPPER_FEATURES + OBSTACLE_FEATURES * self.num_obstacles
+        size += 2 if self.correction_dim else 0
         return size + (self.num_grippers if agent_id else 0)
 
     # ---------------------------------------------------------------- reading back

@@ -133,9 +133,10 @@ class TaskBatch:
             tolerance = (0.1 * self.length / 3, 0.05 * self.length / 3, np.radians(2))
         self.tolerance = tuple(float(v) for v in tolerance)
         self.action_dim = 5 if self.action_mode == "dbb" else 2 * self.num_grippers
-        self.layout = ObservationLayout(self.num_grippers, self.num_obstacles, self.length,
-                                        self.speed, self.yaw_rate_scale,
-                                        float(template.sensing_range))
+        self.layout = ObservationLayout(
+            self.num_grippers, self.num_obstacles, self.length, self.speed,
+            self.yaw_rate_scale, float(template.sensing_range),
+            self.action_dim if config.observe_correction else 0)
         self.observation_dim = self.layout.size
         self.armed_shield: Shield | None = None  # filters what step() applies (engine.shield)
         self._models: list[DBBModel | None] = [None] * num_envs  # identified on first use
@@ -145,6 +146,9 @@ class TaskBatch:
         self._steps = np.zeros(num_envs, dtype=np.int64)
         self._horizon = np.zeros(num_envs, dtype=np.int64)
         self._duration = np.ones(num_envs)  # each task's duration (s), set at reset
+        # The last applied (normalised) action and the shield's change to it (safe - proposed)
+        self.applied = np.zeros((num_envs, self.action_dim))
+        self.correction = np.zeros((num_envs, self.action_dim))
         self.last: dict[str, Any] = {}
 
     def __getstate__(self) -> dict[str, Any]:
@@ -203,6 +207,9 @@ class TaskBatch:
         self._potential[mask] = self._potentials()[mask]
         self._held[mask] = 0.0
         self._steps[mask] = 0
+        # new arrays: earlier infos hold views of the old ones
+        self.applied = np.where(mask[:, None], 0.0, self.applied)
+        self.correction = np.where(mask[:, None], 0.0, self.correction)
         horizon = np.array([int(round(self.core.scenarios[i].duration / self.core.dt))
                             for i in chosen], dtype=np.int64)
         if self.config.max_episode_steps is not None:
@@ -241,12 +248,11 @@ class TaskBatch:
         filtered here, where they are applied; ``dtype`` is that of the action as the face
         received it (the safe action is rounded to it).
         """
-        correction = np.zeros(self.num_envs)
+        proposed = actions
         if self.armed_shield is not None:
-            proposed = actions
             actions = self.armed_shield.certify(actions, dtype)
-            if self.weights.correction != 0.0:
-                correction = np.mean((actions - proposed) ** 2, axis=1)
+        self.applied = actions
+        self.correction = actions - proposed
         a = actions * self.action_unit
         if self.action_mode == "dbb":
             self.core.step(a)
@@ -279,7 +285,7 @@ class TaskBatch:
             "reward_action": -self.weights.action * np.mean(actions**2, axis=1),
             "reward_success": self.weights.success * success,
             "reward_precision": self.weights.precision * within,
-            "reward_correction": -self.weights.correction * correction,
+            "reward_correction": -self.weights.correction * np.mean(self.correction**2, axis=1),
             "cost": cost,
             "is_success": success,
             "diverged": diverged,
@@ -312,6 +318,7 @@ class TaskBatch:
         if after_step:
             last = self.last
             out.update({k: last[k] for k in (*REWARD_TERMS, "cost")})
+            out["applied_action"] = self.applied
             out["is_success"] = last["is_success"]
             out["sim_diverged"] = last["diverged"]
         else:
@@ -395,9 +402,12 @@ class TaskBatch:
     def observation_parts(self) -> dict[str, NDArray[np.float32]]:
         """The observation's parts, scaled to O(1) (table in the environment docstring)."""
         b = self.num_envs
-        return {"box": self._box_features().astype(np.float32),
-                "grippers": self._gripper_features().reshape(b, -1).astype(np.float32),
-                "obstacles": self._obstacle_part().reshape(b, -1).astype(np.float32)}
+        parts = {"box": self._box_features().astype(np.float32),
+                 "grippers": self._gripper_features().reshape(b, -1).astype(np.float32),
+                 "obstacles": self._obstacle_part().reshape(b, -1).astype(np.float32)}
+        if self.layout.correction_dim:
+            parts["correction"] = self.correction.astype(np.float32)
+        return parts
 
     def obstacle_features(self, pos: NDArray[np.float64], vel: NDArray[np.float64]
                           ) -> NDArray[np.float64]:
@@ -424,9 +434,18 @@ class TaskBatch:
         self._box_features(flat[:, layout.box_part])
         flat[:, layout.grippers_part] = self._gripper_features().reshape(b, -1)
         flat[:, layout.obstacles] = self._obstacle_part().reshape(b, -1)
+        flat[:, layout.correction] = self.correction[:, :layout.correction_dim]
         if not np.isfinite(flat).all():
             np.nan_to_num(flat, copy=False)
         return np.clip(flat, -OBS_LIMIT, OBS_LIMIT, out=flat).astype(np.float32)
+
+    def _own_correction(self) -> NDArray[np.float64]:
+        """``(B, N, 2)``: each gripper's part of the last correction (``"grippers"`` mode)."""
+        b, n = self.num_envs, self.num_grippers
+        if self.action_mode != "grippers":
+            raise ValueError("agent observations with observe_correction need "
+                             "action_mode='grippers'")
+        return self.correction.reshape(b, n, 2)
 
     def agent_observations(self, agent_id: bool = False) -> NDArray[np.float32]:
         """PettingZoo agent observations ``(B, N, dim)`` (:mod:`dbb_gym.envs.parallel_env`).
@@ -454,6 +473,8 @@ class TaskBatch:
                             (b, n, BOX_FEATURES)),
             self._gripper_features().astype(np.float32),
             seen.reshape(b, n, k * OBSTACLE_FEATURES)]
+        if self.layout.correction_dim:  # the joint gripper action's own 2 components
+            pieces.append(self._own_correction().astype(np.float32))
         if agent_id:
             pieces.append(np.broadcast_to(np.eye(n, dtype=np.float32), (b, n, n)))
         out = np.concatenate(pieces, axis=2)

@@ -14,7 +14,9 @@ and velocity relative to the box (4), the K nearest obstacles within *its own* s
 range (9 each, same features as the Gymnasium observation), and, with
 ``agent_id=True``, a one-hot of its index. ``state()`` is the global observation for
 centralised critics. Every agent's info holds ``cost``, ``min_clearance``, ``errors`` and
-the other Gymnasium info keys. When the episode ends all agents leave ``agents``.
+the other Gymnasium info keys (``applied_action``: the agent's own 2 components). When the
+episode ends all agents leave ``agents``. With ``observe_correction`` an agent also sees
+its own 2 components of the shield's last correction (before its one-hot).
 
 The same joint action gives the same trajectory as ``DeformableTransport-v0`` in
 ``"grippers"`` mode (one engine, two APIs).
@@ -135,8 +137,11 @@ class DeformableTransportParallelEnv(RenderingMixin, ParallelEnv):
         info = self.task.info(0)
         obs = self._observations()
         agents = list(self.agents)
+        applied = info["applied_action"].reshape(-1, 2)  # each agent's own part
+        infos = {a: {**info, "applied_action": applied[self.possible_agents.index(a)]}
+                 for a in agents}
         out = (obs, {a: float(reward[0]) for a in agents}, {a: term for a in agents},
-               {a: trunc and not term for a in agents}, {a: dict(info) for a in agents})
+               {a: trunc and not term for a in agents}, infos)
         if term or trunc:
             self.agents = []
         if self.render_mode == "human":

@@ -1,9 +1,14 @@
 """Residual policies: an agent's action corrects a nominal controller's.
 
 ``ResidualAction(env, gains="fast", scale=0.3)`` makes the applied action
-``clip(a_nominal(obs) + scale * a, -1, 1)``, with ``a_nominal`` the
+``clip(a_nominal(obs) + scale * w * a, -1, 1)``, with ``a_nominal`` the
 :class:`~dbb_gym.policies.NominalPolicy` of the given gains on the observation the agent
-saw; ``ResidualVectorAction`` does the same for a vector env. A zero action is the nominal
+saw; ``ResidualVectorAction`` does the same for a vector env. The authority ``w`` is 1, or
+with ``fade = r > 0`` it fades with the centre error ``|e_c|``: 0 within r of the target,
+rising linearly to 1 at 2 r. The nominal PD then acts alone on the last approach, so a
+learned correction cannot shift its equilibrium (a PD's steady-state error is the
+residual over its gain: a bias of 0.01 against k_1t = 0.1 already misses the centre
+tolerance). A zero action is the nominal
 controller, so a learner starts from it and its exploration noise is ``scale`` times
 smaller. The spaces are unchanged; a shield anywhere in the stack filters what reaches the
 task (``dbb_gym.engine.shield``).
@@ -24,24 +29,53 @@ from dbb_gym.policies import NominalPolicy
 
 
 class _Residual:
-    """The nominal part, the sum and the stepping, shared by the single and vector wrappers.
+    """The nominal part, the authority and the sum, shared by the wrappers and the policy."""
 
-    It comes first in each wrapper's bases, so its ``reset`` and ``step`` are the ones used.
-    """
-
-    env: Any
-
-    def _setup(self, env: Any, gains: NominalGains | str, scale: float) -> None:
+    def _setup(self, env: Any, gains: NominalGains | str, scale: float, fade: float,
+               nominal: Any = None) -> None:
         self.scale = check.in_range("scale", scale, 0.0, 2.0)
-        self.nominal = NominalPolicy(env, gains=gains)
+        self.fade = check.non_negative("fade", fade)
+        self.nominal = NominalPolicy(env, gains=gains) if nominal is None else nominal
         self._obs: Any = None
+
+    def authority(self, obs: Any) -> NDArray[np.float64]:
+        """``w`` of the module docstring for observations ``(M, dim)``, ``(M,)``."""
+        o = np.atleast_2d(np.asarray(obs, dtype=np.float64))
+        if self.fade == 0.0:
+            return np.ones(len(o))
+        distance = np.linalg.norm(self.nominal.layout.box(o).center_error, axis=1)
+        return np.clip(distance / self.fade - 1.0, 0.0, 1.0)
 
     def _applied(self, action: Any) -> NDArray[np.float32]:
         if self._obs is None:
             raise RuntimeError("reset the environment before stepping it")
         a = np.asarray(action, dtype=np.float64)
-        base = self.nominal.predict(self._obs)[0].astype(np.float64)
-        return np.clip(base + self.scale * a, -1.0, 1.0).astype(np.float32)
+        self._base = self.nominal.predict(self._obs)[0].astype(np.float64)
+        w = self.authority(self._obs).reshape(-1, 1) if a.ndim == 2 else \
+            self.authority(self._obs)[0]
+        self._gain = self.scale * w
+        return np.clip(self._base + self._gain * a, -1.0, 1.0).astype(np.float32)
+
+    def _agent_space(self, info: dict[str, Any]) -> None:
+        """``info["applied_action"]`` (also in a vector info's ``final_info``), agent's space."""
+        for record in (info, info.get("final_info")):
+            if isinstance(record, dict) and "applied_action" in record:
+                record["applied_action"] = self._undo(record["applied_action"], self._base,
+                                                      self._gain)
+
+    def _undo(self, applied: Any, base: Any, gain: Any) -> NDArray[np.float64]:
+        """The agent's action whose sum with ``base`` is ``applied``, clipped to [-1, 1]."""
+        applied = np.asarray(applied, dtype=np.float64)
+        gain = np.broadcast_to(gain, applied.shape)
+        change = np.divide(applied - base, gain, out=np.zeros_like(applied),
+                           where=gain > 0.0)  # no authority: any action would do
+        return np.clip(change, -1.0, 1.0)
+
+
+class _GymResidual(_Residual):
+    """Gymnasium's ``reset`` and ``step`` of both wrappers (first in their bases)."""
+
+    env: Any
 
     def reset(self, **kwargs: Any) -> tuple[Any, dict[str, Any]]:
         self._obs, info = self.env.reset(**kwargs)
@@ -50,10 +84,11 @@ class _Residual:
     def step(self, action: Any) -> tuple[Any, Any, Any, Any, dict[str, Any]]:
         """Apply the nominal action plus the scaled agent's one (``(B, ...)`` batched)."""
         self._obs, reward, terminated, truncated, info = self.env.step(self._applied(action))
+        self._agent_space(info)
         return self._obs, reward, terminated, truncated, info
 
 
-class ResidualAction(_Residual, gym.Wrapper[Any, Any, Any, Any],
+class ResidualAction(_GymResidual, gym.Wrapper[Any, Any, Any, Any],
                      gym.utils.RecordConstructorArgs):
     """Gymnasium wrapper: the agent's action is added to the nominal one (module docstring).
 
@@ -61,19 +96,47 @@ class ResidualAction(_Residual, gym.Wrapper[Any, Any, Any, Any],
         env: a transport env (any wrapper stack over it) with flat observations.
         gains: the nominal controller's gains (as :class:`~dbb_gym.policies.NominalPolicy`).
         scale: weight of the agent's action, in [0, 2].
+        fade: the centre error (m, >= 0) within which the agent's authority is 0 (full
+            from twice that); 0: full authority everywhere.
     """
 
     def __init__(self, env: gym.Env[Any, Any], gains: NominalGains | str = "fast",
-                 scale: float = 0.3) -> None:
-        gym.utils.RecordConstructorArgs.__init__(self, gains=gains, scale=scale)
+                 scale: float = 0.3, fade: float = 0.0) -> None:
+        gym.utils.RecordConstructorArgs.__init__(self, gains=gains, scale=scale, fade=fade)
         gym.Wrapper.__init__(self, env)
-        self._setup(env, gains, scale)
+        self._setup(env, gains, scale, fade)
 
 
-class ResidualVectorAction(_Residual, VectorWrapper):
+class ResidualVectorAction(_GymResidual, VectorWrapper):
     """:class:`ResidualAction` for a vector env (actions and observations ``(B, ...)``)."""
 
-    def __init__(self, env: Any, gains: NominalGains | str = "fast", scale: float = 0.3
-                 ) -> None:
+    def __init__(self, env: Any, gains: NominalGains | str = "fast", scale: float = 0.3,
+                 fade: float = 0.0) -> None:
         VectorWrapper.__init__(self, env)
-        self._setup(env, gains, scale)
+        self._setup(env, gains, scale, fade)
+
+
+class ResidualPolicy(_Residual):
+    """A trained correction and the nominal controller it corrects, as one policy.
+
+    ``predict(obs)`` returns what the residual wrappers apply for the model's action on
+    ``obs``: for evaluating a residual model where no wrapper sits, e.g. one agent of the
+    PettingZoo env with :class:`~dbb_gym.policies.DecentralisedNominalPolicy`.
+
+    Args:
+        model: anything with SB3's ``predict``.
+        nominal: the nominal policy (``predict`` on the same observations).
+        scale, fade: as for :class:`ResidualAction`.
+    """
+
+    def __init__(self, model: Any, nominal: Any, scale: float = 0.3, fade: float = 0.0
+                 ) -> None:
+        self.model = model
+        self._setup(None, "fast", scale, fade, nominal)
+
+    def predict(self, observation: Any, state: Any = None, episode_start: Any = None,
+                deterministic: bool = True) -> tuple[NDArray[np.float32], Any]:
+        """SB3's ``predict``: the nominal action plus the model's scaled correction."""
+        action, state = self.model.predict(observation, state, episode_start, deterministic)
+        self._obs = np.asarray(observation)
+        return self._applied(action), state

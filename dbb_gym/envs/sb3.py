@@ -14,10 +14,13 @@ import numpy as np
 from gymnasium.vector import AutoresetMode, VectorEnv
 
 from dbb_gym._extras import require
+from dbb_gym.control.nominal import NominalGains
+from dbb_gym.envs.residual import _Residual
 from dbb_gym.envs.vector_env import DeformableTransportVectorEnv, env_info
 
 require("stable_baselines3", "train", "SB3VecEnv")
 from stable_baselines3.common.vec_env import VecEnv as SB3BaseVecEnv  # noqa: E402
+from stable_baselines3.common.vec_env import VecEnvWrapper  # noqa: E402
 
 
 def make_sb3_vec_env(num_envs: int, seed: int | None = None, **kwargs: Any) -> Any:
@@ -93,3 +96,55 @@ class SB3VecEnv(SB3BaseVecEnv):
         if indices is None:
             return list(range(self.num_envs))
         return [indices] if isinstance(indices, int) else list(indices)
+
+
+class ResidualVecEnv(_Residual, VecEnvWrapper):
+    """:class:`~dbb_gym.envs.residual.ResidualAction` for an SB3 ``VecEnv``.
+
+    Over a :class:`~dbb_gym.envs.shared_vec_env.SharedParameterVecEnv` each slot's action
+    corrects its gripper's share of the decentralised nominal controller
+    (:class:`~dbb_gym.policies.DecentralisedNominalPolicy`); over an :class:`SB3VecEnv` of
+    the flat env, the centralised one. ``info["applied_action"]`` of every slot is mapped
+    into the agent's space, as in the Gymnasium wrappers.
+
+    Args:
+        venv: the SB3 VecEnv of a transport task.
+        gains, scale, fade: as for :class:`~dbb_gym.envs.residual.ResidualAction`.
+    """
+
+    def __init__(self, venv: Any, gains: NominalGains | str = "fast", scale: float = 0.3,
+                 fade: float = 0.0) -> None:
+        from dbb_gym.envs.shared_vec_env import SharedParameterVecEnv
+        from dbb_gym.policies import DecentralisedNominalPolicy
+
+        VecEnvWrapper.__init__(self, venv)
+        inner = venv.unwrapped if hasattr(venv, "unwrapped") else venv
+        nominal = DecentralisedNominalPolicy(inner, gains=gains) \
+            if isinstance(inner, SharedParameterVecEnv) else None
+        self._setup(inner if nominal is not None else _inner_vector_env(venv), gains, scale,
+                    fade, nominal)
+
+    def reset(self) -> Any:
+        self._obs = self.venv.reset()
+        return self._obs
+
+    def step_async(self, actions: Any) -> None:
+        self.venv.step_async(self._applied(np.asarray(actions, dtype=np.float64)))
+
+    def step_wait(self) -> Any:
+        self._obs, rewards, dones, infos = self.venv.step_wait()
+        for i, info in enumerate(infos):
+            if "applied_action" in info:
+                info["applied_action"] = self._undo(info["applied_action"], self._base[i],
+                                                    self._gain[i])
+        return self._obs, rewards, dones, infos
+
+
+def _inner_vector_env(venv: Any) -> Any:
+    """The Gymnasium vector env under SB3 wrappers and an :class:`SB3VecEnv`."""
+    while not isinstance(venv, SB3VecEnv):
+        if not hasattr(venv, "venv"):
+            raise ValueError("ResidualVecEnv needs a SharedParameterVecEnv or an SB3VecEnv "
+                             "(possibly wrapped)")
+        venv = venv.venv
+    return venv.venv

@@ -100,6 +100,7 @@ class SharedParameterVecEnv(VecEnv):
                 info["cbf"] = self.shield.record_of(b, cbf)
             for i in range(n):
                 slot = dict(info)
+                slot["applied_action"] = info["applied_action"][2 * i:2 * i + 2]
                 if done[b]:
                     slot["terminal_observation"] = obs[b * n + i].copy()
                     slot["TimeLimit.truncated"] = bool(truncated[b] and not terminated[b])

@@ -43,7 +43,7 @@ class DeformableTransportEnv(RenderingMixin, gym.Env):
     ``Box(-100, 100, (19 + 4N + 9K,), float32)`` (K = ``num_obstacles``, default 4);
     L = the sheet's longer side, V = the speed limit c'^max, W = theta'^max, R = sensing
     range; "BB axes" are the bounding box's (rotated by -theta). ``observation_mode="dict"``
-    gives the same numbers as ``{"box", "grippers", "obstacles"}``.
+    gives the same numbers as ``{"box", "grippers", "obstacles"}`` (and ``"correction"``).
 
     | index | quantity | scaling |
     |---|---|---|
@@ -55,13 +55,14 @@ class DeformableTransportEnv(RenderingMixin, gym.Env):
     | 12-13 | c' in BB axes | / V |
     | 14-16 | d' | / V |
     | 17 | theta' | / W |
-    | 18 | elapsed time / the scenario's duration (``time_feature``) | |
+    | 18 | elapsed time / the episode's limit (``time_feature``) | |
     | 19 + 4i .. | gripper i: position rel. to c, BB axes (2) | / L |
     | 21 + 4i .. | gripper i: velocity, BB axes (2) | / V |
     | 19 + 4N + 9k .. | k-th nearest sensed obstacle: q - c (x, y in BB axes; z) | / R |
     | 22 + 4N + 9k .. | its q' - c' (BB axes; z) | / V |
     | 25 + 4N + 9k .. | its radius, safety distance | / L |
     | 27 + 4N + 9k | valid (1; an empty slot is all 0) | |
+    | 19 + 4N + 9K .. | ``observe_correction``: the shield's last a_safe - a | action units |
 
     The rates are those the controller uses (``Scenario.rate_source``).
 
@@ -96,7 +97,9 @@ class DeformableTransportEnv(RenderingMixin, gym.Env):
     ``min_safety_margin`` (m, the same from the safety distances D_j: negative while the
     mesh is inside some D_j, which the shield avoids but does not promise), ``is_success``,
     ``errors = {"center", "dims", "yaw"}``, ``reward_<term>``, ``sim_diverged``, ``time``
-    (s); ``cbf`` when shielded.
+    (s), ``applied_action`` (the normalised action the task applied: the shield's safe
+    action when shielded; ``ResidualAction`` maps it back to its own action space);
+    ``cbf`` when shielded.
 
     ## Arguments
 
@@ -109,8 +112,9 @@ class DeformableTransportEnv(RenderingMixin, gym.Env):
     ``action_mode``, ``control_dt`` (s), ``num_obstacles``, ``max_obstacles``,
     ``action_scale``, ``success_tolerance``, ``hold_time``, ``terminate_on_collision``,
     ``reward_weights``, ``formation_gain`` (the robots' formation keeping, 1/s^2, 0 = off
-    as in the paper), ``max_episode_steps``, ``time_feature`` (``"scenario"``,
-    ``"episode"``: elapsed time over the episode's own limit, ``"none"``).
+    as in the paper), ``max_episode_steps``, ``time_feature`` (``"episode"``: elapsed
+    time over the episode's own limit, the default; ``"scenario"``: over the scenario's
+    duration; ``"none"``), ``observe_correction``.
 
     ## Version History
 
@@ -176,7 +180,8 @@ def observation_space(task: TaskBatch, mode: str) -> spaces.Space[Any]:
         layout = task.layout
         sizes = {name: part.stop - part.start for name, part in (
             ("box", layout.box_part), ("grippers", layout.grippers_part),
-            ("obstacles", layout.obstacles))}
+            ("obstacles", layout.obstacles), ("correction", layout.correction))
+            if part.stop > part.start}
         return spaces.Dict({k: spaces.Box(-OBS_LIMIT, OBS_LIMIT, (n,), np.float32)
                             for k, n in sizes.items()})
     return spaces.Box(-OBS_LIMIT, OBS_LIMIT, (task.observation_dim,), np.float32)
