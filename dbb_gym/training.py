@@ -19,6 +19,16 @@ from dbb_gym._extras import require
 
 T = TypeVar("T")
 
+#: The shipped learned policies' recipe (``agents/train.py`` and ``agents/train_marl.py``
+#: arguments besides the budget and seed; ``--recipe residual``): PPO correcting the fast
+#: nominal controller under the shield, its correction faded out within 1 m of the
+#: target, on the scenario's whole duration (README, "Learning under the shield").
+RESIDUAL_RECIPE = ("--shield", "--residual", "fast", "--residual-scale", "0.5",
+                   "--residual-fade", "1.0", "--log-std-init", "-0.5", "--gamma", "0.995",
+                   "--vec-normalize", "--learning-rate", "1e-4")
+#: ``--recipe NAME``: these arguments come first, so that any given after override them.
+RECIPES = {"none": (), "residual": RESIDUAL_RECIPE}
+
 
 @dataclasses.dataclass
 class TaskOptions:
@@ -87,6 +97,9 @@ class LearnerOptions:
     ent_coef: float = dataclasses.field(default=0.0, metadata={"help": "PPO entropy bonus"})
     log_std_init: float = dataclasses.field(default=0.0, metadata={
         "help": "initial log std of the Gaussian policy (PPO exploration noise)"})
+    recipe: str = dataclasses.field(default="none", metadata={
+        "help": "a documented set of these options (dbb_gym.training.RECIPES); arguments "
+                "given besides it override it", "choices": tuple(RECIPES)})
     vec_normalize: bool = dataclasses.field(default=False, metadata={
         "help": "normalise observations and rewards (VecNormalize; its statistics are "
                 "saved as vecnormalize.pkl and used by agents/evaluate.py)"})
@@ -120,8 +133,10 @@ def parse_args(cls: type[T], argv: list[str] | None = None, description: str = "
     """Fill a dataclass from the command line: ``--field value`` per field.
 
     The help string of a field is its ``metadata["help"]`` (``metadata["choices"]``, if
-    given, are the allowed values); booleans take ``--flag/--no-flag``.
+    given, are the allowed values); booleans take ``--flag/--no-flag``. ``--recipe NAME``
+    (:data:`RECIPES`) puts that recipe's arguments before the others.
     """
+    argv = with_recipe(argv)
     parser = argparse.ArgumentParser(description=description,
                                      formatter_class=argparse.ArgumentDefaultsHelpFormatter)
     for f in dataclasses.fields(cls):  # type: ignore[arg-type]
@@ -141,6 +156,21 @@ def parse_args(cls: type[T], argv: list[str] | None = None, description: str = "
             parser.add_argument(name, type=kind, default=default, help=help_text,
                                 choices=f.metadata.get("choices"))
     return cls(**vars(parser.parse_args(argv)))
+
+
+def with_recipe(argv: list[str] | None) -> list[str]:
+    """``argv`` (default: the command line) with a ``--recipe NAME`` expanded in front."""
+    import sys
+
+    args = list(sys.argv[1:] if argv is None else argv)
+    for i, arg in enumerate(args):
+        name = arg.split("=", 1)[1] if arg.startswith("--recipe=") else \
+            (args[i + 1] if arg == "--recipe" and i + 1 < len(args) else None)
+        if name is not None:
+            if name not in RECIPES:
+                raise SystemExit(f"--recipe must be one of {sorted(RECIPES)}, got {name!r}")
+            return [*RECIPES[name], *args]
+    return args
 
 
 def command_line(script: str, argv: list[str] | None) -> str:

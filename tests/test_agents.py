@@ -129,7 +129,8 @@ def test_parallel_evaluation_gives_the_same_rows():
 
 @pytest.mark.slow
 def test_default_evaluation_is_collision_free_for_the_shielded_baselines(tmp_path):
-    run("evaluate.py", "--out", str(tmp_path), "--no-progress", "--no-shipped", timeout=1800)
+    run("evaluate.py", "--out", str(tmp_path), "--no-progress", "--no-shipped", "--jobs", "2",
+        timeout=1800)
     rows = json.loads((tmp_path / "results.json").read_text())
     for row in rows:
         if row["policy"] in ("nominal+shield", "random+shield"):
@@ -143,7 +144,7 @@ def test_shielded_training_is_violation_free_over_seeds(tmp_path, mode, seeds):
     folding leak, docs/safety.md): 0 violations (radius) on every seed, and the same
     budget without the shield collides."""
     budget = ["--total-timesteps", "50000", "--out", str(tmp_path), "--no-progress",
-              "--action-mode", mode]
+              "--action-mode", mode, "--max-episode-seconds", "60"]
     for seed in seeds:
         run("train.py", *budget, "--shield", "--seed", str(seed), "--exp-name", f"s{seed}",
             timeout=1200)
@@ -155,3 +156,29 @@ def test_shielded_training_is_violation_free_over_seeds(tmp_path, mode, seeds):
         assert shielded["safety_violations"] == 0, shielded
         assert shielded["steps"] >= 50000
     assert summaries[f"raw_ppo_{mode}"]["safety_violations"] > 0
+
+
+@pytest.mark.slow
+def test_the_documented_recipe_is_safe_and_beats_random(tmp_path):
+    """The shipped models' recipe (``--recipe residual``) at a small budget: 0 violations
+    (radius) while training, and closer to the targets than random actions under the
+    shield on held-out tasks."""
+    run("train.py", "--recipe", "residual", "--total-timesteps", "60000", "--out",
+        str(tmp_path), "--no-progress", "--exp-name", "recipe", timeout=1200)
+    (run_dir,) = tmp_path.iterdir()
+    summary = json.loads((run_dir / "summary.json").read_text())
+    assert summary["safety_violations"] == 0, summary
+    assert summary["args"]["recipe"] == "residual" and summary["args"]["residual"] == "fast"
+    assert summary["args"]["vec_normalize"] and summary["args"]["shield"]
+    assert (run_dir / "vecnormalize.pkl").exists()
+    out = tmp_path / "eval"
+    run("evaluate.py", "--out", str(out), "--no-progress", "--no-shipped", "--num-random", "4",
+        "--scenario-seed", "99", "--max-seconds", "90", "--jobs", "2", "--models",
+        str(run_dir / "model.zip"), timeout=1800)
+    rows = json.loads((out / "summary.json").read_text())
+    by_name = {r["policy"]: r for r in rows}
+    learned = by_name["ppo-dbb(shield-trained 60k)+shield"]
+    random = by_name["random+shield"]
+    assert learned["collision_rate"] == 0.0
+    assert learned["error_center"] < random["error_center"]
+    assert learned["success_rate"] >= random["success_rate"]

@@ -293,3 +293,14 @@ def test_residual_fade_leaves_the_last_approach_to_the_nominal_controller():
     np.testing.assert_allclose(env.authority(obs), [0.0, 0.0, 0.5, 1.0])
     with pytest.raises(ValueError, match="fade"):
         ResidualAction(gym.make(ENV_ID), fade=-1.0)
+
+
+def test_a_recipe_expands_in_front_of_the_other_arguments():
+    from dbb_gym.training import RESIDUAL_RECIPE, with_recipe
+
+    assert with_recipe(["--seed", "1"]) == ["--seed", "1"]
+    assert with_recipe(["--recipe", "residual", "--gamma", "0.9"]) == [
+        *RESIDUAL_RECIPE, "--recipe", "residual", "--gamma", "0.9"]  # later ones win
+    assert with_recipe(["--recipe=residual"])[:len(RESIDUAL_RECIPE)] == list(RESIDUAL_RECIPE)
+    with pytest.raises(SystemExit, match="recipe"):
+        with_recipe(["--recipe", "fastest"])
