@@ -1,17 +1,19 @@
 """Evaluate every baseline on one fixed, seeded set of scenarios; print the table.
 
-    python agents/evaluate.py --out results            # the default set (a few minutes)
+    python agents/evaluate.py --out results --jobs 2   # the main job (a few minutes)
     python agents/evaluate.py --models runs/*/model.zip --marl-models runs/*shared*/model.zip
 
-Default policies: random + shield, nominal, nominal + shield (the paper's method), fast
-nominal + shield (the fast translation gains), decentralised nominal + shield, each
-``--models`` / ``--marl-models`` path with and without the shield (a residual model with
-the nominal controller it corrects, a VecNormalize model with its saved statistics), and
-the models shipped in ``agents/models/`` with the shield
-(``--no-shipped`` leaves them out). Writes ``results.json`` (one row per
-policy and scenario), ``results.csv``, ``results.md``, ``results.png``, the per-policy
-``summary.json`` / ``summary.md`` (also printed) and, with
-``--runs``, ``learning_curves.png`` from the TensorBoard logs.
+The set: the three presets and ``--num-random`` (32) held-out random tasks
+(``dbb_gym.evaluation.evaluation_scenarios``). Default policies: random + shield,
+nominal, nominal + shield (the paper's method), fast nominal + shield (the fast
+translation gains), decentralised nominal + shield, each ``--models`` /
+``--marl-models`` path with and (unless ``--no-unshielded``) without the shield (a
+residual model with the nominal controller it corrects, a VecNormalize model with its
+saved statistics), and the models shipped in ``agents/models/`` with the shield
+(``--no-shipped`` leaves them out). Writes ``results.json`` (one row per policy and
+scenario), ``results.csv``, ``results.md``, ``results.png``, the per-policy
+``summary.json`` / ``summary.md`` (also printed; rows of one name, e.g. the seeds of one
+recipe, pooled) and, with ``--runs``, ``learning_curves.png`` from the TensorBoard logs.
 """
 
 from __future__ import annotations
@@ -54,6 +56,8 @@ class Args:
                                    metadata={"help": "shared-parameter models (PettingZoo)"})
     runs: list[str] = field(default_factory=list, metadata={"help": "run dirs for curves"})
     shipped: bool = field(default=True, metadata={"help": "include agents/models/*"})
+    unshielded: bool = field(default=True, metadata={
+        "help": "also evaluate each --models / --marl-models path without the shield"})
     progress: bool = field(default=True, metadata={"help": "show a progress bar"})
     jobs: int = field(default=1, metadata={"help": "processes running episodes"})
 
@@ -66,10 +70,11 @@ def main(argv: list[str] | None = None) -> list[dict]:
              PolicySpec("decentralised-nominal", shield=True)]
     models = list(args.models)
     marl_models = list(args.marl_models)
+    shields = (False, True) if args.unshielded else (True,)
     for path in models:
-        specs += [PolicySpec("model", False, path), PolicySpec("model", True, path)]
+        specs += [PolicySpec("model", shield, path) for shield in shields]
     for path in marl_models:
-        specs += [PolicySpec("marl-model", False, path), PolicySpec("marl-model", True, path)]
+        specs += [PolicySpec("marl-model", shield, path) for shield in shields]
     if args.shipped and SHIPPED.exists():  # shielded only: keeps the main job to minutes
         for path in sorted(SHIPPED.glob("*/model.zip")):
             kind = "marl-model" if "parallel" in path.parent.name else "model"

@@ -59,14 +59,20 @@ class PolicySpec:
     def name(self) -> str:
         """The row name, e.g. ``nominal+shield`` or ``ppo-dbb(shield-trained 200k)+shield``.
 
-        A model's name gives its algorithm, action mode, whether it was trained under the
-        shield and its training budget (steps, from its ``summary.json``).
+        A model's name gives its algorithm, action mode, the learning options that change
+        what it is (``-residual``, ``-observed`` correction, trained on the ``-applied``
+        action), whether it was trained under the shield and its training budget (steps,
+        from its ``summary.json``).
         """
         base = self.label or self.kind
         if self.label is None and self.path is not None:
             args = self.training_args()
             base = f"{args.get('algo', 'ppo')}-" + (
                 "shared" if self.kind == "marl-model" else args.get("action_mode", "dbb"))
+            base += "".join(f"-{tag}" for option, tag in (
+                ("residual", "residual"), ("observe_correction", "observed"),
+                ("train_on_applied", "applied"))
+                if args.get(option) not in (None, False, "none"))
             trained = "shield-trained" if args.get("shield") else "trained"
             steps = args.get("total_timesteps")
             budget = "" if steps is None else (
@@ -461,7 +467,10 @@ def plot_results(rows: list[dict[str, Any]], path: Path) -> Path:
 
 
 def plot_learning_curves(run_dirs: list[Path], path: Path) -> Path | None:
-    """Episode reward and safety violations against steps, read from TensorBoard logs."""
+    """Episode reward, training success rate and safety violations against steps.
+
+    Read from the runs' TensorBoard logs, one line per run (experiment name and seed).
+    """
     require("matplotlib", "viz", "the figures")
     import matplotlib
     from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
@@ -469,26 +478,29 @@ def plot_learning_curves(run_dirs: list[Path], path: Path) -> Path | None:
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    fig, axes = plt.subplots(1, 2, figsize=(11, 4))
+    panels = {"rollout/ep_rew_mean": "mean episode reward (symlog)",
+              "rollout/success_rate": "success rate of the training episodes",
+              "safety/violations": "safety violations during training (sum of cost)"}
+    fig, axes = plt.subplots(1, len(panels), figsize=(15, 4))
     found = False
     for run in run_dirs:
+        parts = Path(run).name.split("__")
+        label = f"{parts[1]} s{parts[2]}" if len(parts) > 2 else Path(run).name
         for events in sorted(Path(run).glob("tb/*")):
             acc = EventAccumulator(str(events))
             acc.Reload()
             tags = acc.Tags().get("scalars", [])
-            for ax, tag in zip(axes, ("rollout/ep_rew_mean", "safety/violations"), strict=True):
+            for ax, tag in zip(axes, panels, strict=True):
                 if tag in tags:
                     values = acc.Scalars(tag)
-                    ax.plot([v.step for v in values], [v.value for v in values],
-                            label=Path(run).name.split("__")[1])
+                    ax.plot([v.step for v in values], [v.value for v in values], label=label)
                     found = True
     if not found:
         plt.close(fig)
         return None
     axes[0].set_yscale("symlog", linthresh=10.0)  # unshielded runs reach -1e3 and below
-    axes[0].set_title("mean episode reward (symlog)")
-    axes[1].set_title("safety violations during training (sum of cost)")
-    for ax in axes:
+    for ax, title in zip(axes, panels.values(), strict=True):
+        ax.set_title(title)
         ax.set_xlabel("environment steps")
         ax.legend(fontsize=7)
     fig.tight_layout()

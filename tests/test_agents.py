@@ -92,7 +92,8 @@ def test_residual_training_with_normalised_observations(tmp_path):
         "fast", "--residual-scale", "0.2", "--vec-normalize", "--gamma", "0.995",
         "--n-steps", "64", "--batch-size", "64", "--ent-coef", "0.01", "--log-std-init", "-1",
         "--time-feature", "episode", "--reward-precision", "1", "--reward-correction", "0.5",
-        "--max-episode-seconds", "2", "--out", str(tmp_path / "runs"), "--no-progress")
+        "--max-episode-seconds", "2", "--residual-fade", "1", "--observe-correction",
+        "--train-on-applied", "--out", str(tmp_path / "runs"), "--no-progress")
     (run_dir,) = (tmp_path / "runs").iterdir()
     assert (run_dir / "vecnormalize.pkl").exists()
     args = json.loads((run_dir / "summary.json").read_text())["args"]
@@ -109,9 +110,25 @@ def test_residual_training_with_normalised_observations(tmp_path):
         str(tmp_path / "eval"), "--no-progress", "--no-shipped", "--models",
         str(run_dir / "model.zip"))
     rows = json.loads((tmp_path / "eval" / "results.json").read_text())
-    assert {"ppo-dbb(shield-trained 128)", "fast-nominal+shield"} <= {r["policy"] for r in rows}
+    assert {"ppo-dbb-residual-observed-applied(shield-trained 128)",
+            "fast-nominal+shield"} <= {r["policy"] for r in rows}
     with pytest.raises(AssertionError, match="invalid choice"):
         run("train.py", "--residual", "slow", "--total-timesteps", "1")
+
+
+def test_decentralised_residual_recipe_trains_and_evaluates(tmp_path):
+    """train_marl.py takes the recipe; the evaluation rebuilds the decentralised nominal
+    controller the shared policy corrects (dbb_gym.envs.residual.ResidualPolicy)."""
+    run("train_marl.py", "--recipe", "residual", "--total-timesteps", "256", "--num-tasks",
+        "1", "--max-episode-seconds", "2", "--out", str(tmp_path / "runs"), "--no-progress")
+    (run_dir,) = (tmp_path / "runs").iterdir()
+    summary = json.loads((run_dir / "summary.json").read_text())
+    assert summary["args"]["residual"] == "fast" and summary["safety_violations"] == 0
+    run("evaluate.py", "--num-random", "1", "--max-seconds", "2", "--out",
+        str(tmp_path / "eval"), "--no-progress", "--no-shipped", "--marl-models",
+        str(run_dir / "model.zip"))
+    rows = json.loads((tmp_path / "eval" / "results.json").read_text())
+    assert "ppo-shared-residual(shield-trained 256)+shield" in {r["policy"] for r in rows}
 
 
 def test_parallel_evaluation_gives_the_same_rows():
@@ -177,7 +194,7 @@ def test_the_documented_recipe_is_safe_and_beats_random(tmp_path):
         str(run_dir / "model.zip"), timeout=1800)
     rows = json.loads((out / "summary.json").read_text())
     by_name = {r["policy"]: r for r in rows}
-    learned = by_name["ppo-dbb(shield-trained 60k)+shield"]
+    learned = by_name["ppo-dbb-residual(shield-trained 60k)+shield"]
     random = by_name["random+shield"]
     assert learned["collision_rate"] == 0.0
     assert learned["error_center"] < random["error_center"]
