@@ -17,7 +17,7 @@ SCENARIOS = ["static", "dynamic", "realistic", "random"]
 MODES = ["dbb", "grippers"]
 
 
-def make(scenario="static", mode="dbb", shield=False, timing=True, **kwargs):
+def make(scenario="static", mode="dbb", shield=False, timing=False, **kwargs):
     env = gym.make(ENV_ID, scenario=scenario, action_mode=mode, **kwargs)
     return CBFSafetyFilter(env, timing=timing) if shield else env
 
@@ -32,8 +32,8 @@ def test_registered_on_import():
 @pytest.mark.parametrize("mode", MODES)
 @pytest.mark.parametrize("shield", [False, True])
 def test_gymnasium_and_sb3_checkers_pass(scenario, mode, shield):
-    # timing=False: check_env compares the infos of repeated rollouts (module docstring).
-    env = make(scenario, mode, shield, timing=False)
+    # The default shield passes: its infos are deterministic (timing is opt-in).
+    env = make(scenario, mode, shield)
     check_env(env.unwrapped if not shield else env, skip_render_check=True)
     sb3_check_env(env, warn=True)
 
@@ -149,7 +149,7 @@ def test_sb3_vec_env_adapter_and_batched_shield():
         obs, rewards, dones, infos = venv.step(policy.predict(obs)[0])
         assert rewards.shape == (4,) and len(infos) == 4
         assert set(infos[0]["cbf"]) == {"status", "slack", "correction", "active", "solve_time",
-                                        "cbf_slack"}
+                                        "cbf_slack", "reason"}
         assert "cost" in infos[0] and "errors" in infos[0]
 
 
@@ -179,7 +179,7 @@ def test_bad_arguments_raise():
 
 
 def test_info_keys_and_reward_terms():
-    env = make("random", shield=True)
+    env = make("random", shield=True, timing=True)
     _, info = env.reset(seed=0)
     obs, reward, *_, info = env.step(env.action_space.sample())
     for key in ("cost", "min_clearance", "is_success", "errors", "sim_diverged", "cbf"):

@@ -16,7 +16,7 @@ from dbb_gym.safety.wrappers import CBFSafetyFilter
 
 
 def module(shield, scenario="random"):
-    kw = {"scenario": scenario, "shield": shield, "shield_timing": False}
+    kw = {"scenario": scenario, "shield": shield}  # the default shield: deterministic infos
     return types.SimpleNamespace(parallel_env=functools.partial(marl.parallel_env, **kw),
                                  env=functools.partial(marl.env, **kw))
 

@@ -113,12 +113,15 @@ class Shield:
             motion the DBB model describes, which the certificate covers); ``"keep"``
             returns ``a + G (u_safe - u)`` (the part of a that u cannot express passes
             through unfiltered).
-        timing: report the wall-clock ``solve_time`` (else 0.0, for deterministic infos).
+        timing: report the wall-clock ``solve_time`` in ``info["cbf"]`` (default False: 0.0,
+            so that infos are deterministic, as Gymnasium's and PettingZoo's checkers ask).
+        backend: the QP backend (:class:`~dbb_gym.safety.filter.FilterConfig`);
+            ``None``: the scenario's (``"auto"``).
     """
 
     def __init__(self, task: TaskBatch, form: str | None = None,
                  working_set: int | None = None, residual: str = "drop",
-                 timing: bool = True) -> None:
+                 timing: bool = False, backend: str | None = None) -> None:
         self.task = task
         self.residual = check.one_of("residual", residual, RESIDUAL_MODES)
         self.timing = check.boolean("timing", timing)
@@ -127,6 +130,8 @@ class Shield:
             self.overrides["form"] = form
         if working_set is not None:
             self.overrides["working_set"] = working_set
+        if backend is not None:
+            self.overrides["backend"] = backend
         self._filter = self._build()
         self.last_results: list[FilterResult] | None = None
 

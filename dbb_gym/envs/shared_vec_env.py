@@ -38,14 +38,14 @@ class SharedParameterVecEnv(VecEnv):
         shield: filter the joint action of each task through the CBF-QP.
         agent_id: append the agent's one-hot to its observation.
         residual: the shield's residual mode (``"drop"`` or ``"keep"``).
-        shield_timing: the shield reports wall-clock ``solve_time`` (else 0.0).
+        shield_timing: the shield reports wall-clock ``solve_time`` (default: 0.0).
         **task_args: the task arguments (:class:`~dbb_gym.engine.config.TaskConfig`:
             ``scenario``, ``control_dt``, ``reward_weights``, ``max_episode_steps``, ...);
             the action mode is ``"grippers"``.
     """
 
     def __init__(self, num_tasks: int, seed: int | None = None, shield: bool = False,
-                 agent_id: bool = True, residual: str = "drop", shield_timing: bool = True,
+                 agent_id: bool = True, residual: str = "drop", shield_timing: bool = False,
                  **task_args: Any) -> None:
         if task_args.get("action_mode", "grippers") != "grippers":
             raise ValueError("the agents act in 'grippers' mode, got "

@@ -61,17 +61,21 @@ class CBFSafetyFilter(gym.Wrapper, gym.utils.RecordConstructorArgs):
         working_set: QP working-set size; ``None``: the scenario's.
         residual: ``"drop"`` or ``"keep"`` (``"grippers"`` mode only; see
             :class:`~dbb_gym.engine.shield.Shield`).
-        timing: report the wall-clock ``solve_time`` (else 0.0, for deterministic infos).
+        timing: report the wall-clock ``solve_time`` (default False: 0.0, deterministic
+            infos).
+        backend: the QP backend (``"auto"``, ``"osqp"``, ``"active-set"``); ``None``: the
+            scenario's.
     """
 
     def __init__(self, env: gym.Env[Any, Any], form: str | None = None,
                  working_set: int | None = None, residual: str = "drop",
-                 timing: bool = True) -> None:
+                 timing: bool = False, backend: str | None = None) -> None:
         gym.utils.RecordConstructorArgs.__init__(self, form=form, working_set=working_set,
-                                                 residual=residual, timing=timing)
+                                                 residual=residual, timing=timing,
+                                                 backend=backend)
         gym.Wrapper.__init__(self, env)
         self.task = _task_under(env, "CBFSafetyFilter", "DeformableTransportEnv")
-        self.shield = Shield(self.task, form, working_set, residual, timing)
+        self.shield = Shield(self.task, form, working_set, residual, timing, backend)
 
     def reset(self, **kwargs: Any) -> tuple[Any, dict[str, Any]]:
         self.shield.reset()
@@ -94,10 +98,10 @@ class CBFSafetyVectorFilter(VectorWrapper):
 
     def __init__(self, env: VectorEnv, form: str | None = None,
                  working_set: int | None = None, residual: str = "drop",
-                 timing: bool = True) -> None:
+                 timing: bool = False, backend: str | None = None) -> None:
         super().__init__(env)
         self.task = _task_under(env, "CBFSafetyVectorFilter", "DeformableTransportVectorEnv")
-        self.shield = Shield(self.task, form, working_set, residual, timing)
+        self.shield = Shield(self.task, form, working_set, residual, timing, backend)
 
     def reset(self, **kwargs: Any) -> tuple[Any, dict[str, Any]]:
         self.shield.reset()
@@ -121,11 +125,12 @@ class ParallelCBFSafetyFilter(BaseParallelWrapper):
     """
 
     def __init__(self, env: Any, form: str | None = None, working_set: int | None = None,
-                 residual: str = "drop", timing: bool = True) -> None:
+                 residual: str = "drop", timing: bool = False,
+                 backend: str | None = None) -> None:
         super().__init__(env)
         self.task = _task_under(env, "ParallelCBFSafetyFilter",
                                 "DeformableTransportParallelEnv")
-        self.shield = Shield(self.task, form, working_set, residual, timing)
+        self.shield = Shield(self.task, form, working_set, residual, timing, backend)
 
     def reset(self, seed: int | None = None, options: dict[str, Any] | None = None
               ) -> tuple[dict[str, Any], dict[str, Any]]:

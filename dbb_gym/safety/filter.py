@@ -195,12 +195,18 @@ class FilterResult:
     active: int
     solve_time: float
     cbf_slack: float = 0.0
+    reason: str = ""  # why a "fallback" was applied ("" otherwise)
 
     def to_dict(self) -> dict[str, Any]:
         """The ``info["cbf"]`` form."""
         return {"status": self.status, "slack": self.slack, "correction": self.correction,
                 "active": self.active, "solve_time": self.solve_time,
-                "cbf_slack": self.cbf_slack}
+                "cbf_slack": self.cbf_slack, "reason": self.reason}
+
+
+def _reason(code: int) -> str:
+    """The compiled filter's reason for a status code (a fallback's only cause there)."""
+    return "no relaxed QP was solved" if STATUSES[code] == "fallback" else ""
 
 
 def _limit_matrix(model: DBBModel) -> NDArray[np.float64]:
@@ -222,6 +228,8 @@ def _dense_csc(A: NDArray[np.float64]) -> sp.csc_matrix:
 class _Workspace:
     """An OSQP problem of fixed size, set up once and updated each solve."""
 
+    error = ""  # the last exception OSQP raised, if any
+
     def __init__(self, p_diag: NDArray[np.float64], num_rows: int) -> None:
         n = p_diag.size
         self.A = np.zeros((num_rows, n))
@@ -235,22 +243,31 @@ class _Workspace:
 
     def solve(self, q: NDArray[np.float64], A: NDArray[np.float64], lo: NDArray[np.float64],
               hi: NDArray[np.float64]) -> NDArray[np.float64] | None:
-        self.solver.update(q=q, Ax=A.ravel(order="F"), l=lo, u=hi)
-        result = self.solver.solve(raise_error=False)
+        """The solution, or None: not "solved", not finite, or OSQP raised (``error``)."""
+        try:
+            self.solver.update(q=q, Ax=A.ravel(order="F"), l=lo, u=hi)
+            result = self.solver.solve(raise_error=False)
+        except Exception as err:  # noqa: BLE001 - solver trouble must not end the episode
+            self.error = f"OSQP raised {type(err).__name__}: {err}"
+            return None
         if result.info.status_val != osqp.SolverStatus.OSQP_SOLVED:
             return None
-        return np.asarray(result.x, dtype=np.float64)
+        x = np.asarray(result.x, dtype=np.float64)
+        return x if np.isfinite(x).all() else None
 
 
 class _DenseWorkspace:
     """The same QP solved exactly by the dense active-set method (no state to keep)."""
+
+    error = ""  # it raises nothing (numpy only)
 
     def __init__(self, p_diag: NDArray[np.float64], num_rows: int) -> None:
         self.p_diag = np.asarray(p_diag, dtype=np.float64)
 
     def solve(self, q: NDArray[np.float64], A: NDArray[np.float64], lo: NDArray[np.float64],
               hi: NDArray[np.float64]) -> NDArray[np.float64] | None:
-        return dense_qp.solve(self.p_diag, q, A, lo, hi)
+        x = dense_qp.solve(self.p_diag, q, A, lo, hi)
+        return x if x is None or np.isfinite(x).all() else None
 
 
 _WORKSPACES: dict[str, type[_Workspace] | type[_DenseWorkspace]] = {
@@ -362,6 +379,8 @@ class CBFQPFilter:
             ``(u_safe (B, 5), results)`` with one :class:`FilterResult` per environment.
         """
         b = state.yaw.shape[0]
+        for part in ("center", "dims", "yaw", "center_rate", "dims_rate", "yaw_rate"):
+            check.finite_array(f"state.{part}", getattr(state, part))
         u_n = check.finite_array("u_nominal", u_nominal, (b, 5))
         q = check.finite_array("obstacle_positions", obstacle_positions, (b, None, 3))
         k = q.shape[1]
@@ -374,18 +393,46 @@ class CBFQPFilter:
         if models is not None and len(models) != b:
             raise ValueError(f"models: need one per environment ({b}), got {len(models)}")
         if self.backend == "active-set" and kernels.AVAILABLE:
-            return self._filter_batch(state, q, qd, D, mask, u_n, dt, models)
+            u_out, results = self._filter_batch(state, q, qd, D, mask, u_n, dt, models)
+            return self._guarded(u_out, results, state, u_n, dt, models)
         u_out = np.empty((b, 5))
         results = []
         for e in range(b):
             sel = mask[e]
-            u_out[e], res = self.solve(
-                state.center[e], state.dims[e], float(state.yaw[e]), state.center_rate[e],
-                state.dims_rate[e], float(state.yaw_rate[e]), q[e, sel], qd[e, sel], D[e, sel],
-                u_n[e], dt, env_index=e, model=None if models is None else models[e],
-            )
+            try:
+                u_out[e], res = self.solve(
+                    state.center[e], state.dims[e], float(state.yaw[e]), state.center_rate[e],
+                    state.dims_rate[e], float(state.yaw_rate[e]), q[e, sel], qd[e, sel],
+                    D[e, sel], u_n[e], dt, env_index=e,
+                    model=None if models is None else models[e])
+            except Exception as err:  # noqa: BLE001 - e.g. OSQP's setup: brake instead
+                self.reset([e])
+                u_out[e] = np.nan  # replaced by the braking input below
+                res = FilterResult("fallback", 0.0, 0.0, 0, 0.0, 0.0,
+                                   f"solver raised {type(err).__name__}: {err}")
             results.append(res)
-        return u_out, results
+        return self._guarded(u_out, results, state, u_n, dt, models)
+
+    def _guarded(self, u: NDArray[np.float64], results: list[FilterResult], state: DBBState,
+                 u_n: NDArray[np.float64], dt: float, models: Sequence[DBBModel] | None
+                 ) -> tuple[NDArray[np.float64], list[FilterResult]]:
+        """No input leaves the filter non-finite or outside the box.
+
+        Such an entry becomes the braking fallback (zero if even that is not finite), its
+        reason reported.
+        """
+        bad = ~np.isfinite(u).all(axis=1) | np.any(np.abs(u) > self._bound * (1 + 1e-9) + 1e-9,
+                                                   axis=1)
+        for e in np.flatnonzero(bad).tolist():
+            brake = self.braking_input(float(state.yaw[e]), state.center_rate[e],
+                                       state.dims_rate[e], float(state.yaw_rate[e]), dt,
+                                       None if models is None else models[e])
+            u[e] = brake if np.isfinite(brake).all() else 0.0
+            old = results[e]
+            reason = old.reason or "the solver's input was not finite or outside the box"
+            results[e] = FilterResult("fallback", old.slack, float(np.linalg.norm(u[e] - u_n[e])),
+                                      old.active, old.solve_time, old.cbf_slack, reason)
+        return u, results
 
     def constraint_rows(
         self, center: NDArray[np.float64], dims: NDArray[np.float64], yaw: float,
@@ -482,6 +529,8 @@ class CBFQPFilter:
         a, b, norm = a[reachable], b[reachable], norm[reachable]
         A_lim, lo, hi = self.limit_rows(dims, yaw, center_rate, dims_rate, yaw_rate, dt, model)
         hard, relaxed, *limits_relaxed = self._workspace(env_index)
+        for ws in (hard, relaxed, *limits_relaxed):
+            ws.error = ""
         staged = self.config.staged_relaxation
         u: NDArray[np.float64] | None = None
         if staged or stuck <= _FEASIBILITY_TOL:  # joint: a stuck row relaxes at once
@@ -490,6 +539,7 @@ class CBFQPFilter:
             else:
                 u = self._screened(hard, a, b, norm, A_lim, lo, hi, u_nominal, relax=None)
         status, slack, cbf_slack = "optimal", (stuck if staged else 0.0), 0.0
+        reason = ""
         if u is None:
             status = "relaxed"
             x, stage = None, "all"
@@ -502,6 +552,8 @@ class CBFQPFilter:
             if x is None:
                 status = "fallback"
                 u = self.braking_input(yaw, center_rate, dims_rate, yaw_rate, dt, model)
+                errors = [ws.error for ws in (hard, relaxed, *limits_relaxed) if ws.error]
+                reason = errors[0] if errors else "no relaxed QP was solved"
             else:
                 u, slack = x[:5], max(float(np.max(x[5:], initial=0.0)), stuck)
                 cbf_slack = max(float(x[5]) if stage == "all" else 0.0, stuck)
@@ -511,7 +563,7 @@ class CBFQPFilter:
         lim_val = A_lim @ u
         active += int(np.sum((lim_val <= lo + _ACTIVE_TOL) | (lim_val >= hi - _ACTIVE_TOL)))
         result = FilterResult(status, slack, float(np.linalg.norm(u - u_nominal)), active,
-                              time.perf_counter() - start, cbf_slack)
+                              time.perf_counter() - start, cbf_slack, reason)
         return u, result
 
     def _filter_batch(
@@ -549,7 +601,7 @@ class CBFQPFilter:
             feasibility_tol, active_tol)
         share = (time.perf_counter() - start) / max(len(codes), 1)
         corrections = np.sqrt(np.sum((u - u_n) ** 2, axis=1))
-        results = [FilterResult(STATUSES[code], s, corr, n, share, cs)
+        results = [FilterResult(STATUSES[code], s, corr, n, share, cs, _reason(code))
                    for code, s, corr, n, cs in zip(codes.tolist(), slack.tolist(),
                                                    corrections.tolist(), active.tolist(),
                                                    cbf_slack.tolist(), strict=True)]
@@ -596,7 +648,8 @@ class CBFQPFilter:
             float(cfg.slack_penalty), cfg.working_set, cfg.staged_relaxation, braking,
             _FEASIBILITY_TOL, _ACTIVE_TOL)
         result = FilterResult(STATUSES[code], float(slack), float(np.linalg.norm(u - u_nominal)),
-                              int(active), time.perf_counter() - start, float(cbf_slack))
+                              int(active), time.perf_counter() - start, float(cbf_slack),
+                              _reason(code))
         return u, result
 
     # ------------------------------------------------------------------ internals

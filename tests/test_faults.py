@@ -1,0 +1,85 @@
+"""Solver trouble never escapes a step and never passes a non-finite input (fault injection)."""
+
+import gymnasium as gym
+import numpy as np
+import osqp
+import pytest
+
+from dbb_gym import ENV_ID
+from dbb_gym.model.bbox import DBBState
+from dbb_gym.safety import CBFQPFilter, CBFSafetyFilter, CBFSafetyVectorFilter, compiled_filter
+
+
+def _pushed(env, steps=40):
+    """Step the shielded env pushing at full scale into whatever is ahead."""
+    env.reset(seed=0)
+    push = np.array([0.5, 0.5, 0.5, 1.0, 1.0], np.float32)
+    infos = []
+    for _ in range(steps):
+        *_, info = env.step(push)
+        infos.append(info)
+    return infos
+
+
+def _raise(*args, **kwargs):
+    raise RuntimeError("injected")
+
+
+@pytest.mark.parametrize("where", ["solve", "update", "setup"])
+def test_osqp_exceptions_become_braking_fallbacks(monkeypatch, where):
+    env = CBFSafetyFilter(gym.make(ENV_ID, scenario="static"), backend="osqp")
+    monkeypatch.setattr(osqp.OSQP, where, _raise)
+    infos = _pushed(env)
+    fallbacks = [i["cbf"] for i in infos if i["cbf"]["status"] == "fallback"]
+    assert fallbacks, "the injected fault reached no QP"
+    assert all(("raised" in f["reason"]) for f in fallbacks)
+    assert all(np.isfinite(i["applied_action"]).all() for i in infos)
+
+
+def test_a_solved_status_with_nan_entries_is_not_applied(monkeypatch):
+    env = CBFSafetyFilter(gym.make(ENV_ID, scenario="static"), backend="osqp")
+    real = osqp.OSQP.solve
+
+    def nan_solution(self, *args, **kwargs):
+        result = real(self, *args, **kwargs)
+        result.x[:] = np.nan
+        return result
+
+    monkeypatch.setattr(osqp.OSQP, "solve", nan_solution)
+    infos = _pushed(env)
+    assert any(i["cbf"]["status"] == "fallback" for i in infos)
+    assert all(np.isfinite(i["applied_action"]).all() for i in infos)
+
+
+def test_a_non_finite_compiled_answer_becomes_the_braking_input(monkeypatch):
+    venv = CBFSafetyVectorFilter(gym.make_vec(ENV_ID, num_envs=2,
+                                              vectorization_mode="vector_entry_point"))
+    if venv.shield.filter.backend != "active-set":
+        pytest.skip("numba not installed: the compiled batch is not used")
+    real = compiled_filter.filter_batch
+
+    def corrupt(*args):
+        u, *rest = real(*args)
+        u[1] = np.nan
+        return (u, *rest)
+
+    monkeypatch.setattr(compiled_filter, "filter_batch", corrupt)
+    venv.reset(seed=0)
+    _, _, _, _, infos = venv.step(np.ones((2, 5), np.float32))
+    assert list(infos["cbf"]["status"][1:]) == ["fallback"]
+    assert "not finite" in infos["cbf"]["reason"][1]
+    assert np.isfinite(infos["applied_action"]).all()
+
+
+def test_the_standalone_filter_refuses_a_non_finite_state():
+    env = gym.make(ENV_ID, scenario="static")
+    task = env.unwrapped.task
+    filt = CBFQPFilter(task.model)
+    state = task.core.state
+    for part in ("center", "yaw", "center_rate"):
+        bad = {f: np.array(getattr(state, f), dtype=float) for f in
+               ("center", "dims", "yaw", "center_rate", "dims_rate", "yaw_rate")}
+        bad[part].flat[0] = np.nan
+        with pytest.raises(ValueError, match=f"state.{part}"):
+            filt(DBBState(**bad), np.zeros((1, 1, 3)), np.zeros((1, 1, 3)), np.ones(1),
+                 np.zeros((1, 5)), 0.05)
