@@ -22,7 +22,8 @@ order of the wrappers.
 | ``cbf_slack`` | the CBF rows' slack alone |
 | ``correction`` | ``|u_safe - u_nominal|_2`` (physical units) |
 | ``active`` | CBF and limit rows active at the solution |
-| ``solve_time`` | seconds (0.0 with ``timing=False``: deterministic infos) |
+| ``solve_time`` | seconds with ``timing=True`` (default 0.0: deterministic infos) |
+| ``reason`` | why a ``"fallback"`` was applied (``""`` otherwise) |
 """
 
 from __future__ import annotations
