@@ -83,3 +83,11 @@ def test_the_standalone_filter_refuses_a_non_finite_state():
         with pytest.raises(ValueError, match=f"state.{part}"):
             filt(DBBState(**bad), np.zeros((1, 1, 3)), np.zeros((1, 1, 3)), np.ones(1),
                  np.zeros((1, 5)), 0.05)
+
+
+@pytest.mark.parametrize("material", [{"stiffness": 1e9}, {"nodal_mass": 1e-9},
+                                      {"damping": 1e7}])
+def test_materials_needing_too_many_substeps_are_refused_at_construction(material):
+    """Refused before any simulation (these made gym.make run for minutes)."""
+    with pytest.raises(ValueError, match="MAX_SUBSTEPS"):
+        gym.make(ENV_ID, scenario={"base": "static", "sheet": material})

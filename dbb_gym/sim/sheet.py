@@ -286,13 +286,32 @@ def stable_substep(config: SheetConfig, topology: SheetTopology) -> float:
     return config.substep_safety * h_max
 
 
+#: Most substeps per control period a sheet may need: a stiffer or lighter material makes
+#: the simulation slower in proportion (1e9 N/m would need millions per period and never
+#: settle), so it is refused at construction instead.
+MAX_SUBSTEPS = 2000
+
+
+def substep_count(config: SheetConfig, topology: SheetTopology, control_dt: float) -> int:
+    """Substeps per control period for a stable simulation; refuses more than MAX_SUBSTEPS."""
+    h = stable_substep(config, topology)
+    count = max(1, math.ceil(control_dt / h))
+    if count > MAX_SUBSTEPS:
+        raise ValueError(
+            f"sheet: stiffness {config.stiffness:g} N/m with nodal_mass {config.nodal_mass:g} "
+            f"kg (damping {config.damping:g}) is stable only with substeps of {h:.3g} s: "
+            f"{count} per {control_dt:g} s control period, more than the {MAX_SUBSTEPS} "
+            "allowed (dbb_gym.sim.sheet.MAX_SUBSTEPS); lower the stiffness or damping or "
+            "raise the nodal mass")
+    return count
+
+
 @functools.lru_cache(maxsize=256)
 def _material(config: SheetConfig, control_dt: float
               ) -> tuple[NDArray[np.float64], NDArray[np.float64], int]:
     """Per-spring stiffness and damping ``(S,)`` and the substep count of a material."""
     topology = SheetTopology.build(config)
-    substeps = max(1, math.ceil(control_dt / stable_substep(config, topology)))
-    return topology.stiffness, topology.damping, substeps
+    return topology.stiffness, topology.damping, substep_count(config, topology, control_dt)
 
 
 class SheetSim:
@@ -337,8 +356,7 @@ class SheetSim:
         self.control_dt = check.positive("control_dt", control_dt)
         self.max_speed = check.positive("max_speed", max_speed)
         self.topology = SheetTopology.build(config)
-        h_stable = stable_substep(config, self.topology)
-        self.num_substeps = max(1, math.ceil(self.control_dt / h_stable))
+        self.num_substeps = substep_count(config, self.topology, self.control_dt)
         self.substep = self.control_dt / self.num_substeps
         if backend not in PHYSICS_BACKENDS:
             raise ValueError(f"backend must be one of {PHYSICS_BACKENDS}, got {backend!r}")
