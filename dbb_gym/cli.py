@@ -136,6 +136,9 @@ def build_parser() -> argparse.ArgumentParser:
     """The argument parser of ``dbb-gym``."""
     parser = argparse.ArgumentParser(prog="dbb-gym", description=__doc__,
                                      formatter_class=argparse.RawDescriptionHelpFormatter)
+    from dbb_gym import __version__
+
+    parser.add_argument("--version", action="version", version=f"%(prog)s {__version__}")
     sub = parser.add_subparsers(dest="command", required=True)
 
     p = sub.add_parser("identify", help="identify J for a Section V-A configuration")

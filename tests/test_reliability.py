@@ -1,4 +1,5 @@
-"""Solver trouble never escapes a step and never passes a non-finite input (fault injection)."""
+"""Reliability: solver faults never escape a step nor pass a non-finite input (fault
+injection), impossible materials are refused, the CLI reports its version."""
 
 import gymnasium as gym
 import numpy as np
@@ -91,3 +92,13 @@ def test_materials_needing_too_many_substeps_are_refused_at_construction(materia
     """Refused before any simulation (these made gym.make run for minutes)."""
     with pytest.raises(ValueError, match="MAX_SUBSTEPS"):
         gym.make(ENV_ID, scenario={"base": "static", "sheet": material})
+
+
+def test_the_cli_reports_its_version(capsys):
+    import dbb_gym
+    from dbb_gym.cli import main
+
+    with pytest.raises(SystemExit) as exit_:
+        main(["--version"])
+    assert exit_.value.code == 0
+    assert capsys.readouterr().out.strip() == f"dbb-gym {dbb_gym.__version__}"
