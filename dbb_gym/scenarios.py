@@ -126,6 +126,7 @@ class Scenario:
             check.finite_array("start_position", self.start_position, (2,)).tolist()))
         object.__setattr__(self, "obstacles", tuple(self.obstacles))
         check.finite_array("start_yaw", self.start_yaw, ())
+        self._refuse_impossible()
         check.positive("sensing_range", self.sensing_range)
         check.positive("duration", self.duration)
         check.positive("control_dt", self.control_dt)
@@ -136,6 +137,37 @@ class Scenario:
                              f"got {self.rate_source!r}")
         if self.yaw_method not in YAW_METHODS:
             raise ValueError(f"yaw_method must be one of {YAW_METHODS}, got {self.yaw_method!r}")
+
+    def _refuse_impossible(self) -> None:
+        """Refuse scenarios that cannot work.
+
+        An obstacle inside the sheet's start volume (the episode would start in
+        collision); target dims outside the filter's limits (the shield never lets the box
+        reach them).
+        """
+        c, s = np.cos(self.start_yaw), np.sin(self.start_yaw)
+        half = np.asarray(self.sheet.size) / 2.0
+        for k, o in enumerate(self.obstacles):
+            if not isinstance(o, Obstacle):
+                raise ValueError(f"obstacles[{k}] must be an Obstacle, got {type(o).__name__}")
+            rel = np.asarray(o.position[:2]) - np.asarray(self.start_position)
+            local = np.array([c * rel[0] + s * rel[1], -s * rel[0] + c * rel[1]])
+            gap_xy = np.maximum(np.abs(local) - half, 0.0)  # to the sheet's footprint
+            z = o.position[2]
+            gap_z = max(-z, z - self.sheet.gripper_height, 0.0)  # floor to grippers
+            if float(np.sqrt(gap_xy @ gap_xy + gap_z * gap_z)) < o.radius:
+                raise ValueError(
+                    f"obstacles[{k}] (centre {list(o.position)}, radius {o.radius}) reaches "
+                    "into the sheet's start volume (its footprint at start_position, "
+                    "start_yaw, from the floor to the grippers): the episode would start "
+                    "in collision")
+        lim = self.filter.limits
+        dims = np.asarray(self.target.dims)
+        if np.any(dims < np.asarray(lim.dims_min)) or np.any(dims > np.asarray(lim.dims_max)):
+            raise ValueError(f"target.dims {dims.tolist()} must lie within the filter's "
+                             f"limits [{list(lim.dims_min)}, {list(lim.dims_max)}] "
+                             "(filter.limits.dims_min, dims_max): the shield would "
+                             "never let the box reach it")
 
     def grasp_layout(self) -> GraspLayout:
         """The grasp layout on this scenario's sheet."""
@@ -190,6 +222,9 @@ def _build(cls: type, data: Any, where: str) -> Any:
         if key in nested and not isinstance(value, nested[key]):
             value = _build(nested[key], value, f"{where}.{key}")
         elif key == "obstacles":
+            if not isinstance(value, (list, tuple)):
+                raise ValueError(f"{where}.obstacles must be a list of obstacles, got "
+                                 f"{type(value).__name__}")
             value = tuple(_build(Obstacle, o, f"{where}.obstacles[{i}]")
                           for i, o in enumerate(value))
         elif isinstance(value, list):

@@ -102,3 +102,20 @@ def test_the_cli_reports_its_version(capsys):
         main(["--version"])
     assert exit_.value.code == 0
     assert capsys.readouterr().out.strip() == f"dbb-gym {dbb_gym.__version__}"
+
+
+@pytest.mark.parametrize("change,match", [
+    ({"obstacles": None}, "scenario.obstacles must be a list"),
+    ({"obstacles": [{"position": [0.0, 0.0, 1.0], "radius": 0.3, "safety_distance": 0.6}]},
+     r"obstacles\[0\].*start in collision"),
+    ({"target": {"position": [5.0, 5.0], "dims": [0.2, 3.0, 1.0]}}, "target.dims"),
+    ({"target": {"position": [5.0, 5.0], "dims": [2.0, 9.0, 1.0]}}, "target.dims"),
+])
+def test_scenarios_that_cannot_work_are_refused_with_the_field(change, match):
+    with pytest.raises(ValueError, match=match):
+        gym.make(ENV_ID, scenario={"base": "static", **change})
+
+
+def test_an_obstacle_beside_the_start_is_accepted():
+    gym.make(ENV_ID, scenario={"base": "static", "obstacles": [
+        {"position": [0.0, 2.5, 1.0], "radius": 0.3, "safety_distance": 0.6}]})
