@@ -119,3 +119,22 @@ def test_scenarios_that_cannot_work_are_refused_with_the_field(change, match):
 def test_an_obstacle_beside_the_start_is_accepted():
     gym.make(ENV_ID, scenario={"base": "static", "obstacles": [
         {"position": [0.0, 2.5, 1.0], "radius": 0.3, "safety_distance": 0.6}]})
+
+
+@pytest.mark.parametrize("shield", [False, True])
+def test_pettingzoo_actions_are_checked(shield):
+    from dbb_gym import marl
+
+    penv = marl.parallel_env(scenario="static", shield=shield, max_cycles=2)
+    penv.reset(seed=0)
+    good = {a: np.zeros(2, np.float32) for a in penv.agents}
+    with pytest.raises(ValueError, match="unknown agent"):
+        penv.step({**good, "gripper_9": np.zeros(2, np.float32)})
+    with pytest.raises(ValueError, match="floating-point"):
+        penv.step({**good, penv.agents[0]: np.zeros(2, np.int64)})
+    with pytest.raises(ValueError, match="missing"):
+        penv.step({penv.agents[0]: np.zeros(2, np.float32)})
+    penv.step(good)
+    penv.step(good)
+    with pytest.raises(RuntimeError, match="after the episode ended"):
+        penv.step({})

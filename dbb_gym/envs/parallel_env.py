@@ -115,17 +115,32 @@ class DeformableTransportParallelEnv(RenderingMixin, ParallelEnv):
         return self._observations(), {a: dict(info) for a in self.agents}
 
     def joint_action(self, actions: dict[str, Any]) -> NDArray[np.float64]:
-        """The agents' actions as the Gymnasium ``"grippers"`` action ``(2N,)``."""
+        """The agents' actions as the Gymnasium ``"grippers"`` action ``(2N,)``.
+
+        Every live agent needs a floating-point action of shape (2,); keys that are not
+        agents are refused (a typo would otherwise leave an agent's action unread).
+        """
+        if not isinstance(actions, dict):
+            raise ValueError(f"actions must be a dict agent -> action, got "
+                             f"{type(actions).__name__}")
+        unknown = sorted(set(actions) - set(self.possible_agents), key=str)
+        if unknown:
+            raise ValueError(f"actions: unknown agent(s) {unknown}; the agents are "
+                             f"{self.possible_agents}")
         missing = [a for a in self.agents if a not in actions]
         if missing:
             raise ValueError(f"actions: missing agent(s) {missing}")
-        return np.concatenate([np.asarray(actions[a], dtype=np.float64).reshape(-1)
-                               if np.asarray(actions[a]).shape == (2,) else
-                               self._bad_shape(a, actions[a]) for a in self.possible_agents])
-
-    @staticmethod
-    def _bad_shape(agent: str, action: Any) -> NDArray[np.float64]:
-        raise ValueError(f"actions[{agent!r}] must have shape (2,), got {np.shape(action)}")
+        parts = []
+        for agent in self.possible_agents:
+            action = np.asarray(actions[agent])
+            if action.shape != (2,):
+                raise ValueError(f"actions[{agent!r}] must have shape (2,), got "
+                                 f"{action.shape}")
+            if not np.issubdtype(action.dtype, np.floating):
+                raise ValueError(f"actions[{agent!r}] must be floating-point, got dtype "
+                                 f"{action.dtype}")
+            parts.append(action.astype(np.float64))
+        return np.concatenate(parts)
 
     def step(self, actions: dict[str, Any]) -> tuple[dict[str, Any], ...]:
         if not self.agents:
