@@ -20,6 +20,76 @@ from typing import Any
 
 from dbb_gym._extras import require
 
+# ---------------------------------------------------------------- argument types
+# Each raises argparse.ArgumentTypeError, which argparse turns into a usage error (exit 2).
+
+
+def _int_at_least(low: int) -> Any:
+    def parse(text: str) -> int:
+        try:
+            value = int(text)
+        except ValueError:
+            raise argparse.ArgumentTypeError(f"expected an integer, got {text!r}") from None
+        if value < low:
+            raise argparse.ArgumentTypeError(f"must be >= {low}, got {value}")
+        return value
+    return parse
+
+
+def _positive_float(text: str) -> float:
+    try:
+        value = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected a number, got {text!r}") from None
+    if not value > 0.0 or value == float("inf"):
+        raise argparse.ArgumentTypeError(f"must be a finite number > 0, got {text}")
+    return value
+
+
+def _writable(path: Path, folder: bool = False) -> None:
+    """Raise ArgumentTypeError unless ``path`` can be written.
+
+    Checked now, before any long work, by creating its folder and a probe file in it.
+    """
+    import tempfile
+
+    where = path if folder else path.parent
+    try:
+        where.mkdir(parents=True, exist_ok=True)
+        if not folder and path.exists():
+            with path.open("a"):
+                pass
+        with tempfile.TemporaryFile(dir=where):
+            pass
+    except OSError as err:
+        raise argparse.ArgumentTypeError(f"cannot write {path}: {err.strerror}") from None
+
+
+def _output_file(text: str) -> str:
+    path = Path(text)
+    if path.is_dir():
+        raise argparse.ArgumentTypeError(f"{text} is a folder, expected a file name")
+    _writable(path)
+    return text
+
+
+def _output_dir(text: str) -> str:
+    path = Path(text)
+    if path.exists() and not path.is_dir():
+        raise argparse.ArgumentTypeError(f"{text} is a file, expected a folder")
+    _writable(path, folder=True)
+    return text
+
+
+def _scenario(text: str) -> str:
+    from dbb_gym.scenarios import PRESET_NAMES
+
+    if text in PRESET_NAMES or (text.endswith((".json", ".yaml", ".yml"))
+                                and Path(text).is_file()):
+        return text
+    raise argparse.ArgumentTypeError(f"expected one of {list(PRESET_NAMES)} or a .json / "
+                                     f".yaml scenario file, got {text!r}")
+
 
 def _identify(args: argparse.Namespace) -> int:
     from dbb_gym.analysis.observability import format_identification, identify
@@ -136,67 +206,97 @@ def build_parser() -> argparse.ArgumentParser:
     """The argument parser of ``dbb-gym``."""
     parser = argparse.ArgumentParser(prog="dbb-gym", description=__doc__,
                                      formatter_class=argparse.RawDescriptionHelpFormatter)
+
     from dbb_gym import __version__
 
     parser.add_argument("--version", action="version", version=f"%(prog)s {__version__}")
     sub = parser.add_subparsers(dest="command", required=True)
 
-    p = sub.add_parser("identify", help="identify J for a Section V-A configuration")
+    def command(name: str, help_text: str) -> argparse.ArgumentParser:
+        return sub.add_parser(name, help=help_text,
+                              formatter_class=argparse.ArgumentDefaultsHelpFormatter)
+
+    p = command("identify", "identify J for a Section V-A configuration")
     p.add_argument("--configuration", type=int, choices=(1, 2, 3, 4), default=1,
                    help="1: 4 corners; 2: 3 grippers; 3: 5 grippers; 4: 4 corners, 200 N/m")
-    p.add_argument("--samples", type=int, default=7, help="experiment size S (>= 3)")
+    p.add_argument("--samples", type=_int_at_least(3), default=7, help="experiment size S")
     p.add_argument("--index", choices=("O1", "O2", "O3", "O4", "O5"), default="O1",
                    help="observability index maximised by Algorithm 1")
-    p.add_argument("--pool", type=int, default=2500, help="candidate inputs in the pool")
-    p.add_argument("--validation", type=int, default=256,
+    p.add_argument("--pool", type=_int_at_least(3), default=2500,
+                   help="candidate inputs in the pool (>= S)")
+    p.add_argument("--validation", type=_int_at_least(0), default=256,
                    help="held-out random inputs measured for a validation MSE (0: none)")
-    p.add_argument("--tolerance", type=float, default=1e-3, help="Algorithm 1 tolerance")
-    p.add_argument("--seed", type=int, default=0)
-    p.add_argument("--json", metavar="FILE", help="write the result as JSON")
+    p.add_argument("--tolerance", type=_positive_float, default=1e-3,
+                   help="Algorithm 1 tolerance")
+    p.add_argument("--seed", type=int, default=0, help="seed of the pool and measurements")
+    p.add_argument("--json", metavar="FILE", type=_output_file,
+                   help="write the result as JSON")
     p.set_defaults(func=_identify)
 
-    p = sub.add_parser("observability", help="reproduce Figures 2 and 3 (Section V-A)")
-    p.add_argument("--out", default="out/observability", help="output folder")
+    p = command("observability", "reproduce Figures 2 and 3 (Section V-A)")
+    p.add_argument("--out", default="out/observability", type=_output_dir,
+                   help="output folder")
     p.add_argument("--configurations", type=int, nargs="+", default=[1, 2, 3, 4],
-                   choices=(1, 2, 3, 4))
-    p.add_argument("--pool", type=int, default=2500, help="candidates per configuration")
-    p.add_argument("--max-size", type=int, default=50, help="largest experiment size S")
-    p.add_argument("--restarts", type=int, default=20, help="designs per (index, S)")
-    p.add_argument("--seed", type=int, default=0)
+                   choices=(1, 2, 3, 4), help="Section V-A configurations")
+    p.add_argument("--pool", type=_int_at_least(3), default=2500,
+                   help="candidates per configuration (>= --max-size)")
+    p.add_argument("--max-size", type=_int_at_least(3), default=50,
+                   help="largest experiment size S")
+    p.add_argument("--restarts", type=_int_at_least(1), default=20,
+                   help="designs per (index, S)")
+    p.add_argument("--seed", type=int, default=0, help="seed of the pools")
     p.add_argument("--quiet", action="store_true", help="no progress bars")
     p.set_defaults(func=_observability)
 
-    p = sub.add_parser("reproduce", help="run the paper's method on a Section V scenario")
-    p.add_argument("scenario", choices=("static", "dynamic", "realistic"))
-    p.add_argument("--out", required=True, help="output folder")
+    p = command("reproduce", "run the paper's method on a Section V scenario")
+    p.add_argument("scenario", choices=("static", "dynamic", "realistic"), help="preset")
+    p.add_argument("--out", required=True, type=_output_dir, help="output folder")
     p.add_argument("--no-shield", action="store_true", help="nominal controllers alone")
     p.add_argument("--quiet", action="store_true", help="no progress bar")
     p.set_defaults(func=_reproduce)
 
-    p = sub.add_parser("yaw-study", help="compare the yaw estimators (docs/design.md §3, §11)")
-    p.add_argument("--out", default="out/yaw", help="output folder")
+    p = command("yaw-study", "compare the yaw estimators (docs/design.md §3, §11)")
+    p.add_argument("--out", default="out/yaw", type=_output_dir, help="output folder")
     p.set_defaults(func=_yaw_study)
 
-    p = sub.add_parser("gif", help="GIF of an episode of nominal + shield via gym.make")
-    p.add_argument("--scenario", default="dynamic")
-    p.add_argument("--out", default="docs/episode.gif")
-    p.add_argument("--every", type=float, default=4.0, help="simulated seconds per frame")
-    p.add_argument("--seed", type=int, default=0)
-    p.add_argument("--no-shield", action="store_true")
+    p = command("gif", "GIF of an episode of nominal + shield via gym.make")
+    p.add_argument("--scenario", default="dynamic", type=_scenario,
+                   help="preset or scenario file")
+    p.add_argument("--out", default="episode.gif", type=_output_file, help="GIF file")
+    p.add_argument("--every", type=_positive_float, default=4.0,
+                   help="simulated seconds per frame")
+    p.add_argument("--seed", type=int, default=0, help="episode seed")
+    p.add_argument("--no-shield", action="store_true", help="nominal controllers alone")
     p.set_defaults(func=_gif)
 
-    p = sub.add_parser("bench", help="benchmark the hot paths")
-    p.add_argument("--repeats", type=int, default=5)
-    p.add_argument("--json", metavar="FILE", help="also write the rows as JSON")
-    p.add_argument("--plot", metavar="FILE", help="also plot throughput against B (PNG)")
+    p = command("bench", "benchmark the hot paths")
+    p.add_argument("--repeats", type=_int_at_least(1), default=5,
+                   help="timed repeats per row (medians)")
+    p.add_argument("--json", metavar="FILE", type=_output_file,
+                   help="also write the rows as JSON")
+    p.add_argument("--plot", metavar="FILE", type=_output_file,
+                   help="also plot throughput against B (PNG)")
     p.set_defaults(func=_bench)
     return parser
 
 
 def main(argv: list[str] | None = None) -> int:
-    """Entry point of the ``dbb-gym`` console script."""
-    args = build_parser().parse_args(argv)
-    return int(args.func(args))
+    """Entry point of the ``dbb-gym`` console script.
+
+    Bad arguments exit with status 2 and a one-line usage error, as argparse's own: those
+    argparse checks, and the ``ValueError`` the library raises for a value it refuses.
+    """
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    if args.command == "identify" and args.pool < args.samples:
+        parser.error(f"identify: --pool ({args.pool}) must be >= --samples ({args.samples})")
+    if args.command == "observability" and args.pool < args.max_size:
+        parser.error(f"observability: --pool ({args.pool}) must be >= --max-size "
+                     f"({args.max_size})")
+    try:
+        return int(args.func(args))
+    except ValueError as err:
+        parser.exit(2, f"dbb-gym {args.command}: error: {err}\n")
 
 
 if __name__ == "__main__":

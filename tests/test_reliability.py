@@ -138,3 +138,34 @@ def test_pettingzoo_actions_are_checked(shield):
     penv.step(good)
     with pytest.raises(RuntimeError, match="after the episode ended"):
         penv.step({})
+
+
+@pytest.mark.parametrize("argv", [
+    ["identify", "--samples", "2"], ["identify", "--pool", "0"],
+    ["identify", "--samples", "7", "--pool", "5"], ["identify", "--tolerance", "nan"],
+    ["identify", "--validation", "-5"], ["identify", "--json", "/proc/no/such.json"],
+    ["identify", "--json", "/"], ["gif", "--scenario", "statik"], ["gif", "--every", "-1"],
+    ["gif", "--out", "/proc/x.gif"], ["observability", "--max-size", "2"],
+    ["observability", "--restarts", "0"], ["observability", "--pool", "10"],
+    ["observability", "--out", "/proc/x"], ["bench", "--repeats", "0"],
+    ["bench", "--json", "/proc/x.json"], ["reproduce", "statik", "--out", "x"],
+    ["reproduce", "static"], ["yaw-study", "--out", "/proc/x"], ["nonsense"],
+])
+def test_cli_user_errors_exit_2_with_a_usage_message(argv, capsys):
+    from dbb_gym.cli import main
+
+    with pytest.raises(SystemExit) as exit_:
+        main(argv)
+    assert exit_.value.code == 2
+    err = capsys.readouterr().err
+    assert "error:" in err and "Traceback" not in err
+
+
+def test_cli_help_shows_defaults():
+    import argparse
+
+    from dbb_gym.cli import build_parser
+
+    parser = build_parser()
+    sub = next(a for a in parser._actions if isinstance(a, argparse._SubParsersAction))
+    assert "(default: 7)" in sub.choices["identify"].format_help()
