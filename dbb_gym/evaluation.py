@@ -258,8 +258,9 @@ def evaluate(specs: list[PolicySpec], scenarios: list[tuple[str, Scenario]],
              horizon: float | None = None) -> list[dict[str, Any]]:
     """Evaluate every policy on every scenario: one row per pair.
 
-    Rows are ``{"policy", "scenario", "episodes", "success_rate", "collision_rate",
-    "min_clearance", ...}``; with ``horizon`` (s), ``success_at_horizon`` is the share of
+    Rows are ``{"policy", "scenario", "model", "episodes", "success_rate",
+    "collision_rate", "min_clearance", ...}`` (``model``: the model's path, None for the
+    baselines); with ``horizon`` (s), ``success_at_horizon`` is the share of
     episodes that succeeded within it (e.g. the training episodes' length), else None.
     ``jobs > 1`` runs the episodes in that many processes: the rows are the same except
     ``wall_time_per_step``, which then includes their contention.
@@ -283,8 +284,11 @@ def evaluate(specs: list[PolicySpec], scenarios: list[tuple[str, Scenario]],
             for task in tasks:
                 done.append(run_episode(*task))
                 bar.update()
-    return [_row(spec.name, name, done[k * episodes:(k + 1) * episodes], horizon)
+    rows = [_row(spec.name, name, done[k * episodes:(k + 1) * episodes], horizon)
             for k, (spec, name, _) in enumerate(pairs)]
+    for row, (spec, _, _) in zip(rows, pairs, strict=True):
+        row["model"] = spec.path  # which seed of a pooled row (None for the baselines)
+    return rows
 
 
 def _row(policy: str, scenario: str, results: list[dict[str, Any]],
