@@ -45,7 +45,11 @@ class Args:
         "help": "held-out random tasks besides the presets (dbb_gym.evaluation.HELD_OUT_KEY)"})
     episodes: int = field(default=1, metadata={"help": "episodes per policy and scenario"})
     seed: int = field(default=0, metadata={"help": "episode seed"})
-    scenario_seed: int = field(default=1234, metadata={"help": "seed of the random scenarios"})
+    scenario_seed: int = field(default=1234, metadata={
+        "help": "seed of the random tasks (1234: the held-out set; another: a validation set)"})
+    presets: bool = field(default=True, metadata={"help": "include the three presets"})
+    pool_seeds: bool = field(default=True, metadata={
+        "help": "pool the models of one recipe in the summary (else one row per seed)"})
     max_seconds: float = field(default=0.0, metadata={"help": "cap episodes (s); 0: none"})
     horizon: float = field(default=0.0, metadata={
         "help": "also report success within this many seconds (e.g. the training episodes' "
@@ -71,15 +75,22 @@ def main(argv: list[str] | None = None) -> list[dict]:
     models = list(args.models)
     marl_models = list(args.marl_models)
     shields = (False, True) if args.unshielded else (True,)
+    def spec(kind: str, shield: bool, path: str) -> PolicySpec:
+        if args.pool_seeds:
+            return PolicySpec(kind, shield, path)
+        run = Path(path).parent.name.split("__")  # {env}__{exp}__{seed}__{time}
+        seed = f"s{run[2]}" if len(run) > 2 else Path(path).parent.name
+        return PolicySpec(kind, shield, path, label=f"{PolicySpec(kind, False, path).name} {seed}")
+
     for path in models:
-        specs += [PolicySpec("model", shield, path) for shield in shields]
+        specs += [spec("model", shield, path) for shield in shields]
     for path in marl_models:
-        specs += [PolicySpec("marl-model", shield, path) for shield in shields]
+        specs += [spec("marl-model", shield, path) for shield in shields]
     if args.shipped and SHIPPED.exists():  # shielded only: keeps the main job to minutes
         for path in sorted(SHIPPED.glob("*/model.zip")):
             kind = "marl-model" if "parallel" in path.parent.name else "model"
             specs.append(PolicySpec(kind, True, str(path)))
-    scenarios = evaluation_scenarios(args.num_random, args.scenario_seed)
+    scenarios = evaluation_scenarios(args.num_random, args.scenario_seed, presets=args.presets)
     rows = evaluate(specs, scenarios, args.episodes, args.seed, args.max_seconds or None,
                     progress=args.progress, jobs=args.jobs, horizon=args.horizon or None)
     print(to_markdown(rows))

@@ -96,16 +96,18 @@ HELD_OUT_KEY = 0xE7A1
 
 
 def evaluation_scenarios(num_random: int = 32, seed: int = 1234,
-                         difficulty: float = 0.5) -> list[tuple[str, Scenario]]:
-    """The presets plus ``num_random`` held-out random tasks drawn from a fixed seed.
+                         difficulty: float = 0.5, presets: bool = True
+                         ) -> list[tuple[str, Scenario]]:
+    """The presets (unless ``presets=False``) plus ``num_random`` held-out random tasks.
 
     The random tasks come from ``SeedSequence(seed, spawn_key=(HELD_OUT_KEY,))``, a stream
-    disjoint from every integer-seeded environment's (:data:`HELD_OUT_KEY`).
+    disjoint from every integer-seeded environment's (:data:`HELD_OUT_KEY`); the
+    evaluation's is ``seed=1234``, and another seed gives a validation set.
     """
     num_random = check.integer_at_least("num_random", num_random, 0)
     rng = np.random.default_rng(np.random.SeedSequence(seed, spawn_key=(HELD_OUT_KEY,)))
     generator = RandomScenarioGenerator(difficulty=difficulty)
-    tasks = [(name, preset(name)) for name in PRESET_NAMES]
+    tasks = [(name, preset(name)) for name in PRESET_NAMES] if presets else []
     tasks += [(f"random-{k}", generator(rng)) for k in range(num_random)]
     return tasks
 

@@ -304,3 +304,21 @@ def test_a_recipe_expands_in_front_of_the_other_arguments():
     assert with_recipe(["--recipe=residual"])[:len(RESIDUAL_RECIPE)] == list(RESIDUAL_RECIPE)
     with pytest.raises(SystemExit, match="recipe"):
         with_recipe(["--recipe", "fastest"])
+
+
+def test_held_out_and_validation_tasks():
+    """The held-out stream is not an integer-seeded environment's; presets optional."""
+    from dbb_gym.engine.generator import RandomScenarioGenerator
+    from dbb_gym.evaluation import evaluation_scenarios
+
+    held_out = evaluation_scenarios(3)
+    assert [name for name, _ in held_out] == ["static", "dynamic", "realistic", "random-0",
+                                              "random-1", "random-2"]
+    alone = evaluation_scenarios(3, presets=False)
+    assert [sc for _, sc in alone] == [sc for _, sc in held_out[3:]]
+    assert evaluation_scenarios(3, seed=2026, presets=False)[0][1] != alone[0][1]
+    generator = RandomScenarioGenerator(difficulty=0.5)
+    trained_on = {generator(np.random.default_rng(seed)) for seed in range(50)}
+    assert not trained_on & {sc for _, sc in alone}
+    with pytest.raises(ValueError, match="num_random"):
+        evaluation_scenarios(-1)
