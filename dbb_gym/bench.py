@@ -356,10 +356,47 @@ def random_sheet_reset_time(draws: int = 10) -> dict[str, Any]:
             "seconds": float(np.median(times))}
 
 
+def render_rate(frames: int = 60, repeats: int = 3) -> list[dict[str, Any]]:
+    """Frames/s of ``render_mode="rgb_array"`` at the default 720 x 560 (rendering alone).
+
+    Along an episode of the fast nominal controller; needs the ``viz`` extra.
+    """
+    import importlib.util
+
+    if importlib.util.find_spec("matplotlib") is None:
+        return []
+    import gymnasium as gym
+
+    import dbb_gym
+    from dbb_gym.policies import NominalPolicy
+
+    env = gym.make(dbb_gym.ENV_ID, scenario="dynamic", render_mode="rgb_array")
+    policy = NominalPolicy(env, gains="fast")
+    obs, _ = env.reset(seed=0)
+    env.render()  # the figure and its background outside the timing
+
+    def run() -> None:
+        nonlocal obs
+        for _ in range(frames):
+            obs, *_ = env.step(policy.predict(obs)[0])
+            start = time.perf_counter()
+            env.render()
+            spent[0] += time.perf_counter() - start
+
+    rates = []
+    for _ in range(repeats):
+        spent = [0.0]
+        run()
+        rates.append(frames / spent[0])
+    return [{"benchmark": "render rgb_array frame, 720 x 560", "batch": 1,
+             "frames_per_s": float(np.median(rates))}]
+
+
 def run_benchmarks(repeats: int = 5) -> list[dict[str, Any]]:
     """All benchmarks, as rows of a table."""
     return (compile_times() + physics_step_rates(repeats=repeats) + physics_node_scaling()
-            + memory_per_env() + qp_times() + filter_times() + env_step_rates())
+            + memory_per_env() + qp_times() + filter_times() + env_step_rates()
+            + render_rate())
 
 
 def _cell(value: Any) -> str:

@@ -177,13 +177,18 @@ def _gif(args: argparse.Namespace) -> int:
     every = max(1, int(round(args.every / task.core.dt)))
     frames: list[Any] = [env.render()]
     step = 0
-    while True:
-        obs, _, terminated, truncated, info = env.step(policy.predict(obs)[0])
-        step += 1
-        if step % every == 0 or terminated or truncated:
-            frames.append(env.render())
-        if terminated or truncated:
-            break
+    from tqdm.auto import tqdm
+
+    steps = int(round(task.core.scenarios[0].duration / task.core.dt))
+    with tqdm(total=steps, desc="episode", unit="step", disable=args.quiet) as bar:
+        while True:
+            obs, _, terminated, truncated, info = env.step(policy.predict(obs)[0])
+            step += 1
+            bar.update()
+            if step % every == 0 or terminated or truncated:
+                frames.append(env.render())
+            if terminated or truncated:
+                break
     Path(args.out).parent.mkdir(parents=True, exist_ok=True)
     imageio.mimsave(args.out, frames, duration=0.1, loop=0)
     print(f"{len(frames)} frames, {step} steps, success {info['is_success']}: wrote {args.out}")
@@ -267,6 +272,7 @@ def build_parser() -> argparse.ArgumentParser:
                    help="simulated seconds per frame")
     p.add_argument("--seed", type=int, default=0, help="episode seed")
     p.add_argument("--no-shield", action="store_true", help="nominal controllers alone")
+    p.add_argument("--quiet", action="store_true", help="no progress bar")
     p.set_defaults(func=_gif)
 
     p = command("bench", "benchmark the hot paths")

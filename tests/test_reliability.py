@@ -169,3 +169,18 @@ def test_cli_help_shows_defaults():
     parser = build_parser()
     sub = next(a for a in parser._actions if isinstance(a, argparse._SubParsersAction))
     assert "(default: 7)" in sub.choices["identify"].format_help()
+
+
+def test_rendering_follows_the_episode():
+    """The blitted frames show what moves: consecutive frames differ, a reset redraws."""
+    pytest.importorskip("matplotlib")
+    env = gym.make(ENV_ID, scenario="random", render_mode="rgb_array")
+    env.reset(seed=0)
+    first = env.render()
+    for _ in range(40):
+        env.step(np.full(5, 0.5, np.float32))
+    moved = env.render()
+    assert first.shape == moved.shape == (560, 720, 3) and first.dtype == np.uint8
+    assert np.abs(first.astype(int) - moved).sum() > 0
+    env.reset(seed=1)  # another task: another target and view
+    assert np.abs(env.render().astype(int) - moved).sum() > 0
