@@ -18,6 +18,7 @@ recipe, pooled) and, with ``--runs``, ``learning_curves.png`` from the TensorBoa
 
 from __future__ import annotations
 
+import json
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -64,6 +65,9 @@ class Args:
         "help": "also evaluate each --models / --marl-models path without the shield"})
     progress: bool = field(default=True, metadata={"help": "show a progress bar"})
     jobs: int = field(default=1, metadata={"help": "processes running episodes"})
+    from_results: str = field(default="", metadata={
+        "help": "write the tables and figures of an earlier run's results.json instead of "
+                "running episodes"})
 
 
 def main(argv: list[str] | None = None) -> list[dict]:
@@ -90,9 +94,13 @@ def main(argv: list[str] | None = None) -> list[dict]:
         for path in sorted(SHIPPED.glob("*/model.zip")):
             kind = "marl-model" if "parallel" in path.parent.name else "model"
             specs.append(PolicySpec(kind, True, str(path)))
-    scenarios = evaluation_scenarios(args.num_random, args.scenario_seed, presets=args.presets)
-    rows = evaluate(specs, scenarios, args.episodes, args.seed, args.max_seconds or None,
-                    progress=args.progress, jobs=args.jobs, horizon=args.horizon or None)
+    if args.from_results:
+        rows = json.loads(Path(args.from_results).read_text())
+    else:
+        scenarios = evaluation_scenarios(args.num_random, args.scenario_seed,
+                                         presets=args.presets)
+        rows = evaluate(specs, scenarios, args.episodes, args.seed, args.max_seconds or None,
+                        progress=args.progress, jobs=args.jobs, horizon=args.horizon or None)
     print(to_markdown(rows))
     print()
     summary = summarise(rows)

@@ -374,21 +374,28 @@ SUMMARY_COLUMNS = [("policy", "policy"), ("scenarios", "scenarios"),
 #: The summary's column of success within the horizon (``evaluate(horizon=...)``).
 HORIZON_COLUMNS = [("success_at_horizon", "success ≤ horizon"),
                    ("success_at_horizon_ci", "95 % CI")]
+#: The summary's columns of success on the random tasks alone (when there are presets too).
+RANDOM_COLUMNS = [("success_random", "success, random tasks"),
+                  ("success_random_ci", "95 % CI")]
 
 
 def summary_columns(summary: list[dict[str, Any]]) -> list[tuple[str, str]]:
-    """The summary's columns: with the horizon's when the rows have it."""
-    if any(r.get("success_at_horizon") is not None for r in summary):
-        return SUMMARY_COLUMNS[:4] + HORIZON_COLUMNS + SUMMARY_COLUMNS[4:]
-    return SUMMARY_COLUMNS
+    """The summary's columns: with the random tasks' and the horizon's when rows have them."""
+    extra = [*(RANDOM_COLUMNS if any(r.get("success_random") is not None and
+                                     r["success_random_episodes"] < r["episodes"]
+                                     for r in summary) else []),
+             *(HORIZON_COLUMNS if any(r.get("success_at_horizon") is not None
+                                      for r in summary) else [])]
+    return SUMMARY_COLUMNS[:4] + extra + SUMMARY_COLUMNS[4:]
 
 
 def summarise(rows: list[dict[str, Any]]) -> list[dict[str, Any]]:
     """One row per policy over all its scenarios (every scenario weighs the same).
 
     Rows of the same policy name pool (e.g. one model per training seed). Success comes
-    with its 95 % Wilson interval over the episodes; the mean centre error with the
-    half-width of its 95 % normal interval over the scenarios (None below two).
+    with its 95 % Wilson interval over the episodes, over all scenarios and over the
+    random tasks alone (``success_random``); the mean centre error with the half-width of
+    its 95 % normal interval over the scenarios (None below two).
     """
     out = []
     for policy in dict.fromkeys(r["policy"] for r in rows):
@@ -409,7 +416,15 @@ def summarise(rows: list[dict[str, Any]]) -> list[dict[str, Any]]:
             "error_yaw": float(np.mean([r["error_yaw"] for r in sel])),
             "interventions_per_step": float(np.mean([r["interventions_per_step"] for r in sel])),
             "success_at_horizon": None, "success_at_horizon_ci": None,
+            "success_random": None, "success_random_ci": None, "success_random_episodes": 0,
         }
+        random = [r for r in sel if r["scenario"].startswith("random")]
+        if random:
+            n = sum(r["episodes"] for r in random)
+            won = sum(r["success_rate"] * r["episodes"] for r in random)
+            summary.update(success_random=won / n,
+                           success_random_ci=list(wilson_interval(won, n)),
+                           success_random_episodes=n)
         if all(r.get("success_at_horizon") is not None for r in sel):
             within = sum(r["success_at_horizon"] * r["episodes"] for r in sel)
             summary["success_at_horizon"] = within / episodes

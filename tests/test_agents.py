@@ -84,6 +84,14 @@ def test_evaluate_writes_the_documented_results(trained, tmp_path):
     assert summary["nominal"]["scenarios"] == len(nominal) == 4
     assert summary["nominal"]["collision_rate"] == pytest.approx(
         sum(r["collision_rate"] for r in nominal) / len(nominal))
+    random_rows = [r for r in nominal if r["scenario"].startswith("random")]
+    assert summary["nominal"]["success_random"] == pytest.approx(
+        sum(r["success_rate"] for r in random_rows) / len(random_rows))
+    again = tmp_path / "again"  # the tables again from the rows, without running episodes
+    run("evaluate.py", "--from-results", str(tmp_path / "results.json"), "--out", str(again),
+        "--no-shipped")
+    assert json.loads((again / "summary.json").read_text()) == \
+        json.loads((tmp_path / "summary.json").read_text())
 
 
 def test_residual_training_with_normalised_observations(tmp_path):
