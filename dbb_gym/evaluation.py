@@ -499,14 +499,21 @@ def plot_learning_curves(run_dirs: list[Path], path: Path) -> Path | None:
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    panels = {"rollout/ep_rew_mean": "mean episode reward (symlog)",
+    panels = {"rollout/ep_rew_mean": "mean episode reward",
               "rollout/success_rate": "success rate of the training episodes",
               "safety/violations": "safety violations during training (sum of cost)"}
-    fig, axes = plt.subplots(1, len(panels), figsize=(15, 4))
+    fig, axes = plt.subplots(1, len(panels), figsize=(15, 4.5))
     found = False
+    colours: dict[str, str] = {}  # one colour per recipe, one line style per seed
+    styles = ("-", "--", ":", "-.")
+    lowest = 0.0
     for run in run_dirs:
         parts = Path(run).name.split("__")
-        label = f"{parts[1]} s{parts[2]}" if len(parts) > 2 else Path(run).name
+        recipe = parts[1] if len(parts) > 2 else Path(run).name
+        label = f"{recipe} s{parts[2]}" if len(parts) > 2 else recipe
+        colour = colours.setdefault(recipe, f"C{len(colours) % 10}")
+        style = styles[int(parts[2]) % len(styles)] if len(parts) > 2 and \
+            parts[2].isdigit() else "-"
         for events in sorted(Path(run).glob("tb/*")):
             acc = EventAccumulator(str(events))
             acc.Reload()
@@ -514,16 +521,21 @@ def plot_learning_curves(run_dirs: list[Path], path: Path) -> Path | None:
             for ax, tag in zip(axes, panels, strict=True):
                 if tag in tags:
                     values = acc.Scalars(tag)
-                    ax.plot([v.step for v in values], [v.value for v in values], label=label)
+                    ax.plot([v.step for v in values], [v.value for v in values], label=label,
+                            color=colour, ls=style, lw=1.2)
+                    lowest = min([lowest, *(v.value for v in values)])
                     found = True
     if not found:
         plt.close(fig)
         return None
-    axes[0].set_yscale("symlog", linthresh=10.0)  # unshielded runs reach -1e3 and below
+
     for ax, title in zip(axes, panels.values(), strict=True):
         ax.set_title(title)
         ax.set_xlabel("environment steps")
         ax.legend(fontsize=7)
+    if lowest < -100.0:  # unshielded runs reach -1e3 and below
+        axes[0].set_yscale("symlog", linthresh=10.0)
+        axes[0].set_title("mean episode reward (symlog)")
     fig.tight_layout()
     fig.savefig(path, dpi=100)
     plt.close(fig)
