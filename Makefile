@@ -28,6 +28,10 @@ learned:
 	$(PY) agents/evaluate.py --out docs/evaluation/learned --no-shipped --no-unshielded \
 	  --jobs 2 --horizon 60 --models runs/learned/*v0__*/model.zip \
 	  --marl-models runs/learned/*parallel__*/model.zip --runs runs/learned/*
+	$(PY) agents/evaluate.py --out docs/evaluation/validation --scenario-seed 2026 --no-presets \
+	  --no-shipped --no-unshielded --no-pool-seeds --jobs 2 \
+	  --models runs/learned/*v0__residual*/model.zip \
+	  --marl-models runs/learned/*parallel__residual*/model.zip
 
 identify:
 	$(VENV)/bin/dbb-gym identify --configuration 1 --samples 7 --json out/identify.json
