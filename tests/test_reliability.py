@@ -184,3 +184,46 @@ def test_rendering_follows_the_episode():
     assert np.abs(first.astype(int) - moved).sum() > 0
     env.reset(seed=1)  # another task: another target and view
     assert np.abs(env.render().astype(int) - moved).sum() > 0
+
+
+def test_next_step_autoreset_gives_the_same_episodes():
+    """NEXT_STEP (Gymnasium's default) replays SAME_STEP's episodes, shifted by the reset
+    steps, and Gymnasium's NEXT_STEP-only wrappers take it."""
+    from gymnasium.vector import AutoresetMode
+    from gymnasium.wrappers.vector import NormalizeObservation
+
+    from dbb_gym.envs.vector_env import DeformableTransportVectorEnv
+
+    kwargs = {"scenario": "random", "max_episode_steps": 7}
+    same = CBFSafetyVectorFilter(DeformableTransportVectorEnv(2, **kwargs))
+    nxt = CBFSafetyVectorFilter(DeformableTransportVectorEnv(
+        2, autoreset_mode="NextStep", **kwargs))
+    assert nxt.metadata["autoreset_mode"] == AutoresetMode.NEXT_STEP
+    o_same, _ = same.reset(seed=3)
+    o_next, _ = nxt.reset(seed=3)
+    rng = np.random.default_rng(0)
+    episodes_same, episodes_next = [[o_same]], [[o_next]]
+    resetting = np.zeros(2, bool)
+    for _ in range(20):
+        a = rng.uniform(-1, 1, (2, 5)).astype(np.float32)
+        o_same, r_same, t_same, u_same, i_same = same.step(a)
+        done = t_same | u_same
+        episodes_same[-1].append(i_same["final_obs"] if done.any() else o_same)
+        if done.any():
+            episodes_same.append([o_same])
+        while True:  # the NEXT_STEP env: one step, plus a reset step after an ending one
+            o_next, r_next, t_next, u_next, _ = nxt.step(a if not resetting.any() else a * 0)
+            if resetting.any():
+                assert (r_next[resetting] == 0).all() and not t_next[resetting].any()
+                episodes_next.append([o_next])
+                resetting[:] = False
+                continue
+            break
+        episodes_next[-1].append(o_next)
+        resetting = t_next | u_next
+        np.testing.assert_array_equal(r_same, r_next)
+    for a_ep, b_ep in zip(episodes_same, episodes_next):
+        np.testing.assert_array_equal(np.stack(a_ep), np.stack(b_ep))
+    NormalizeObservation(DeformableTransportVectorEnv(2, autoreset_mode="NextStep"))
+    with pytest.raises(ValueError, match="autoreset_mode"):
+        DeformableTransportVectorEnv(2, autoreset_mode="sometimes")

@@ -111,7 +111,9 @@ class CBFSafetyVectorFilter(VectorWrapper):
         with self.shield.armed():
             obs, reward, terminated, truncated, infos = self.env.step(actions)
         infos["cbf"] = self.shield.record()
-        self.shield.reset(np.flatnonzero(terminated | truncated))  # those were autoreset
+        # the sub-environments whose episodes start in this step: their warm starts go
+        restarted = getattr(self.env.unwrapped, "autoreset_mask", terminated | truncated)
+        self.shield.reset(np.flatnonzero(restarted))
         return obs, reward, terminated, truncated, infos
 
 

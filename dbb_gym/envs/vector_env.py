@@ -6,9 +6,12 @@ vectorization_mode="vector_entry_point", ...)`` builds
 array pass), with the same arguments, spaces and per-environment behaviour as B copies of
 :class:`~dbb_gym.envs.transport_env.DeformableTransportEnv`. Sub-environment i is seeded
 with ``seed + i`` as in Gymnasium's ``SyncVectorEnv``, so both give the same
-trajectories. Autoreset: ``AutoresetMode.SAME_STEP`` (an ending sub-environment is reset
-within the step; its last observation and info are in ``infos["final_obs"]`` and
-``infos["final_info"]``).
+trajectories. Autoreset (``autoreset_mode``, declared in ``metadata``):
+``AutoresetMode.SAME_STEP`` (the default; an ending sub-environment is reset within the
+step, its last observation and info in ``infos["final_obs"]`` and ``infos["final_info"]``)
+or ``AutoresetMode.NEXT_STEP`` (Gymnasium's default: the step after an ending one resets
+it, ignores its action and returns its first observation with reward 0; the episodes are
+the same as with ``SAME_STEP``).
 
 :class:`~dbb_gym.envs.sb3.SB3VecEnv` (in its own module, which needs the ``train`` extra)
 exposes it as a stable-baselines3 ``VecEnv``.
@@ -36,6 +39,8 @@ class DeformableTransportVectorEnv(VectorEnv):
         num_envs: B.
         render_mode: ``"rgb_array"`` renders sub-environment 0.
         observation_mode: ``"flat"`` only.
+        autoreset_mode: ``AutoresetMode.SAME_STEP`` or ``NEXT_STEP`` (or their values,
+            ``"SameStep"``, ``"NextStep"``).
         **task_args: the task arguments (:class:`~dbb_gym.engine.config.TaskConfig`), as
             for :class:`~dbb_gym.envs.transport_env.DeformableTransportEnv`;
             ``max_episode_steps`` truncates episodes before the scenario's duration (a
@@ -45,9 +50,21 @@ class DeformableTransportVectorEnv(VectorEnv):
     metadata = {"render_modes": ["rgb_array"], "autoreset_mode": AutoresetMode.SAME_STEP}
 
     def __init__(self, num_envs: int = 1, render_mode: str | None = None,
-                 observation_mode: str = "flat", **task_args: Any) -> None:
+                 observation_mode: str = "flat",
+                 autoreset_mode: AutoresetMode | str = AutoresetMode.SAME_STEP,
+                 **task_args: Any) -> None:
         if observation_mode != "flat":
             raise ValueError("the vector env supports observation_mode='flat' only")
+        modes = (AutoresetMode.SAME_STEP, AutoresetMode.NEXT_STEP)
+        try:
+            mode = AutoresetMode(autoreset_mode)
+        except ValueError:
+            mode = None
+        if mode not in modes:
+            raise ValueError(f"autoreset_mode must be one of {[m.value for m in modes]}, got "
+                             f"{autoreset_mode!r}")
+        self.autoreset_mode = mode
+        self.metadata = {**type(self).metadata, "autoreset_mode": mode}
         if render_mode is not None and render_mode not in self.metadata["render_modes"]:
             raise ValueError(f"render_mode must be one of {self.metadata['render_modes']} or "
                              f"None, got {render_mode!r}")
@@ -60,6 +77,9 @@ class DeformableTransportVectorEnv(VectorEnv):
         self.observation_space = batch_space(self.single_observation_space, num_envs)
         self._rngs = [np.random.default_rng() for _ in range(num_envs)]
         self._renderer: Any = None
+        self._pending = np.zeros(num_envs, bool)  # NEXT_STEP: reset at the next step
+        #: Sub-environments reset within the last step (their episodes start there).
+        self.autoreset_mask = np.zeros(num_envs, bool)
 
     def reset(self, *, seed: int | list[int] | None = None,
               options: dict[str, Any] | None = None) -> tuple[Any, dict[str, Any]]:
@@ -73,22 +93,64 @@ class DeformableTransportVectorEnv(VectorEnv):
         if options and "reset_mask" in options:
             mask = np.asarray(options["reset_mask"], bool)
         self.task.reset(mask, self._rngs)
+        self._pending &= ~mask
+        self.autoreset_mask = np.zeros(self.num_envs, bool)
         return self.task.observation(), with_masks(self.task.infos(after_step=False), mask)
 
     def step(self, actions: Any) -> tuple[Any, Any, Any, Any, dict[str, Any]]:
         """Step every sub-environment; ending ones are reset in the same step."""
         checked = self.task.check_actions(actions)
+        pending = self._pending
+        if pending.any():
+            return self._step_resetting(checked, np.asarray(actions).dtype, pending)
         reward, terminated, truncated = self.task.step(checked, np.asarray(actions).dtype)
         everyone = np.ones(self.num_envs, bool)
         infos = with_masks(self.task.infos(), everyone)
         done = terminated | truncated
         obs = self.task.observation()
-        if done.any():
+        self.autoreset_mask = np.zeros(self.num_envs, bool)
+        if self.autoreset_mode == AutoresetMode.NEXT_STEP:
+            self._pending = done
+        elif done.any():
+            self.autoreset_mask = done
             infos["final_obs"], infos["_final_obs"] = obs.copy(), done.copy()
             infos["final_info"], infos["_final_info"] = with_masks(infos, done), done.copy()
             self.task.reset(done, self._rngs)
             obs = self.task.observation()
         return obs, reward.astype(np.float64), terminated, truncated, infos
+
+    def _step_resetting(self, checked: Any, dtype: Any, pending: Any
+                        ) -> tuple[Any, Any, Any, Any, dict[str, Any]]:
+        """A NEXT_STEP step in which the ``pending`` sub-environments start new episodes.
+
+        The batch steps as one: the pending ones are reset first (so that what they step
+        from is finite), step with a zero action, and are reset again from the same
+        generator states, so that their episodes start exactly as with SAME_STEP.
+        """
+        import copy
+
+        chosen = np.flatnonzero(pending)
+        saved = {i: copy.deepcopy(self._rngs[i]) for i in chosen}
+        self.task.reset(pending, self._rngs)
+        checked = checked.copy()
+        checked[pending] = 0.0
+        reward, terminated, truncated = self.task.step(checked, dtype)
+        for i in chosen:
+            self._rngs[i] = saved[i]
+        self.task.reset(pending, self._rngs)
+        reward, terminated, truncated = reward.copy(), terminated.copy(), truncated.copy()
+        reward[pending], terminated[pending], truncated[pending] = 0.0, False, False
+        infos = self.task.infos()
+        fresh = self.task.infos(after_step=False)
+        for key, value in infos.items():  # the reset ones report their first state
+            if isinstance(value, np.ndarray) and value.shape[:1] == (self.num_envs,):
+                value = value.copy()
+                value[pending] = fresh[key][pending] if key in fresh else 0
+                infos[key] = value
+        infos = with_masks(infos, np.ones(self.num_envs, bool))
+        self._pending = (terminated | truncated) & ~pending
+        self.autoreset_mask = pending.copy()
+        return self.task.observation(), reward.astype(np.float64), terminated, truncated, infos
 
     def render(self) -> Any:
         if self.render_mode != "rgb_array":
