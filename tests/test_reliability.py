@@ -222,8 +222,33 @@ def test_next_step_autoreset_gives_the_same_episodes():
         episodes_next[-1].append(o_next)
         resetting = t_next | u_next
         np.testing.assert_array_equal(r_same, r_next)
-    for a_ep, b_ep in zip(episodes_same, episodes_next):
+    for a_ep, b_ep in zip(episodes_same, episodes_next, strict=True):
         np.testing.assert_array_equal(np.stack(a_ep), np.stack(b_ep))
     NormalizeObservation(DeformableTransportVectorEnv(2, autoreset_mode="NextStep"))
     with pytest.raises(ValueError, match="autoreset_mode"):
         DeformableTransportVectorEnv(2, autoreset_mode="sometimes")
+
+
+@pytest.mark.parametrize("shield", [False, True])
+def test_flat_info_has_the_same_numeric_keys_at_reset_and_step(shield):
+    from gymnasium.utils.env_checker import check_env
+
+    from dbb_gym import marl
+    from dbb_gym.envs.flat_info import FlatInfo, ParallelFlatInfo
+
+    env = gym.make(ENV_ID, scenario="random")
+    env = FlatInfo(CBFSafetyFilter(env) if shield else env)
+    _, info0 = env.reset(seed=0)
+    *_, info1 = env.step(env.action_space.sample())
+    assert set(info0) == set(info1) and ("cbf/status" in info1) == shield
+    for info in (info0, info1):
+        for key, value in info.items():
+            assert np.issubdtype(np.asarray(value).dtype, np.number) or \
+                np.asarray(value).dtype == bool, key
+    check_env(env, skip_render_check=True)
+    penv = ParallelFlatInfo(marl.parallel_env(scenario="static", shield=shield))
+    _, infos0 = penv.reset(seed=0)
+    *_, infos1 = penv.step({a: np.zeros(2, np.float32) for a in penv.agents})
+    agent = penv.possible_agents[0]
+    assert set(infos0[agent]) == set(infos1[agent])
+    assert np.asarray(infos1[agent]["applied_action"]).shape == (2,)
