@@ -120,7 +120,8 @@ class Scenario:
                 raise ValueError(f"grasp must be one of {GRASP_LAYOUTS} or node indices, "
                                  f"got {self.grasp!r}")
         else:
-            object.__setattr__(self, "grasp", tuple(int(n) for n in self.grasp))
+            object.__setattr__(self, "grasp", tuple(
+                check.integer_at_least(f"grasp[{i}]", n, 0) for i, n in enumerate(self.grasp)))
         self.grasp_layout().validate(self.sheet)
         object.__setattr__(self, "start_position", tuple(
             check.finite_array("start_position", self.start_position, (2,)).tolist()))

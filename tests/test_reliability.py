@@ -252,3 +252,9 @@ def test_flat_info_has_the_same_numeric_keys_at_reset_and_step(shield):
     agent = penv.possible_agents[0]
     assert set(infos0[agent]) == set(infos1[agent])
     assert np.asarray(infos1[agent]["applied_action"]).shape == (2,)
+
+
+@pytest.mark.parametrize("grasp", [[0, 6, 70, 76.5], [0, 6, 70, True], [0, 6, 70, -1]])
+def test_grasp_indices_must_be_integers(grasp):
+    with pytest.raises(ValueError, match=r"grasp\[3\]"):
+        gym.make(ENV_ID, scenario={"base": "static", "grasp": grasp})
