@@ -258,3 +258,42 @@ def test_flat_info_has_the_same_numeric_keys_at_reset_and_step(shield):
 def test_grasp_indices_must_be_integers(grasp):
     with pytest.raises(ValueError, match=r"grasp\[3\]"):
         gym.make(ENV_ID, scenario={"base": "static", "grasp": grasp})
+
+
+@pytest.mark.slow
+def test_soak_of_random_sheets_raises_nothing_and_stays_finite_and_safe():
+    """≥ 200 shielded episodes (random material and grasp, both action modes, random and
+    obstacle-seeking actions): no exception, no non-finite observation or reward, no
+    collision, and the process's memory flat after the first episodes."""
+    import resource
+
+    from dbb_gym.engine.generator import RandomScenarioGenerator
+    from dbb_gym.envs.vector_env import DeformableTransportVectorEnv
+    from dbb_gym.policies import ObstacleSeekingPolicy
+
+    def rss_mb():
+        with open("/proc/self/statm") as f:
+            return int(f.read().split()[1]) * resource.getpagesize() / 2**20
+
+    episodes, collisions, fallbacks, rss = 0, 0, 0, []
+    for mode, policy in (("dbb", "random"), ("grippers", "seeking")):
+        venv = CBFSafetyVectorFilter(DeformableTransportVectorEnv(
+            16, action_mode=mode, max_episode_steps=200, scenario=RandomScenarioGenerator(
+                difficulty=0.8, random_material=True, random_grasp=True)))
+        obs, _ = venv.reset(seed=7)
+        rng = np.random.default_rng(7)
+        seeker = ObstacleSeekingPolicy(venv, seed=7)
+        for step in range(1400):
+            action = seeker.predict(obs)[0] if policy == "seeking" else \
+                rng.uniform(-1, 1, venv.action_space.shape).astype(np.float32)
+            obs, reward, terminated, truncated, infos = venv.step(action)
+            assert np.isfinite(obs).all() and np.isfinite(reward).all()
+            collisions += int(np.sum(infos["cost"] > 0))
+            fallbacks += int(np.sum(infos["cbf"]["status"] == "fallback"))
+            episodes += int(np.sum(terminated | truncated))
+            if step % 200 == 199:
+                rss.append(rss_mb())
+    print(f"soak: {episodes} episodes, {collisions} violation steps, {fallbacks} fallbacks, "
+          f"RSS {rss[0]:.0f} -> {rss[-1]:.0f} MB")
+    assert episodes >= 200 and collisions == 0
+    assert rss[-1] - rss[1] < 150.0  # flat once the first sheets are cached
