@@ -297,3 +297,14 @@ def test_soak_of_random_sheets_raises_nothing_and_stays_finite_and_safe():
           f"RSS {rss[0]:.0f} -> {rss[-1]:.0f} MB")
     assert episodes >= 200 and collisions == 0
     assert rss[-1] - rss[1] < 150.0  # flat once the first sheets are cached
+
+
+def test_a_target_the_shield_excludes_is_refused_by_the_shield():
+    from dbb_gym import marl
+
+    squeezed = {"base": "static", "target": {"position": [5.0, 5.0], "dims": [1.2, 3.0, 1.0]}}
+    env = gym.make(ENV_ID, scenario=squeezed)  # fine unshielded
+    with pytest.raises(ValueError, match="d_x in"):
+        CBFSafetyFilter(env)
+    with pytest.raises(ValueError, match="max_cycles"):
+        marl.parallel_env(max_cycles=-1)

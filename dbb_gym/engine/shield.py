@@ -135,6 +135,25 @@ class Shield:
             self.overrides["backend"] = backend
         self._filter = self._build()
         self.last_results: list[FilterResult] | None = None
+        if task.generator is None:
+            self._refuse_unreachable_target()
+
+    def _refuse_unreachable_target(self) -> None:
+        """Refuse a fixed scenario whose target d_x, d_y the shield's limits exclude.
+
+        It could not succeed under the shield (the limits include the deformation
+        envelope).
+        """
+        limits = self._filter.config.limits
+        dims = np.asarray(self.task.template.target.dims)[:2]
+        low, high = np.asarray(limits.dims_min)[:2], np.asarray(limits.dims_max)[:2]
+        if np.any(dims < low) or np.any(dims > high):
+            raise ValueError(
+                f"scenario target.dims {dims.tolist()} (x, y) lie outside what the shield "
+                f"allows, d_x in [{low[0]:.3g}, {high[0]:.3g}] m and d_y in "
+                f"[{low[1]:.3g}, {high[1]:.3g}] m (the filter's limits within "
+                f"DEFORMATION_ENVELOPE {DEFORMATION_ENVELOPE} of the rest sheet): the task "
+                "could not succeed shielded")
 
     def _build(self) -> CBFQPFilter:
         return CBFQPFilter(self.task.model, filter_config(self.task, **self.overrides))

@@ -75,6 +75,8 @@ class DeformableTransportParallelEnv(RenderingMixin, ParallelEnv):
             raise ValueError("the PettingZoo env's agents act in 'grippers' mode, got "
                              f"action_mode={task_args['action_mode']!r}")
         task_args["action_mode"] = "grippers"
+        if max_cycles is not None:  # checked here, to name the argument as the user gave it
+            _validation.integer_at_least("max_cycles", max_cycles, 1)
         self.task = TaskBatch(TaskConfig.of(scenario=scenario, max_episode_steps=max_cycles,
                                             **task_args))
         self.agent_id = _validation.boolean("agent_id", agent_id)
