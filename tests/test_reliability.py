@@ -308,3 +308,24 @@ def test_a_target_the_shield_excludes_is_refused_by_the_shield():
         CBFSafetyFilter(env)
     with pytest.raises(ValueError, match="max_cycles"):
         marl.parallel_env(max_cycles=-1)
+
+
+_OBSTACLE = {"position": [0.0, 0.0, 1.0], "radius": 0.3, "safety_distance": 0.6}
+
+
+@pytest.mark.parametrize("kwargs", [
+    {"hold_time": -1}, {"reward_weights": {"progress": float("nan")}},
+    {"success_tolerance": (-1, 1, 1)}, {"success_tolerance": (float("nan"), 1, 1)},
+    {"success_tolerance": (1, 1)}, {"num_obstacles": -1}, {"terminate_on_collision": "no"},
+    {"action_scale": 0}, {"action_scale": float("nan")}, {"action_scale": float("inf")},
+    {"control_dt": float("nan")}, {"control_dt": "0.05"}, {"num_obstacles": 2.5},
+    {"num_obstacles": True}, {"hold_time": "1"}, {"formation_gain": float("inf")},
+    {"time_feature": 3}, {"action_mode": "gripper"}, {"scenario": "statik"},
+    {"scenario": {"base": "static", "duration": "300"}},
+    {"scenario": {"base": "static", "obstacles": [{**_OBSTACLE, "radius": "10"}]}},
+    {"scenario": {"base": "static", "obstacles": [{**_OBSTACLE, "radius": True}]}},
+    {"scenario": {"base": "static", "unknown_field": 1}}, {"observe_correction": 1},
+])
+def test_bad_environment_arguments_are_refused_at_construction(kwargs):
+    with pytest.raises((ValueError, TypeError)):
+        gym.make(ENV_ID, **kwargs)
