@@ -8,10 +8,11 @@ with ``fade = r > 0`` it fades with the centre error ``|e_c|``: 0 within r of th
 rising linearly to 1 at 2 r. The nominal PD then acts alone on the last approach, so a
 learned correction cannot shift its equilibrium (a PD's steady-state error is the
 residual over its gain: a bias of 0.01 against k_1t = 0.1 already misses the centre
-tolerance). A zero action is the nominal
-controller, so a learner starts from it and its exploration noise is ``scale`` times
-smaller. The spaces are unchanged; a shield anywhere in the stack filters what reaches the
-task (``dbb_gym.engine.shield``).
+tolerance). A zero action is the nominal controller, so a learner starts from it and its
+exploration noise is ``scale`` times smaller. The spaces are unchanged; a shield anywhere
+in the stack filters what reaches the task (``dbb_gym.engine.shield``).
+``dbb_gym.envs.sb3.ResidualVecEnv`` is the SB3 VecEnv form (also over the shared-parameter
+env, correcting the decentralised controller), :class:`ResidualPolicy` the policy form.
 """
 
 from __future__ import annotations
