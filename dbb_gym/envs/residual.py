@@ -13,6 +13,9 @@ exploration noise is ``scale`` times smaller. The spaces are unchanged; a shield
 in the stack filters what reaches the task (``dbb_gym.engine.shield``).
 ``dbb_gym.envs.sb3.ResidualVecEnv`` is the SB3 VecEnv form (also over the shared-parameter
 env, correcting the decentralised controller), :class:`ResidualPolicy` the policy form.
+Each maps ``info["applied_action"]`` into the agent's space, ``clip((a_applied -
+a_nominal) / (scale w), -1, 1)``: the agent's action the applied (safe) one corresponds
+to, what ``--train-on-applied`` learns from.
 """
 
 from __future__ import annotations
