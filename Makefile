@@ -15,16 +15,19 @@ main: setup
 	$(PY) agents/evaluate.py --out results --jobs 2
 
 # The README's learning runs (3 seeds x centralised residual, decentralised residual, plain
-# PPO, and two ablations; about 1.5 h on 2 cores) and their held-out evaluation.
+# PPO and two ablations: 15 runs, about 1.5 h on one core each) and their held-out
+# evaluation and validation.
 LEARN := --total-timesteps 1000000 --out runs/learned --no-progress
 learned:
 	for s in 0 1 2; do \
 	  $(PY) agents/train.py --recipe residual $(LEARN) --seed $$s --exp-name residual; \
 	  $(PY) agents/train_marl.py --recipe residual $(LEARN) --seed $$s --exp-name residual; \
 	  $(PY) agents/train.py --shield $(LEARN) --seed $$s --exp-name plain; \
+	  $(PY) agents/train.py --recipe residual --observe-correction $(LEARN) --seed $$s \
+	    --exp-name observe; \
+	  $(PY) agents/train.py --recipe residual --train-on-applied $(LEARN) --seed $$s \
+	    --exp-name applied; \
 	done
-	$(PY) agents/train.py --recipe residual --observe-correction $(LEARN) --seed 0 --exp-name observe
-	$(PY) agents/train.py --recipe residual --train-on-applied $(LEARN) --seed 0 --exp-name applied
 	$(PY) agents/evaluate.py --out docs/evaluation/learned --no-shipped --no-unshielded \
 	  --jobs 2 --horizon 60 --models runs/learned/*v0__*/model.zip \
 	  --marl-models runs/learned/*parallel__*/model.zip --runs runs/learned/*
