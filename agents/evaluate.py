@@ -34,7 +34,7 @@ from dbb_gym.evaluation import (
     to_markdown,
     write_results,
 )
-from dbb_gym.training import parse_args
+from dbb_gym.training import parse_args, run_parts
 
 SHIPPED = Path(__file__).parent / "models"
 
@@ -82,8 +82,8 @@ def main(argv: list[str] | None = None) -> list[dict]:
     def spec(kind: str, shield: bool, path: str) -> PolicySpec:
         if args.pool_seeds:
             return PolicySpec(kind, shield, path)
-        run = Path(path).parent.name.split("__")  # {env}__{exp}__{seed}__{time}
-        seed = f"s{run[2]}" if len(run) > 2 else Path(path).parent.name
+        run = run_parts(Path(path).parent.name)
+        seed = f"s{run[1]}" if run else Path(path).parent.name
         return PolicySpec(kind, shield, path, label=f"{PolicySpec(kind, False, path).name} {seed}")
 
     for path in models:

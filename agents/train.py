@@ -83,12 +83,9 @@ def main(argv: list[str] | None = None) -> dict:
     from stable_baselines3.common.callbacks import CallbackList, CheckpointCallback
 
     algo = {"ppo": PPO, "sac": SAC}[args.algo]
-    extra: dict = {"n_steps": args.rollout_steps(args.num_envs),
-                   "ent_coef": args.ent_coef,
-                   "policy_kwargs": {"log_std_init": args.log_std_init}} \
-        if args.algo == "ppo" else {"learning_starts": 1000}
+    extra = args.ppo_kwargs(args.num_envs) if args.algo == "ppo" else {
+        "learning_starts": 1000, "gamma": args.gamma, "batch_size": args.batch_size}
     model = algo("MlpPolicy", env, learning_rate=args.learning_rate, seed=args.seed,
-                 gamma=args.gamma, batch_size=args.batch_size,
                  tensorboard_log=str(run_dir / "tb"), verbose=0, **extra)
     costs = cost_callback()
     checkpoints = CheckpointCallback(max(args.checkpoint_every // args.num_envs, 1),

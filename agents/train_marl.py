@@ -74,10 +74,8 @@ def main(argv: list[str] | None = None) -> dict:
     from stable_baselines3.common.callbacks import CallbackList, CheckpointCallback
 
     model = PPO("MlpPolicy", env, learning_rate=args.learning_rate, seed=args.seed,
-                n_steps=args.rollout_steps(env.num_envs),
-                batch_size=args.batch_size, gamma=args.gamma, ent_coef=args.ent_coef,
-                policy_kwargs={"log_std_init": args.log_std_init},
-                tensorboard_log=str(run_dir / "tb"), verbose=0)
+                tensorboard_log=str(run_dir / "tb"), verbose=0,
+                **args.ppo_kwargs(env.num_envs))
     costs = cost_callback(slots_per_task=env.num_envs // args.num_tasks)
     checkpoints = CheckpointCallback(max(args.checkpoint_every // env.num_envs, 1),
                                      str(run_dir / "checkpoints"), name_prefix="model")

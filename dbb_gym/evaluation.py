@@ -31,6 +31,7 @@ from dbb_gym.envs.residual import ResidualAction, ResidualPolicy
 from dbb_gym.policies import DecentralisedNominalPolicy, NominalPolicy, RandomPolicy
 from dbb_gym.safety import CBFSafetyFilter
 from dbb_gym.scenarios import PRESET_NAMES, Scenario, preset
+from dbb_gym.training import run_parts
 
 
 @dataclass(frozen=True)
@@ -132,9 +133,7 @@ def _episode_single(spec: PolicySpec, scenario: Scenario, seed: int,
     elif spec.kind == "model":
         policy = _load_model(spec)
         if args.get("residual", "none") != "none":
-            env = ResidualAction(env, gains=args["residual"],
-                                 scale=float(args.get("residual_scale", 0.3)),
-                                 fade=float(args.get("residual_fade", 0.0)))
+            env = ResidualAction(env, gains=args["residual"], **_residual_options(args))
     else:
         raise ValueError(f"policy kind {spec.kind!r} does not run on the Gymnasium env")
     obs, info = env.reset(seed=seed)
@@ -164,9 +163,7 @@ def _episode_parallel(spec: PolicySpec, scenario: Scenario, seed: int,
         policy: Any = _load_model(spec)
         if args.get("residual", "none") != "none":
             nominal = DecentralisedNominalPolicy(penv, gains=args["residual"])
-            policy = ResidualPolicy(policy, nominal,
-                                    scale=float(args.get("residual_scale", 0.3)),
-                                    fade=float(args.get("residual_fade", 0.0)))
+            policy = ResidualPolicy(policy, nominal, **_residual_options(args))
     else:
         policy = DecentralisedNominalPolicy(penv)
     obs, infos = penv.reset(seed=seed)
@@ -183,6 +180,12 @@ def _observation_options(args: dict[str, Any]) -> dict[str, Any]:
     """The observation a model was trained on (runs before these options: ``"scenario"``)."""
     return {"time_feature": args.get("time_feature", "scenario"),
             "observe_correction": bool(args.get("observe_correction", False))}
+
+
+def _residual_options(args: dict[str, Any]) -> dict[str, float]:
+    """The residual wrapper's ``scale`` and ``fade`` a model was trained with."""
+    return {"scale": float(args.get("residual_scale", 0.3)),
+            "fade": float(args.get("residual_fade", 0.0))}
 
 
 def _load_model(spec: PolicySpec) -> Any:
@@ -402,12 +405,11 @@ def summarise(rows: list[dict[str, Any]]) -> list[dict[str, Any]]:
         sel = [r for r in rows if r["policy"] == policy]
         clear = [r["worst_clearance"] for r in sel if r["worst_clearance"] is not None]
         episodes = sum(r["episodes"] for r in sel)
-        successes = sum(r["success_rate"] * r["episodes"] for r in sel)
         centre = np.array([r["error_center"] for r in sel])
         summary: dict[str, Any] = {
             "policy": policy, "scenarios": len(sel), "episodes": episodes,
             "success_rate": float(np.mean([r["success_rate"] for r in sel])),
-            "success_ci": list(wilson_interval(successes, episodes)),
+            "success_ci": _pooled(sel, "success_rate")[1],
             "collision_rate": float(np.mean([r["collision_rate"] for r in sel])),
             "worst_clearance": float(min(clear)) if clear else None,
             "error_center": float(centre.mean()),
@@ -420,17 +422,21 @@ def summarise(rows: list[dict[str, Any]]) -> list[dict[str, Any]]:
         }
         random = [r for r in sel if r["scenario"].startswith("random")]
         if random:
-            n = sum(r["episodes"] for r in random)
-            won = sum(r["success_rate"] * r["episodes"] for r in random)
-            summary.update(success_random=won / n,
-                           success_random_ci=list(wilson_interval(won, n)),
-                           success_random_episodes=n)
+            rate, ci = _pooled(random, "success_rate")
+            summary.update(success_random=rate, success_random_ci=ci,
+                           success_random_episodes=sum(r["episodes"] for r in random))
         if all(r.get("success_at_horizon") is not None for r in sel):
-            within = sum(r["success_at_horizon"] * r["episodes"] for r in sel)
-            summary["success_at_horizon"] = within / episodes
-            summary["success_at_horizon_ci"] = list(wilson_interval(within, episodes))
+            rate, ci = _pooled(sel, "success_at_horizon")
+            summary.update(success_at_horizon=rate, success_at_horizon_ci=ci)
         out.append(summary)
     return out
+
+
+def _pooled(rows: list[dict[str, Any]], key: str) -> tuple[float, list[float]]:
+    """A success rate pooled over the rows' episodes, with its 95 % Wilson interval."""
+    episodes = sum(r["episodes"] for r in rows)
+    successes = sum(r[key] * r["episodes"] for r in rows)
+    return successes / episodes, list(wilson_interval(successes, episodes))
 
 
 def write_results(rows: list[dict[str, Any]], out: Path) -> list[Path]:
@@ -508,12 +514,11 @@ def plot_learning_curves(run_dirs: list[Path], path: Path) -> Path | None:
     styles = ("-", "--", ":", "-.")
     lowest = 0.0
     for run in run_dirs:
-        parts = Path(run).name.split("__")
-        recipe = parts[1] if len(parts) > 2 else Path(run).name
-        label = f"{recipe} s{parts[2]}" if len(parts) > 2 else recipe
+        parts = run_parts(Path(run).name)
+        recipe, seed = parts if parts else (Path(run).name, "")
+        label = f"{recipe} s{seed}" if parts else recipe
         colour = colours.setdefault(recipe, f"C{len(colours) % 10}")
-        style = styles[int(parts[2]) % len(styles)] if len(parts) > 2 and \
-            parts[2].isdigit() else "-"
+        style = styles[int(seed) % len(styles)] if seed.isdigit() else "-"
         for events in sorted(Path(run).glob("tb/*")):
             acc = EventAccumulator(str(events))
             acc.Reload()

@@ -115,6 +115,12 @@ class LearnerOptions:
         """PPO's ``n_steps`` for a VecEnv of ``slots`` environments."""
         return self.n_steps or max(64, 2048 // slots)
 
+    def ppo_kwargs(self, slots: int) -> dict[str, Any]:
+        """These options as ``stable_baselines3.PPO`` arguments, for ``slots`` environments."""
+        return {"n_steps": self.rollout_steps(slots), "batch_size": self.batch_size,
+                "gamma": self.gamma, "ent_coef": self.ent_coef,
+                "policy_kwargs": {"log_std_init": self.log_std_init}}
+
     def normalised(self, env: Any) -> Any:
         """``env`` under VecNormalize when asked for, else itself."""
         if not self.vec_normalize:
@@ -184,6 +190,12 @@ def command_line(script: str, argv: list[str] | None) -> str:
 def run_name(env: str, exp: str, seed: int) -> str:
     """CleanRL's run naming: ``{env}__{exp}__{seed}__{unix time}``."""
     return f"{env}__{exp}__{seed}__{int(time.time())}"
+
+
+def run_parts(name: str) -> tuple[str, str] | None:
+    """``(exp, seed)`` of a :func:`run_name`, or None for a name not made by it."""
+    parts = name.split("__")
+    return (parts[1], parts[2]) if len(parts) == 4 else None
 
 
 def cost_callback(slots_per_task: int = 1) -> Any:
