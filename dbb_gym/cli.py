@@ -5,6 +5,7 @@ Subcommands:
 ``identify``       identify the DBB model of one Section V-A configuration (JSON + summary)
 ``observability``  reproduce Figures 2 and 3 of Section V-A (PNG + data)
 ``reproduce``      the paper's method on a Section V scenario (metrics.json + figures)
+``deadlocks``      the deadlock resolution on held-out random tasks (table)
 ``yaw-study``      compare the bounding-box yaw estimators on the simulated sheet
 ``gif``            a GIF of one episode of the paper's method through ``gym.make``
 ``bench``          speed of the hot paths (medians)
@@ -19,6 +20,7 @@ from pathlib import Path
 from typing import Any
 
 from dbb_gym._extras import require
+from dbb_gym.engine.config import FORMATION_GAIN
 
 # ---------------------------------------------------------------- argument types
 # Each raises argparse.ArgumentTypeError, which argparse turns into a usage error (exit 2).
@@ -43,6 +45,16 @@ def _positive_float(text: str) -> float:
         raise argparse.ArgumentTypeError(f"expected a number, got {text!r}") from None
     if not value > 0.0 or value == float("inf"):
         raise argparse.ArgumentTypeError(f"must be a finite number > 0, got {text}")
+    return value
+
+
+def _non_negative_float(text: str) -> float:
+    try:
+        value = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected a number, got {text!r}") from None
+    if not value >= 0.0 or value == float("inf"):
+        raise argparse.ArgumentTypeError(f"must be a finite number >= 0, got {text}")
     return value
 
 
@@ -108,6 +120,17 @@ def _identify(args: argparse.Namespace) -> int:
     return 0
 
 
+def _deadlocks(args: argparse.Namespace) -> int:
+    from dbb_gym.analysis.deadlocks import deadlock_study, to_markdown, write_study
+
+    study = deadlock_study(args.num_random, args.scenario_seed, args.jobs,
+                           progress=not args.quiet)
+    print(to_markdown(study))
+    for path in write_study(study, Path(args.out)):
+        print(f"wrote {path}")
+    return 0
+
+
 def _observability(args: argparse.Namespace) -> int:
     from dbb_gym.analysis.observability import (
         StudySettings,
@@ -131,8 +154,11 @@ def _observability(args: argparse.Namespace) -> int:
 def _reproduce(args: argparse.Namespace) -> int:
     from dbb_gym.analysis.reproduce import reproduce
 
+    if args.resolve_deadlocks and args.no_shield:
+        raise ValueError("--resolve-deadlocks needs the shield (drop --no-shield)")
     record = reproduce(args.scenario, Path(args.out), shield=not args.no_shield,
-                       progress=not args.quiet)
+                       progress=not args.quiet, formation_gain=args.formation_gain,
+                       deadlock=args.resolve_deadlocks)
     errors = record["final_errors"]
     print(f"{args.scenario} ({'nominal only' if args.no_shield else 'nominal + CBF-QP'}): "
           f"min clearance {record['min_clearance']:+.3f} m, collided {record['collided']}, "
@@ -142,6 +168,10 @@ def _reproduce(args: argparse.Namespace) -> int:
     if record["qp_time_median"] is not None:
         print(f"QP time median {1e3 * record['qp_time_median']:.3f} ms, p99 "
               f"{1e3 * record['qp_time_p99']:.3f} ms; statuses {record['qp_status_counts']}")
+    shape, stall = record["formation"], record["stall"]
+    print(f"formation: shape residual max {shape['shape_residual_max']:.3f} m (tolerance "
+          f"{shape['tolerance']:.3f} m, kept {shape['kept']}); longest stall "
+          f"{stall['longest']:.1f} s, stalled at the end {stall['at_end']}")
     print(f"wrote {args.out}/metrics.json and " + ", ".join(record["figures"]))
     return 0
 
@@ -257,8 +287,24 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("scenario", choices=("static", "dynamic", "realistic"), help="preset")
     p.add_argument("--out", required=True, type=_output_dir, help="output folder")
     p.add_argument("--no-shield", action="store_true", help="nominal controllers alone")
+    p.add_argument("--formation-gain", type=_non_negative_float, default=FORMATION_GAIN,
+                   help="the robots' formation keeping (1/s^2; 0: the paper's robots as "
+                        "printed, whose sheet shears)")
+    p.add_argument("--resolve-deadlocks", action="store_true",
+                   help="resolve stalls behind obstacles (dbb_gym.control.deadlock; not in "
+                        "the paper)")
     p.add_argument("--quiet", action="store_true", help="no progress bar")
     p.set_defaults(func=_reproduce)
+
+    p = command("deadlocks", "the deadlock resolution on held-out random tasks")
+    p.add_argument("--out", default="out/deadlocks", type=_output_dir, help="output folder")
+    p.add_argument("--num-random", type=_int_at_least(1), default=32,
+                   help="held-out random tasks (dbb_gym.evaluation.evaluation_scenarios)")
+    p.add_argument("--scenario-seed", type=int, default=1234,
+                   help="seed of the tasks (1234: the evaluation's held-out set)")
+    p.add_argument("--jobs", type=_int_at_least(1), default=1, help="processes")
+    p.add_argument("--quiet", action="store_true", help="no progress bar")
+    p.set_defaults(func=_deadlocks)
 
     p = command("yaw-study", "compare the yaw estimators (docs/design.md §3, §11)")
     p.add_argument("--out", default="out/yaw", type=_output_dir, help="output folder")

@@ -26,6 +26,7 @@ import numpy as np
 import dbb_gym
 from dbb_gym import _validation as check
 from dbb_gym._extras import require
+from dbb_gym.control.deadlock import StallRule
 from dbb_gym.engine.generator import RandomScenarioGenerator
 from dbb_gym.envs.residual import ResidualAction, ResidualPolicy
 from dbb_gym.policies import DecentralisedNominalPolicy, NominalPolicy, RandomPolicy
@@ -46,6 +47,8 @@ class PolicySpec:
             trained with VecNormalize sees observations normalised by its saved
             statistics) or ``"marl-model"`` (a shared-parameter model on the PettingZoo env).
         shield: filter its actions with the CBF-QP.
+        deadlock: with the shield, resolve stalls behind obstacles
+            (:mod:`dbb_gym.control.deadlock`; name suffix ``+deadlock``).
         path: the model's ``.zip`` (its ``summary.json`` beside it gives the action mode and
             control period it was trained with).
         label: name in the table (default: kind, plus ``+shield``).
@@ -55,6 +58,11 @@ class PolicySpec:
     shield: bool = False
     path: str | None = None
     label: str | None = None
+    deadlock: bool = False
+
+    def __post_init__(self) -> None:
+        if self.deadlock and not self.shield:
+            raise ValueError("PolicySpec.deadlock needs shield=True (the shield resolves it)")
 
     @property
     def name(self) -> str:
@@ -80,7 +88,7 @@ class PolicySpec:
                 f" {steps / 1e6:g}M" if steps >= 1e6 else
                 f" {steps / 1e3:g}k" if steps >= 1e3 else f" {steps}")
             base += f"({trained}{budget})"
-        return base + ("+shield" if self.shield else "")
+        return base + ("+shield" if self.shield else "") + ("+deadlock" if self.deadlock else "")
 
     def training_args(self) -> dict[str, Any]:
         """The ``args`` of the model's training summary (empty if none)."""
@@ -125,7 +133,7 @@ def _episode_single(spec: PolicySpec, scenario: Scenario, seed: int,
     env: gym.Env[Any, Any] = gym.make(dbb_gym.ENV_ID, scenario=scenario, action_mode=mode,
                                       **_observation_options(args))
     if spec.shield:
-        env = CBFSafetyFilter(env)
+        env = CBFSafetyFilter(env, deadlock=spec.deadlock)
     if spec.kind == "random":
         policy: Any = RandomPolicy(env, seed=seed)
     elif spec.kind in ("nominal", "fast-nominal"):
@@ -144,7 +152,7 @@ def _episode_single(spec: PolicySpec, scenario: Scenario, seed: int,
         record.step(info)
         if terminated or truncated:
             task: Any = getattr(env.unwrapped, "task")  # noqa: B009
-            return record.result(info, task.core.dt)
+            return record.result(info, task.core.dt, min(scenario.sheet.size))
 
 
 def _episode_parallel(spec: PolicySpec, scenario: Scenario, seed: int,
@@ -156,7 +164,7 @@ def _episode_parallel(spec: PolicySpec, scenario: Scenario, seed: int,
         scenario = scenario.replace(control_dt=float(args["control_dt"]))
     if max_seconds is not None:
         scenario = scenario.replace(duration=min(scenario.duration, max_seconds))
-    penv = marl.parallel_env(scenario=scenario, shield=spec.shield,
+    penv = marl.parallel_env(scenario=scenario, shield=spec.shield, deadlock=spec.deadlock,
                              agent_id=bool(args.get("agent_id", spec.kind == "marl-model")),
                              **_observation_options(args))
     if spec.kind == "marl-model":
@@ -173,7 +181,7 @@ def _episode_parallel(spec: PolicySpec, scenario: Scenario, seed: int,
         actions = {a: policy.predict(obs[a], deterministic=True)[0] for a in penv.agents}
         obs, _, _, _, infos = penv.step(actions)
         record.step(infos[first])
-    return record.result(infos[first], penv.unwrapped.task.core.dt)
+    return record.result(infos[first], penv.unwrapped.task.core.dt, min(scenario.sheet.size))
 
 
 def _observation_options(args: dict[str, Any]) -> dict[str, Any]:
@@ -222,23 +230,28 @@ class _Recorder:
         self.steps = 0
         self.interventions = 0
         self.statuses: Counter[str] = Counter()
+        self.distance = [float(info["errors"]["center"])]
         self.start = time.perf_counter()
 
     def step(self, info: dict[str, Any]) -> None:
         self.steps += 1
         self.lowest = min(self.lowest, float(info["min_clearance"]))
         self.cost += float(info["cost"])
+        self.distance.append(float(info["errors"]["center"]))
         cbf = info.get("cbf")
         if cbf is not None:
             self.statuses[cbf["status"]] += 1
             self.interventions += cbf["correction"] > 1e-9
 
-    def result(self, info: dict[str, Any], dt: float) -> dict[str, Any]:
+    def result(self, info: dict[str, Any], dt: float, side: float) -> dict[str, Any]:
         success = bool(info["is_success"])
+        rule = StallRule()
         return {"success": success, "collided": self.cost > 0, "min_clearance": self.lowest,
                 "errors": info["errors"], "time_to_target": self.steps * dt if success
                 else math.nan, "interventions": self.interventions / max(self.steps, 1),
                 "statuses": dict(self.statuses), "steps": self.steps,
+                "longest_stall": rule.longest(self.distance, dt, side),
+                "stalled_at_end": rule.stalled_at_end(self.distance, dt, side),
                 "wall_per_step": (time.perf_counter() - self.start) / max(self.steps, 1)}
 
 
@@ -317,6 +330,9 @@ def _row(policy: str, scenario: str, results: list[dict[str, Any]],
         "qp_status_counts": dict(statuses),
         "wall_time_per_step": float(np.mean([r["wall_per_step"] for r in results])),
         "steps": int(np.mean([r["steps"] for r in results])),
+        # Runs ending stalled (no progress while far from the target: a deadlock).
+        "stall_rate": float(np.mean([r.get("stalled_at_end", False) for r in results])),
+        "longest_stall": float(np.mean([r.get("longest_stall", 0.0) for r in results])),
         "success_at_horizon": None if horizon is None else float(np.mean(
             [r["success"] and r["time_to_target"] <= horizon + 1e-9 for r in results])),
     }

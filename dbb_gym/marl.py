@@ -16,18 +16,25 @@ from pettingzoo.utils.conversions import parallel_to_aec
 from dbb_gym.envs.parallel_env import DeformableTransportParallelEnv, ParallelCBFSafetyFilter
 
 
-def parallel_env(shield: bool = False, shield_timing: bool = False, **kwargs: Any) -> Any:
+def parallel_env(shield: bool = False, shield_timing: bool = False, deadlock: Any = None,
+                 **kwargs: Any) -> Any:
     """The ParallelEnv; ``shield=True`` wraps it in ParallelCBFSafetyFilter.
 
-    ``shield_timing`` is the shield's ``timing`` (default False: deterministic infos).
+    ``shield_timing`` is the shield's ``timing`` (default False: deterministic infos);
+    ``deadlock`` its deadlock resolution (default off; needs the shield).
     """
+    if deadlock and not shield:
+        raise ValueError("deadlock resolution needs the shield (shield=True)")
     penv = DeformableTransportParallelEnv(**kwargs)
-    return ParallelCBFSafetyFilter(penv, timing=shield_timing) if shield else penv
+    return ParallelCBFSafetyFilter(penv, timing=shield_timing, deadlock=deadlock) \
+        if shield else penv
 
 
-def env(shield: bool = False, shield_timing: bool = False, **kwargs: Any) -> Any:
+def env(shield: bool = False, shield_timing: bool = False, deadlock: Any = None,
+        **kwargs: Any) -> Any:
     """The AEC version of :func:`parallel_env`."""
-    return parallel_to_aec(parallel_env(shield=shield, shield_timing=shield_timing, **kwargs))
+    return parallel_to_aec(parallel_env(shield=shield, shield_timing=shield_timing,
+                                        deadlock=deadlock, **kwargs))
 
 
 raw_env = env

@@ -12,7 +12,11 @@ the CBF-QP parameters, the robots' model and the run's duration. Presets:
                d_x, d_y +20 %, one static robot as obstacle.
 
 The paper gives no obstacle coordinates: these are placed so that the straight route
-from start to target collides (``dbb-gym reproduce static --no-shield`` shows it).
+from start to target collides (``dbb-gym reproduce static --no-shield`` shows it) and, for
+V-C, so that the paper's timeline holds (obstacles out of range after ~80 s, the second
+obstacle's pass at 55-60 s). Target d_z is not steered (the paper steers d_x, d_y): each
+preset's is the sag the sheet settles to at the target d_x, d_y (tests/test_reproduce.py
+measures it), so that e_dz measures hysteresis only.
 Margins: every obstacle's physical radius is smaller than its safety distance D_j by at
 least the virtual points' spacing (about 0.2 m for L = 488 on the 2 x 3 x 1 m box,
 0.05 m for L = 152 on the cloth) plus a few centimetres for the model's prediction
@@ -276,6 +280,9 @@ def load_scenario(path: str | Path) -> Scenario:
 
 # ---------------------------------------------------------------- presets
 PAPER_SHEET = SheetConfig()
+#: V-D's cloth. The paper gives only its size; the material is ours, scaled from the paper
+#: sheet so that the static sag per spring, m g / (k h), is alike (0.049 here with the 0.1 m
+#: spacing, 0.041 for the paper sheet's 20 N/m, 0.025 kg, 0.3 m).
 CLOTH = SheetConfig(size=(0.40, 0.55), grid=(5, 7), stiffness=10.0, damping=0.05,
                     nodal_mass=0.005, gripper_height=0.5)
 
@@ -304,15 +311,18 @@ def _dynamic() -> Scenario:
         name="dynamic",
         sheet=PAPER_SHEET,
         start_yaw=np.pi / 6,
-        target=Target(position=(12.0, 5.0), dims=(2.4, 2.4, 0.95), yaw=0.0),
+        target=Target(position=(12.0, 5.0), dims=(2.4, 2.4, 1.18), yaw=0.0),
         obstacles=(
-            # Crosses the route from below while the sheet passes x ~ 4 m.
+            # Crosses the route from below while the sheet passes x ~ 4.5 m (t ~ 15-30 s).
             Obstacle((4.5, -3.0, 1.2), radius=0.30, safety_distance=0.55,
                      velocity=(0.0, 0.12, 0.0)),
-            # Patrols across the route near x ~ 8 m.
-            Obstacle((8.0, 6.5, 1.2), radius=0.60, safety_distance=0.95,
-                     waypoints=((8.0, 6.5, 1.2), (8.0, 0.5, 1.2)), speed=0.08),
-            Obstacle((9.6, 4.6, 1.2), radius=0.40, safety_distance=0.65),
+            # Comes from beyond the target, across the sheet's front at t ~ 55-60 s (the
+            # paper's "small bounces ... when the second obstacle approaches"), and away.
+            Obstacle((21.3, 17.0, 1.2), radius=0.60, safety_distance=0.95,
+                     velocity=(-0.18, -0.24, 0.0)),
+            # Below the route, passed by t ~ 40 s: out of every robot's range R by t ~ 80 s
+            # (the paper's robots stop detecting obstacles at t = 84 s).
+            Obstacle((5.4, 1.2, 1.2), radius=0.40, safety_distance=0.65),
         ),
         gains=GAIN_PRESETS["dynamic"],
         filter=FilterConfig(alpha=15.0, class_k=ClassK("linear", 0.5), limit_horizon=0.5),
@@ -326,8 +336,10 @@ def _realistic() -> Scenario:
         name="realistic",
         sheet=CLOTH,
         start_position=(0.0, 0.0),
-        target=Target(position=(1.5, 1.2), dims=(0.48, 0.66, 0.05), yaw=0.0),
-        obstacles=(Obstacle((0.80, 0.58, 0.45), radius=0.07, safety_distance=0.14),),
+        target=Target(position=(1.5, 1.2), dims=(0.48, 0.66, 0.10), yaw=0.0),
+        # Between start and target, 0.3 m to the right of the straight route (on it, the
+        # box slid along it for 100+ s: docs/design.md §10).
+        obstacles=(Obstacle((0.94, 0.37, 0.45), radius=0.07, safety_distance=0.14),),
         sensing_range=5.0,
         gains=GAIN_PRESETS["realistic"],
         filter=FilterConfig(

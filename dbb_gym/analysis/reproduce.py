@@ -2,6 +2,9 @@
 
 The method: J identified with an O1-maximising design of S = 7 inputs (Section V-A), the
 nominal controllers (eqs. 15-18) and, unless ``shield=False``, the CBF-QP (eqs. 31-35).
+Two departures, each an argument: the robots keep their formation (``formation_gain``,
+docs/design.md §11; 0 = the paper's robots as printed), and a deadlock resolution can be
+switched on (``deadlock``, off as in the paper; :mod:`dbb_gym.control.deadlock`).
 :func:`run_scenario` returns a :class:`RunLog` of the whole closed loop; :func:`metrics`
 and :func:`plot_run` turn it into ``metrics.json`` and figures.
 """
@@ -17,10 +20,13 @@ from typing import Any
 import numpy as np
 from numpy.typing import NDArray
 
+from dbb_gym import _validation as check
 from dbb_gym._extras import require
+from dbb_gym.control.deadlock import DeadlockConfig, DeadlockResolver, StallRule
 from dbb_gym.control.nominal import NominalController, errors
-from dbb_gym.engine.plant import TransportCore
-from dbb_gym.model.dbb import DBBModel
+from dbb_gym.engine.config import FORMATION_GAIN
+from dbb_gym.engine.plant import TransportCore, _grasp_shape_projector
+from dbb_gym.model.dbb import DBBModel, rotation_2d
 from dbb_gym.model.identification import identify_model
 from dbb_gym.safety.filter import CBFQPFilter
 from dbb_gym.scenarios import Scenario
@@ -49,7 +55,11 @@ class RunLog:
     status: list[str] = field(default_factory=list)
     solve_time: list[float] = field(default_factory=list)
     snapshots: list[tuple[float, NDArray[np.float64]]] = field(default_factory=list)
+    resolving: list[bool] = field(default_factory=list)
+    sensed: list[NDArray[np.bool_]] = field(default_factory=list)
     diverged: bool = False
+    formation_gain: float = 0.0
+    deadlock: DeadlockConfig | None = None
 
     def array(self, name: str) -> NDArray[np.float64]:
         """A logged series as an array."""
@@ -62,20 +72,33 @@ def run_scenario(
     model: DBBModel | None = None,
     snapshot_every: float | None = None,
     progress: bool = False,
+    formation_gain: float = FORMATION_GAIN,
+    deadlock: bool | DeadlockConfig | None = None,
 ) -> RunLog:
     """Run the paper's method on one scenario (see the module docstring).
 
     ``snapshot_every`` (s) sets how often the mesh is stored for the figures (default: a
-    twelfth of the duration).
+    twelfth of the duration). ``formation_gain``: the robots' formation keeping (1/s^2,
+    the environments' default; 0 = off, the paper's robots as printed). ``deadlock``:
+    resolve stalls behind obstacles (``True`` or a
+    :class:`~dbb_gym.control.deadlock.DeadlockConfig`; needs the shield).
     """
+    deadlock = DeadlockConfig.of(deadlock)
+    if deadlock is not None and not shield:
+        raise ValueError("deadlock resolution needs the shield (shield=True): the push it "
+                         "adds is made safe by the CBF-QP")
     if model is None:
         model = identify_model(scenario.sheet, scenario.grasp_layout(),
                                scenario.identification_samples,
                                rng=np.random.default_rng(scenario.seed)).model
-    core = TransportCore(scenario, num_envs=1, seed=scenario.seed)
+    core = TransportCore(scenario, num_envs=1, seed=scenario.seed,
+                         formation_gain=check.non_negative("formation_gain", formation_gain))
     controller = NominalController(scenario.gains)
     shield_filter = CBFQPFilter(model, scenario.filter) if shield else None
-    log = RunLog(scenario, shield, model)
+    resolver = None if deadlock is None else DeadlockResolver(
+        1, scenario.control_dt, min(scenario.sheet.size), deadlock)
+    log = RunLog(scenario, shield, model, formation_gain=float(formation_gain),
+                 deadlock=deadlock)
     snapshot_every = snapshot_every or scenario.duration / 12
     every = max(1, int(round(snapshot_every / scenario.control_dt)))
     steps = range(scenario.num_steps)
@@ -98,10 +121,12 @@ def run_scenario(
         log.sensed_clearance.append(float(gap) if sensed[0].any() else np.nan)
         log.grippers.append(core.sim.gripper_positions[0].copy())
         log.obstacles.append(pos[0].copy())
+        log.sensed.append(sensed[0].copy())
         log.u_nominal.append(np.asarray(u_n).copy())
         log.u.append(np.asarray(u).copy())
         log.status.append(status)
         log.solve_time.append(solve_time)
+        log.resolving.append(bool(resolver is not None and resolver.active[0]))
         if len(log.time) % every == 1 or every == 1:
             log.snapshots.append((float(core.time[0]), core.sim.nodes[0].copy()))
 
@@ -111,6 +136,9 @@ def run_scenario(
         u_n = controller(state, scenario.target)
         if shield_filter is not None:
             pos, vel, sensed = core.obstacle_states()
+            if resolver is not None:  # the push is part of what the shield certifies
+                u_n = resolver(state.center, state.yaw, state.dims, core.targets.position,
+                               pos, core.safety_distances, sensed, u_n)
             u, (res,) = shield_filter(state, pos, vel, core.safety_distances, u_n,
                                       scenario.control_dt, sensed)
             status, solve_time = res.status, res.solve_time
@@ -149,8 +177,12 @@ def metrics(log: RunLog) -> dict[str, Any]:
             - lim.center_speed_max),
     }
     finite = np.isfinite(clearance)
+    stall = _stall_record(log)
     return {
-        "longest_stall": longest_stall(log),
+        "longest_stall": stall["longest"],
+        "stall": stall,
+        "formation": _formation_record(log),
+        "timeline": _timeline(log),
         "scenario": sc.name,
         "shield": log.shield,
         "min_clearance": float(np.min(clearance[finite])) if finite.any() else None,
@@ -172,30 +204,128 @@ def metrics(log: RunLog) -> dict[str, Any]:
     }
 
 
-def longest_stall(log: RunLog, window: float = 10.0, distance: float = 0.025,
-                  far: float = 0.25) -> float:
-    """Longest time (s) the box stayed put away from its target: a CBF-QP deadlock.
+#: The formation the presets keep: RMS shape residual of the grasp polygon (what the box's
+#: translation, stretch and rotation cannot express, :func:`formation`) at most this
+#: fraction of the sheet's shorter side (0.1 m for the 2 x 3 m sheet).
+FORMATION_TOLERANCE = 0.05
+#: Centre tolerance of ``time_to_target``, fraction of the sheet's shorter side (0.1 m for
+#: the 2 x 3 m sheet, as the tests' and the environments' default).
+REACHED = 0.05
 
-    A step counts as stalled when, over the preceding ``window`` seconds, the centre moved
-    less than ``distance`` and was still more than ``far`` from the target, both in units
-    of the sheet's shorter side (0.05 m and 0.5 m for the 2 x 3 m sheet; docs/design.md
-    §11). Reported, not resolved: the paper does not discuss it.
+
+def formation(log: RunLog) -> dict[str, NDArray[np.float64]]:
+    """The grasp polygon's shape over a run (true gripper positions).
+
+    ``shape_residual`` ``(T,)``: RMS over the grippers of what is left of their BB
+    coordinates after the best fit by the box's own modes (translation, stretch along
+    its axes, rotation; :func:`~dbb_gym.engine.plant.shape_projector`), m: 0 for a
+    rectangle of any size, the shear of a folding quadrilateral otherwise. The box cannot
+    see it (its yaw and rates come from the same grippers). ``diagonals`` ``(T, 2)`` for
+    four grippers (corners 0-2 and 1-3), else absent.
     """
     sc = log.scenario
+    P = _grasp_shape_projector(sc.sheet, sc.grasp_layout())
+    grippers = log.array("grippers")
+    center, yaw = log.array("center")[:, :2], log.array("yaw")
+    p_bb = np.einsum("tji,tnj->tni", rotation_2d(yaw), grippers - center[:, None])
+    e = (p_bb.reshape(len(yaw), -1) @ P.T).reshape(p_bb.shape)
+    out = {"shape_residual": np.sqrt(np.mean(np.sum(e * e, axis=-1), axis=-1))}
+    if grippers.shape[1] == 4:
+        out["diagonals"] = np.stack([np.linalg.norm(grippers[:, 2] - grippers[:, 0], axis=-1),
+                                     np.linalg.norm(grippers[:, 3] - grippers[:, 1], axis=-1)],
+                                    axis=-1)
+    return out
+
+
+def _formation_record(log: RunLog) -> dict[str, Any]:
+    shape = formation(log)
+    residual = shape["shape_residual"]
+    side = min(log.scenario.sheet.size)
+    out: dict[str, Any] = {
+        "formation_gain": log.formation_gain,
+        "shape_residual_max": float(residual.max()),
+        "shape_residual_final": float(residual[-1]),
+        "tolerance": FORMATION_TOLERANCE * side,
+        "kept": bool(residual.max() <= FORMATION_TOLERANCE * side),
+    }
+    if "diagonals" in shape:
+        diag = shape["diagonals"]
+        out["diagonals_start"] = diag[0].tolist()
+        out["diagonals_final"] = diag[-1].tolist()
+        out["diagonal_ratio_min"] = float(np.min(diag.min(axis=1) / diag.max(axis=1)))
+    return out
+
+
+def _intervals(flags: NDArray[np.bool_], t: NDArray[np.float64], gap: float
+               ) -> list[list[float]]:
+    """``[start, end]`` times of the runs of True flags, runs less than ``gap`` s apart merged."""
+    out: list[list[float]] = []
+    for k in np.flatnonzero(flags):
+        if out and t[k] - out[-1][1] <= gap:
+            out[-1][1] = float(t[k])
+        else:
+            out.append([float(t[k]), float(t[k])])
+    return out
+
+
+def _timeline(log: RunLog) -> dict[str, Any]:
+    """When things happen: obstacles sensed, the shield at work, the target reached."""
+    sc = log.scenario
+    t = log.array("time")
+    e_c = np.linalg.norm(log.array("center")[:, :2] - np.asarray(sc.target.position), axis=1)
+    sensed = np.isfinite(log.array("sensed_clearance"))
+    change = np.linalg.norm(log.array("u") - log.array("u_nominal"), axis=1)
+    change[0] = 0.0
+    tolerance = REACHED * min(sc.sheet.size)
+    outside = np.flatnonzero(e_c >= tolerance)
+    if outside.size == 0:
+        reached: float | None = float(t[0])
+    elif outside[-1] + 1 < len(t):
+        reached = float(t[outside[-1] + 1])
+    else:
+        reached = None
+    every = max(1, int(round(50.0 / sc.control_dt)))
+    each = np.asarray(log.sensed, bool).reshape(len(t), -1)
+    return {
+        "last_sensed": float(t[sensed][-1]) if sensed.any() else None,
+        "last_sensed_by_obstacle": [float(t[col][-1]) if col.any() else None
+                                    for col in each.T],
+        "sensed_until_end": bool(sensed[-1]),
+        # The shield changing the nominal input by more than 1 % of its bound.
+        "shield_intervals": _intervals(change > 0.01 * sc.filter.alpha, t, 2.0),
+        "time_to_target": reached,
+        "target_tolerance": tolerance,
+        "center_error_every_50s": {f"{t[k]:.0f}": float(e_c[k])
+                                   for k in range(0, len(t), every)},
+    }
+
+
+def longest_stall(log: RunLog, rule: StallRule | None = None) -> float:
+    """Longest time (s) the box made no progress towards its target while far from it.
+
+    The rule (:class:`~dbb_gym.control.deadlock.StallRule`) counts progress, not motion: a
+    box sliding along an obstacle without getting closer is stalled (V-D's long slide).
+    """
+    sc = log.scenario
+    distance = np.linalg.norm(log.array("center")[:, :2] - np.asarray(sc.target.position),
+                              axis=1)
+    return (rule or StallRule()).longest(distance, sc.control_dt, min(sc.sheet.size))
+
+
+def _stall_record(log: RunLog) -> dict[str, Any]:
+    sc = log.scenario
+    rule = StallRule()
+    distance = np.linalg.norm(log.array("center")[:, :2] - np.asarray(sc.target.position),
+                              axis=1)
     side = min(sc.sheet.size)
-    distance, far = distance * side, far * side
-    center = log.array("center")[:, :2]
-    lag = int(round(window / sc.control_dt))
-    if center.shape[0] <= lag:
-        return 0.0
-    moved = np.linalg.norm(center[lag:] - center[:-lag], axis=1)
-    away = np.linalg.norm(center[lag:] - np.asarray(sc.target.position), axis=1) > far
-    stalled = (moved < distance) & away
-    best = run = 0
-    for flag in stalled:
-        run = run + 1 if flag else 0
-        best = max(best, run)
-    return float(best * sc.control_dt + (window if best else 0.0))
+    flags = rule.flags(distance, sc.control_dt, side)
+    return {
+        "longest": rule.longest(distance, sc.control_dt, side),
+        "intervals": _intervals(flags, log.array("time"), 2.0),
+        "at_end": rule.stalled_at_end(distance, sc.control_dt, side),
+        "resolution": log.deadlock is not None,
+        "resolving_time": float(np.sum(log.resolving) * sc.control_dt),
+    }
 
 
 def plot_run(log: RunLog, out_dir: Path) -> list[Path]:
@@ -268,7 +398,8 @@ def plot_run(log: RunLog, out_dir: Path) -> list[Path]:
     fig.savefig(paths[-1], dpi=110)
     plt.close(fig)
 
-    fig, (ax1, ax2) = plt.subplots(2, 1, figsize=(9, 6.5), sharex=True)
+    fig, (ax1, ax2, ax3) = plt.subplots(3, 1, figsize=(9, 8.5), sharex=True,
+                                        gridspec_kw={"height_ratios": [1, 1.3, 0.8]})
     ax1.plot(t, log.array("sensed_clearance"), color="tab:blue")
     ax1.axhline(0.0, color="k", lw=0.8)
     ax1.set_ylabel("min node-obstacle\nclearance (m)")
@@ -284,9 +415,21 @@ def plot_run(log: RunLog, out_dir: Path) -> list[Path]:
     ax2.plot(t, e_d[:, 2], ":", label="e_dz (m, not steered)")
     ax2.plot(t, e_theta, label="e_theta (rad)")
     ax2.axhline(0.0, color="k", lw=0.8)
-    ax2.set_xlabel("time (s)")
     ax2.set_ylabel("errors")
     ax2.legend(fontsize=8, ncol=3)
+    shape = formation(log)
+    ax3.plot(t, shape["shape_residual"], color="tab:red", label="shape residual (m)")
+    ax3.axhline(FORMATION_TOLERANCE * min(sc.sheet.size), color="tab:red", ls=":", lw=0.8,
+                label="tolerance")
+    if "diagonals" in shape:
+        ax3.plot(t, shape["diagonals"][:, 0] / shape["diagonals"][0, 0] - 1.0, color="tab:gray",
+                 lw=0.8, label="diagonals, relative change")
+        ax3.plot(t, shape["diagonals"][:, 1] / shape["diagonals"][0, 1] - 1.0, color="tab:gray",
+                 lw=0.8, ls="--")
+    ax3.set_title(f"grasp polygon's shape (formation gain {log.formation_gain:g} 1/s²)",
+                  fontsize=9)
+    ax3.set_xlabel("time (s)")
+    ax3.legend(fontsize=8, ncol=3)
     fig.tight_layout()
     paths.append(out_dir / "clearance_errors.png")
     fig.savefig(paths[-1], dpi=110)
@@ -295,13 +438,18 @@ def plot_run(log: RunLog, out_dir: Path) -> list[Path]:
 
 
 def reproduce(
-    name: str, out_dir: Path, shield: bool = True, progress: bool = True
+    name: str, out_dir: Path, shield: bool = True, progress: bool = True,
+    formation_gain: float = FORMATION_GAIN, deadlock: bool | DeadlockConfig | None = None,
 ) -> dict[str, Any]:
-    """Run a preset and write ``metrics.json`` and the figures into ``out_dir``."""
+    """Run a preset and write ``metrics.json`` and the figures into ``out_dir``.
+
+    ``formation_gain`` and ``deadlock`` as in :func:`run_scenario`.
+    """
     from dbb_gym.scenarios import preset
 
     out_dir.mkdir(parents=True, exist_ok=True)
-    log = run_scenario(preset(name), shield=shield, progress=progress)
+    log = run_scenario(preset(name), shield=shield, progress=progress,
+                       formation_gain=formation_gain, deadlock=deadlock)
     record = metrics(log)
     (out_dir / "metrics.json").write_text(json.dumps(record, indent=2))
     record["figures"] = [str(p) for p in plot_run(log, out_dir)]

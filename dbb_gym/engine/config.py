@@ -61,6 +61,11 @@ class RewardWeights:
                          f"None, got {type(value).__name__}")
 
 
+#: The robots' formation keeping (1/s^2) of the environments and of ``dbb-gym reproduce``
+#: (:meth:`~dbb_gym.engine.plant.TransportCore.formation_correction`; docs/design.md §11).
+FORMATION_GAIN = 1.0
+
+
 @dataclass(frozen=True)
 class TaskConfig:
     """The task arguments shared by every face (each checked on construction).
@@ -108,7 +113,7 @@ class TaskConfig:
     hold_time: float = 1.0
     terminate_on_collision: bool = False
     reward_weights: RewardWeights = field(default_factory=RewardWeights)
-    formation_gain: float = 1.0
+    formation_gain: float = FORMATION_GAIN
     max_episode_steps: int | None = None
     time_feature: str = "episode"
     observe_correction: bool = False

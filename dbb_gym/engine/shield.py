@@ -24,6 +24,7 @@ order of the wrappers.
 | ``active`` | CBF and limit rows active at the solution |
 | ``solve_time`` | seconds with ``timing=True`` (default 0.0: deterministic infos) |
 | ``reason`` | why a ``"fallback"`` was applied (``""`` otherwise) |
+| ``resolving`` | the deadlock resolution's push is on (always False without ``deadlock``) |
 """
 
 from __future__ import annotations
@@ -37,6 +38,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from dbb_gym import _validation as check
+from dbb_gym.control.deadlock import DeadlockConfig, DeadlockResolver
 from dbb_gym.safety.filter import CBFQPFilter, FilterConfig, FilterResult
 
 if TYPE_CHECKING:
@@ -118,12 +120,20 @@ class Shield:
             so that infos are deterministic, as Gymnasium's and PettingZoo's checkers ask).
         backend: the QP backend (:class:`~dbb_gym.safety.filter.FilterConfig`);
             ``None``: the scenario's (``"auto"``).
+        deadlock: resolve stalls behind obstacles (:mod:`dbb_gym.control.deadlock`):
+            ``True`` or a :class:`~dbb_gym.control.deadlock.DeadlockConfig`; off by default,
+            as in the paper. The push is added to the proposed input before the CBF-QP,
+            which certifies the sum.
     """
 
     def __init__(self, task: TaskBatch, form: str | None = None,
                  working_set: int | None = None, residual: str = "drop",
-                 timing: bool = False, backend: str | None = None) -> None:
+                 timing: bool = False, backend: str | None = None,
+                 deadlock: bool | DeadlockConfig | None = None) -> None:
         self.task = task
+        config = DeadlockConfig.of(deadlock)
+        self.resolver = None if config is None else DeadlockResolver(
+            task.num_envs, task.core.dt, 1.0, config)
         self.residual = check.one_of("residual", residual, RESIDUAL_MODES)
         self.timing = check.boolean("timing", timing)
         self.overrides: dict[str, Any] = {}
@@ -173,8 +183,21 @@ class Shield:
                            snap.sensed, models)
 
     def reset(self, env_indices: Any = None) -> None:
-        """Forget the warm starts of some (default: all) environments (new episodes)."""
+        """Forget the warm starts (and stall histories) of some (default: all) environments."""
         self.filter.reset(env_indices)
+        if self.resolver is not None:
+            self.resolver.reset(env_indices)
+
+    def _resolve(self, u_n: NDArray[np.float64]) -> NDArray[np.float64]:
+        """The proposed input with the deadlock resolution's push (unchanged without it)."""
+        if self.resolver is None:
+            return u_n
+        core, snap = self.task.core, self.task.snapshot
+        self.resolver.set_side([min(sc.sheet.size) for sc in core.scenarios])
+        state = core.state
+        pushed = self.resolver(state.center, state.yaw, state.dims, core.targets.position,
+                               snap.obstacles[0], shield_distances(self.task), snap.sensed, u_n)
+        return np.clip(pushed, -self.task.scale, self.task.scale)
 
     # ---------------------------------------------------------------- filtering
     def filter_actions(self, actions: NDArray[np.float64]
@@ -187,13 +210,13 @@ class Shield:
         """
         task = self.task
         if task.action_mode == "dbb":
-            u, results = self._filter_batch(actions * task.scale)
+            u, results = self._filter_batch(self._resolve(actions * task.scale))
             return np.clip(u / task.scale, -1.0, 1.0), results
         G, f = task.snapshot.gripper_map
         a = actions * task.gripper_scale
         u_n = np.einsum("bij,bj->bi", np.linalg.pinv(G), a - f)
         u_n = np.clip(u_n, -task.scale, task.scale)
-        u, results = self._filter_batch(u_n)
+        u, results = self._filter_batch(self._resolve(u_n))
         if self.residual == "drop":
             safe = np.einsum("bij,bj->bi", G, u) + f
         else:
@@ -233,6 +256,7 @@ class Shield:
                for key in FilterResult.__dataclass_fields__}
         if not self.timing:
             out["solve_time"] = np.zeros(len(results))
+        out["resolving"] = self._resolving(len(results))
         return out
 
     def record_of(self, i: int, results: list[FilterResult] | None = None) -> dict[str, Any]:
@@ -240,7 +264,14 @@ class Shield:
         out = self._results(results)[i].to_dict()
         if not self.timing:
             out["solve_time"] = 0.0
+        out["resolving"] = bool(self._resolving(i + 1)[i])
         return out
+
+    def _resolving(self, n: int) -> NDArray[np.bool_]:
+        """``(n,)`` whether the deadlock push was on in the last step."""
+        if self.resolver is None:
+            return np.zeros(n, bool)
+        return self.resolver.active[:n].copy()
 
     def _results(self, results: list[FilterResult] | None) -> list[FilterResult]:
         """The given results, else the last step's."""

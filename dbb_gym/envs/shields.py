@@ -28,6 +28,7 @@ from gymnasium.vector import VectorEnv, VectorWrapper
 from numpy.typing import NDArray
 from pettingzoo.utils import BaseParallelWrapper
 
+from dbb_gym.control.deadlock import DeadlockConfig
 from dbb_gym.engine.shield import RESIDUAL_MODES, Shield
 from dbb_gym.engine.task import TaskBatch
 
@@ -65,17 +66,21 @@ class CBFSafetyFilter(gym.Wrapper, gym.utils.RecordConstructorArgs):
             infos).
         backend: the QP backend (``"auto"``, ``"osqp"``, ``"active-set"``); ``None``: the
             scenario's.
+        deadlock: resolve stalls behind obstacles (``True`` or a
+            :class:`~dbb_gym.control.deadlock.DeadlockConfig`; default off, as in the paper;
+            ``info["cbf"]["resolving"]`` says when its push is on).
     """
 
     def __init__(self, env: gym.Env[Any, Any], form: str | None = None,
                  working_set: int | None = None, residual: str = "drop",
-                 timing: bool = False, backend: str | None = None) -> None:
+                 timing: bool = False, backend: str | None = None,
+                 deadlock: bool | DeadlockConfig | None = None) -> None:
         gym.utils.RecordConstructorArgs.__init__(self, form=form, working_set=working_set,
                                                  residual=residual, timing=timing,
-                                                 backend=backend)
+                                                 backend=backend, deadlock=deadlock)
         gym.Wrapper.__init__(self, env)
         self.task = _task_under(env, "CBFSafetyFilter", "DeformableTransportEnv")
-        self.shield = Shield(self.task, form, working_set, residual, timing, backend)
+        self.shield = Shield(self.task, form, working_set, residual, timing, backend, deadlock)
 
     def reset(self, **kwargs: Any) -> tuple[Any, dict[str, Any]]:
         self.shield.reset()
@@ -98,10 +103,11 @@ class CBFSafetyVectorFilter(VectorWrapper):
 
     def __init__(self, env: VectorEnv, form: str | None = None,
                  working_set: int | None = None, residual: str = "drop",
-                 timing: bool = False, backend: str | None = None) -> None:
+                 timing: bool = False, backend: str | None = None,
+                 deadlock: bool | DeadlockConfig | None = None) -> None:
         super().__init__(env)
         self.task = _task_under(env, "CBFSafetyVectorFilter", "DeformableTransportVectorEnv")
-        self.shield = Shield(self.task, form, working_set, residual, timing, backend)
+        self.shield = Shield(self.task, form, working_set, residual, timing, backend, deadlock)
 
     def reset(self, **kwargs: Any) -> tuple[Any, dict[str, Any]]:
         self.shield.reset()
@@ -128,11 +134,12 @@ class ParallelCBFSafetyFilter(BaseParallelWrapper):
 
     def __init__(self, env: Any, form: str | None = None, working_set: int | None = None,
                  residual: str = "drop", timing: bool = False,
-                 backend: str | None = None) -> None:
+                 backend: str | None = None,
+                 deadlock: bool | DeadlockConfig | None = None) -> None:
         super().__init__(env)
         self.task = _task_under(env, "ParallelCBFSafetyFilter",
                                 "DeformableTransportParallelEnv")
-        self.shield = Shield(self.task, form, working_set, residual, timing, backend)
+        self.shield = Shield(self.task, form, working_set, residual, timing, backend, deadlock)
 
     def reset(self, seed: int | None = None, options: dict[str, Any] | None = None
               ) -> tuple[dict[str, Any], dict[str, Any]]:
