@@ -142,6 +142,7 @@ def _observability(args: argparse.Namespace) -> int:
     settings = StudySettings(
         configurations=tuple(args.configurations), pool_size=args.pool,
         sizes=tuple(range(3, args.max_size + 1)), restarts=args.restarts, seed=args.seed,
+        deformation_max=args.deformation_max, rotation_max=args.rotation_max,
     )
     result = observability_study(settings, progress=not args.quiet)
     paths = write_study(result, Path(args.out))
@@ -280,6 +281,12 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--restarts", type=_int_at_least(1), default=20,
                    help="designs per (index, S)")
     p.add_argument("--seed", type=int, default=0, help="seed of the pools")
+    p.add_argument("--deformation-max", type=_positive_float, default=0.4,
+                   help="bound G on the candidates' |G_x''|, |G_y''| (m/s^2; the paper's is "
+                        "not given; 0.89 with --rotation-max 0.67 gives the paper's O1 "
+                        "peak value, 0.81)")
+    p.add_argument("--rotation-max", type=_positive_float, default=0.3,
+                   help="bound Phi on the candidates' |phi''| (rad/s^2)")
     p.add_argument("--quiet", action="store_true", help="no progress bars")
     p.set_defaults(func=_observability)
 

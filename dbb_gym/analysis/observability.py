@@ -35,6 +35,7 @@ from dbb_gym.model.identification import (
     maximize_index,
     measure_responses,
     model_mse,
+    o1_upper_bound,
     observability_indices,
 )
 
@@ -104,7 +105,13 @@ def format_identification(record: dict[str, Any]) -> str:
 
 @dataclass(frozen=True)
 class StudySettings:
-    """Settings of the Section V-A study (paper values by default)."""
+    """Settings of the Section V-A study (paper values by default).
+
+    ``deformation_max`` G (m/s^2) and ``rotation_max`` Phi (rad/s^2) bound the candidate
+    inputs; the paper does not give them. O1 cannot exceed ``G^(8/9) Phi^(1/9)``
+    (:func:`~dbb_gym.model.identification.o1_upper_bound`): 0.387 for the default box,
+    0.861 for ``PAPER_SCALE_BOX``, whose O1 peak is the paper's 0.81.
+    """
 
     configurations: tuple[int, ...] = (1, 2, 3, 4)
     pool_size: int = 2500
@@ -113,6 +120,17 @@ class StudySettings:
     fig3_size: int = 7
     seed: int = 0
     tolerance: float = 1e-3
+    deformation_max: float = 0.4
+    rotation_max: float = 0.3
+
+    def __post_init__(self) -> None:
+        check.positive("deformation_max", self.deformation_max)
+        check.positive("rotation_max", self.rotation_max)
+
+
+#: ``(G, Phi)``: the default input box scaled by 2.22, with which O1 peaks at the paper's
+#: value (0.81); the peak's position stays at S = 4 (:func:`o1_upper_bound`).
+PAPER_SCALE_BOX = (0.89, 0.67)
 
 
 def _design_errors(
@@ -132,7 +150,8 @@ def observability_study(settings: StudySettings, progress: bool = True) -> dict[
     for number, cfg_seed in zip(settings.configurations, seeds, strict=True):
         rng = np.random.default_rng(int(cfg_seed))
         sheet, grasp = paper_configuration(number)
-        pool = candidate_pool(settings.pool_size, rng)
+        pool = candidate_pool(settings.pool_size, rng, settings.deformation_max,
+                              settings.rotation_max)
         responses = measure_responses(sheet, grasp, pool, progress=False)
         fig2: dict[str, dict[str, list[float]]] = {}
         bar = tqdm(total=len(INDEX_NAMES) * len(settings.sizes), disable=not progress,
@@ -237,8 +256,12 @@ def plot_study(result: dict[str, Any], out_dir: Path) -> list[Path]:
 
 def summarize_study(result: dict[str, Any]) -> str:
     """Markdown table of the study's headline numbers (Figure 3 and the O1 peak)."""
-    sizes = result["settings"]["sizes"]
+    settings = result["settings"]
+    sizes = settings["sizes"]
+    box = (settings.get("deformation_max", 0.4), settings.get("rotation_max", 0.3))
     lines = [
+        f"Input box |G''| <= {box[0]:g} m/s^2, |phi''| <= {box[1]:g} rad/s^2: O1 <= "
+        f"{o1_upper_bound(*box):.3f} for every S.", "",
         "| config. | O1 peak (S) | S=7: O1 designs MSE design / pool (mean, std) "
         "| S=7: random designs MSE design / pool (mean, std) |",
         "|---|---|---|---|",

@@ -242,6 +242,23 @@ def observability_indices(inputs: NDArray[np.float64]) -> dict[str, float]:
     return {name: float(fn(sigma, X.shape[0])) for name, fn in INDEX_FUNCTIONS.items()}
 
 
+def o1_upper_bound(deformation_max: float, rotation_max: float) -> float:
+    """The largest O1 any design of inputs in ``[-G, G]^2 x [-Phi, Phi]`` can reach, any S.
+
+    A's Gram matrix is block diagonal: three copies of the (G_x'', G_y'') moment matrix M2
+    (rows d_x'', d_y'', d_z'') and the (G_x'', G_y'', phi'') one M3 (row theta''), so
+    ``prod sigma^2 = det(M2)^3 det(M3)``. Hadamard's inequality with every entry in the box
+    gives ``det M2 <= (S G^2)^2`` and ``det M3 <= S^3 G^4 Phi^2``, hence
+    ``O1 = (prod sigma)^(1/9) / sqrt(S) <= G^(8/9) Phi^(1/9)``, with equality for any
+    two-level orthogonal design (S a multiple of 4). The bound does not depend on S, and
+    repeating a design leaves O1 unchanged: O1's peak value is set by the input box, and
+    its position by how densely a finite pool fills the box's corners, not by S itself.
+    """
+    check.positive("deformation_max", deformation_max)
+    check.positive("rotation_max", rotation_max)
+    return float(deformation_max ** (8 / 9) * rotation_max ** (1 / 9))
+
+
 @dataclass(frozen=True)
 class ExperimentDesign:
     """Result of :func:`maximize_index`.
