@@ -159,7 +159,7 @@ def _reproduce(args: argparse.Namespace) -> int:
         raise ValueError("--resolve-deadlocks needs the shield (drop --no-shield)")
     record = reproduce(args.scenario, Path(args.out), shield=not args.no_shield,
                        progress=not args.quiet, formation_gain=args.formation_gain,
-                       deadlock=args.resolve_deadlocks)
+                       deadlock=args.resolve_deadlocks, spread_runs=args.spread)
     errors = record["final_errors"]
     print(f"{args.scenario} ({'nominal only' if args.no_shield else 'nominal + CBF-QP'}): "
           f"min clearance {record['min_clearance']:+.3f} m, collided {record['collided']}, "
@@ -173,6 +173,9 @@ def _reproduce(args: argparse.Namespace) -> int:
     print(f"formation: shape residual max {shape['shape_residual_max']:.3f} m (tolerance "
           f"{shape['tolerance']:.3f} m, kept {shape['kept']}); longest stall "
           f"{stall['longest']:.1f} s, stalled at the end {stall['at_end']}")
+    if "spread" in record:
+        print("spread over starts 1 um away [min, median, max]: " + ", ".join(
+            f"{k} {v}" for k, v in record["spread"].items() if isinstance(v, list)))
     print(f"wrote {args.out}/metrics.json and " + ", ".join(record["figures"]))
     return 0
 
@@ -300,6 +303,10 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--resolve-deadlocks", action="store_true",
                    help="resolve stalls behind obstacles (dbb_gym.control.deadlock; not in "
                         "the paper)")
+    p.add_argument("--spread", type=_int_at_least(0), default=0, metavar="RUNS",
+                   help="also rerun from RUNS starts 1 um away and report [min, median, max] "
+                        "of the figures (metrics.json['spread']: the chaos a machine's last "
+                        "bits feed)")
     p.add_argument("--quiet", action="store_true", help="no progress bar")
     p.set_defaults(func=_reproduce)
 

@@ -437,20 +437,60 @@ def plot_run(log: RunLog, out_dir: Path) -> list[Path]:
     return paths
 
 
+def spread(scenario: Scenario, runs: int = 8, offset: float = 1e-6, **kwargs: Any
+           ) -> dict[str, list[float]]:
+    """``[min, median, max]`` of a run's headline figures over tiny start shifts.
+
+    The closed loop is chaotic: a difference in the last bits (another CPU's rounding,
+    BLAS or summation order) grows into a different trajectory. Shifting the start by
+    ``offset`` m (1 um: far below anything physical) in ``runs`` directions shows how far
+    the figures move for that reason alone. ``kwargs`` go to :func:`run_scenario`.
+    """
+    runs = check.integer_at_least("runs", runs, 1)
+    x, y = scenario.start_position
+    records = []
+    for k in range(runs):
+        angle = 2.0 * np.pi * k / runs
+        shifted = scenario.replace(start_position=(x + offset * np.cos(angle),
+                                                   y + offset * np.sin(angle)))
+        records.append(metrics(run_scenario(shifted, **kwargs)))
+    figures = {
+        "center": lambda m: m["final_errors"]["center"],
+        "dims": lambda m: m["final_errors"]["dims"],
+        "yaw": lambda m: m["final_errors"]["yaw"],
+        "dz": lambda m: m["final_errors"]["dz"],
+        "min_clearance": lambda m: m["min_clearance"],
+        "relaxed_or_fallback": lambda m: sum(v for k, v in m["qp_status_counts"].items()
+                                             if k != "optimal"),
+        "time_to_target": lambda m: m["timeline"]["time_to_target"],
+        "longest_stall": lambda m: m["longest_stall"],
+    }
+    out: dict[str, Any] = {"runs": runs, "offset": offset}
+    for key, get in figures.items():
+        values = np.array([np.nan if get(m) is None else get(m) for m in records], float)
+        out[key] = [float(np.nanmin(values)), float(np.nanmedian(values)),
+                    float(np.nanmax(values))] if np.isfinite(values).any() else None
+    return out
+
+
 def reproduce(
     name: str, out_dir: Path, shield: bool = True, progress: bool = True,
     formation_gain: float = FORMATION_GAIN, deadlock: bool | DeadlockConfig | None = None,
+    spread_runs: int = 0,
 ) -> dict[str, Any]:
     """Run a preset and write ``metrics.json`` and the figures into ``out_dir``.
 
-    ``formation_gain`` and ``deadlock`` as in :func:`run_scenario`.
+    ``formation_gain`` and ``deadlock`` as in :func:`run_scenario`; ``spread_runs > 0``
+    adds ``metrics.json["spread"]`` (:func:`spread`).
     """
     from dbb_gym.scenarios import preset
 
     out_dir.mkdir(parents=True, exist_ok=True)
-    log = run_scenario(preset(name), shield=shield, progress=progress,
-                       formation_gain=formation_gain, deadlock=deadlock)
+    options = {"shield": shield, "formation_gain": formation_gain, "deadlock": deadlock}
+    log = run_scenario(preset(name), progress=progress, **options)
     record = metrics(log)
+    if spread_runs > 0:
+        record["spread"] = spread(preset(name), spread_runs, **options)
     (out_dir / "metrics.json").write_text(json.dumps(record, indent=2))
     record["figures"] = [str(p) for p in plot_run(log, out_dir)]
     return record
