@@ -486,7 +486,8 @@ def reproduce(
     from dbb_gym.scenarios import preset
 
     out_dir.mkdir(parents=True, exist_ok=True)
-    options = {"shield": shield, "formation_gain": formation_gain, "deadlock": deadlock}
+    options: dict[str, Any] = {"shield": shield, "formation_gain": formation_gain,
+                               "deadlock": deadlock}
     log = run_scenario(preset(name), progress=progress, **options)
     record = metrics(log)
     if spread_runs > 0:
