@@ -110,7 +110,7 @@ class StudySettings:
     ``deformation_max`` G (m/s^2) and ``rotation_max`` Phi (rad/s^2) bound the candidate
     inputs; the paper does not give them. O1 cannot exceed ``G^(8/9) Phi^(1/9)``
     (:func:`~dbb_gym.model.identification.o1_upper_bound`): 0.387 for the default box,
-    0.861 for ``PAPER_SCALE_BOX``, whose O1 peak is the paper's 0.81.
+    0.862 for ``PAPER_SCALE_BOX``, whose O1 peak is the paper's 0.81.
     """
 
     configurations: tuple[int, ...] = (1, 2, 3, 4)
