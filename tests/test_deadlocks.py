@@ -99,33 +99,37 @@ def test_the_push_follows_the_edge_of_the_blocked_sector():
     assert resolver.stalled[0] and resolver.active[0]
     # The box touches the obstacle's reach: the push is perpendicular to it (a tangent),
     # on the left (a tie), within the edge margin.
-    direction = push[0, 3:5] / np.linalg.norm(push[0, 3:5])
+    turned = push[0, 3:5] + [0.1, 0.0]  # the new translation input
+    direction = turned / np.linalg.norm(turned)
     assert abs(direction[0]) < np.sin(DeadlockResolver.EDGE_MARGIN) + 1e-9
     assert direction[1] > 0.9
-    assert np.linalg.norm(push[0, 3:5]) == pytest.approx(0.1)  # gain 1 x |c''|
+    # The translation input is turned, its size kept (gain 1).
+    assert np.linalg.norm(push[0, 3:5] + [0.1, 0.0]) == pytest.approx(0.1)
     assert np.all(push[0, :3] == 0.0)  # only the translation input
 
 
 def test_obstacles_closer_than_the_box_is_wide_block_as_one():
     # Two obstacles 1.2 m apart across the way: no passing between them.
-    resolver, push = _stalled_resolver([(3.0, 0.6, 1.0), (3.0, -0.6, 1.0)])
-    direction = push[0, 3:5] / np.linalg.norm(push[0, 3:5])
-    single = _stalled_resolver([(3.0, 0.6, 1.0)])[1][0, 3:5]
-    assert abs(direction[1]) > 0.5  # turned well away from the gap at heading 0
-    assert np.linalg.norm(single) > 0
+    pair = _stalled_resolver([(3.0, 0.6, 1.0), (3.0, -0.6, 1.0)])[1][0, 3:5] + [0.1, 0.0]
+    single = _stalled_resolver([(3.0, 0.6, 1.0)])[1][0, 3:5] + [0.1, 0.0]
+    assert abs(pair[1]) / np.linalg.norm(pair) > 0.5  # turned well away from the gap
+    assert single[1] < 0.0  # one obstacle above the way: passed below it
 
 
 def test_the_push_is_expressed_in_bb_axes():
-    yaw = 0.7
-    resolver = DeadlockResolver(1, DT, 2.0)
-    u = np.array([[0.0, 0.0, 0.0, 0.1, 0.0]])
-    obstacles = np.array([[[2.0, 0.0, 1.0]]])
-    for _ in range(resolver.lag + 1):
-        out = resolver(np.zeros((1, 3)), np.full(1, yaw), np.array([[2.0, 3.0]]),
-                       np.array([[10.0, 0.0]]), obstacles, np.full((1, 1), 0.6),
-                       np.ones((1, 1), bool), u)
-    world = rotation_2d(yaw) @ (out - u)[0, 3:5]
-    assert world[1] > 0.9 * np.linalg.norm(world)  # the same world push as at yaw 0
+    """The same world situation at two yaws gives the same world push."""
+    pushes = []
+    for yaw in (0.0, 0.7):
+        resolver = DeadlockResolver(1, DT, 2.0)
+        R = rotation_2d(yaw)
+        u = np.concatenate([[0.0, 0.0, 0.0], R.T @ [0.1, 0.0]])[None]  # world +x
+        for _ in range(resolver.lag + 1):
+            out = resolver(np.zeros((1, 3)), np.full(1, yaw), np.array([[0.02, 0.02]]),
+                           np.array([[10.0, 0.0]]), np.array([[[1.0, 0.0, 1.0]]]),
+                           np.full((1, 1), 0.6), np.ones((1, 1), bool), u)
+        pushes.append(R @ out[0, 3:5])
+    assert np.linalg.norm(pushes[0]) == pytest.approx(0.1)
+    assert np.allclose(pushes[0], pushes[1], atol=1e-3)
 
 
 def test_no_push_without_a_sensed_obstacle_or_a_stall_and_reset_forgets():

@@ -5,11 +5,11 @@ an obstacle; when the obstacle sits across the way to the target, what is left c
 nothing, and the box stops short for good (a local minimum of the QP; the paper does not
 discuss it). :class:`StallRule` says when the box is stalled, both after a run
 (:meth:`StallRule.flags`, ``metrics.json["longest_stall"]``) and online;
-:class:`DeadlockResolver` adds, while the box is stalled near sensed obstacles, a
-perturbation of the proposed translation input in the spirit of the deadlock resolution of
-Wang, Ames and Egerstedt ("Safety barrier certificates for collisions-free multirobot
-systems", IEEE T-RO 2017): a push along the edge of the obstacles' blocked sector (the
-tangent of a single obstacle) that the CBF-QP then keeps safe (docs/design.md §13). It is
+:class:`DeadlockResolver` perturbs, while the box is stalled near sensed obstacles, the
+proposed translation input in the spirit of the deadlock resolution of Wang, Ames and
+Egerstedt ("Safety barrier certificates for collisions-free multirobot systems", IEEE
+T-RO 2017): it turns it onto the edge of the obstacles' blocked sector of headings (the
+tangent, for a single obstacle), and the CBF-QP keeps the result safe (docs/design.md §13). It is
 an option of the shields and of ``dbb-gym reproduce`` (off by default, as in the paper).
 """
 
@@ -96,8 +96,8 @@ class DeadlockConfig:
 
     Attributes:
         rule: when the box counts as stalled.
-        gain: size of the tangential push, a multiple of the proposed translation
-            acceleration's size (> 0).
+        gain: size of the push, a multiple of the proposed translation acceleration's
+            size (> 0).
         min_acceleration: least size of the push, fraction of the shorter side per s^2
             (0.005: 0.01 m/s^2 for the 2 x 3 m sheet; >= 0).
         hold: seconds the push stays on once a stall is detected (> 0); a stall still
@@ -139,17 +139,19 @@ class DeadlockResolver:
 
     Call it each control step, before the CBF-QP, with the state, the targets, the
     obstacles and the proposed u ``(B, 5)`` (``[G_x'', G_y'', phi'', c_x''^BB, c_y''^BB]``);
-    it returns u with the push added where a stall is being resolved. :attr:`stalled`
+    it returns u with its translation part replaced by the push where a stall is being
+    resolved (the other inputs unchanged). :attr:`stalled`
     and :attr:`active` hold the last step's flags.
 
     The push: each sensed obstacle j blocks, seen from the box centre, the headings within
     ``asin((D_j + w_j) / |q_j - c|)`` of its direction (w_j: the box's extent from its
     centre towards the obstacle, the support function of its footprint); overlapping
-    sectors merge, so that obstacles closer together than the box is
-    wide block as one. When the target's direction is blocked, the push points along the
-    nearer edge of its sector (its side kept until the box has gained a sheet side on the
-    distance at which the stall began: no back and forth), else towards the target: the
-    tangential perturbation, generalised to obstacle groups.
+    sectors merge, so that obstacles closer together than the box is wide block as one.
+    When the target's direction is blocked, the push (the proposed translation
+    acceleration's size, turned) points along the nearer edge of its sector, its side kept
+    until the box has gained a sheet side on the distance at which the stall began (no
+    back and forth); else it points towards the target. The tangential perturbation,
+    generalised to obstacle groups.
     """
 
     #: Headings beyond a blocked sector's edge by this much (rad).
@@ -187,7 +189,7 @@ class DeadlockResolver:
                  dims: NDArray[np.float64], target: NDArray[np.float64],
                  obstacles: NDArray[np.float64], distances: NDArray[np.float64],
                  sensed: NDArray[np.bool_], u: NDArray[np.float64]) -> NDArray[np.float64]:
-        """The proposed input with the push added where a stall is being resolved.
+        """The proposed input, its translation turned into the push where a stall is resolved.
 
         Args:
             center: ``(B, >= 2)`` box centres (m). yaw: ``(B,)`` (rad).
@@ -226,7 +228,7 @@ class DeadlockResolver:
                                     sensed[b])
             size = max(self.config.gain * float(np.linalg.norm(out[b, 3:5])),
                        self.config.min_acceleration * self.side[b])
-            out[b, 3:5] += rotation_2d(float(yaw[b])).T @ (size * heading)  # world -> BB
+            out[b, 3:5] = rotation_2d(float(yaw[b])).T @ (size * heading)  # world -> BB
         return out
 
     def _heading(self, b: int, c: NDArray[np.float64], to_target: NDArray[np.float64],
