@@ -24,7 +24,8 @@ from dbb_gym.safety.filter import STATUSES, FilterResult
 
 __all__ = ["FlatInfo", "ParallelFlatInfo", "flatten_info"]
 
-_CBF_FIELDS = tuple(f for f in FilterResult.__dataclass_fields__ if f != "reason")
+#: The numeric ``info["cbf"]`` keys: the filter's report and the shield's ``resolving``.
+_CBF_FIELDS = (*(f for f in FilterResult.__dataclass_fields__ if f != "reason"), "resolving")
 
 
 def step_defaults(action_dim: int, shielded: bool) -> dict[str, Any]:
@@ -32,8 +33,8 @@ def step_defaults(action_dim: int, shielded: bool) -> dict[str, Any]:
     out: dict[str, Any] = {key: 0.0 for key in REWARD_TERMS}
     out["applied_action"] = np.zeros(action_dim)
     if shielded:
-        out.update({f"cbf/{key}": 0 if key in ("status", "active") else 0.0
-                    for key in _CBF_FIELDS})
+        out.update({f"cbf/{key}": 0 if key in ("status", "active") else
+                    False if key == "resolving" else 0.0 for key in _CBF_FIELDS})
     return out
 
 
