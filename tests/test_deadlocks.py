@@ -266,3 +266,31 @@ def test_evaluation_rows_report_stalls():
                     [(name, sc.replace(duration=5.0))], progress=False)
     assert rows[0]["policy"] == "fast-nominal+shield+deadlock"
     assert "stall_rate" in rows[0] and "longest_stall" in rows[0]
+
+
+def test_every_shield_form_takes_the_option_and_pickles():
+    import pickle
+
+    from pettingzoo.test import parallel_api_test
+
+    from dbb_gym.envs.shared_vec_env import SharedParameterVecEnv
+
+    parallel_api_test(marl.parallel_env(scenario="random", shield=True, deadlock=True),
+                      num_cycles=20)
+    venv = gym.make_vec(ENV_ID, num_envs=2, vectorization_mode="vector_entry_point",
+                        scenario="random")
+    from dbb_gym.safety import CBFSafetyVectorFilter
+
+    shielded = CBFSafetyVectorFilter(venv, deadlock=DeadlockConfig(hold=5.0))
+    shielded.reset(seed=0)
+    infos = shielded.step(np.zeros((2, 5), np.float32))[-1]
+    assert infos["cbf"]["resolving"].shape == (2,)
+    shared = SharedParameterVecEnv(2, seed=0, shield=True, deadlock=True, scenario="random")
+    shared.reset()
+    shared.step(np.zeros((shared.num_envs, 2), np.float32))
+    env = CBFSafetyFilter(gym.make(ENV_ID, scenario="static"), deadlock=True)
+    env.reset(seed=0)
+    clone = pickle.loads(pickle.dumps(env))
+    assert clone.shield.resolver is not None
+    with pytest.raises(ValueError, match="shield"):
+        SharedParameterVecEnv(2, deadlock=True, scenario="random")

@@ -85,8 +85,8 @@ def run_scenario(
     """
     deadlock = DeadlockConfig.of(deadlock)
     if deadlock is not None and not shield:
-        raise ValueError("deadlock resolution needs the shield (shield=True): the push it "
-                         "adds is made safe by the CBF-QP")
+        raise ValueError("deadlock resolution needs the shield (shield=True): the CBF-QP "
+                         "makes its push safe")
     if model is None:
         model = identify_model(scenario.sheet, scenario.grasp_layout(),
                                scenario.identification_samples,
@@ -272,7 +272,7 @@ def _timeline(log: RunLog) -> dict[str, Any]:
     """When things happen: obstacles sensed, the shield at work, the target reached."""
     sc = log.scenario
     t = log.array("time")
-    e_c = np.linalg.norm(log.array("center")[:, :2] - np.asarray(sc.target.position), axis=1)
+    e_c = _distance_to_target(log)
     sensed = np.isfinite(log.array("sensed_clearance"))
     change = np.linalg.norm(log.array("u") - log.array("u_nominal"), axis=1)
     change[0] = 0.0
@@ -300,6 +300,11 @@ def _timeline(log: RunLog) -> dict[str, Any]:
     }
 
 
+def _distance_to_target(log: RunLog) -> NDArray[np.float64]:
+    target = np.asarray(log.scenario.target.position)
+    return np.linalg.norm(log.array("center")[:, :2] - target, axis=1)
+
+
 def longest_stall(log: RunLog, rule: StallRule | None = None) -> float:
     """Longest time (s) the box made no progress towards its target while far from it.
 
@@ -307,16 +312,14 @@ def longest_stall(log: RunLog, rule: StallRule | None = None) -> float:
     box sliding along an obstacle without getting closer is stalled (V-D's long slide).
     """
     sc = log.scenario
-    distance = np.linalg.norm(log.array("center")[:, :2] - np.asarray(sc.target.position),
-                              axis=1)
-    return (rule or StallRule()).longest(distance, sc.control_dt, min(sc.sheet.size))
+    return (rule or StallRule()).longest(_distance_to_target(log), sc.control_dt,
+                                         min(sc.sheet.size))
 
 
 def _stall_record(log: RunLog) -> dict[str, Any]:
     sc = log.scenario
     rule = StallRule()
-    distance = np.linalg.norm(log.array("center")[:, :2] - np.asarray(sc.target.position),
-                              axis=1)
+    distance = _distance_to_target(log)
     side = min(sc.sheet.size)
     flags = rule.flags(distance, sc.control_dt, side)
     return {

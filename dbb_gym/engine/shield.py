@@ -122,8 +122,8 @@ class Shield:
             ``None``: the scenario's (``"auto"``).
         deadlock: resolve stalls behind obstacles (:mod:`dbb_gym.control.deadlock`):
             ``True`` or a :class:`~dbb_gym.control.deadlock.DeadlockConfig`; off by default,
-            as in the paper. The push is added to the proposed input before the CBF-QP,
-            which certifies the sum.
+            as in the paper. The resolver turns the proposed translation input before the
+            CBF-QP, which certifies the result.
     """
 
     def __init__(self, task: TaskBatch, form: str | None = None,
@@ -189,7 +189,7 @@ class Shield:
             self.resolver.reset(env_indices)
 
     def _resolve(self, u_n: NDArray[np.float64]) -> NDArray[np.float64]:
-        """The proposed input with the deadlock resolution's push (unchanged without it)."""
+        """The proposed input after the deadlock resolution (unchanged without it)."""
         if self.resolver is None:
             return u_n
         core, snap = self.task.core, self.task.snapshot

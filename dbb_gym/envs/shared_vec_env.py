@@ -39,6 +39,8 @@ class SharedParameterVecEnv(VecEnv):
         agent_id: append the agent's one-hot to its observation.
         residual: the shield's residual mode (``"drop"`` or ``"keep"``).
         shield_timing: the shield reports wall-clock ``solve_time`` (default: 0.0).
+        deadlock: the shield's deadlock resolution (:mod:`dbb_gym.control.deadlock`;
+            default off).
         **task_args: the task arguments (:class:`~dbb_gym.engine.config.TaskConfig`:
             ``scenario``, ``control_dt``, ``reward_weights``, ``max_episode_steps``, ...);
             the action mode is ``"grippers"``.
@@ -46,7 +48,7 @@ class SharedParameterVecEnv(VecEnv):
 
     def __init__(self, num_tasks: int, seed: int | None = None, shield: bool = False,
                  agent_id: bool = True, residual: str = "drop", shield_timing: bool = False,
-                 **task_args: Any) -> None:
+                 deadlock: Any = None, **task_args: Any) -> None:
         if task_args.get("action_mode", "grippers") != "grippers":
             raise ValueError("the agents act in 'grippers' mode, got "
                              f"action_mode={task_args['action_mode']!r}")
@@ -54,8 +56,10 @@ class SharedParameterVecEnv(VecEnv):
         self.task = TaskBatch(TaskConfig.of(**task_args), num_tasks)
         self.num_tasks, self.num_agents = num_tasks, self.task.num_grippers
         self.agent_id, self.residual = agent_id, one_of("residual", residual, RESIDUAL_MODES)
-        self.shield = Shield(self.task, residual=residual, timing=shield_timing) \
-            if shield else None
+        if deadlock and not shield:
+            raise ValueError("deadlock resolution needs the shield (shield=True)")
+        self.shield = Shield(self.task, residual=residual, timing=shield_timing,
+                             deadlock=deadlock) if shield else None
         dim = self.task.layout.agent_size(agent_id)
         self.render_mode = None
         super().__init__(num_tasks * self.num_agents,
