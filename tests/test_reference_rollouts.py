@@ -19,10 +19,6 @@ History of the reference file, so that a difference is never explained away:
    observation's obstacle slots; a few sums in another order): every observation
    replayed bit for bit, rewards and ``info`` floats moved by at most 3e-12 relative; the
    reported ``info["cbf"]["correction"]`` is now one batched norm (last bits).
-5. Re-recorded when the presets' target d_z became the sag the sheet settles to at the
-   target d_x, d_y and V-C's and V-D's obstacles moved (issue 15): observations (which
-   carry e_dz and the obstacles), ``info`` and the PettingZoo state changed; every reward,
-   termination and truncation replayed bit for bit.
 
 Every rollout must replay it bit for bit.
 """

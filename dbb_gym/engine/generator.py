@@ -27,7 +27,7 @@ from dbb_gym import _validation as check
 from dbb_gym.control.nominal import Target
 from dbb_gym.scenarios import Scenario, preset
 from dbb_gym.sim.obstacles import Obstacle
-from dbb_gym.sim.sheet import GraspLayout, SheetConfig, grasp_reach
+from dbb_gym.sim.sheet import GraspLayout, SheetConfig, grasp_reach, settled_rest_state
 
 
 @dataclass(frozen=True)
@@ -65,7 +65,7 @@ class RandomScenarioGenerator:
             options = self._grasp_options(sheet)
             grasp = tuple(corner[int(rng.integers(2))][int(rng.integers(0, 3))]
                           for corner in options)
-        rest_dims = np.array([sheet.size[0], sheet.size[1], base.target.dims[2]])
+        rest_dims = np.array([sheet.size[0], sheet.size[1], _rest_sag(base)])
         start_yaw = float(rng.uniform(-np.pi, np.pi))
         heading = rng.uniform(-np.pi, np.pi)
         distance = 6.0 + 6.0 * d
@@ -145,3 +145,14 @@ class RandomScenarioGenerator:
             if gap < o.safety_distance + other.safety_distance:
                 return False
         return True
+
+
+def _rest_sag(base: Scenario) -> float:
+    """The base sheet's d_z hanging at rest from its grasp (m, to the centimetre).
+
+    The tasks' target d_z (not steered): 0.95 m for the paper's 2 x 3 m sheet. A preset's
+    own target d_z is the sag at *its* target d_x, d_y (1.18 m for the compressed V-C
+    sheet), so it is not used here.
+    """
+    nodes = settled_rest_state(base.sheet, base.grasp_layout())
+    return round(float(np.ptp(nodes[:, 2])), 2)
