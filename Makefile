@@ -3,7 +3,11 @@ VENV ?= .venv
 PIPFLAGS ?=
 PY := $(VENV)/bin/python
 
-.PHONY: setup main learned identify test test-slow lint typecheck bench figures
+RLLIB_VENV ?= .venv-rllib
+RLLIB_PY := $(RLLIB_VENV)/bin/python
+
+.PHONY: setup main learned identify test test-slow lint typecheck bench figures \
+	rllib-setup test-rllib rllib-speed
 
 setup:
 	python3 -m venv $(VENV)
@@ -58,8 +62,37 @@ bench:
 figures:
 	$(VENV)/bin/dbb-gym observability --out docs/observability
 	$(VENV)/bin/dbb-gym yaw-study --out docs/yaw
+	$(VENV)/bin/dbb-gym observability --configurations 1 --deformation-max 0.89 \
+		--rotation-max 0.67 --out docs/observability/paper-scale
 	for s in static dynamic realistic; do \
-		$(VENV)/bin/dbb-gym reproduce $$s --out docs/reproduce/$$s --quiet; \
+		$(VENV)/bin/dbb-gym reproduce $$s --out docs/reproduce/$$s --quiet --spread 8; \
 		$(VENV)/bin/dbb-gym reproduce $$s --out docs/reproduce/$$s-no-shield --no-shield --quiet; \
 	done
+	$(VENV)/bin/dbb-gym deadlocks --out docs/deadlocks --jobs 2
+	$(VENV)/bin/dbb-gym deadlocks --out docs/deadlocks/validation --scenario-seed 2026 --jobs 2
+	for s in 7 99; do \
+		$(VENV)/bin/dbb-gym deadlocks --out docs/deadlocks/seed-$$s --scenario-seed $$s --jobs 2; \
+	done
 	$(VENV)/bin/dbb-gym bench --json docs/bench.json --plot docs/bench.png
+
+# Ray RLlib in its own venv: the rllib extra pins gymnasium as RLlib does.
+rllib-setup:
+	python3 -m venv $(RLLIB_VENV)
+	$(RLLIB_PY) -m pip install $(PIPFLAGS) torch==2.13.0
+	$(RLLIB_PY) -m pip install $(PIPFLAGS) -e ".[rllib,dev]"
+
+test-rllib:
+	$(RLLIB_PY) -m pytest -q tests/test_rllib.py
+
+# The README's throughput table (Scaling out with Ray): env steps/s in each summary.json.
+rllib-speed:
+	for r in 1 2; do \
+		$(RLLIB_PY) agents/train_rllib.py --shield --iterations 3 --env-runners $$r \
+			--out runs/speed --exp-name speed$$r; \
+	done
+	$(RLLIB_PY) agents/train_rllib.py --shield --iterations 3 --env-runners 2 \
+		--envs-per-runner 8 --out runs/speed --exp-name speed2x8
+	for n in 1 16; do \
+		$(PY) agents/train.py --shield --total-timesteps 12288 --num-envs $$n \
+			--out runs/speed --exp-name speed$$n --no-progress; \
+	done

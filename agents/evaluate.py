@@ -2,14 +2,15 @@
 
     python agents/evaluate.py --out results --jobs 2   # the main job (a few minutes)
     python agents/evaluate.py --models runs/*/model.zip --marl-models runs/*shared*/model.zip
+    python agents/evaluate.py --rllib-models runs/*rllib*/checkpoint   # the rllib extra
 
 The set: the three presets and ``--num-random`` (32) held-out random tasks
 (``dbb_gym.evaluation.evaluation_scenarios``). Default policies: random + shield,
 nominal, nominal + shield (the paper's method), fast nominal + shield (the fast
 translation gains), decentralised nominal + shield, each ``--models`` /
-``--marl-models`` path with and (unless ``--no-unshielded``) without the shield (a
-residual model with the nominal controller it corrects, a VecNormalize model with its
-saved statistics), and the models shipped in ``agents/models/`` with the shield
+``--marl-models`` / ``--rllib-models`` path with and (unless ``--no-unshielded``) without
+the shield (a residual model with the nominal controller it corrects, a VecNormalize model
+with its saved statistics), and the models shipped in ``agents/models/`` with the shield
 (``--no-shipped`` leaves them out). Writes ``results.json`` (one row per policy and
 scenario), ``results.csv``, ``results.md``, ``results.png``, the per-policy
 ``summary.json`` / ``summary.md`` (also printed; rows of one name, e.g. the seeds of one
@@ -59,6 +60,8 @@ class Args:
                               metadata={"help": "SB3 models (Gymnasium env)"})
     marl_models: list[str] = field(default_factory=list,
                                    metadata={"help": "shared-parameter models (PettingZoo)"})
+    rllib_models: list[str] = field(default_factory=list, metadata={
+        "help": "RLlib checkpoint folders of agents/train_rllib.py (needs the rllib extra)"})
     runs: list[str] = field(default_factory=list, metadata={"help": "run dirs for curves"})
     shipped: bool = field(default=True, metadata={"help": "include agents/models/*"})
     unshielded: bool = field(default=True, metadata={
@@ -90,6 +93,9 @@ def main(argv: list[str] | None = None) -> list[dict]:
         specs += [spec("model", shield, path) for shield in shields]
     for path in marl_models:
         specs += [spec("marl-model", shield, path) for shield in shields]
+    for path in args.rllib_models:
+        multi = PolicySpec("rllib", False, path).training_args().get("multi_agent", False)
+        specs += [spec("rllib-marl" if multi else "rllib", shield, path) for shield in shields]
     if args.shipped and SHIPPED.exists():  # shielded only: keeps the main job to minutes
         for path in sorted(SHIPPED.glob("*/model.zip")):
             kind = "marl-model" if "parallel" in path.parent.name else "model"

@@ -45,12 +45,16 @@ class PolicySpec:
             ``"decentralised-nominal"``, ``"model"`` (an SB3 model on the Gymnasium env; a
             residual model corrects the nominal controller it was trained on, and a model
             trained with VecNormalize sees observations normalised by its saved
-            statistics) or ``"marl-model"`` (a shared-parameter model on the PettingZoo env).
+            statistics), ``"marl-model"`` (a shared-parameter model on the PettingZoo env),
+            ``"rllib"`` (an RLlib checkpoint of ``agents/train_rllib.py`` on the Gymnasium
+            env) or ``"rllib-marl"`` (a multi-agent one on the PettingZoo env: each agent
+            its own module, else the shared one).
         shield: filter its actions with the CBF-QP.
         deadlock: with the shield, resolve stalls behind obstacles
             (:mod:`dbb_gym.control.deadlock`; name suffix ``+deadlock``).
-        path: the model's ``.zip`` (its ``summary.json`` beside it gives the action mode and
-            control period it was trained with).
+        path: the model's ``.zip``, or an RLlib run's ``checkpoint`` folder (its
+            ``summary.json`` beside it gives the action mode and control period it was
+            trained with).
         label: name in the table (default: kind, plus ``+shield``).
     """
 
@@ -77,7 +81,8 @@ class PolicySpec:
         if self.label is None and self.path is not None:
             args = self.training_args()
             base = f"{args.get('algo', 'ppo')}-" + (
-                "shared" if self.kind == "marl-model" else args.get("action_mode", "dbb"))
+                args.get("policies", "shared") if self.kind in MULTI_AGENT_KINDS
+                else args.get("action_mode", "dbb"))
             base += "".join(f"-{tag}" for option, tag in (
                 ("residual", "residual"), ("observe_correction", "observed"),
                 ("train_on_applied", "applied"))
@@ -94,8 +99,14 @@ class PolicySpec:
         """The ``args`` of the model's training summary (empty if none)."""
         if self.path is None:
             return {}
-        summary = Path(self.path).with_name("summary.json")
+        summary = Path(self.path) / "summary.json"  # an RLlib checkpoint carries its own
+        if not summary.exists():
+            summary = Path(self.path).with_name("summary.json")
         return json.loads(summary.read_text())["args"] if summary.exists() else {}
+
+
+#: Policy kinds that act through the PettingZoo env, one agent per gripper.
+MULTI_AGENT_KINDS = ("marl-model", "decentralised-nominal", "rllib-marl")
 
 
 #: Spawn key of the held-out task stream. Environments seeded with an integer (training,
@@ -142,6 +153,10 @@ def _episode_single(spec: PolicySpec, scenario: Scenario, seed: int,
         policy = _load_model(spec)
         if args.get("residual", "none") != "none":
             env = ResidualAction(env, gains=args["residual"], **_residual_options(args))
+    elif spec.kind == "rllib":
+        from dbb_gym.rllib import RLlibPolicy
+
+        policy = RLlibPolicy(str(spec.path))
     else:
         raise ValueError(f"policy kind {spec.kind!r} does not run on the Gymnasium env")
     obs, info = env.reset(seed=seed)
@@ -164,21 +179,28 @@ def _episode_parallel(spec: PolicySpec, scenario: Scenario, seed: int,
         scenario = scenario.replace(control_dt=float(args["control_dt"]))
     if max_seconds is not None:
         scenario = scenario.replace(duration=min(scenario.duration, max_seconds))
+    learned = spec.kind != "decentralised-nominal"
     penv = marl.parallel_env(scenario=scenario, shield=spec.shield, deadlock=spec.deadlock,
-                             agent_id=bool(args.get("agent_id", spec.kind == "marl-model")),
+                             agent_id=bool(args.get("agent_id", learned)),
                              **_observation_options(args))
     if spec.kind == "marl-model":
         policy: Any = _load_model(spec)
         if args.get("residual", "none") != "none":
             nominal = DecentralisedNominalPolicy(penv, gains=args["residual"])
             policy = ResidualPolicy(policy, nominal, **_residual_options(args))
+    elif spec.kind == "rllib-marl":
+        from dbb_gym.rllib import RLlibPolicy
+
+        policy = RLlibPolicy(str(spec.path))
     else:
         policy = DecentralisedNominalPolicy(penv)
+    agents = {a: policy.for_agent(a) if hasattr(policy, "for_agent") else policy
+              for a in penv.possible_agents}
     obs, infos = penv.reset(seed=seed)
     first = penv.possible_agents[0]
     record = _Recorder(infos[first])
     while penv.agents:
-        actions = {a: policy.predict(obs[a], deterministic=True)[0] for a in penv.agents}
+        actions = {a: agents[a].predict(obs[a], deterministic=True)[0] for a in penv.agents}
         obs, _, _, _, infos = penv.step(actions)
         record.step(infos[first])
     return record.result(infos[first], penv.unwrapped.task.core.dt, min(scenario.sheet.size))
@@ -258,7 +280,7 @@ class _Recorder:
 def run_episode(spec: PolicySpec, scenario: Scenario, seed: int,
                 max_seconds: float | None) -> dict[str, Any]:
     """One episode of one policy (through the PettingZoo env for decentralised policies)."""
-    decentralised = spec.kind in ("marl-model", "decentralised-nominal")
+    decentralised = spec.kind in MULTI_AGENT_KINDS
     return (_episode_parallel if decentralised else _episode_single)(
         spec, scenario, seed, max_seconds)
 
