@@ -23,6 +23,7 @@ import time
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 
+from dbb_gym.rllib import POLICY_LAYOUTS
 from dbb_gym.training import TaskOptions, command_line, parse_args, run_name, write_summary
 
 
@@ -36,7 +37,7 @@ class Args(TaskOptions):
         "help": "the PettingZoo env: one agent per gripper"})
     policies: str = field(default="shared", metadata={
         "help": "multi-agent: one policy for all grippers or one each",
-        "choices": ("shared", "per-gripper")})
+        "choices": POLICY_LAYOUTS})
     agent_id: bool = field(default=True, metadata={
         "help": "multi-agent: the agent's one-hot in its observation"})
     shield: bool = field(default=False, metadata={"help": "filter actions with the CBF-QP"})
