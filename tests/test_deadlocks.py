@@ -294,3 +294,23 @@ def test_every_shield_form_takes_the_option_and_pickles():
     assert clone.shield.resolver is not None
     with pytest.raises(ValueError, match="shield"):
         SharedParameterVecEnv(2, deadlock=True, scenario="random")
+
+
+@pytest.mark.parametrize("grasp", ["three", "five"])
+def test_other_grasp_layouts_report_their_shape_and_run_resolved(grasp):
+    from dbb_gym.analysis.reproduce import metrics
+
+    sc = preset("static").replace(grasp=grasp, duration=12.0)
+    m = metrics(run_scenario(sc, deadlock=True))
+    assert "diagonals_start" not in m["formation"]  # quadrilaterals only
+    assert m["formation"]["shape_residual_max"] >= 0.0 and not m["collided"]
+
+
+def test_the_resolver_without_obstacles_never_pushes():
+    env = CBFSafetyFilter(gym.make(ENV_ID, scenario=preset("static").replace(obstacles=())),
+                          deadlock=True)
+    env.reset(seed=0)
+    for _ in range(250):  # past one window, the box held still: stalled, nothing sensed
+        info = env.step(np.zeros(5, np.float32))[-1]
+        assert info["cbf"]["resolving"] is False
+    assert env.shield.resolver.stalled[0]
