@@ -155,11 +155,12 @@ def _observability(args: argparse.Namespace) -> int:
 def _reproduce(args: argparse.Namespace) -> int:
     from dbb_gym.analysis.reproduce import reproduce
 
-    if args.resolve_deadlocks and args.no_shield:
-        raise ValueError("--resolve-deadlocks needs the shield (drop --no-shield)")
+    if (args.resolve_deadlocks or args.online) and args.no_shield:
+        raise ValueError("--resolve-deadlocks and --online need the shield (drop --no-shield)")
     record = reproduce(args.scenario, Path(args.out), shield=not args.no_shield,
                        progress=not args.quiet, formation_gain=args.formation_gain,
-                       deadlock=args.resolve_deadlocks, spread_runs=args.spread)
+                       deadlock=args.resolve_deadlocks, spread_runs=args.spread,
+                       online=args.online)
     errors = record["final_errors"]
     print(f"{args.scenario} ({'nominal only' if args.no_shield else 'nominal + CBF-QP'}): "
           f"min clearance {record['min_clearance']:+.3f} m, collided {record['collided']}, "
@@ -303,6 +304,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--resolve-deadlocks", action="store_true",
                    help="resolve stalls behind obstacles (dbb_gym.control.deadlock; not in "
                         "the paper)")
+    p.add_argument("--online", action="store_true",
+                   help="re-estimate J online (recursive least squares from the offline J; "
+                        "metrics.json['online'] compares both models' prediction errors)")
     p.add_argument("--spread", type=_int_at_least(0), default=0, metavar="RUNS",
                    help="also rerun from RUNS starts 1 um away and report [min, median, max] "
                         "of the figures (metrics.json['spread']: the chaos a machine's last "

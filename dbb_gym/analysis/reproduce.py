@@ -28,6 +28,7 @@ from dbb_gym.engine.config import FORMATION_GAIN
 from dbb_gym.engine.plant import TransportCore, _grasp_shape_projector
 from dbb_gym.model.dbb import DBBModel, rotation_2d
 from dbb_gym.model.identification import identify_model
+from dbb_gym.model.online import RecursiveLeastSquares
 from dbb_gym.safety.filter import CBFQPFilter
 from dbb_gym.scenarios import Scenario
 
@@ -57,6 +58,12 @@ class RunLog:
     snapshots: list[tuple[float, NDArray[np.float64]]] = field(default_factory=list)
     resolving: list[bool] = field(default_factory=list)
     sensed: list[NDArray[np.bool_]] = field(default_factory=list)
+    # With online identification: per step, the measured box accelerations and the
+    # a-priori errors of the online and of the offline model, [d_x'', d_y'', d_z'', theta''].
+    measured_acceleration: list[NDArray[np.float64]] = field(default_factory=list)
+    online_error: list[NDArray[np.float64]] = field(default_factory=list)
+    offline_error: list[NDArray[np.float64]] = field(default_factory=list)
+    online_J: NDArray[np.float64] | None = None
     diverged: bool = False
     formation_gain: float = 0.0
     deadlock: DeadlockConfig | None = None
@@ -74,6 +81,7 @@ def run_scenario(
     progress: bool = False,
     formation_gain: float = FORMATION_GAIN,
     deadlock: bool | DeadlockConfig | None = None,
+    online: bool = False,
 ) -> RunLog:
     """Run the paper's method on one scenario (see the module docstring).
 
@@ -81,7 +89,10 @@ def run_scenario(
     twelfth of the duration). ``formation_gain``: the robots' formation keeping (1/s^2,
     the environments' default; 0 = off, the paper's robots as printed). ``deadlock``:
     resolve stalls behind obstacles (``True`` or a
-    :class:`~dbb_gym.control.deadlock.DeadlockConfig`; needs the shield).
+    :class:`~dbb_gym.control.deadlock.DeadlockConfig`; needs the shield). ``online``: the
+    shield's J is re-estimated every step by recursive least squares
+    (:class:`~dbb_gym.model.online.RecursiveLeastSquares`) from the applied deformation
+    input and the box's measured accelerations, starting from ``model`` (the offline one).
     """
     deadlock = DeadlockConfig.of(deadlock)
     if deadlock is not None and not shield:
@@ -97,6 +108,7 @@ def run_scenario(
     shield_filter = CBFQPFilter(model, scenario.filter) if shield else None
     resolver = None if deadlock is None else DeadlockResolver(
         1, scenario.control_dt, min(scenario.sheet.size), deadlock)
+    rls = RecursiveLeastSquares(model) if online else None
     log = RunLog(scenario, shield, model, formation_gain=float(formation_gain),
                  deadlock=deadlock)
     snapshot_every = snapshot_every or scenario.duration / 12
@@ -139,17 +151,29 @@ def run_scenario(
             if resolver is not None:  # the push is part of what the shield certifies
                 u_n = resolver(state.center, state.yaw, state.dims, core.targets.position,
                                pos, core.safety_distances, sensed, u_n)
+            models = None if rls is None else rls.models()
             u, (res,) = shield_filter(state, pos, vel, core.safety_distances, u_n,
-                                      scenario.control_dt, sensed)
+                                      scenario.control_dt, sensed, models)
             status, solve_time = res.status, res.solve_time
         else:
             u, status, solve_time = u_n, "none", 0.0
+        before = state
         state = core.step(u)
+        if rls is not None:  # eq. (4) measured: the rates' change over the period
+            dt = scenario.control_dt
+            measured = np.concatenate([(state.dims_rate - before.dims_rate) / dt,
+                                       ((state.yaw_rate - before.yaw_rate) / dt)[:, None]],
+                                      axis=1)
+            log.measured_acceleration.append(measured[0])
+            log.offline_error.append(measured[0] - model.predict(u[0, :3]))
+            log.online_error.append(rls.update(u[:, :3], measured)[0])
         record(state, status, solve_time, u_n[0], u[0])
         if core.sim.diverged[0]:
             log.diverged = True
             break
     log.snapshots.append((float(core.time[0]), core.sim.nodes[0].copy()))
+    if rls is not None:
+        log.online_J = rls.J[0].copy()
     return log
 
 
@@ -201,6 +225,20 @@ def metrics(log: RunLog) -> dict[str, Any]:
         "qp_status_counts": dict(Counter(s for s in log.status[1:] if s != "none")),
         "limit_overshoot": overshoot,
         "model_J": log.model.to_list(),
+        **({"online": _online_record(log)} if log.online_J is not None else {}),
+    }
+
+
+def _online_record(log: RunLog) -> dict[str, Any]:
+    """Prediction errors of the online and offline models on the run's own measurements."""
+    online, offline = log.array("online_error"), log.array("offline_error")
+    half = len(online) // 2  # the second half: after the estimate has settled
+    rms = lambda e: np.sqrt(np.mean(e * e, axis=0)).tolist()  # noqa: E731
+    return {
+        "J_final": np.asarray(log.online_J).tolist(),
+        "rms_error_online": rms(online), "rms_error_offline": rms(offline),
+        "rms_error_online_second_half": rms(online[half:]),
+        "rms_error_offline_second_half": rms(offline[half:]),
     }
 
 
@@ -479,7 +517,7 @@ def spread(scenario: Scenario, runs: int = 8, offset: float = 1e-6, **kwargs: An
 def reproduce(
     name: str, out_dir: Path, shield: bool = True, progress: bool = True,
     formation_gain: float = FORMATION_GAIN, deadlock: bool | DeadlockConfig | None = None,
-    spread_runs: int = 0,
+    spread_runs: int = 0, online: bool = False,
 ) -> dict[str, Any]:
     """Run a preset and write ``metrics.json`` and the figures into ``out_dir``.
 
@@ -490,7 +528,7 @@ def reproduce(
 
     out_dir.mkdir(parents=True, exist_ok=True)
     options: dict[str, Any] = {"shield": shield, "formation_gain": formation_gain,
-                               "deadlock": deadlock}
+                               "deadlock": deadlock, "online": online}
     log = run_scenario(preset(name), progress=progress, **options)
     record = metrics(log)
     if spread_runs > 0:

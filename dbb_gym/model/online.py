@@ -1,0 +1,124 @@
+"""Online identification of J: recursive least squares with forgetting, batched.
+
+The paper identifies J once, offline (Section V-A), and leaves updating it during the
+task as future work. :class:`RecursiveLeastSquares` fits the same nine parameters as
+eq. (12) from the measurements a controller already has: each control period, the
+deformation input it applied, ``[G_x'', G_y'', phi'']``, and the box's measured
+accelerations ``[d_x'', d_y'', d_z'', theta'']`` (finite differences of the rates). Rows
+d_x'', d_y'', d_z'' regress on ``(G_x'', G_y'')`` and theta'' on all three, the structural
+zeros of Section III-A kept. Each row is an independent RLS with exponential forgetting
+``lam``: ``g = P x / (lam + x^T P x)``, ``k += g (y - x^T k)``, ``P = (P - g x^T P) / lam``.
+Steps whose input is too small to carry information (``|x| < min_excitation``) leave the
+estimate alone, and P's trace is capped (by default at its starting value: never less
+certain than the prior), so that the covariance cannot wind up while the inputs rest
+(the usual failure of forgetting RLS under poor excitation).
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+import numpy as np
+from numpy.typing import NDArray
+
+from dbb_gym import _validation as check
+from dbb_gym.model.dbb import DBBModel
+
+#: Regressor columns of each output row (eq. 13): d_x'', d_y'', d_z'' on (G_x'', G_y''),
+#: theta'' on (G_x'', G_y'', phi'').
+ROW_INPUTS = ((0, 1), (0, 1), (0, 1), (0, 1, 2))
+
+
+class RecursiveLeastSquares:
+    """RLS estimates of J for B environments (module docstring).
+
+    Args:
+        prior: the starting J: a :class:`~dbb_gym.model.dbb.DBBModel`, a ``(4, 3)`` or
+            ``(B, 4, 3)`` array (e.g. the offline model, or ``identity_prior()``).
+        num_envs: B.
+        forgetting: lam in (0, 1]; 1 = no forgetting (ordinary recursive least squares).
+        prior_variance: P's initial diagonal: how little the prior is trusted (> 0).
+        min_excitation: least input norm of an update (>= 0).
+        max_trace: cap on each row's trace(P) (> 0); ``None``: its starting value,
+            ``prior_variance`` x the row's parameter count.
+    """
+
+    def __init__(self, prior: Any, num_envs: int = 1, forgetting: float = 0.995,
+                 prior_variance: float = 10.0, min_excitation: float = 1e-3,
+                 max_trace: float | None = None) -> None:
+        self.num_envs = check.integer_at_least("num_envs", num_envs, 1)
+        if not 0.0 < forgetting <= 1.0:
+            raise ValueError(f"forgetting must be in (0, 1], got {forgetting!r}")
+        self.forgetting = float(forgetting)
+        self.prior_variance = check.positive("prior_variance", prior_variance)
+        self.min_excitation = check.non_negative("min_excitation", min_excitation)
+        self.max_trace = None if max_trace is None else check.positive("max_trace",
+                                                                        max_trace)
+        J = prior.interaction_matrix if isinstance(prior, DBBModel) else np.asarray(prior,
+                                                                                    float)
+        J = np.broadcast_to(J, (num_envs, 4, 3)).copy()
+        for b in range(num_envs):
+            DBBModel(J[b])  # the prior's shape, finiteness and structural zeros
+        self._prior = J.copy()
+        self.J = J
+        self.P = [np.zeros((num_envs, len(cols), len(cols))) for cols in ROW_INPUTS]
+        self.updates = np.zeros(num_envs, int)
+        self.reset()
+
+    def reset(self, env_indices: Any = None) -> None:
+        """Back to the prior for some (default: all) environments."""
+        idx = slice(None) if env_indices is None else env_indices
+        self.J[idx] = self._prior[idx]
+        for P, cols in zip(self.P, ROW_INPUTS, strict=True):
+            P[idx] = self.prior_variance * np.eye(len(cols))
+        self.updates[idx] = 0
+
+    def update(self, inputs: NDArray[np.float64], responses: NDArray[np.float64],
+               mask: NDArray[np.bool_] | None = None) -> NDArray[np.float64]:
+        """One measurement per environment; returns the prediction errors before it.
+
+        Args:
+            inputs: ``(B, 3)`` applied ``[G_x'', G_y'', phi'']``.
+            responses: ``(B, 4)`` measured ``[d_x'', d_y'', d_z'', theta'']``.
+            mask: ``(B,)`` environments to update (default: all with finite data).
+
+        Returns:
+            ``(B, 4)`` the a-priori errors ``y - J x`` (the model's prediction error).
+        """
+        x = np.asarray(inputs, float).reshape(self.num_envs, 3)
+        y = np.asarray(responses, float).reshape(self.num_envs, 4)
+        error = y - np.einsum("bij,bj->bi", self.J, x)
+        ok = np.isfinite(x).all(axis=1) & np.isfinite(y).all(axis=1)
+        if mask is not None:
+            ok &= np.asarray(mask, bool)
+        lam = self.forgetting
+        for row, (P, cols) in enumerate(zip(self.P, ROW_INPUTS, strict=True)):
+            xr = x[:, cols]
+            use = ok & (np.linalg.norm(xr, axis=1) >= max(self.min_excitation, 1e-12))
+            if not use.any():
+                continue
+            Pu, xu = P[use], xr[use]
+            Px = np.einsum("bij,bj->bi", Pu, xu)
+            gain = Px / (lam + np.einsum("bi,bi->b", xu, Px))[:, None]
+            self.J[np.flatnonzero(use)[:, None], row, np.asarray(cols)[None]] += (
+                gain * error[use, row][:, None])
+            Pu = (Pu - np.einsum("bi,bj->bij", gain, Px)) / lam
+            Pu = 0.5 * (Pu + np.transpose(Pu, (0, 2, 1)))  # keep it symmetric
+            cap = self.max_trace or self.prior_variance * len(cols)
+            trace = np.trace(Pu, axis1=1, axis2=2)
+            over = trace > cap
+            Pu[over] *= (cap / trace[over])[:, None, None]
+            P[use] = Pu
+        self.updates += ok
+        return error
+
+    def models(self) -> list[DBBModel]:
+        """The current estimates as models, one per environment."""
+        return [DBBModel(self.J[b]) for b in range(self.num_envs)]
+
+
+def identity_prior() -> NDArray[np.float64]:
+    """A prior that knows only the structure: d_x'' = G_x'', d_y'' = G_y'', theta'' = phi''."""
+    J = np.zeros((4, 3))
+    J[0, 0] = J[1, 1] = J[3, 2] = 1.0
+    return J

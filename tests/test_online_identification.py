@@ -1,0 +1,108 @@
+"""Recursive least squares on J (dbb_gym.model.online): convergence, tracking, guards."""
+
+import numpy as np
+import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
+
+from dbb_gym.model.dbb import DBBModel
+from dbb_gym.model.identification import least_squares
+from dbb_gym.model.online import RecursiveLeastSquares, identity_prior
+
+TRUE_J = np.array([[0.81, 0.02, 0.0], [-0.19, 0.68, 0.0], [-0.09, -0.40, 0.0],
+                   [0.01, -0.02, 0.98]])
+
+
+def _inputs(rng, n):
+    return rng.uniform(-1.0, 1.0, size=(n, 3)) * [0.4, 0.4, 0.3]
+
+
+@given(seed=st.integers(0, 10_000))
+@settings(max_examples=20, deadline=None)
+def test_noise_free_measurements_recover_j(seed):
+    rng = np.random.default_rng(seed)
+    rls = RecursiveLeastSquares(identity_prior(), forgetting=1.0, prior_variance=1e6)
+    for x in _inputs(rng, 60):
+        rls.update(x[None], (TRUE_J @ x)[None])
+    assert np.allclose(rls.J[0], TRUE_J, atol=1e-4)
+
+
+def test_noisy_measurements_converge_like_batch_least_squares():
+    rng = np.random.default_rng(0)
+    X = _inputs(rng, 3000)
+    Y = X @ TRUE_J.T + rng.normal(scale=0.01, size=(3000, 4))
+    rls = RecursiveLeastSquares(identity_prior(), forgetting=1.0, prior_variance=1e6)
+    for x, y in zip(X, Y, strict=True):
+        rls.update(x[None], y[None])
+    batch = least_squares(X, Y).interaction_matrix
+    assert np.allclose(rls.J[0], batch, atol=1e-3)
+    assert np.allclose(rls.J[0], TRUE_J, atol=0.01)
+    assert np.all(rls.J[0, :3, 2] == 0.0)  # the structural zeros stay
+
+
+def test_forgetting_tracks_a_changed_sheet():
+    rng = np.random.default_rng(1)
+    stiffer = TRUE_J * [[1.3], [1.3], [0.7], [1.0]]
+    rls = RecursiveLeastSquares(TRUE_J, forgetting=0.98)
+    for x in _inputs(rng, 400):
+        rls.update(x[None], (stiffer @ x)[None])
+    assert np.allclose(rls.J[0], stiffer, atol=1e-3)
+
+
+def test_resting_inputs_leave_the_estimate_and_the_covariance_bounded():
+    rls = RecursiveLeastSquares(TRUE_J, forgetting=0.9, max_trace=50.0)
+    for _ in range(500):
+        error = rls.update(np.zeros((1, 3)), np.full((1, 4), 0.3))
+    assert np.array_equal(rls.J[0], TRUE_J)
+    assert np.allclose(error, 0.3)
+    rng = np.random.default_rng(2)
+    for x in 1e-2 * _inputs(rng, 500):  # barely excited: P grows, the cap holds it
+        rls.update(x[None], (TRUE_J @ x)[None])
+    assert all(np.trace(P[0]) <= 50.0 + 1e-9 for P in rls.P)
+
+
+def test_batch_mask_non_finite_data_and_reset():
+    rng = np.random.default_rng(3)
+    rls = RecursiveLeastSquares(identity_prior(), num_envs=3, forgetting=1.0,
+                                prior_variance=1e6)
+    for x in _inputs(rng, 80):
+        y = TRUE_J @ x
+        rls.update(np.tile(x, (3, 1)), np.stack([y, np.full(4, np.nan), y]),
+                   mask=np.array([True, True, False]))
+    assert np.allclose(rls.J[0], TRUE_J, atol=1e-4)
+    assert np.array_equal(rls.J[1], identity_prior())  # non-finite data: no update
+    assert np.array_equal(rls.J[2], identity_prior())  # masked out
+    assert rls.updates.tolist() == [80, 0, 0]
+    rls.reset([0])
+    assert np.array_equal(rls.J[0], identity_prior()) and rls.updates[0] == 0
+    assert all(isinstance(m, DBBModel) for m in rls.models())
+
+
+@pytest.mark.parametrize("kwargs, match", [
+    ({"forgetting": 0.0}, "forgetting"), ({"forgetting": 1.5}, "forgetting"),
+    ({"prior_variance": 0.0}, "prior_variance"), ({"min_excitation": -1.0}, "min_excitation"),
+    ({"max_trace": 0.0}, "max_trace"), ({"num_envs": 0}, "num_envs")])
+def test_bad_options_are_refused(kwargs, match):
+    with pytest.raises(ValueError, match=match):
+        RecursiveLeastSquares(TRUE_J, **kwargs)
+
+
+def test_a_prior_breaking_the_structure_is_refused():
+    bad = TRUE_J.copy()
+    bad[0, 2] = 0.1
+    with pytest.raises(ValueError, match="k13"):
+        RecursiveLeastSquares(bad)
+
+
+def test_online_identification_in_the_closed_loop_predicts_better_than_offline():
+    """dbb-gym reproduce --online: the online J fits the run's own box accelerations."""
+    from dbb_gym.analysis.reproduce import metrics, run_scenario
+    from dbb_gym.scenarios import preset
+
+    m = metrics(run_scenario(preset("static").replace(duration=60.0), online=True))
+    record = m["online"]
+    online = np.asarray(record["rms_error_online_second_half"])
+    offline = np.asarray(record["rms_error_offline_second_half"])
+    assert np.all(online[:2] < offline[:2])  # d_x'', d_y''
+    assert np.asarray(record["J_final"]).shape == (4, 3)
+    assert not m["collided"]
