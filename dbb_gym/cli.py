@@ -6,6 +6,7 @@ Subcommands:
 ``observability``  reproduce Figures 2 and 3 of Section V-A (PNG + data)
 ``reproduce``      the paper's method on a Section V scenario (metrics.json + figures)
 ``deadlocks``      the deadlock resolution on held-out random tasks (table)
+``decentralised``  the per-gripper shield against the centralised one (table)
 ``yaw-study``      compare the bounding-box yaw estimators on the simulated sheet
 ``gif``            a GIF of one episode of the paper's method through ``gym.make``
 ``bench``          speed of the hot paths (medians)
@@ -125,6 +126,17 @@ def _deadlocks(args: argparse.Namespace) -> int:
 
     study = deadlock_study(args.num_random, args.scenario_seed, args.jobs,
                            progress=not args.quiet)
+    print(to_markdown(study))
+    for path in write_study(study, Path(args.out)):
+        print(f"wrote {path}")
+    return 0
+
+
+def _decentralised(args: argparse.Namespace) -> int:
+    from dbb_gym.analysis.decentralised import decentralised_study, to_markdown, write_study
+
+    study = decentralised_study(args.num_random, args.scenario_seed, tuple(args.models),
+                                args.jobs, progress=not args.quiet)
     print(to_markdown(study))
     for path in write_study(study, Path(args.out)):
         print(f"wrote {path}")
@@ -323,6 +335,19 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--jobs", type=_int_at_least(1), default=1, help="processes")
     p.add_argument("--quiet", action="store_true", help="no progress bar")
     p.set_defaults(func=_deadlocks)
+
+    p = command("decentralised", "the per-gripper shield against the centralised one")
+    p.add_argument("--out", default="out/decentralised", type=_output_dir,
+                   help="output folder")
+    p.add_argument("--num-random", type=_int_at_least(1), default=16,
+                   help="held-out random tasks, each run with 3, 4 and 5 grippers")
+    p.add_argument("--scenario-seed", type=int, default=1234,
+                   help="seed of the tasks (1234: the evaluation's held-out set)")
+    p.add_argument("--models", nargs="*", default=[],
+                   help="shared-parameter SB3 models to add (four grippers; train extra)")
+    p.add_argument("--jobs", type=_int_at_least(1), default=1, help="processes")
+    p.add_argument("--quiet", action="store_true", help="no progress bar")
+    p.set_defaults(func=_decentralised)
 
     p = command("yaw-study", "compare the yaw estimators (docs/design.md §3, §11)")
     p.add_argument("--out", default="out/yaw", type=_output_dir, help="output folder")

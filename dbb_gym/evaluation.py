@@ -52,6 +52,9 @@ class PolicySpec:
         shield: filter its actions with the CBF-QP.
         deadlock: with the shield, resolve stalls behind obstacles
             (:mod:`dbb_gym.control.deadlock`; name suffix ``+deadlock``).
+        shield_mode: ``"centralised"`` (one CBF-QP for the box) or ``"decentralised"``
+            (one QP per gripper, :class:`~dbb_gym.safety.DecentralisedCBFSafetyFilter`;
+            PettingZoo kinds only; the name says ``+dshield``).
         path: the model's ``.zip``, or an RLlib run's ``checkpoint`` folder (its
             ``summary.json`` beside it gives the action mode and control period it was
             trained with).
@@ -63,10 +66,16 @@ class PolicySpec:
     path: str | None = None
     label: str | None = None
     deadlock: bool = False
+    shield_mode: str = "centralised"
 
     def __post_init__(self) -> None:
         if self.deadlock and not self.shield:
             raise ValueError("PolicySpec.deadlock needs shield=True (the shield resolves it)")
+        check.one_of("shield_mode", self.shield_mode, ("centralised", "decentralised"))
+        if self.shield_mode == "decentralised" and (
+                not self.shield or self.deadlock or self.kind not in MULTI_AGENT_KINDS):
+            raise ValueError("PolicySpec.shield_mode='decentralised' needs shield=True, no "
+                             f"deadlock and a PettingZoo kind {MULTI_AGENT_KINDS}")
 
     @property
     def name(self) -> str:
@@ -93,7 +102,8 @@ class PolicySpec:
                 f" {steps / 1e6:g}M" if steps >= 1e6 else
                 f" {steps / 1e3:g}k" if steps >= 1e3 else f" {steps}")
             base += f"({trained}{budget})"
-        return base + ("+shield" if self.shield else "") + ("+deadlock" if self.deadlock else "")
+        shield = "+dshield" if self.shield_mode == "decentralised" else "+shield"
+        return base + (shield if self.shield else "") + ("+deadlock" if self.deadlock else "")
 
     def training_args(self) -> dict[str, Any]:
         """The ``args`` of the model's training summary (empty if none)."""
@@ -106,7 +116,8 @@ class PolicySpec:
 
 
 #: Policy kinds that act through the PettingZoo env, one agent per gripper.
-MULTI_AGENT_KINDS = ("marl-model", "decentralised-nominal", "rllib-marl")
+MULTI_AGENT_KINDS = ("marl-model", "decentralised-nominal", "decentralised-random",
+                     "rllib-marl")
 
 
 #: Spawn key of the held-out task stream. Environments seeded with an integer (training,
@@ -179,10 +190,16 @@ def _episode_parallel(spec: PolicySpec, scenario: Scenario, seed: int,
         scenario = scenario.replace(control_dt=float(args["control_dt"]))
     if max_seconds is not None:
         scenario = scenario.replace(duration=min(scenario.duration, max_seconds))
-    learned = spec.kind != "decentralised-nominal"
-    penv = marl.parallel_env(scenario=scenario, shield=spec.shield, deadlock=spec.deadlock,
+    learned = spec.kind not in ("decentralised-nominal", "decentralised-random")
+    per_gripper = spec.shield_mode == "decentralised"
+    penv = marl.parallel_env(scenario=scenario, shield=spec.shield and not per_gripper,
+                             deadlock=spec.deadlock,
                              agent_id=bool(args.get("agent_id", learned)),
                              **_observation_options(args))
+    if per_gripper:
+        from dbb_gym.safety import DecentralisedCBFSafetyFilter
+
+        penv = DecentralisedCBFSafetyFilter(penv)
     if spec.kind == "marl-model":
         policy: Any = _load_model(spec)
         if args.get("residual", "none") != "none":
@@ -192,6 +209,8 @@ def _episode_parallel(spec: PolicySpec, scenario: Scenario, seed: int,
         from dbb_gym.rllib import RLlibPolicy
 
         policy = RLlibPolicy(str(spec.path))
+    elif spec.kind == "decentralised-random":
+        policy = _SeededRandom(penv.action_space(penv.possible_agents[0]), seed)
     else:
         policy = DecentralisedNominalPolicy(penv)
     agents = {a: policy.for_agent(a) if hasattr(policy, "for_agent") else policy
@@ -204,6 +223,17 @@ def _episode_parallel(spec: PolicySpec, scenario: Scenario, seed: int,
         obs, _, _, _, infos = penv.step(actions)
         record.step(infos[first])
     return record.result(infos[first], penv.unwrapped.task.core.dt, min(scenario.sheet.size))
+
+
+class _SeededRandom:
+    """Uniform random actions of one agent's space, from a seeded generator."""
+
+    def __init__(self, space: Any, seed: int) -> None:
+        self.space, self.rng = space, np.random.default_rng(seed)
+
+    def predict(self, observation: Any, deterministic: bool = True) -> tuple[Any, None]:
+        low, high = self.space.low, self.space.high
+        return self.rng.uniform(low, high).astype(self.space.dtype), None
 
 
 def _observation_options(args: dict[str, Any]) -> dict[str, Any]:

@@ -279,3 +279,92 @@ class Shield:
         if results is None:
             raise RuntimeError("no action reached the task while the shield was armed")
         return results
+
+
+class DecentralisedShield(Shield):
+    """The shield split per gripper (:mod:`dbb_gym.safety.decentralised`), grippers mode.
+
+    Each gripper keeps its share of the CBF rows of the obstacles *it* senses (within the
+    sensing range of its own position) and of the limit rows, in a 2-variable QP around
+    its own proposed acceleration. ``info["cbf"]``: ``status`` is ``"relaxed"`` when any
+    gripper's QP had to relax, ``slack`` the share of grippers that did, ``correction``
+    ``|a_safe - a|`` (physical units, joint), ``active`` the rows active over all grippers.
+
+    Args:
+        task: a ``"grippers"``-mode task batch.
+        margin: each joint row kept with ``margin |W_r|`` to spare (>= 0, m/s^2).
+        timing, backend: as :class:`Shield`.
+    """
+
+    def __init__(self, task: TaskBatch, margin: float = 0.0, timing: bool = False,
+                 backend: str | None = None) -> None:
+        if task.action_mode != "grippers":
+            raise ValueError("the decentralised shield filters the grippers' own "
+                             f"accelerations: action_mode must be 'grippers', got "
+                             f"{task.action_mode!r}")
+        super().__init__(task, timing=timing, backend=backend)
+        self.margin = check.non_negative("margin", margin)
+
+    def filter_actions(self, actions: NDArray[np.float64]
+                       ) -> tuple[NDArray[np.float64], list[FilterResult]]:
+        """Safe normalised joint actions ``(B, 2N)``, each gripper's part from its own QP."""
+        import time
+
+        from dbb_gym.safety.decentralised import gripper_qp, split_rows
+
+        task, filt = self.task, self.filter
+        core, snap, st = task.core, task.snapshot, task.core.state
+        G, f = snap.gripper_map
+        a = actions * task.gripper_scale
+        pos, vel = snap.obstacles
+        D = shield_distances(task)
+        sees = self.gripper_senses()
+        models = task.models if task.varies_sheet else [task.model] * task.num_envs
+        n = task.num_grippers
+        safe = np.empty_like(a)
+        results = []
+        for b in range(task.num_envs):
+            start = time.perf_counter()
+            w_rows, b_rows, owner, soft = [], [], [], []
+            for k in np.flatnonzero(sees[b].any(axis=0)):
+                w, rhs, _ = filt.constraint_rows(
+                    st.center[b], st.dims[b], st.yaw[b], st.center_rate[b], st.dims_rate[b],
+                    st.yaw_rate[b], pos[b, k:k + 1], vel[b, k:k + 1], D[b, k:k + 1],
+                    models[b])
+                w_rows.append(w)
+                b_rows.append(rhs)
+                owner.append(np.tile(sees[b, :, k], (len(rhs), 1)))
+                soft.append(np.zeros(len(rhs), bool))
+            A_lim, lo, hi = filt.limit_rows(st.dims[b], st.yaw[b], st.center_rate[b],
+                                            st.dims_rate[b], st.yaw_rate[b], core.dt,
+                                            models[b])
+            up, down = np.isfinite(hi), np.isfinite(lo)
+            w_rows += [A_lim[up], -A_lim[down]]
+            b_rows += [hi[up], -lo[down]]
+            limits = int(up.sum() + down.sum())
+            owner.append(np.ones((limits, n), bool))  # the box's own: every gripper's
+            soft.append(np.ones(limits, bool))  # the limits give way before the CBF rows
+            W, beta, own = np.vstack(w_rows), np.concatenate(b_rows), np.vstack(owner)
+            shares = split_rows(W, beta, G[b], f[b], self.margin, np.concatenate(soft))
+            relaxed, active = 0, 0
+            for i, share in enumerate(shares):
+                mine = share.subset(own[:, i])
+                a_i, was_relaxed = gripper_qp(mine, a[b, 2 * i:2 * i + 2], task.gripper_scale)
+                safe[b, 2 * i:2 * i + 2] = a_i
+                relaxed += was_relaxed
+                active += int(np.sum(mine.A @ a_i >= mine.b - 1e-9))
+            results.append(FilterResult(
+                "relaxed" if relaxed else "optimal", relaxed / n,
+                float(np.linalg.norm(safe[b] - a[b])), active, time.perf_counter() - start))
+        return np.clip(safe / task.gripper_scale, -1.0, 1.0), results
+
+    def gripper_senses(self) -> NDArray[np.bool_]:
+        """``(B, N, K)`` which obstacles each gripper senses (its own range R)."""
+        core = self.task.core
+        pos = self.task.snapshot.obstacles[0]
+        g = core.grippers_measured
+        height = self.task.template.sheet.gripper_height
+        rel = pos[:, None, :, :2] - g[:, :, None, :]
+        dz = pos[:, None, :, 2] - height
+        dist = np.sqrt(np.sum(rel * rel, axis=-1) + dz * dz) - core.radii[:, None, :]
+        return core.obstacles.valid[:, None, :] & (dist <= self.task.template.sensing_range)

@@ -22,7 +22,7 @@ from dbb_gym._extras import require
 from dbb_gym._validation import one_of
 from dbb_gym.engine.config import TaskConfig
 from dbb_gym.engine.layout import OBS_LIMIT
-from dbb_gym.engine.shield import RESIDUAL_MODES, Shield
+from dbb_gym.engine.shield import RESIDUAL_MODES, DecentralisedShield, Shield
 from dbb_gym.engine.task import TaskBatch, select
 
 require("stable_baselines3", "train", "SharedParameterVecEnv")
@@ -41,6 +41,8 @@ class SharedParameterVecEnv(VecEnv):
         shield_timing: the shield reports wall-clock ``solve_time`` (default: 0.0).
         deadlock: the shield's deadlock resolution (:mod:`dbb_gym.control.deadlock`;
             default off).
+        shield_mode: ``"centralised"`` (one CBF-QP per task) or ``"decentralised"`` (one QP
+            per gripper, :class:`~dbb_gym.engine.shield.DecentralisedShield`).
         **task_args: the task arguments (:class:`~dbb_gym.engine.config.TaskConfig`:
             ``scenario``, ``control_dt``, ``reward_weights``, ``max_episode_steps``, ...);
             the action mode is ``"grippers"``.
@@ -48,7 +50,8 @@ class SharedParameterVecEnv(VecEnv):
 
     def __init__(self, num_tasks: int, seed: int | None = None, shield: bool = False,
                  agent_id: bool = True, residual: str = "drop", shield_timing: bool = False,
-                 deadlock: Any = None, **task_args: Any) -> None:
+                 deadlock: Any = None, shield_mode: str = "centralised",
+                 **task_args: Any) -> None:
         if task_args.get("action_mode", "grippers") != "grippers":
             raise ValueError("the agents act in 'grippers' mode, got "
                              f"action_mode={task_args['action_mode']!r}")
@@ -58,8 +61,15 @@ class SharedParameterVecEnv(VecEnv):
         self.agent_id, self.residual = agent_id, one_of("residual", residual, RESIDUAL_MODES)
         if deadlock and not shield:
             raise ValueError("deadlock resolution needs the shield (shield=True)")
-        self.shield = Shield(self.task, residual=residual, timing=shield_timing,
-                             deadlock=deadlock) if shield else None
+        one_of("shield_mode", shield_mode, ("centralised", "decentralised"))
+        if shield_mode == "decentralised" and deadlock:
+            raise ValueError("the decentralised shield has no deadlock resolution")
+        self.shield: Shield | None = None
+        if shield and shield_mode == "decentralised":
+            self.shield = DecentralisedShield(self.task, timing=shield_timing)
+        elif shield:
+            self.shield = Shield(self.task, residual=residual, timing=shield_timing,
+                                 deadlock=deadlock)
         dim = self.task.layout.agent_size(agent_id)
         self.render_mode = None
         super().__init__(num_tasks * self.num_agents,

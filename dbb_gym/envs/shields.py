@@ -29,7 +29,7 @@ from numpy.typing import NDArray
 from pettingzoo.utils import BaseParallelWrapper
 
 from dbb_gym.control.deadlock import DeadlockConfig
-from dbb_gym.engine.shield import RESIDUAL_MODES, Shield
+from dbb_gym.engine.shield import RESIDUAL_MODES, DecentralisedShield, Shield
 from dbb_gym.engine.task import TaskBatch
 
 __all__ = ["RESIDUAL_MODES", "CBFSafetyFilter", "CBFSafetyVectorFilter",
@@ -156,3 +156,27 @@ class ParallelCBFSafetyFilter(BaseParallelWrapper):
 
     def state(self) -> NDArray[np.float32]:
         return self.env.unwrapped.state()
+
+
+class DecentralisedCBFSafetyFilter(ParallelCBFSafetyFilter):
+    """Shields the PettingZoo env gripper by gripper (:mod:`dbb_gym.safety.decentralised`).
+
+    Each agent's acceleration is filtered by its own 2-variable QP: its share of the CBF
+    rows of the obstacles within its own sensing range and of the limit rows, built from
+    the broadcast box state and the grippers' positions and velocities. The joint input
+    is safe on the model when every gripper senses every obstacle it has a share of (the
+    module's assumption). ``infos[agent]["cbf"]`` as :class:`ParallelCBFSafetyFilter`'s
+    (``slack``: the share of grippers whose QP relaxed).
+
+    Args:
+        env: a ``DeformableTransportParallelEnv`` under any wrappers.
+        margin: each joint row kept with ``margin |W_r|`` to spare (>= 0).
+        timing, backend: as :class:`CBFSafetyFilter`.
+    """
+
+    def __init__(self, env: Any, margin: float = 0.0, timing: bool = False,
+                 backend: str | None = None) -> None:
+        BaseParallelWrapper.__init__(self, env)
+        self.task = _task_under(env, "DecentralisedCBFSafetyFilter",
+                                "DeformableTransportParallelEnv")
+        self.shield = DecentralisedShield(self.task, margin, timing, backend)

@@ -14,13 +14,16 @@ if TYPE_CHECKING:  # the names type checkers see; loaded lazily at run time (bel
     from dbb_gym.envs.shields import (
         CBFSafetyFilter,
         CBFSafetyVectorFilter,
+        DecentralisedCBFSafetyFilter,
         ParallelCBFSafetyFilter,
     )
 
-__all__ = ["CBFQPFilter", "CBFSafetyFilter", "CBFSafetyVectorFilter", "FilterConfig",
-           "FilterResult", "ParallelCBFSafetyFilter", "SafetyLimits"]
+__all__ = ["CBFQPFilter", "CBFSafetyFilter", "CBFSafetyVectorFilter",
+           "DecentralisedCBFSafetyFilter", "FilterConfig", "FilterResult",
+           "ParallelCBFSafetyFilter", "SafetyLimits"]
 
-_SHIELDS = ("CBFSafetyFilter", "CBFSafetyVectorFilter", "ParallelCBFSafetyFilter")
+_SHIELDS = ("CBFSafetyFilter", "CBFSafetyVectorFilter", "DecentralisedCBFSafetyFilter",
+            "ParallelCBFSafetyFilter")
 
 
 def __getattr__(name: str) -> Any:

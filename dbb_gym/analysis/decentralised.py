@@ -1,0 +1,80 @@
+"""``dbb-gym decentralised``: the per-gripper shield against the centralised one.
+
+Held-out random tasks (:func:`~dbb_gym.evaluation.evaluation_scenarios`) with 3, 4 and 5
+grippers (the paper's layouts), each run by a random policy and by the decentralised
+nominal controller (and, with ``--models``, shared-parameter models) through the
+PettingZoo env, shielded by one CBF-QP for the box (``+shield``) or by one QP per gripper
+(``+dshield``, :class:`~dbb_gym.safety.DecentralisedCBFSafetyFilter`). The table:
+collisions (episodes and steps), worst clearance, interventions per step, successes.
+"""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+from typing import Any
+
+from dbb_gym.evaluation import PolicySpec, evaluate, evaluation_scenarios
+
+#: Grasp layouts compared (the paper's configurations: 4 corners, 3 and 5 grippers).
+GRASPS = {"three": 3, "corners": 4, "five": 5}
+
+
+def decentralised_study(num_random: int = 16, scenario_seed: int = 1234,
+                        models: tuple[str, ...] = (), jobs: int = 1,
+                        progress: bool = True) -> dict[str, Any]:
+    """Run the study; returns ``{"table": [...], "rows": [...], ...}``."""
+    tasks = evaluation_scenarios(num_random, scenario_seed, presets=False)
+    table, all_rows = [], []
+    for grasp, n in GRASPS.items():
+        scenarios = [(name, sc.replace(grasp=grasp)) for name, sc in tasks]
+        kinds: list[tuple[str, str | None]] = [("decentralised-random", None),
+                                               ("decentralised-nominal", None)]
+        if n == 4:  # the shipped / given models act for four grippers
+            kinds += [("marl-model", path) for path in models]
+        specs = [PolicySpec(kind, True, path, shield_mode=mode)
+                 for kind, path in kinds for mode in ("centralised", "decentralised")]
+        rows = evaluate(specs, scenarios, progress=progress, jobs=jobs)
+        for spec in specs:
+            mine = [r for r in rows if r["policy"] == spec.name]
+            table.append({
+                "grippers": n, "policy": spec.name, "shield": spec.shield_mode,
+                "tasks": len(mine),
+                "collided_episodes": int(round(sum(r["collision_rate"] for r in mine))),
+                "worst_clearance": min(r["worst_clearance"] for r in mine
+                                       if r["worst_clearance"] is not None),
+                "interventions_per_step": sum(r["interventions_per_step"] for r in mine)
+                / max(len(mine), 1),
+                "successes": int(round(sum(r["success_rate"] for r in mine))),
+                "relaxed_steps": sum(r["qp_status_counts"].get("relaxed", 0) for r in mine),
+            })
+        for r in rows:
+            r["grippers"] = n
+        all_rows += rows
+    return {"tasks": len(tasks), "scenario_seed": scenario_seed, "table": table,
+            "rows": all_rows}
+
+
+def to_markdown(study: dict[str, Any]) -> str:
+    """The study's table as markdown."""
+    lines = [f"Held-out random tasks: {study['tasks']} (scenario seed {study['scenario_seed']})"
+             ", each with 3, 4 and 5 grippers.", "",
+             "| grippers | policy | shield | collided episodes | worst clearance (m) "
+             "| interventions/step | relaxed steps | successes |",
+             "|---|---|---|---|---|---|---|---|"]
+    for row in study["table"]:
+        n = row["tasks"]
+        lines.append(f"| {row['grippers']} | {row['policy']} | {row['shield']} | "
+                     f"{row['collided_episodes']}/{n} | {row['worst_clearance']:+.3f} | "
+                     f"{row['interventions_per_step']:.3f} | {row['relaxed_steps']} | "
+                     f"{row['successes']}/{n} |")
+    return "\n".join(lines) + "\n"
+
+
+def write_study(study: dict[str, Any], out: Path) -> list[Path]:
+    """Write ``decentralised.json`` and ``decentralised.md`` into ``out``."""
+    out.mkdir(parents=True, exist_ok=True)
+    paths = [out / "decentralised.json", out / "decentralised.md"]
+    paths[0].write_text(json.dumps(study, indent=2))
+    paths[1].write_text(to_markdown(study))
+    return paths
