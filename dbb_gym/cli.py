@@ -7,6 +7,7 @@ Subcommands:
 ``reproduce``      the paper's method on a Section V scenario (metrics.json + figures)
 ``deadlocks``      the deadlock resolution on held-out random tasks (table)
 ``decentralised``  the per-gripper shield against the centralised one (table)
+``online-id``      online identification of J against the offline model (table)
 ``yaw-study``      compare the bounding-box yaw estimators on the simulated sheet
 ``gif``            a GIF of one episode of the paper's method through ``gym.make``
 ``bench``          speed of the hot paths (medians)
@@ -137,6 +138,17 @@ def _decentralised(args: argparse.Namespace) -> int:
 
     study = decentralised_study(args.num_random, args.scenario_seed, tuple(args.models),
                                 args.jobs, progress=not args.quiet)
+    print(to_markdown(study))
+    for path in write_study(study, Path(args.out)):
+        print(f"wrote {path}")
+    return 0
+
+
+def _online_id(args: argparse.Namespace) -> int:
+    from dbb_gym.analysis.online import online_study, to_markdown, write_study
+
+    study = online_study(args.num_random, args.seed, presets=not args.no_presets,
+                         progress=not args.quiet)
     print(to_markdown(study))
     for path in write_study(study, Path(args.out)):
         print(f"wrote {path}")
@@ -348,6 +360,15 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--jobs", type=_int_at_least(1), default=1, help="processes")
     p.add_argument("--quiet", action="store_true", help="no progress bar")
     p.set_defaults(func=_decentralised)
+
+    p = command("online-id", "online identification of J against the offline model")
+    p.add_argument("--out", default="out/online", type=_output_dir, help="output folder")
+    p.add_argument("--num-random", type=_int_at_least(0), default=8,
+                   help="random tasks of random material and grasp")
+    p.add_argument("--seed", type=int, default=0, help="seed of the random tasks")
+    p.add_argument("--no-presets", action="store_true", help="random tasks only")
+    p.add_argument("--quiet", action="store_true", help="no progress bar")
+    p.set_defaults(func=_online_id)
 
     p = command("yaw-study", "compare the yaw estimators (docs/design.md §3, §11)")
     p.add_argument("--out", default="out/yaw", type=_output_dir, help="output folder")

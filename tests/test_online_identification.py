@@ -106,3 +106,20 @@ def test_online_identification_in_the_closed_loop_predicts_better_than_offline()
     assert np.all(online[:2] < offline[:2])  # d_x'', d_y''
     assert np.asarray(record["J_final"]).shape == (4, 3)
     assert not m["collided"]
+
+
+def test_the_online_id_command_compares_both_models(tmp_path, monkeypatch):
+    import json
+
+    import dbb_gym.analysis.online as study
+    from dbb_gym.cli import main
+
+    real = study.run_scenario
+    monkeypatch.setattr(study, "run_scenario",
+                        lambda sc, **kw: real(sc.replace(duration=4.0), **kw))
+    main(["online-id", "--out", str(tmp_path), "--num-random", "1", "--no-presets",
+          "--quiet"])
+    rows = json.loads((tmp_path / "online.json").read_text())["rows"]
+    assert [r["model"] for r in rows] == ["offline", "online"]
+    assert all(len(r["rms_error"]) == 4 for r in rows)
+    assert rows[0]["stiffness"] == rows[1]["stiffness"]
