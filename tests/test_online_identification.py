@@ -123,3 +123,31 @@ def test_the_online_id_command_compares_both_models(tmp_path, monkeypatch):
     assert [r["model"] for r in rows] == ["offline", "online"]
     assert all(len(r["rms_error"]) == 4 for r in rows)
     assert rows[0]["stiffness"] == rows[1]["stiffness"]
+
+
+def test_the_shield_learns_online_and_starts_each_episode_from_the_offline_model():
+    import gymnasium as gym
+
+    import dbb_gym
+    from dbb_gym.engine.generator import RandomScenarioGenerator
+    from dbb_gym.policies import NominalPolicy
+    from dbb_gym.safety import CBFSafetyFilter, CBFSafetyVectorFilter
+
+    generator = RandomScenarioGenerator(random_material=True)
+    env = CBFSafetyFilter(gym.make(dbb_gym.ENV_ID, scenario=generator), model="online")
+    policy = NominalPolicy(env)
+    for episode in range(2):
+        obs, _ = env.reset(seed=episode)
+        task, online = env.unwrapped.task, env.shield.online
+        assert np.array_equal(online.J[0], task.models[0].interaction_matrix)
+        for _ in range(60):
+            obs, *_, info = env.step(policy.predict(obs)[0])
+        assert online.updates[0] >= 50 and info["cbf"]["status"] != "fallback"
+        assert not np.array_equal(online.J[0], task.models[0].interaction_matrix)
+    venv = CBFSafetyVectorFilter(gym.make_vec(dbb_gym.ENV_ID, num_envs=2,
+                                              vectorization_mode="vector_entry_point"),
+                                 model="online")
+    venv.reset(seed=0)
+    venv.step(np.zeros((2, 5), np.float32))
+    with pytest.raises(ValueError, match="model"):
+        CBFSafetyFilter(gym.make(dbb_gym.ENV_ID), model="adaptive")

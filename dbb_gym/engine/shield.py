@@ -25,6 +25,11 @@ order of the wrappers.
 | ``solve_time`` | seconds with ``timing=True`` (default 0.0: deterministic infos) |
 | ``reason`` | why a ``"fallback"`` was applied (``""`` otherwise) |
 | ``resolving`` | the deadlock resolution's push is on (always False without ``deadlock``) |
+
+With ``model="online"`` the CBF-QP uses, in each environment, J re-estimated every step by
+recursive least squares (:class:`~dbb_gym.model.online.RecursiveLeastSquares`) from the
+input it certified last and the box's measured accelerations since, starting each episode
+from the task's offline model.
 """
 
 from __future__ import annotations
@@ -39,12 +44,15 @@ from numpy.typing import NDArray
 
 from dbb_gym import _validation as check
 from dbb_gym.control.deadlock import DeadlockConfig, DeadlockResolver
+from dbb_gym.model.online import RecursiveLeastSquares
 from dbb_gym.safety.filter import CBFQPFilter, FilterConfig, FilterResult
 
 if TYPE_CHECKING:
     from dbb_gym.engine.task import TaskBatch
 
 RESIDUAL_MODES = ("drop", "keep")
+#: ``Shield(model=...)``: the task's identified J, or J re-estimated online.
+MODELS = ("offline", "online")
 #: omega (1/s) of the environments' recovery rows (FilterConfig.recovery_rate).
 RECOVERY_RATE = 2.0
 #: omega_d (1/s) of the environments' deformation barrier (FilterConfig.dims_barrier_rate).
@@ -120,6 +128,7 @@ class Shield:
             so that infos are deterministic, as Gymnasium's and PettingZoo's checkers ask).
         backend: the QP backend (:class:`~dbb_gym.safety.filter.FilterConfig`);
             ``None``: the scenario's (``"auto"``).
+        model: ``"offline"`` (the task's identified J) or ``"online"`` (module docstring).
         deadlock: resolve stalls behind obstacles (:mod:`dbb_gym.control.deadlock`):
             ``True`` or a :class:`~dbb_gym.control.deadlock.DeadlockConfig`; off by default,
             as in the paper. The resolver turns the proposed translation input before the
@@ -129,8 +138,14 @@ class Shield:
     def __init__(self, task: TaskBatch, form: str | None = None,
                  working_set: int | None = None, residual: str = "drop",
                  timing: bool = False, backend: str | None = None,
-                 deadlock: bool | DeadlockConfig | None = None) -> None:
+                 deadlock: bool | DeadlockConfig | None = None,
+                 model: str = "offline") -> None:
         self.task = task
+        self.online: RecursiveLeastSquares | None = None
+        if check.one_of("model", model, MODELS) == "online":
+            self.online = RecursiveLeastSquares(self._offline_priors(), task.num_envs)
+            self._last_u = np.full((task.num_envs, 5), np.nan)
+            self._last_rates = np.zeros((task.num_envs, 4))
         config = DeadlockConfig.of(deadlock)
         self.resolver = None if config is None else DeadlockResolver(
             task.num_envs, task.core.dt, 1.0, config)
@@ -179,14 +194,42 @@ class Shield:
         snap, core = task.snapshot, task.core
         pos, vel = snap.obstacles
         models = task.models if task.varies_sheet else None
-        return self.filter(core.state, pos, vel, shield_distances(task), u_n, core.dt,
-                           snap.sensed, models)
+        if self.online is not None:
+            models = self._learn()
+        u, results = self.filter(core.state, pos, vel, shield_distances(task), u_n, core.dt,
+                                 snap.sensed, models)
+        if self.online is not None:
+            st = core.state
+            self._last_u = np.array(u, dtype=np.float64)
+            self._last_rates = np.concatenate([st.dims_rate, st.yaw_rate[:, None]], axis=1)
+        return u, results
+
+    def _offline_priors(self) -> NDArray[np.float64]:
+        """``(B, 4, 3)`` each environment's offline J."""
+        task = self.task
+        models = task.models if task.varies_sheet else [task.model] * task.num_envs
+        return np.stack([m.interaction_matrix for m in models])
+
+    def _learn(self) -> list[Any]:
+        """One RLS update from the last certified input; the models to filter with."""
+        assert self.online is not None
+        st, dt = self.task.core.state, self.task.core.dt
+        rates = np.concatenate([st.dims_rate, st.yaw_rate[:, None]], axis=1)
+        measured = (rates - self._last_rates) / dt  # [d_x'', d_y'', d_z'', theta'']
+        fresh = np.isfinite(self._last_u).all(axis=1)  # not the first step of an episode
+        self.online.update(np.nan_to_num(self._last_u[:, :3]), measured, mask=fresh)
+        return self.online.models()
 
     def reset(self, env_indices: Any = None) -> None:
         """Forget the warm starts (and stall histories) of some (default: all) environments."""
         self.filter.reset(env_indices)
         if self.resolver is not None:
             self.resolver.reset(env_indices)
+        if self.online is not None:  # a new episode (and sheet): back to its offline J
+            idx = slice(None) if env_indices is None else env_indices
+            self.online.set_prior(self._offline_priors()[idx], idx)
+            self.online.reset(idx)
+            self._last_u[idx] = np.nan
 
     def _resolve(self, u_n: NDArray[np.float64]) -> NDArray[np.float64]:
         """The proposed input after the deadlock resolution (unchanged without it)."""

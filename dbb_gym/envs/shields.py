@@ -69,22 +69,28 @@ class CBFSafetyFilter(gym.Wrapper, gym.utils.RecordConstructorArgs):
         deadlock: resolve stalls behind obstacles (``True`` or a
             :class:`~dbb_gym.control.deadlock.DeadlockConfig`; default off, as in the paper;
             ``info["cbf"]["resolving"]`` says when its push is on).
+        model: ``"offline"`` (the task's identified J) or ``"online"`` (J re-estimated
+            every step by recursive least squares, :class:`~dbb_gym.engine.shield.Shield`).
     """
 
     def __init__(self, env: gym.Env[Any, Any], form: str | None = None,
                  working_set: int | None = None, residual: str = "drop",
                  timing: bool = False, backend: str | None = None,
-                 deadlock: bool | DeadlockConfig | None = None) -> None:
+                 deadlock: bool | DeadlockConfig | None = None,
+                 model: str = "offline") -> None:
         gym.utils.RecordConstructorArgs.__init__(self, form=form, working_set=working_set,
                                                  residual=residual, timing=timing,
-                                                 backend=backend, deadlock=deadlock)
+                                                 backend=backend, deadlock=deadlock,
+                                                 model=model)
         gym.Wrapper.__init__(self, env)
         self.task = _task_under(env, "CBFSafetyFilter", "DeformableTransportEnv")
-        self.shield = Shield(self.task, form, working_set, residual, timing, backend, deadlock)
+        self.shield = Shield(self.task, form, working_set, residual, timing, backend, deadlock,
+                             model)
 
     def reset(self, **kwargs: Any) -> tuple[Any, dict[str, Any]]:
-        self.shield.reset()
-        return self.env.reset(**kwargs)
+        out = self.env.reset(**kwargs)
+        self.shield.reset()  # after the env's: the new episode's sheet and model
+        return out
 
     def step(self, action: Any) -> tuple[Any, Any, bool, bool, dict[str, Any]]:
         with self.shield.armed():
@@ -104,14 +110,17 @@ class CBFSafetyVectorFilter(VectorWrapper):
     def __init__(self, env: VectorEnv, form: str | None = None,
                  working_set: int | None = None, residual: str = "drop",
                  timing: bool = False, backend: str | None = None,
-                 deadlock: bool | DeadlockConfig | None = None) -> None:
+                 deadlock: bool | DeadlockConfig | None = None,
+                 model: str = "offline") -> None:
         super().__init__(env)
         self.task = _task_under(env, "CBFSafetyVectorFilter", "DeformableTransportVectorEnv")
-        self.shield = Shield(self.task, form, working_set, residual, timing, backend, deadlock)
+        self.shield = Shield(self.task, form, working_set, residual, timing, backend, deadlock,
+                             model)
 
     def reset(self, **kwargs: Any) -> tuple[Any, dict[str, Any]]:
-        self.shield.reset()
-        return self.env.reset(**kwargs)
+        out = self.env.reset(**kwargs)
+        self.shield.reset()  # after the env's: the new episode's sheet and model
+        return out
 
     def step(self, actions: Any) -> tuple[Any, Any, Any, Any, dict[str, Any]]:
         with self.shield.armed():
@@ -135,16 +144,19 @@ class ParallelCBFSafetyFilter(BaseParallelWrapper):
     def __init__(self, env: Any, form: str | None = None, working_set: int | None = None,
                  residual: str = "drop", timing: bool = False,
                  backend: str | None = None,
-                 deadlock: bool | DeadlockConfig | None = None) -> None:
+                 deadlock: bool | DeadlockConfig | None = None,
+                 model: str = "offline") -> None:
         super().__init__(env)
         self.task = _task_under(env, "ParallelCBFSafetyFilter",
                                 "DeformableTransportParallelEnv")
-        self.shield = Shield(self.task, form, working_set, residual, timing, backend, deadlock)
+        self.shield = Shield(self.task, form, working_set, residual, timing, backend, deadlock,
+                             model)
 
     def reset(self, seed: int | None = None, options: dict[str, Any] | None = None
               ) -> tuple[dict[str, Any], dict[str, Any]]:
-        self.shield.reset()
-        return self.env.reset(seed=seed, options=options)
+        out = self.env.reset(seed=seed, options=options)
+        self.shield.reset()  # after the env's: the new episode's sheet and model
+        return out
 
     def step(self, actions: dict[str, Any]) -> tuple[dict[str, Any], ...]:
         with self.shield.armed():

@@ -73,6 +73,13 @@ class RecursiveLeastSquares:
             P[idx] = self.prior_variance * np.eye(len(cols))
         self.updates[idx] = 0
 
+    def set_prior(self, prior: Any, env_indices: Any = None) -> None:
+        """Replace the prior of some (default: all) environments (applies at their reset)."""
+        idx = slice(None) if env_indices is None else env_indices
+        J = prior.interaction_matrix if isinstance(prior, DBBModel) else np.asarray(prior,
+                                                                                    float)
+        self._prior[idx] = J
+
     def update(self, inputs: NDArray[np.float64], responses: NDArray[np.float64],
                mask: NDArray[np.bool_] | None = None) -> NDArray[np.float64]:
         """One measurement per environment; returns the prediction errors before it.
