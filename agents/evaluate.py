@@ -68,6 +68,9 @@ class Args:
         "help": "also evaluate each --models / --marl-models path without the shield"})
     progress: bool = field(default=True, metadata={"help": "show a progress bar"})
     jobs: int = field(default=1, metadata={"help": "processes running episodes"})
+    beyond: bool = field(default=False, metadata={
+        "help": "also the options beyond the paper: the per-gripper shield (+dshield) and "
+                "the online J (+online) for the nominal controllers and shipped models"})
     from_results: str = field(default="", metadata={
         "help": "write the tables and figures of an earlier run's results.json instead of "
                 "running episodes"})
@@ -100,6 +103,17 @@ def main(argv: list[str] | None = None) -> list[dict]:
         for path in sorted(SHIPPED.glob("*/model.zip")):
             kind = "marl-model" if "parallel" in path.parent.name else "model"
             specs.append(PolicySpec(kind, True, str(path)))
+    if args.beyond:
+        specs += [PolicySpec("decentralised-nominal", True, shield_mode="decentralised"),
+                  PolicySpec("nominal", True, model="online"),
+                  PolicySpec("fast-nominal", True, model="online")]
+        if args.shipped and SHIPPED.exists():
+            for path in sorted(SHIPPED.glob("*/model.zip")):
+                if "parallel" in path.parent.name:
+                    specs.append(PolicySpec("marl-model", True, str(path),
+                                            shield_mode="decentralised"))
+                else:
+                    specs.append(PolicySpec("model", True, str(path), model="online"))
     if args.from_results:
         rows = json.loads(Path(args.from_results).read_text())
     else:

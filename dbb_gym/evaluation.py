@@ -55,6 +55,8 @@ class PolicySpec:
         shield_mode: ``"centralised"`` (one CBF-QP for the box) or ``"decentralised"``
             (one QP per gripper, :class:`~dbb_gym.safety.DecentralisedCBFSafetyFilter`;
             PettingZoo kinds only; the name says ``+dshield``).
+        model: the shield's J, ``"offline"`` or ``"online"`` (re-estimated every step;
+            the name says ``+online``; centralised shield).
         path: the model's ``.zip``, or an RLlib run's ``checkpoint`` folder (its
             ``summary.json`` beside it gives the action mode and control period it was
             trained with).
@@ -67,6 +69,7 @@ class PolicySpec:
     label: str | None = None
     deadlock: bool = False
     shield_mode: str = "centralised"
+    model: str = "offline"
 
     def __post_init__(self) -> None:
         if self.deadlock and not self.shield:
@@ -76,6 +79,9 @@ class PolicySpec:
                 not self.shield or self.deadlock or self.kind not in MULTI_AGENT_KINDS):
             raise ValueError("PolicySpec.shield_mode='decentralised' needs shield=True, no "
                              f"deadlock and a PettingZoo kind {MULTI_AGENT_KINDS}")
+        check.one_of("model", self.model, ("offline", "online"))
+        if self.model == "online" and (not self.shield or self.shield_mode != "centralised"):
+            raise ValueError("PolicySpec.model='online' is the centralised shield's option")
 
     @property
     def name(self) -> str:
@@ -103,7 +109,8 @@ class PolicySpec:
                 f" {steps / 1e3:g}k" if steps >= 1e3 else f" {steps}")
             base += f"({trained}{budget})"
         shield = "+dshield" if self.shield_mode == "decentralised" else "+shield"
-        return base + (shield if self.shield else "") + ("+deadlock" if self.deadlock else "")
+        return (base + (shield if self.shield else "") + ("+deadlock" if self.deadlock else "")
+                + ("+online" if self.model == "online" else ""))
 
     def training_args(self) -> dict[str, Any]:
         """The ``args`` of the model's training summary (empty if none)."""
@@ -155,7 +162,7 @@ def _episode_single(spec: PolicySpec, scenario: Scenario, seed: int,
     env: gym.Env[Any, Any] = gym.make(dbb_gym.ENV_ID, scenario=scenario, action_mode=mode,
                                       **_observation_options(args))
     if spec.shield:
-        env = CBFSafetyFilter(env, deadlock=spec.deadlock)
+        env = CBFSafetyFilter(env, deadlock=spec.deadlock, model=spec.model)
     if spec.kind == "random":
         policy: Any = RandomPolicy(env, seed=seed)
     elif spec.kind in ("nominal", "fast-nominal"):
@@ -193,7 +200,7 @@ def _episode_parallel(spec: PolicySpec, scenario: Scenario, seed: int,
     learned = spec.kind not in ("decentralised-nominal", "decentralised-random")
     per_gripper = spec.shield_mode == "decentralised"
     penv = marl.parallel_env(scenario=scenario, shield=spec.shield and not per_gripper,
-                             deadlock=spec.deadlock,
+                             deadlock=spec.deadlock, model=spec.model,
                              agent_id=bool(args.get("agent_id", learned)),
                              **_observation_options(args))
     if per_gripper:

@@ -17,24 +17,27 @@ from dbb_gym.envs.parallel_env import DeformableTransportParallelEnv, ParallelCB
 
 
 def parallel_env(shield: bool = False, shield_timing: bool = False, deadlock: Any = None,
-                 **kwargs: Any) -> Any:
+                 model: str = "offline", **kwargs: Any) -> Any:
     """The ParallelEnv; ``shield=True`` wraps it in ParallelCBFSafetyFilter.
 
     ``shield_timing`` is the shield's ``timing`` (default False: deterministic infos);
-    ``deadlock`` its deadlock resolution (default off; needs the shield).
+    ``deadlock`` its deadlock resolution (default off; needs the shield), ``model`` its J
+    (``"offline"`` or ``"online"``).
     """
     if deadlock and not shield:
         raise ValueError("deadlock resolution needs the shield (shield=True)")
     penv = DeformableTransportParallelEnv(**kwargs)
-    return ParallelCBFSafetyFilter(penv, timing=shield_timing, deadlock=deadlock) \
-        if shield else penv
+    if model != "offline" and not shield:
+        raise ValueError("model='online' is the shield's option (shield=True)")
+    return ParallelCBFSafetyFilter(penv, timing=shield_timing, deadlock=deadlock,
+                                   model=model) if shield else penv
 
 
 def env(shield: bool = False, shield_timing: bool = False, deadlock: Any = None,
-        **kwargs: Any) -> Any:
+        model: str = "offline", **kwargs: Any) -> Any:
     """The AEC version of :func:`parallel_env`."""
     return parallel_to_aec(parallel_env(shield=shield, shield_timing=shield_timing,
-                                        deadlock=deadlock, **kwargs))
+                                        deadlock=deadlock, model=model, **kwargs))
 
 
 raw_env = env

@@ -111,3 +111,17 @@ def test_the_study_command_writes_its_table(tmp_path, monkeypatch):
     record = json.loads((tmp_path / "decentralised.json").read_text())
     assert {row["shield"] for row in record["table"]} == {"centralised", "decentralised"}
     assert (tmp_path / "decentralised.md").read_text().startswith("Held-out")
+
+
+def test_policy_specs_name_the_shield_options_and_refuse_impossible_ones():
+    from dbb_gym.evaluation import PolicySpec
+
+    assert PolicySpec("decentralised-nominal", True, shield_mode="decentralised").name \
+        == "decentralised-nominal+dshield"
+    assert PolicySpec("fast-nominal", True, model="online").name == "fast-nominal+shield+online"
+    for bad in (dict(kind="nominal", shield=True, shield_mode="decentralised"),
+                dict(kind="decentralised-nominal", shield=False, shield_mode="decentralised"),
+                dict(kind="nominal", shield=False, model="online"),
+                dict(kind="nominal", shield=True, model="learned")):
+        with pytest.raises(ValueError):
+            PolicySpec(**bad)
