@@ -29,7 +29,8 @@ order of the wrappers.
 With ``model="online"`` the CBF-QP uses, in each environment, J re-estimated every step by
 recursive least squares (:class:`~dbb_gym.model.online.RecursiveLeastSquares`) from the
 input it certified last and the box's measured accelerations since, starting each episode
-from the task's offline model.
+from the task's offline model. Experimental: measured on the held-out tasks it let the
+fast controller collide on 2 of 35 (README, *Beyond the paper*); off by default.
 """
 
 from __future__ import annotations
