@@ -73,6 +73,10 @@ figures:
 	for s in 7 99; do \
 		$(VENV)/bin/dbb-gym deadlocks --out docs/deadlocks/seed-$$s --scenario-seed $$s --jobs 2; \
 	done
+	$(VENV)/bin/dbb-gym online-id --out docs/online
+	$(VENV)/bin/dbb-gym decentralised --out docs/decentralised --jobs 2 \
+		--models agents/models/*parallel*/model.zip
+	$(PY) agents/evaluate.py --out docs/evaluation/beyond --jobs 2 --beyond
 	$(VENV)/bin/dbb-gym bench --json docs/bench.json --plot docs/bench.png
 
 # Ray RLlib in its own venv: the rllib extra pins gymnasium as RLlib does.
