@@ -122,15 +122,20 @@ def _identify(args: argparse.Namespace) -> int:
     return 0
 
 
+def _report(table: str, paths: list[Path]) -> int:
+    """Print a study's table and the files it wrote; the command's exit code."""
+    print(table)
+    for path in paths:
+        print(f"wrote {path}")
+    return 0
+
+
 def _deadlocks(args: argparse.Namespace) -> int:
     from dbb_gym.analysis.deadlocks import deadlock_study, to_markdown, write_study
 
     study = deadlock_study(args.num_random, args.scenario_seed, args.jobs,
                            progress=not args.quiet)
-    print(to_markdown(study))
-    for path in write_study(study, Path(args.out)):
-        print(f"wrote {path}")
-    return 0
+    return _report(to_markdown(study), write_study(study, Path(args.out)))
 
 
 def _decentralised(args: argparse.Namespace) -> int:
@@ -138,10 +143,7 @@ def _decentralised(args: argparse.Namespace) -> int:
 
     study = decentralised_study(args.num_random, args.scenario_seed, tuple(args.models),
                                 args.jobs, progress=not args.quiet)
-    print(to_markdown(study))
-    for path in write_study(study, Path(args.out)):
-        print(f"wrote {path}")
-    return 0
+    return _report(to_markdown(study), write_study(study, Path(args.out)))
 
 
 def _online_id(args: argparse.Namespace) -> int:
@@ -149,10 +151,7 @@ def _online_id(args: argparse.Namespace) -> int:
 
     study = online_study(args.num_random, args.seed, presets=not args.no_presets,
                          progress=not args.quiet)
-    print(to_markdown(study))
-    for path in write_study(study, Path(args.out)):
-        print(f"wrote {path}")
-    return 0
+    return _report(to_markdown(study), write_study(study, Path(args.out)))
 
 
 def _observability(args: argparse.Namespace) -> int:
@@ -169,11 +168,7 @@ def _observability(args: argparse.Namespace) -> int:
         deformation_max=args.deformation_max, rotation_max=args.rotation_max,
     )
     result = observability_study(settings, progress=not args.quiet)
-    paths = write_study(result, Path(args.out))
-    print(summarize_study(result))
-    for path in paths:
-        print(f"wrote {path}")
-    return 0
+    return _report(summarize_study(result), write_study(result, Path(args.out)))
 
 
 def _reproduce(args: argparse.Namespace) -> int:

@@ -304,13 +304,12 @@ class _Recorder:
 
     def result(self, info: dict[str, Any], dt: float, side: float) -> dict[str, Any]:
         success = bool(info["is_success"])
-        rule = StallRule()
+        stalls = StallRule().measure(self.distance, dt, side)
         return {"success": success, "collided": self.cost > 0, "min_clearance": self.lowest,
                 "errors": info["errors"], "time_to_target": self.steps * dt if success
                 else math.nan, "interventions": self.interventions / max(self.steps, 1),
                 "statuses": dict(self.statuses), "steps": self.steps,
-                "longest_stall": rule.longest(self.distance, dt, side),
-                "stalled_at_end": rule.stalled_at_end(self.distance, dt, side),
+                "longest_stall": stalls.longest, "stalled_at_end": stalls.at_end,
                 "wall_per_step": (time.perf_counter() - self.start) / max(self.steps, 1)}
 
 

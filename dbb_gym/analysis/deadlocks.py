@@ -10,10 +10,10 @@ random ones (the evaluation's held-out set by default).
 
 from __future__ import annotations
 
-import json
 from pathlib import Path
 from typing import Any
 
+from dbb_gym.analysis import write_table_study
 from dbb_gym.evaluation import PolicySpec, evaluate, evaluation_scenarios
 
 #: The controllers compared (``PolicySpec.kind``).
@@ -62,8 +62,4 @@ def to_markdown(study: dict[str, Any]) -> str:
 
 def write_study(study: dict[str, Any], out: Path) -> list[Path]:
     """Write ``deadlocks.json`` and ``deadlocks.md`` into ``out``."""
-    out.mkdir(parents=True, exist_ok=True)
-    paths = [out / "deadlocks.json", out / "deadlocks.md"]
-    paths[0].write_text(json.dumps(study, indent=2))
-    paths[1].write_text(to_markdown(study))
-    return paths
+    return write_table_study(study, out, "deadlocks", to_markdown(study))

@@ -10,10 +10,10 @@ collisions (episodes and steps), worst clearance, interventions per step, succes
 
 from __future__ import annotations
 
-import json
 from pathlib import Path
 from typing import Any
 
+from dbb_gym.analysis import write_table_study
 from dbb_gym.evaluation import PolicySpec, evaluate, evaluation_scenarios
 
 #: Grasp layouts compared (the paper's configurations: 4 corners, 3 and 5 grippers).
@@ -73,8 +73,4 @@ def to_markdown(study: dict[str, Any]) -> str:
 
 def write_study(study: dict[str, Any], out: Path) -> list[Path]:
     """Write ``decentralised.json`` and ``decentralised.md`` into ``out``."""
-    out.mkdir(parents=True, exist_ok=True)
-    paths = [out / "decentralised.json", out / "decentralised.md"]
-    paths[0].write_text(json.dumps(study, indent=2))
-    paths[1].write_text(to_markdown(study))
-    return paths
+    return write_table_study(study, out, "decentralised", to_markdown(study))

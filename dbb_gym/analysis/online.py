@@ -13,12 +13,12 @@ errors.
 
 from __future__ import annotations
 
-import json
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
+from dbb_gym.analysis import write_table_study
 from dbb_gym.analysis.reproduce import metrics, run_scenario
 from dbb_gym.engine.generator import RandomScenarioGenerator
 from dbb_gym.model.identification import identify_model
@@ -85,8 +85,4 @@ def to_markdown(study: dict[str, Any]) -> str:
 
 def write_study(study: dict[str, Any], out: Path) -> list[Path]:
     """Write ``online.json`` and ``online.md`` into ``out``."""
-    out.mkdir(parents=True, exist_ok=True)
-    paths = [out / "online.json", out / "online.md"]
-    paths[0].write_text(json.dumps(study, indent=2))
-    paths[1].write_text(to_markdown(study))
-    return paths
+    return write_table_study(study, out, "online", to_markdown(study))

@@ -28,7 +28,7 @@ from dbb_gym.engine.config import FORMATION_GAIN
 from dbb_gym.engine.plant import TransportCore, _grasp_shape_projector
 from dbb_gym.model.dbb import DBBModel, rotation_2d
 from dbb_gym.model.identification import identify_model
-from dbb_gym.model.online import RecursiveLeastSquares
+from dbb_gym.model.online import RecursiveLeastSquares, box_rates
 from dbb_gym.safety.filter import CBFQPFilter
 from dbb_gym.scenarios import Scenario
 
@@ -160,10 +160,7 @@ def run_scenario(
         before = state
         state = core.step(u)
         if rls is not None:  # eq. (4) measured: the rates' change over the period
-            dt = scenario.control_dt
-            measured = np.concatenate([(state.dims_rate - before.dims_rate) / dt,
-                                       ((state.yaw_rate - before.yaw_rate) / dt)[:, None]],
-                                      axis=1)
+            measured = (box_rates(state) - box_rates(before)) / scenario.control_dt
             log.measured_acceleration.append(measured[0])
             log.offline_error.append(measured[0] - model.predict(u[0, :3]))
             log.online_error.append(rls.update(u[:, :3], measured)[0])
@@ -311,7 +308,8 @@ def _timeline(log: RunLog) -> dict[str, Any]:
     sc = log.scenario
     t = log.array("time")
     e_c = _distance_to_target(log)
-    sensed = np.isfinite(log.array("sensed_clearance"))
+    each = np.asarray(log.sensed, bool).reshape(len(t), -1)  # (T, K)
+    sensed = np.asarray(each.any(axis=1))
     change = np.linalg.norm(log.array("u") - log.array("u_nominal"), axis=1)
     change[0] = 0.0
     tolerance = REACHED * min(sc.sheet.size)
@@ -323,7 +321,6 @@ def _timeline(log: RunLog) -> dict[str, Any]:
     else:
         reached = None
     every = max(1, int(round(50.0 / sc.control_dt)))
-    each = np.asarray(log.sensed, bool).reshape(len(t), -1)
     return {
         "last_sensed": float(t[sensed][-1]) if sensed.any() else None,
         "last_sensed_by_obstacle": [float(t[col][-1]) if col.any() else None
@@ -356,14 +353,11 @@ def longest_stall(log: RunLog, rule: StallRule | None = None) -> float:
 
 def _stall_record(log: RunLog) -> dict[str, Any]:
     sc = log.scenario
-    rule = StallRule()
-    distance = _distance_to_target(log)
-    side = min(sc.sheet.size)
-    flags = rule.flags(distance, sc.control_dt, side)
+    stalls = StallRule().measure(_distance_to_target(log), sc.control_dt, min(sc.sheet.size))
     return {
-        "longest": rule.longest(distance, sc.control_dt, side),
-        "intervals": _intervals(flags, log.array("time"), 2.0),
-        "at_end": rule.stalled_at_end(distance, sc.control_dt, side),
+        "longest": stalls.longest,
+        "intervals": _intervals(stalls.flags, log.array("time"), 2.0),
+        "at_end": stalls.at_end,
         "resolution": log.deadlock is not None,
         "resolving_time": float(np.sum(log.resolving) * sc.control_dt),
     }

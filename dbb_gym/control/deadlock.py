@@ -76,18 +76,32 @@ class StallRule:
             out[lag:] = self.stalled(d[:-lag], d[lag:], side)
         return out
 
-    def longest(self, distance: Any, dt: float, side: float) -> float:
-        """Longest stall of a run (s): the longest run of flagged steps plus the window."""
+    def measure(self, distance: Any, dt: float, side: float) -> StallReport:
+        """A run's stalls: the flags, the longest stall and whether the run ends stalled."""
+        flags = self.flags(distance, dt, side)
         best = run = 0
-        for flag in self.flags(distance, dt, side):
+        for flag in flags:
             run = run + 1 if flag else 0
             best = max(best, run)
-        return float(best * dt + (self.window if best else 0.0))
+        return StallReport(flags, float(best * dt + (self.window if best else 0.0)),
+                           bool(flags.size and flags[-1]))
+
+    def longest(self, distance: Any, dt: float, side: float) -> float:
+        """Longest stall of a run (s): the longest run of flagged steps plus the window."""
+        return self.measure(distance, dt, side).longest
 
     def stalled_at_end(self, distance: Any, dt: float, side: float) -> bool:
         """Whether the run ends stalled (the box stuck short of the target)."""
-        flags = self.flags(distance, dt, side)
-        return bool(flags.size and flags[-1])
+        return self.measure(distance, dt, side).at_end
+
+
+@dataclass(frozen=True)
+class StallReport:
+    """:meth:`StallRule.measure`: ``flags`` ``(T,)``, ``longest`` (s), ``at_end``."""
+
+    flags: NDArray[np.bool_]
+    longest: float
+    at_end: bool
 
 
 @dataclass(frozen=True)
@@ -216,6 +230,8 @@ class DeadlockResolver:
         self._since[start & (self._turn == 0.0)] = distance[start & (self._turn == 0.0)]
         self.active = self._remaining > 0.0
         out = np.array(u, dtype=float, copy=True)
+        if not self.active.any():
+            return out
         half = 0.5 * np.asarray(dims, float)[:, :2]
         obstacles = np.asarray(obstacles, float)[:, :, :2]
         rel = obstacles - c[:, None]

@@ -35,6 +35,7 @@ fast controller collide on 2 of 35 (README, *Beyond the paper*); off by default.
 
 from __future__ import annotations
 
+import time
 from collections.abc import Iterator
 from contextlib import contextmanager
 from dataclasses import replace
@@ -45,7 +46,8 @@ from numpy.typing import NDArray
 
 from dbb_gym import _validation as check
 from dbb_gym.control.deadlock import DeadlockConfig, DeadlockResolver
-from dbb_gym.model.online import RecursiveLeastSquares
+from dbb_gym.model.online import RecursiveLeastSquares, box_rates
+from dbb_gym.safety.decentralised import gripper_qp, split_rows
 from dbb_gym.safety.filter import CBFQPFilter, FilterConfig, FilterResult
 
 if TYPE_CHECKING:
@@ -149,7 +151,7 @@ class Shield:
             self._last_rates = np.zeros((task.num_envs, 4))
         config = DeadlockConfig.of(deadlock)
         self.resolver = None if config is None else DeadlockResolver(
-            task.num_envs, task.core.dt, 1.0, config)
+            task.num_envs, task.core.dt, self._shorter_sides(), config)
         self.residual = check.one_of("residual", residual, RESIDUAL_MODES)
         self.timing = check.boolean("timing", timing)
         self.overrides: dict[str, Any] = {}
@@ -200,10 +202,13 @@ class Shield:
         u, results = self.filter(core.state, pos, vel, shield_distances(task), u_n, core.dt,
                                  snap.sensed, models)
         if self.online is not None:
-            st = core.state
             self._last_u = np.array(u, dtype=np.float64)
-            self._last_rates = np.concatenate([st.dims_rate, st.yaw_rate[:, None]], axis=1)
+            self._last_rates = box_rates(core.state)
         return u, results
+
+    def _shorter_sides(self) -> NDArray[np.float64]:
+        """``(B,)`` each environment's sheet's shorter side (m)."""
+        return np.array([min(sc.sheet.size) for sc in self.task.core.scenarios])
 
     def _offline_priors(self) -> NDArray[np.float64]:
         """``(B, 4, 3)`` each environment's offline J."""
@@ -214,9 +219,8 @@ class Shield:
     def _learn(self) -> list[Any]:
         """One RLS update from the last certified input; the models to filter with."""
         assert self.online is not None
-        st, dt = self.task.core.state, self.task.core.dt
-        rates = np.concatenate([st.dims_rate, st.yaw_rate[:, None]], axis=1)
-        measured = (rates - self._last_rates) / dt  # [d_x'', d_y'', d_z'', theta'']
+        rates = box_rates(self.task.core.state)
+        measured = (rates - self._last_rates) / self.task.core.dt  # [d'', theta'']
         fresh = np.isfinite(self._last_u).all(axis=1)  # not the first step of an episode
         self.online.update(np.nan_to_num(self._last_u[:, :3]), measured, mask=fresh)
         return self.online.models()
@@ -224,8 +228,10 @@ class Shield:
     def reset(self, env_indices: Any = None) -> None:
         """Forget the warm starts (and stall histories) of some (default: all) environments."""
         self.filter.reset(env_indices)
-        if self.resolver is not None:
-            self.resolver.reset(env_indices)
+        if self.resolver is not None:  # a new episode (and sheet): its history and side
+            idx = slice(None) if env_indices is None else env_indices
+            self.resolver.reset(idx)
+            self.resolver.set_side(self._shorter_sides()[idx], idx)
         if self.online is not None:  # a new episode (and sheet): back to its offline J
             idx = slice(None) if env_indices is None else env_indices
             self.online.set_prior(self._offline_priors()[idx], idx)
@@ -237,7 +243,6 @@ class Shield:
         if self.resolver is None:
             return u_n
         core, snap = self.task.core, self.task.snapshot
-        self.resolver.set_side([min(sc.sheet.size) for sc in core.scenarios])
         state = core.state
         pushed = self.resolver(state.center, state.yaw, state.dims, core.targets.position,
                                snap.obstacles[0], shield_distances(self.task), snap.sensed, u_n)
@@ -352,10 +357,6 @@ class DecentralisedShield(Shield):
     def filter_actions(self, actions: NDArray[np.float64]
                        ) -> tuple[NDArray[np.float64], list[FilterResult]]:
         """Safe normalised joint actions ``(B, 2N)``, each gripper's part from its own QP."""
-        import time
-
-        from dbb_gym.safety.decentralised import gripper_qp, split_rows
-
         task, filt = self.task, self.filter
         core, snap, st = task.core, task.snapshot, task.core.state
         G, f = snap.gripper_map
@@ -405,10 +406,6 @@ class DecentralisedShield(Shield):
     def gripper_senses(self) -> NDArray[np.bool_]:
         """``(B, N, K)`` which obstacles each gripper senses (its own range R)."""
         core = self.task.core
-        pos = self.task.snapshot.obstacles[0]
-        g = core.grippers_measured
-        height = self.task.template.sheet.gripper_height
-        rel = pos[:, None, :, :2] - g[:, :, None, :]
-        dz = pos[:, None, :, 2] - height
-        dist = np.sqrt(np.sum(rel * rel, axis=-1) + dz * dz) - core.radii[:, None, :]
-        return core.obstacles.valid[:, None, :] & (dist <= self.task.template.sensing_range)
+        return core.obstacles.sensed_by_gripper(self.task.snapshot.obstacles[0],
+                                                core.sim.gripper_positions,
+                                                self.task.template.sheet.gripper_height)

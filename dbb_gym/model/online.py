@@ -124,6 +124,14 @@ class RecursiveLeastSquares:
         return [DBBModel(self.J[b]) for b in range(self.num_envs)]
 
 
+def box_rates(state: Any) -> NDArray[np.float64]:
+    """``(B, 4)`` a box state's ``[d_x', d_y', d_z', theta']``.
+
+    Their change over a control period, divided by it, is the measured response of eq. (4).
+    """
+    return np.concatenate([state.dims_rate, np.asarray(state.yaw_rate)[:, None]], axis=1)
+
+
 def identity_prior() -> NDArray[np.float64]:
     """A prior that knows only the structure: d_x'' = G_x'', d_y'' = G_y'', theta'' = phi''."""
     J = np.zeros((4, 3))

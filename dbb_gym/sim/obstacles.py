@@ -237,9 +237,17 @@ class ObstacleBatch:
         gripper_height: float,
     ) -> NDArray[np.bool_]:
         """``(B, K)`` obstacles within the sensing range of any gripper (placeholders never)."""
+        by_gripper = self.sensed_by_gripper(centers, gripper_positions, gripper_height)
+        return np.asarray(by_gripper.any(axis=1))
+
+    def sensed_by_gripper(
+        self, centers: NDArray[np.float64], gripper_positions: NDArray[np.float64],
+        gripper_height: float,
+    ) -> NDArray[np.bool_]:
+        """``(B, N, K)`` obstacles within each gripper's own sensing range."""
         if self.max_obstacles == 0:
-            return np.zeros((self.num_envs, 0), dtype=bool)
+            return np.zeros(gripper_positions.shape[:2] + (0,), dtype=bool)
         g = np.concatenate(
             [gripper_positions, np.full(gripper_positions.shape[:-1] + (1,), gripper_height)], -1)
-        dist = np.linalg.norm(centers[:, :, None, :] - g[:, None, :, :], axis=-1)  # (B, K, N)
-        return self.valid & (dist.min(axis=-1) - self.radii <= self.sensing_range)
+        dist = np.linalg.norm(centers[:, None, :, :] - g[:, :, None, :], axis=-1)  # (B, N, K)
+        return self.valid[:, None, :] & (dist - self.radii[:, None, :] <= self.sensing_range)
