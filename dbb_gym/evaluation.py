@@ -28,9 +28,11 @@ from dbb_gym import _validation as check
 from dbb_gym._extras import require
 from dbb_gym.control.deadlock import StallRule
 from dbb_gym.engine.generator import RandomScenarioGenerator
+from dbb_gym.engine.shield import SENSING
 from dbb_gym.envs.residual import ResidualAction, ResidualPolicy
 from dbb_gym.policies import DecentralisedNominalPolicy, NominalPolicy, RandomPolicy
 from dbb_gym.safety import CBFSafetyFilter
+from dbb_gym.safety.decentralised import SHARE_RULES
 from dbb_gym.scenarios import PRESET_NAMES, Scenario, preset
 from dbb_gym.training import run_parts
 
@@ -55,6 +57,10 @@ class PolicySpec:
         shield_mode: ``"centralised"`` (one CBF-QP for the box) or ``"decentralised"``
             (one QP per gripper, :class:`~dbb_gym.safety.DecentralisedCBFSafetyFilter`;
             PettingZoo kinds only; the name says ``+dshield``).
+        shares: the decentralised shield's share rule, ``"agreed"`` or ``"fixed"``
+            (the name says ``+dshield(fixed)``).
+        sensing: the decentralised shield's sensing, ``"own"`` or ``"shared"`` (the name
+            says ``+dshield(shared)``).
         model: the shield's J, ``"offline"`` or ``"online"`` (re-estimated every step;
             the name says ``+online``; centralised shield).
         path: the model's ``.zip``, or an RLlib run's ``checkpoint`` folder (its
@@ -70,6 +76,8 @@ class PolicySpec:
     deadlock: bool = False
     shield_mode: str = "centralised"
     model: str = "offline"
+    shares: str = "agreed"
+    sensing: str = "own"
 
     def __post_init__(self) -> None:
         if self.deadlock and not self.shield:
@@ -79,6 +87,8 @@ class PolicySpec:
                 not self.shield or self.deadlock or self.kind not in MULTI_AGENT_KINDS):
             raise ValueError("PolicySpec.shield_mode='decentralised' needs shield=True, no "
                              f"deadlock and a PettingZoo kind {MULTI_AGENT_KINDS}")
+        check.one_of("shares", self.shares, SHARE_RULES)
+        check.one_of("sensing", self.sensing, SENSING)
         check.one_of("model", self.model, ("offline", "online"))
         if self.model == "online" and (not self.shield or self.shield_mode != "centralised"):
             raise ValueError("PolicySpec.model='online' is the centralised shield's option")
@@ -108,7 +118,11 @@ class PolicySpec:
                 f" {steps / 1e6:g}M" if steps >= 1e6 else
                 f" {steps / 1e3:g}k" if steps >= 1e3 else f" {steps}")
             base += f"({trained}{budget})"
-        shield = "+dshield" if self.shield_mode == "decentralised" else "+shield"
+        shield = "+shield"
+        if self.shield_mode == "decentralised":
+            tags = [tag for tag, on in (("fixed", self.shares == "fixed"),
+                                        ("shared", self.sensing == "shared")) if on]
+            shield = "+dshield" + (f"({','.join(tags)})" if tags else "")
         return (base + (shield if self.shield else "") + ("+deadlock" if self.deadlock else "")
                 + ("+online" if self.model == "online" else ""))
 
@@ -206,7 +220,7 @@ def _episode_parallel(spec: PolicySpec, scenario: Scenario, seed: int,
     if per_gripper:
         from dbb_gym.safety import DecentralisedCBFSafetyFilter
 
-        penv = DecentralisedCBFSafetyFilter(penv)
+        penv = DecentralisedCBFSafetyFilter(penv, shares=spec.shares, sensing=spec.sensing)
     if spec.kind == "marl-model":
         policy: Any = _load_model(spec)
         if args.get("residual", "none") != "none":

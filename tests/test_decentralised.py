@@ -7,7 +7,7 @@ from hypothesis import strategies as st
 
 from dbb_gym import marl
 from dbb_gym.safety import DecentralisedCBFSafetyFilter
-from dbb_gym.safety.decentralised import GripperRows, gripper_qp, split_rows
+from dbb_gym.safety.decentralised import GripperRows, gripper_qp, joint_rows, split_rows
 
 
 def _random_map(rng, n):
@@ -40,6 +40,108 @@ def test_kept_shares_keep_every_joint_row(seed, n, rows, margin):
     total = sum(share.b for share in shares)
     nonzero = np.linalg.norm(W, axis=1) > 1e-12
     assert np.allclose(total[nonzero], (b + W @ f - margin * np.linalg.norm(W, axis=1))[nonzero])
+
+
+def _joint_qp(W, room, p, bound):
+    """The joint QP min |a - p|^2, W a <= room, |a| <= bound, by OSQP (the reference)."""
+    import osqp
+    import scipy.sparse as sp
+
+    n = p.size
+    solver = osqp.OSQP()
+    A = sp.csc_matrix(np.vstack([W, np.eye(n)]))
+    solver.setup(P=sp.csc_matrix(2.0 * np.eye(n)), q=-2.0 * p, A=A,
+                 l=np.r_[np.full(len(room), -np.inf), np.full(n, -bound)],
+                 u=np.r_[room, np.full(n, bound)], verbose=False, eps_abs=1e-10,
+                 eps_rel=1e-10, polishing=True, max_iter=20000)
+    result = solver.solve(raise_error=False)
+    return result.x if result.info.status == "solved" else None
+
+
+@given(seed=st.integers(0, 10_000), n=st.integers(3, 5), rows=st.integers(1, 12))
+@settings(max_examples=60, deadline=None)
+def test_agreed_shares_give_each_gripper_its_part_of_the_joint_qp(seed, n, rows):
+    """Shares around the joint QP's answer: the grippers' own QPs return their parts of it."""
+    rng = np.random.default_rng(seed)
+    G, f = _random_map(rng, n)
+    w = rng.normal(size=(rows, 5))
+    b = rng.normal(scale=0.5, size=rows) + 0.3
+    proposal = rng.normal(scale=1.0, size=2 * n)
+    bound = 3.0
+    pinv = np.linalg.pinv(G)
+    W, room = w @ pinv, b + w @ pinv @ f
+    joint = _joint_qp(W, room, proposal, bound)
+    if joint is None:
+        return  # no joint input keeps the rows
+    shares = split_rows(w, b, G, f, around=joint)
+    assert np.allclose(sum(share.b for share in shares), room)  # they sum to the room
+    for target in (joint, proposal):  # from the agreed input, or from their own proposal
+        a = np.concatenate([gripper_qp(share, target[2 * i:2 * i + 2], bound)[0]
+                            for i, share in enumerate(shares)])
+        assert np.all(W @ a <= room + 1e-6)
+        assert np.allclose(a, joint, atol=1e-4)
+
+
+def test_a_proposal_that_keeps_every_row_passes_unchanged():
+    rng = np.random.default_rng(3)
+    n = 4
+    G, f = _random_map(rng, n)
+    w = rng.normal(size=(6, 5))
+    proposal = rng.normal(scale=0.2, size=2 * n)
+    b = w @ np.linalg.pinv(G) @ (proposal - f) + 0.1  # 0.1 of room in every row
+    for share, i in zip(split_rows(w, b, G, f, around=proposal), range(n), strict=True):
+        a_i, relaxed = gripper_qp(share, proposal[2 * i:2 * i + 2], 2.0)
+        assert not relaxed and np.allclose(a_i, proposal[2 * i:2 * i + 2])
+
+
+def test_a_rows_room_goes_to_the_grippers_that_keep_it():
+    """A gripper that does not sense an obstacle keeps none of its rows' room."""
+    rng = np.random.default_rng(5)
+    n = 3
+    G, f = _random_map(rng, n)
+    w = rng.normal(size=(2, 5))
+    b = np.array([-1.0, 1.0])
+    proposal = rng.normal(size=2 * n)
+    owners = np.array([[True, True, False], [True, True, True]])
+    W, room = joint_rows(w, b, G, f)
+    shares = split_rows(w, b, G, f, around=proposal, owners=owners)
+    blocks = W.reshape(2, n, 2)
+    # the non-owner's bound is its term at the joint input: its share of the room is zero
+    assert shares[2].b[0] == pytest.approx(blocks[0, 2] @ proposal[4:6])
+    assert sum(s.b for s in shares) == pytest.approx(room)
+
+
+@pytest.mark.parametrize("scenario", ["static", "dynamic"])
+def test_with_shared_detections_the_grippers_apply_the_centralised_shields_input(scenario):
+    """Agreed shares + broadcast detections = the centralised shield, step by step."""
+    from dbb_gym.policies import DecentralisedNominalPolicy
+    from dbb_gym.safety import ParallelCBFSafetyFilter
+
+    central = ParallelCBFSafetyFilter(marl.parallel_env(scenario=scenario))
+    local = DecentralisedCBFSafetyFilter(marl.parallel_env(scenario=scenario),
+                                         sensing="shared")
+    obs_c, _ = central.reset(seed=3)
+    obs_l, _ = local.reset(seed=3)
+    policy = DecentralisedNominalPolicy(central)
+    corrected = 0
+    for _ in range(400):
+        actions = {a: policy.predict(obs_c[a])[0] for a in central.agents}
+        obs_c, _, _, _, info_c = central.step(actions)
+        obs_l, _, _, _, info_l = local.step(actions)
+        first = central.possible_agents[0]
+        corrected += info_c[first]["cbf"]["active"] > 0
+        for a in central.agents:
+            np.testing.assert_allclose(obs_l[a], obs_c[a], atol=1e-5)
+    assert corrected > 0  # the obstacles' rows were at work
+
+
+def test_share_rules_are_checked():
+    from dbb_gym.safety import DecentralisedCBFSafetyFilter as Filter
+
+    with pytest.raises(ValueError, match="shares"):
+        Filter(marl.parallel_env(scenario="static"), shares="equal")
+    with pytest.raises(ValueError, match="sensing"):
+        Filter(marl.parallel_env(scenario="static"), sensing="telepathy")
 
 
 def test_the_gripper_qp_projects_and_relaxes():
@@ -109,7 +211,9 @@ def test_the_study_command_writes_its_table(tmp_path, monkeypatch):
     monkeypatch.setattr(study, "evaluation_scenarios", tasks)
     main(["decentralised", "--out", str(tmp_path), "--num-random", "1", "--quiet"])
     record = json.loads((tmp_path / "decentralised.json").read_text())
-    assert {row["shield"] for row in record["table"]} == {"centralised", "decentralised"}
+    assert {row["shield"] for row in record["table"]} == {"centralised", "decentralised",
+                                                          "decentralised (fixed)",
+                                                          "decentralised (shared)"}
     assert (tmp_path / "decentralised.md").read_text().startswith("Held-out")
 
 

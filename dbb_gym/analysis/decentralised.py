@@ -4,7 +4,10 @@ Held-out random tasks (:func:`~dbb_gym.evaluation.evaluation_scenarios`) with 3,
 grippers (the paper's layouts), each run by a random policy and by the decentralised
 nominal controller (and, with ``--models``, shared-parameter models) through the
 PettingZoo env, shielded by one CBF-QP for the box (``+shield``) or by one QP per gripper
-(``+dshield``, :class:`~dbb_gym.safety.DecentralisedCBFSafetyFilter`). The table:
+(``+dshield``, :class:`~dbb_gym.safety.DecentralisedCBFSafetyFilter`, shares following
+the CBF-QP every gripper solves from the broadcast proposals, its own detections); the
+nominal controller also under fixed shares (``+dshield(fixed)``, nothing broadcast but
+the state) and with the detections broadcast too (``+dshield(shared)``). The table:
 collisions (episodes and steps), worst clearance, interventions per step, successes.
 """
 
@@ -34,11 +37,15 @@ def decentralised_study(num_random: int = 16, scenario_seed: int = 1234,
             kinds += [("marl-model", path) for path in models]
         specs = [PolicySpec(kind, True, path, shield_mode=mode)
                  for kind, path in kinds for mode in ("centralised", "decentralised")]
+        specs[4:4] = [PolicySpec("decentralised-nominal", True, shield_mode="decentralised",
+                                 shares=shares, sensing=sensing)
+                      for shares, sensing in (("fixed", "own"), ("agreed", "shared"))]
         rows = evaluate(specs, scenarios, progress=progress, jobs=jobs)
         for spec in specs:
             mine = [r for r in rows if r["policy"] == spec.name]
             table.append({
-                "grippers": n, "policy": spec.name, "shield": spec.shield_mode,
+                "grippers": n, "policy": spec.name,
+                "shield": spec.shield_mode + _variant(spec),
                 "tasks": len(mine),
                 "collided_episodes": int(round(sum(r["collision_rate"] for r in mine))),
                 "worst_clearance": min(r["worst_clearance"] for r in mine
@@ -53,6 +60,14 @@ def decentralised_study(num_random: int = 16, scenario_seed: int = 1234,
         all_rows += rows
     return {"tasks": len(tasks), "scenario_seed": scenario_seed, "table": table,
             "rows": all_rows}
+
+
+def _variant(spec: PolicySpec) -> str:
+    """The decentralised shield's options in the table: `` (fixed)``, `` (shared)``."""
+    if spec.shield_mode != "decentralised":
+        return ""
+    return (" (fixed)" if spec.shares == "fixed" else "") + (
+        " (shared)" if spec.sensing == "shared" else "")
 
 
 def to_markdown(study: dict[str, Any]) -> str:

@@ -47,13 +47,15 @@ from numpy.typing import NDArray
 from dbb_gym import _validation as check
 from dbb_gym.control.deadlock import DeadlockConfig, DeadlockResolver
 from dbb_gym.model.online import RecursiveLeastSquares, box_rates
-from dbb_gym.safety.decentralised import gripper_qp, split_rows
+from dbb_gym.safety.decentralised import SHARE_RULES, gripper_qp, split_rows
 from dbb_gym.safety.filter import CBFQPFilter, FilterConfig, FilterResult
 
 if TYPE_CHECKING:
     from dbb_gym.engine.task import TaskBatch
 
 RESIDUAL_MODES = ("drop", "keep")
+#: ``DecentralisedShield(sensing=...)``: each gripper's own detections, or all of them.
+SENSING = ("own", "shared")
 #: ``Shield(model=...)``: the task's identified J, or J re-estimated online.
 MODELS = ("offline", "online")
 #: omega (1/s) of the environments' recovery rows (FilterConfig.recovery_rate).
@@ -333,26 +335,36 @@ class Shield:
 class DecentralisedShield(Shield):
     """The shield split per gripper (:mod:`dbb_gym.safety.decentralised`), grippers mode.
 
-    Each gripper keeps its share of the CBF rows of the obstacles *it* senses (within the
-    sensing range of its own position) and of the limit rows, in a 2-variable QP around
-    its own proposed acceleration. ``info["cbf"]``: ``status`` is ``"relaxed"`` when any
-    gripper's QP had to relax, ``slack`` the share of grippers that did, ``correction``
-    ``|a_safe - a|`` (physical units, joint), ``active`` the rows active over all grippers.
+    Each gripper keeps its share of the CBF rows of the obstacles it builds rows for
+    (``sensing``) and of the limit rows, in a 2-variable QP: with ``shares="agreed"`` the
+    shares are centred on the box's CBF-QP answer the gripper computes from the broadcast
+    proposals, and its QP starts from its part of that answer; with ``"fixed"`` they are
+    fixed by the grippers' contributions and its QP starts from its own proposal.
+    ``info["cbf"]``: ``status`` is ``"relaxed"`` when any gripper's QP had to relax,
+    ``slack`` the share of grippers that did, ``correction`` ``|a_safe - a|`` (physical
+    units, joint), ``active`` the rows active over all grippers.
 
     Args:
         task: a ``"grippers"``-mode task batch.
         margin: each joint row kept with ``margin |W_r|`` to spare (>= 0, m/s^2).
         timing, backend: as :class:`Shield`.
+        shares: the rule of :data:`~dbb_gym.safety.decentralised.SHARE_RULES`.
+        sensing: ``"own"`` (each gripper builds the rows of the obstacles in its own range)
+            or ``"shared"`` (the grippers also broadcast what they sense: every gripper
+            builds the rows of every obstacle any of them senses), :data:`SENSING`.
     """
 
     def __init__(self, task: TaskBatch, margin: float = 0.0, timing: bool = False,
-                 backend: str | None = None) -> None:
+                 backend: str | None = None, shares: str = "agreed",
+                 sensing: str = "own") -> None:
         if task.action_mode != "grippers":
             raise ValueError("the decentralised shield filters the grippers' own "
                              f"accelerations: action_mode must be 'grippers', got "
                              f"{task.action_mode!r}")
         super().__init__(task, timing=timing, backend=backend)
         self.margin = check.non_negative("margin", margin)
+        self.shares = check.one_of("shares", shares, SHARE_RULES)
+        self.sensing = check.one_of("sensing", sensing, SENSING)
 
     def filter_actions(self, actions: NDArray[np.float64]
                        ) -> tuple[NDArray[np.float64], list[FilterResult]]:
@@ -390,22 +402,37 @@ class DecentralisedShield(Shield):
             owner.append(np.ones((limits, n), bool))  # the box's own: every gripper's
             soft.append(np.ones(limits, bool))  # the limits give way before the CBF rows
             W, beta, own = np.vstack(w_rows), np.concatenate(b_rows), np.vstack(owner)
-            shares = split_rows(W, beta, G[b], f[b], self.margin, np.concatenate(soft))
+            soft_rows = np.concatenate(soft)
             relaxed, active = 0, 0
-            for i, share in enumerate(shares):
-                mine = share.subset(own[:, i])
-                a_i, was_relaxed = gripper_qp(mine, a[b, 2 * i:2 * i + 2], task.gripper_scale)
+            u_n = np.clip(np.linalg.pinv(G[b]) @ (a[b] - f[b]), -task.scale, task.scale)
+            for i in range(n):  # gripper i, from what it knows: the rows it builds
+                mine = own[:, i]
+                around = None
+                if self.shares == "agreed":  # the box's CBF-QP on the obstacles i senses
+                    sel = sees[b, i]
+                    u_i, _ = filt.solve(st.center[b], st.dims[b], float(st.yaw[b]),
+                                        st.center_rate[b], st.dims_rate[b],
+                                        float(st.yaw_rate[b]), pos[b, sel], vel[b, sel],
+                                        D[b, sel], u_n, core.dt, env_index=b, model=models[b])
+                    around = G[b] @ u_i + f[b]
+                shares = split_rows(W[mine], beta[mine], G[b], f[b], self.margin,
+                                    soft_rows[mine], around, own[mine])
+                target = a[b, 2 * i:2 * i + 2] if around is None else around[2 * i:2 * i + 2]
+                a_i, was_relaxed = gripper_qp(shares[i], target, task.gripper_scale)
                 safe[b, 2 * i:2 * i + 2] = a_i
                 relaxed += was_relaxed
-                active += int(np.sum(mine.A @ a_i >= mine.b - 1e-9))
+                active += int(np.sum(shares[i].A @ a_i >= shares[i].b - 1e-9))
             results.append(FilterResult(
                 "relaxed" if relaxed else "optimal", relaxed / n,
                 float(np.linalg.norm(safe[b] - a[b])), active, time.perf_counter() - start))
         return np.clip(safe / task.gripper_scale, -1.0, 1.0), results
 
     def gripper_senses(self) -> NDArray[np.bool_]:
-        """``(B, N, K)`` which obstacles each gripper senses (its own range R)."""
+        """``(B, N, K)`` the obstacles each gripper builds rows for (``sensing``)."""
         core = self.task.core
-        return core.obstacles.sensed_by_gripper(self.task.snapshot.obstacles[0],
-                                                core.sim.gripper_positions,
-                                                self.task.template.sheet.gripper_height)
+        own = core.obstacles.sensed_by_gripper(self.task.snapshot.obstacles[0],
+                                               core.sim.gripper_positions,
+                                               self.task.template.sheet.gripper_height)
+        if self.sensing == "own":
+            return own
+        return np.broadcast_to(own.any(axis=1, keepdims=True), own.shape).copy()

@@ -43,6 +43,8 @@ class SharedParameterVecEnv(VecEnv):
             default off).
         shield_mode: ``"centralised"`` (one CBF-QP per task) or ``"decentralised"`` (one QP
             per gripper, :class:`~dbb_gym.engine.shield.DecentralisedShield`).
+        shares, sensing: the decentralised shield's share rule (``"agreed"`` or
+            ``"fixed"``) and sensing (``"own"`` or ``"shared"``).
         **task_args: the task arguments (:class:`~dbb_gym.engine.config.TaskConfig`:
             ``scenario``, ``control_dt``, ``reward_weights``, ``max_episode_steps``, ...);
             the action mode is ``"grippers"``.
@@ -51,7 +53,7 @@ class SharedParameterVecEnv(VecEnv):
     def __init__(self, num_tasks: int, seed: int | None = None, shield: bool = False,
                  agent_id: bool = True, residual: str = "drop", shield_timing: bool = False,
                  deadlock: Any = None, shield_mode: str = "centralised",
-                 **task_args: Any) -> None:
+                 shares: str = "agreed", sensing: str = "own", **task_args: Any) -> None:
         if task_args.get("action_mode", "grippers") != "grippers":
             raise ValueError("the agents act in 'grippers' mode, got "
                              f"action_mode={task_args['action_mode']!r}")
@@ -66,7 +68,8 @@ class SharedParameterVecEnv(VecEnv):
             raise ValueError("the decentralised shield has no deadlock resolution")
         self.shield: Shield | None = None
         if shield and shield_mode == "decentralised":
-            self.shield = DecentralisedShield(self.task, timing=shield_timing)
+            self.shield = DecentralisedShield(self.task, timing=shield_timing, shares=shares,
+                                              sensing=sensing)
         elif shield:
             self.shield = Shield(self.task, residual=residual, timing=shield_timing,
                                  deadlock=deadlock)

@@ -175,8 +175,9 @@ class DecentralisedCBFSafetyFilter(ParallelCBFSafetyFilter):
 
     Each agent's acceleration is filtered by its own 2-variable QP: its share of the CBF
     rows of the obstacles within its own sensing range and of the limit rows, built from
-    the broadcast box state and the grippers' positions and velocities. The joint input
-    is safe on the model when every gripper senses every obstacle it has a share of (the
+    the broadcast box state, the grippers' positions and velocities and (``shares=
+    "agreed"``, the default) the accelerations the agents propose. The joint input is
+    safe on the model when every gripper senses every obstacle it has a share of (the
     module's assumption). ``infos[agent]["cbf"]`` as :class:`ParallelCBFSafetyFilter`'s
     (``slack``: the share of grippers whose QP relaxed).
 
@@ -184,11 +185,18 @@ class DecentralisedCBFSafetyFilter(ParallelCBFSafetyFilter):
         env: a ``DeformableTransportParallelEnv`` under any wrappers.
         margin: each joint row kept with ``margin |W_r|`` to spare (>= 0).
         timing, backend: as :class:`CBFSafetyFilter`.
+        shares: ``"agreed"`` (each gripper solves the box's CBF-QP from the broadcast
+            proposals and keeps its share around the answer) or ``"fixed"`` (by each
+            gripper's contribution through eq. 9, nothing more broadcast; it holds the box
+            back), :data:`dbb_gym.safety.decentralised.SHARE_RULES`.
+        sensing: ``"own"`` (each gripper's rows from the obstacles in its own range) or
+            ``"shared"`` (the grippers broadcast their detections too).
     """
 
     def __init__(self, env: Any, margin: float = 0.0, timing: bool = False,
-                 backend: str | None = None) -> None:
+                 backend: str | None = None, shares: str = "agreed",
+                 sensing: str = "own") -> None:
         BaseParallelWrapper.__init__(self, env)
         self.task = _task_under(env, "DecentralisedCBFSafetyFilter",
                                 "DeformableTransportParallelEnv")
-        self.shield = DecentralisedShield(self.task, margin, timing, backend)
+        self.shield = DecentralisedShield(self.task, margin, timing, backend, shares, sensing)

@@ -4,20 +4,40 @@ The centralised shield solves one QP in u (eq. 31). Through eq. (9) the box inpu
 grippers' joint acceleration a ``(2N,)`` commands is ``u = G^+ (a - f)`` (least squares),
 so every row ``w u <= b`` of the CBF (eqs. 25, 30) and of the limits (eqs. 34-35) is a
 row on a, ``W a <= beta`` with ``W = w G^+`` and ``beta = b + w G^+ f``, a sum over the
-grippers of ``W_i a_i``. :func:`split_rows` gives gripper i the share
-``s_i = |W_i| / sum_k |W_k|`` of each row (its contribution through eq. 9) and
-:func:`gripper_qp` has it keep ``W_i a_i <= s_i (beta - margin |W|)``: if every gripper
-keeps its shares, the shares add up to the joint row with ``margin |W|`` to spare.
+grippers of ``W_i a_i``. :func:`split_rows` gives each gripper a share ``s_i`` of each
+row's room ``beta - margin |W|`` and :func:`gripper_qp` has it keep ``W_i a_i <= s_i``:
+the shares add up to the room, so if every gripper keeps its own, the joint row holds.
+Two rules (``SHARE_RULES``):
+
+- ``"agreed"`` (default): the grippers broadcast the accelerations they propose; each
+  solves the box's CBF-QP (the centralised one, eq. 31) on them with the rows it builds
+  and takes the answer ``a*`` as the joint input to share: ``s_i = W_i a*_i + |W_i|^2 /
+  sum_k |W_k|^2 x (room - W a*)``. Where the grippers build the same rows they agree on
+  the same a*, every gripper's QP returns its part of it and the team applies the
+  centralised shield's input; where one senses an obstacle another does not, each keeps
+  its own share of what it sees.
+- ``"fixed"``: ``s_i = |W_i| / sum_k |W_k| x room`` (the gripper's contribution through
+  eq. 9), no proposals needed. It ignores that the grippers' terms cancel (a pure
+  translation pushes the grippers on either side of the centre in opposite senses along
+  the yaw row), so a joint input far inside a row can still break one gripper's share:
+  measured, it holds the box back on every task (README, *Beyond the paper*).
 
 **The assumption under which the joint input is safe** (with respect to the model, as
 the centralised certificate): every gripper builds the same rows — it knows the
 broadcast box state and every gripper's position and velocity (from which the box state
-is computed anyway: N x 4 more numbers in the same broadcast), and every obstacle that
-gives a row is within the sensing range of every gripper whose share of it is not zero.
-A gripper that does not sense an obstacle does not keep its share; the others' margin is
-what is left. The sheet's extent is at most L from its centre, so obstacles within
-R - L of the box centre are sensed by all (``tests/test_decentralised.py`` checks the
-sum on the model; the environments measure the rest).
+is computed anyway: N x 4 more numbers in the same broadcast), with ``"agreed"`` also
+every gripper's proposed acceleration (2N numbers more, one broadcast per control period
+before the grippers filter) — and every obstacle that gives a row is sensed by every
+gripper that keeps a share of it. The rows of an obstacle a gripper does not sense are
+split among the grippers that do (``owners``; with ``"agreed"`` the others' terms count
+at the agreed input), which holds as long as that gripper applies its part of the same
+agreed input; when it does not (it agreed on another a* without the obstacle), the row is
+not certified. The sheet's extent is at most L from its centre, so obstacles within R - L
+of the box centre are sensed by all; broadcasting the detections too
+(``DecentralisedShield(sensing="shared")``) makes every row common
+(``tests/test_decentralised.py`` checks the sums and the agreement on the model, and that
+with shared detections the team applies the centralised shield's input; the
+environments measure the rest).
 """
 
 from __future__ import annotations
@@ -29,6 +49,8 @@ from numpy.typing import NDArray
 
 from dbb_gym.safety.dense_qp import solve as solve_dense
 
+#: How the rows' room is shared among the grippers (module docstring).
+SHARE_RULES = ("agreed", "fixed")
 #: Weight of the slack of a relaxed gripper QP (its rows cannot all be kept).
 SLACK_WEIGHT = 1e4
 
@@ -51,9 +73,22 @@ class GripperRows:
                            None if self.soft is None else self.soft[keep])
 
 
+def joint_rows(w: NDArray[np.float64], b: NDArray[np.float64], G: NDArray[np.float64],
+               f: NDArray[np.float64], margin: float = 0.0
+               ) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
+    """The rows ``w u <= b`` on the joint acceleration: ``(W (R, 2N), room (R,))``.
+
+    ``W = w G^+``, ``room = b + W f - margin |W|`` (eq. 9: ``u = G^+ (a - f)``).
+    """
+    W = w @ np.linalg.pinv(G)
+    return W, b + W @ f - margin * np.linalg.norm(W, axis=1)
+
+
 def split_rows(w: NDArray[np.float64], b: NDArray[np.float64], G: NDArray[np.float64],
                f: NDArray[np.float64], margin: float = 0.0,
-               soft: NDArray[np.bool_] | None = None) -> list[GripperRows]:
+               soft: NDArray[np.bool_] | None = None,
+               around: NDArray[np.float64] | None = None,
+               owners: NDArray[np.bool_] | None = None) -> list[GripperRows]:
     """Each gripper's share of the rows ``w u <= b`` (module docstring).
 
     Args:
@@ -61,20 +96,34 @@ def split_rows(w: NDArray[np.float64], b: NDArray[np.float64], G: NDArray[np.flo
         G: ``(2N, 5)`` and f ``(2N,)`` of eq. (9): ``a = G u + f``.
         margin: each joint row is kept with ``margin |W_r|`` to spare (>= 0).
         soft: ``(R,)`` rows that may give way first (:class:`GripperRows`).
+        around: ``(2N,)`` the joint acceleration the shares are centred on (the agreed
+            one): the ``"agreed"`` rule; ``None``: the ``"fixed"`` rule.
+        owners: ``(R, N)`` the grippers that keep each row (default: all); the
+            ``"agreed"`` rule gives a row's room to its owners only.
 
     Returns:
-        N :class:`GripperRows`; their sum over the grippers is ``W a <= beta - margin |W|``.
+        N :class:`GripperRows`; over the grippers their bounds sum to
+        ``beta - margin |W|`` (``"agreed"``: with the non-owners' proposed terms).
     """
     n = G.shape[0] // 2
-    pinv = np.linalg.pinv(G)  # (5, 2N)
-    W = w @ pinv  # (R, 2N)
-    beta = b + W @ f
+    W, room = joint_rows(w, b, G, f, margin)
     blocks = W.reshape(W.shape[0], n, 2)
-    size = np.linalg.norm(blocks, axis=2)  # (R, N)
-    total = size.sum(axis=1)
-    share = np.divide(size, total[:, None], out=np.zeros_like(size), where=total[:, None] > 0)
-    room = beta - margin * np.linalg.norm(W, axis=1)
-    return [GripperRows(blocks[:, i], share[:, i] * room, soft) for i in range(n)]
+    if around is None:
+        size = np.linalg.norm(blocks, axis=2)  # (R, N)
+        shares = _fractions(size) * room[:, None]
+    else:
+        owned = np.ones((W.shape[0], n), bool) if owners is None else np.asarray(owners, bool)
+        terms = np.einsum("rik,ik->ri", blocks, np.asarray(around, float).reshape(n, 2))
+        spare = room - terms.sum(axis=1)  # < 0: the joint input breaks the row by that much
+        weight = _fractions(np.where(owned, np.sum(blocks**2, axis=2), 0.0))
+        shares = terms + weight * spare[:, None]
+    return [GripperRows(blocks[:, i], shares[:, i], soft) for i in range(n)]
+
+
+def _fractions(size: NDArray[np.float64]) -> NDArray[np.float64]:
+    """``(R, N)`` each row's entries over their sum (0 for a row of zeros)."""
+    total = size.sum(axis=1, keepdims=True)
+    return np.divide(size, total, out=np.zeros_like(size), where=total > 0)
 
 
 def gripper_qp(rows: GripperRows, nominal: NDArray[np.float64], bound: float
