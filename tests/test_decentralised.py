@@ -100,8 +100,8 @@ def test_a_rows_room_goes_to_the_grippers_that_keep_it():
     n = 3
     G, f = _random_map(rng, n)
     w = rng.normal(size=(2, 5))
-    b = np.array([-1.0, 1.0])
     proposal = rng.normal(size=2 * n)
+    b = w @ np.linalg.pinv(G) @ (proposal - f) + np.array([0.3, 0.5])  # room to spare
     owners = np.array([[True, True, False], [True, True, True]])
     W, room = joint_rows(w, b, G, f)
     shares = split_rows(w, b, G, f, around=proposal, owners=owners)
@@ -111,28 +111,61 @@ def test_a_rows_room_goes_to_the_grippers_that_keep_it():
     assert sum(s.b for s in shares) == pytest.approx(room)
 
 
-@pytest.mark.parametrize("scenario", ["static", "dynamic"])
-def test_with_shared_detections_the_grippers_apply_the_centralised_shields_input(scenario):
-    """Agreed shares + broadcast detections = the centralised shield, step by step."""
+@pytest.mark.parametrize("task, actions", [("static", "nominal"), ("dynamic", "nominal"),
+                                           ("random-4", "random")])
+def test_with_shared_detections_the_grippers_apply_the_centralised_shields_input(task,
+                                                                                 actions):
+    """Agreed shares + broadcast detections = the centralised shield, step by step,
+    relaxed steps included (random actions)."""
+    from dbb_gym.evaluation import evaluation_scenarios
     from dbb_gym.policies import DecentralisedNominalPolicy
     from dbb_gym.safety import ParallelCBFSafetyFilter
 
+    scenario = task if task != "random-4" else dict(
+        evaluation_scenarios(5, 1234, presets=False))[task]
     central = ParallelCBFSafetyFilter(marl.parallel_env(scenario=scenario))
     local = DecentralisedCBFSafetyFilter(marl.parallel_env(scenario=scenario),
                                          sensing="shared")
     obs_c, _ = central.reset(seed=3)
     obs_l, _ = local.reset(seed=3)
     policy = DecentralisedNominalPolicy(central)
-    corrected = 0
+    rng = np.random.default_rng(0)
+    statuses = {"optimal": 0, "relaxed": 0, "fallback": 0}
+    active = 0
     for _ in range(400):
-        actions = {a: policy.predict(obs_c[a])[0] for a in central.agents}
-        obs_c, _, _, _, info_c = central.step(actions)
-        obs_l, _, _, _, info_l = local.step(actions)
+        if actions == "random":
+            joint = {a: rng.uniform(-1, 1, 2).astype(np.float32) for a in central.agents}
+        else:
+            joint = {a: policy.predict(obs_c[a])[0] for a in central.agents}
+        obs_c, _, _, _, info_c = central.step(joint)
+        obs_l, _, _, _, info_l = local.step(joint)
         first = central.possible_agents[0]
-        corrected += info_c[first]["cbf"]["active"] > 0
+        statuses[info_c[first]["cbf"]["status"]] += 1
+        assert info_l[first]["cbf"]["status"] == info_c[first]["cbf"]["status"]
+        active += info_c[first]["cbf"]["active"] > 0
         for a in central.agents:
             np.testing.assert_allclose(obs_l[a], obs_c[a], atol=1e-5)
-    assert corrected > 0  # the obstacles' rows were at work
+    assert active > 0  # rows were at work
+    if actions == "random":
+        assert statuses["relaxed"] > 0  # and relaxed steps were among them
+
+
+def test_a_row_the_joint_input_breaks_is_shared_at_its_terms():
+    """The box's QP relaxed a row: no gripper is asked to tighten it alone."""
+    rng = np.random.default_rng(8)
+    n = 4
+    G, f = _random_map(rng, n)
+    w = rng.normal(size=(3, 5))
+    joint = rng.normal(size=2 * n)
+    b = w @ np.linalg.pinv(G) @ (joint - f) + np.array([0.2, -0.4, 0.0])  # row 1 broken
+    W, room = joint_rows(w, b, G, f)
+    shares = split_rows(w, b, G, f, around=joint)
+    blocks = W.reshape(3, n, 2)
+    for i, share in enumerate(shares):
+        assert share.b[1] == pytest.approx(blocks[1, i] @ joint[2 * i:2 * i + 2])
+        a_i, relaxed = gripper_qp(share, joint[2 * i:2 * i + 2], 10.0)
+        assert not relaxed and np.allclose(a_i, joint[2 * i:2 * i + 2])
+    assert sum(s.b for s in shares)[0] == pytest.approx(room[0])
 
 
 def test_share_rules_are_checked():

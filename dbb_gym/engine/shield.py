@@ -340,9 +340,10 @@ class DecentralisedShield(Shield):
     shares are centred on the box's CBF-QP answer the gripper computes from the broadcast
     proposals, and its QP starts from its part of that answer; with ``"fixed"`` they are
     fixed by the grippers' contributions and its QP starts from its own proposal.
-    ``info["cbf"]``: ``status`` is ``"relaxed"`` when any gripper's QP had to relax,
-    ``slack`` the share of grippers that did, ``correction`` ``|a_safe - a|`` (physical
-    units, joint), ``active`` the rows active over all grippers.
+    ``info["cbf"]``: ``status`` is ``"relaxed"`` when any gripper's QP (or, agreed, the
+    box's QP it solved) had to relax and ``"fallback"`` when a box's QP braked, ``slack``
+    the share of grippers that relaxed, ``correction`` ``|a_safe - a|`` (physical units,
+    joint), ``active`` the rows active over all grippers.
 
     Args:
         task: a ``"grippers"``-mode task batch.
@@ -403,27 +404,29 @@ class DecentralisedShield(Shield):
             soft.append(np.ones(limits, bool))  # the limits give way before the CBF rows
             W, beta, own = np.vstack(w_rows), np.concatenate(b_rows), np.vstack(owner)
             soft_rows = np.concatenate(soft)
-            relaxed, active = 0, 0
+            relaxed, active, fallback = 0, 0, False
             u_n = np.clip(np.linalg.pinv(G[b]) @ (a[b] - f[b]), -task.scale, task.scale)
             for i in range(n):  # gripper i, from what it knows: the rows it builds
                 mine = own[:, i]
-                around = None
+                around, agreed = None, "optimal"
                 if self.shares == "agreed":  # the box's CBF-QP on the obstacles i senses
                     sel = sees[b, i]
-                    u_i, _ = filt.solve(st.center[b], st.dims[b], float(st.yaw[b]),
+                    u_i, box_qp = filt.solve(st.center[b], st.dims[b], float(st.yaw[b]),
                                         st.center_rate[b], st.dims_rate[b],
                                         float(st.yaw_rate[b]), pos[b, sel], vel[b, sel],
                                         D[b, sel], u_n, core.dt, env_index=b, model=models[b])
-                    around = G[b] @ u_i + f[b]
+                    around, agreed = G[b] @ u_i + f[b], box_qp.status
+                    fallback |= agreed == "fallback"
                 shares = split_rows(W[mine], beta[mine], G[b], f[b], self.margin,
                                     soft_rows[mine], around, own[mine])
                 target = a[b, 2 * i:2 * i + 2] if around is None else around[2 * i:2 * i + 2]
                 a_i, was_relaxed = gripper_qp(shares[i], target, task.gripper_scale)
                 safe[b, 2 * i:2 * i + 2] = a_i
-                relaxed += was_relaxed
+                relaxed += was_relaxed or agreed != "optimal"
                 active += int(np.sum(shares[i].A @ a_i >= shares[i].b - 1e-9))
+            status = "fallback" if fallback else "relaxed" if relaxed else "optimal"
             results.append(FilterResult(
-                "relaxed" if relaxed else "optimal", relaxed / n,
+                status, relaxed / n,
                 float(np.linalg.norm(safe[b] - a[b])), active, time.perf_counter() - start))
         return np.clip(safe / task.gripper_scale, -1.0, 1.0), results
 

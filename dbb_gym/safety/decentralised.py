@@ -12,10 +12,12 @@ Two rules (``SHARE_RULES``):
 - ``"agreed"`` (default): the grippers broadcast the accelerations they propose; each
   solves the box's CBF-QP (the centralised one, eq. 31) on them with the rows it builds
   and takes the answer ``a*`` as the joint input to share: ``s_i = W_i a*_i + |W_i|^2 /
-  sum_k |W_k|^2 x (room - W a*)``. Where the grippers build the same rows they agree on
-  the same a*, every gripper's QP returns its part of it and the team applies the
-  centralised shield's input; where one senses an obstacle another does not, each keeps
-  its own share of what it sees.
+  sum_k |W_k|^2 x max(room - W a*, 0)``. A row the box's QP had to relax stays at a*'s
+  terms: a gripper tightening it alone moves the grippers in ways the box model does
+  not describe, which let the sheet touch an obstacle under random actions. Where the
+  grippers build the same rows they agree on the same a*, every gripper's QP returns its
+  part of it and the team applies the centralised shield's input; where one senses an
+  obstacle another does not, each keeps its own share of what it sees.
 - ``"fixed"``: ``s_i = |W_i| / sum_k |W_k| x room`` (the gripper's contribution through
   eq. 9), no proposals needed. It ignores that the grippers' terms cancel (a pure
   translation pushes the grippers on either side of the centre in opposite senses along
@@ -103,7 +105,8 @@ def split_rows(w: NDArray[np.float64], b: NDArray[np.float64], G: NDArray[np.flo
 
     Returns:
         N :class:`GripperRows`; over the grippers their bounds sum to
-        ``beta - margin |W|`` (``"agreed"``: with the non-owners' proposed terms).
+        ``beta - margin |W|`` (``"agreed"``: with the non-owners' terms at ``around``, and
+        to ``W around`` for a row ``around`` breaks).
     """
     n = G.shape[0] // 2
     W, room = joint_rows(w, b, G, f, margin)
@@ -114,7 +117,9 @@ def split_rows(w: NDArray[np.float64], b: NDArray[np.float64], G: NDArray[np.flo
     else:
         owned = np.ones((W.shape[0], n), bool) if owners is None else np.asarray(owners, bool)
         terms = np.einsum("rik,ik->ri", blocks, np.asarray(around, float).reshape(n, 2))
-        spare = room - terms.sum(axis=1)  # < 0: the joint input breaks the row by that much
+        # Where the joint input breaks a row (the box's QP had to relax it), its shares are
+        # the joint input's own terms: no gripper tightens alone what the team could not keep.
+        spare = np.maximum(room - terms.sum(axis=1), 0.0)
         weight = _fractions(np.where(owned, np.sum(blocks**2, axis=2), 0.0))
         shares = terms + weight * spare[:, None]
     return [GripperRows(blocks[:, i], shares[:, i], soft) for i in range(n)]
