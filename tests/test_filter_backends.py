@@ -132,3 +132,66 @@ def test_working_set_selection_is_the_stable_argsort_prefix():
             values[::7] = values[3]  # ties
         expect = np.argsort(values, kind="stable")[:k]
         np.testing.assert_array_equal(smallest(values, k), expect)
+
+
+def _squeezed_instance(rng):
+    """A random box squeezed, fast and near (or inside) 1-3 obstacles."""
+    from dbb_gym.model.bbox import DBBState
+
+    state = DBBState(
+        center=np.array([[0.0, 0.0, 1.2]]), dims=np.array([[2.0, 3.0, 0.95]])
+        * rng.uniform(0.7, 1.35, (1, 3)), yaw=rng.uniform(-3, 3, 1),
+        center_rate=rng.normal(size=(1, 3)) * 0.3, dims_rate=rng.normal(size=(1, 3)) * 0.1,
+        yaw_rate=rng.normal(size=1) * 0.5)
+    k = int(rng.integers(1, 4))
+    angle = rng.uniform(0, 2 * np.pi, k)
+    radius = rng.uniform(1.0, 4.0, k)
+    pos = np.c_[radius * np.cos(angle), radius * np.sin(angle), np.full(k, 1.2)][None]
+    vel = rng.normal(size=(1, k, 3)) * 0.3
+    return state, pos, vel, rng.uniform(0.5, 1.2, (1, k)), rng.uniform(-1, 1, (1, 5))
+
+
+@pytest.mark.parametrize("backend", ["active-set", "osqp"])
+def test_a_second_model_adds_its_rows_and_the_input_keeps_both(backend, monkeypatch):
+    """``also_models``: the answer keeps both models' CBF and limit rows (so every J
+    between them, the rows being linear in J); with the same model twice it is the single
+    model's answer; the compiled batch equals the numpy logic."""
+    import dbb_gym.safety.filter as filter_module
+    from dbb_gym.model.dbb import DBBModel
+
+    env = CBFSafetyFilter(gym.make(ENV_ID, scenario="static"), timing=False)
+    config = replace(env.shield.filter.config, backend=backend)
+    model = env.task.model
+    filt = CBFQPFilter(model, config)
+    rng = np.random.default_rng(5)
+    statuses: Counter[str] = Counter()
+    for _ in range(150):
+        state, pos, vel, D, u_n = _squeezed_instance(rng)
+        J2 = model.interaction_matrix * rng.uniform(0.5, 1.6, (4, 3))
+        other = DBBModel(J2)
+        u, (res,) = filt(state, pos, vel, D, u_n, 0.05, also_models=[other])
+        statuses[res.status] += 1
+        if res.status == "optimal":
+            for m in (model, other):
+                a, b, _ = filt.constraint_rows(state.center[0], state.dims[0], state.yaw[0],
+                                               state.center_rate[0], state.dims_rate[0],
+                                               state.yaw_rate[0], pos[0], vel[0], D[0], m)
+                assert np.all(a @ u[0] <= b + 1e-5 * (1 + np.abs(b)))
+                A, lo, hi = filt.limit_rows(state.dims[0], state.yaw[0], state.center_rate[0],
+                                            state.dims_rate[0], state.yaw_rate[0], 0.05, m)
+                assert np.all(A @ u[0] >= lo - 1e-5) and np.all(A @ u[0] <= hi + 1e-5)
+        same, (r_same,) = filt(state, pos, vel, D, u_n, 0.05, also_models=[model])
+        single, (r_single,) = filt(state, pos, vel, D, u_n, 0.05)
+        if backend == "active-set" or r_single.status == r_same.status == "optimal":
+            # (OSQP's relaxed answers move with duplicated rows: compared when optimal)
+            assert r_same.status == r_single.status
+            np.testing.assert_allclose(same, single, atol=1e-6)
+        if backend == "active-set" and kernels.AVAILABLE:
+            monkeypatch.setattr(filter_module.kernels, "AVAILABLE", False)
+            ref, (r_ref,) = filt(state, pos, vel, D, u_n, 0.05, also_models=[other])
+            monkeypatch.setattr(filter_module.kernels, "AVAILABLE", True)
+            assert r_ref.status == res.status
+            np.testing.assert_allclose(u, ref, atol=1e-7)
+    assert statuses["optimal"] > 10 and statuses["relaxed"] > 10, statuses
+    with pytest.raises(ValueError, match="also_models"):
+        filt(state, pos, vel, D, u_n, 0.05, also_models=[model, model])

@@ -7,7 +7,7 @@ from hypothesis import strategies as st
 
 from dbb_gym.model.dbb import DBBModel
 from dbb_gym.model.identification import least_squares
-from dbb_gym.model.online import RecursiveLeastSquares, identity_prior
+from dbb_gym.model.online import RecursiveLeastSquares, excitation_gate, identity_prior
 
 TRUE_J = np.array([[0.81, 0.02, 0.0], [-0.19, 0.68, 0.0], [-0.09, -0.40, 0.0],
                    [0.01, -0.02, 0.98]])
@@ -81,10 +81,62 @@ def test_batch_mask_non_finite_data_and_reset():
 @pytest.mark.parametrize("kwargs, match", [
     ({"forgetting": 0.0}, "forgetting"), ({"forgetting": 1.5}, "forgetting"),
     ({"prior_variance": 0.0}, "prior_variance"), ({"min_excitation": -1.0}, "min_excitation"),
-    ({"max_trace": 0.0}, "max_trace"), ({"num_envs": 0}, "num_envs")])
+    ({"max_trace": 0.0}, "max_trace"), ({"num_envs": 0}, "num_envs"),
+    ({"trust": 0.0}, "trust"), ({"rows": ()}, "rows"), ({"rows": (0, 4)}, "rows")])
 def test_bad_options_are_refused(kwargs, match):
     with pytest.raises(ValueError, match=match):
         RecursiveLeastSquares(TRUE_J, **kwargs)
+
+
+@given(seed=st.integers(0, 10_000), trust=st.floats(0.05, 0.6))
+@settings(max_examples=20, deadline=None)
+def test_the_estimate_stays_in_the_trust_box_and_unlearned_rows_keep_the_prior(seed, trust):
+    """Data from a J far from the prior: each learned entry ends clipped at prior +- trust
+    (or at the truth inside it); the rows left out keep the prior."""
+    rng = np.random.default_rng(seed)
+    prior = identity_prior()
+    rls = RecursiveLeastSquares(prior, trust=trust, rows=(0, 1, 3))
+    for x in _inputs(rng, 300):
+        rls.update(x[None], (TRUE_J @ x)[None])
+    J = rls.J[0]
+    assert np.all(np.abs(J - prior) <= trust + 1e-12)
+    assert np.array_equal(J[2], prior[2])  # d_z'' not learned
+    expected = np.clip(TRUE_J, prior - trust, prior + trust)
+    assert np.allclose(J[[0, 1, 3]], expected[[0, 1, 3]], atol=0.02)
+
+
+def test_the_excitation_gate_scales_with_the_input_bound():
+    assert excitation_gate(10.0) == pytest.approx(1e-3)  # the paper-scale presets
+    assert excitation_gate(0.05) == pytest.approx(5e-5)  # the cloth
+    with pytest.raises(ValueError, match="bound"):
+        excitation_gate(0.0)
+
+
+def test_the_online_shield_keeps_the_offline_models_rows_too(monkeypatch):
+    """model="online": every step's CBF-QP gets the offline J as its second model."""
+    import gymnasium as gym
+
+    import dbb_gym
+    from dbb_gym.safety import CBFQPFilter, CBFSafetyFilter
+
+    seen = []
+    real = CBFQPFilter.__call__
+
+    def spy(self, *args, **kwargs):
+        seen.append((args[7], kwargs.get("also_models", args[8] if len(args) > 8 else None)))
+        return real(self, *args, **kwargs)
+
+    monkeypatch.setattr(CBFQPFilter, "__call__", spy)
+    env = CBFSafetyFilter(gym.make(dbb_gym.ENV_ID, scenario="static"), model="online")
+    env.reset(seed=0)
+    offline = env.unwrapped.task.model
+    for _ in range(5):
+        env.step(np.zeros(5, np.float32))
+    assert len(seen) == 5
+    for models, also in seen:
+        assert [m.interaction_matrix.tolist() for m in also] == [
+            offline.interaction_matrix.tolist()]
+        assert models is not None and models[0] is not offline
 
 
 def test_a_prior_breaking_the_structure_is_refused():
@@ -144,6 +196,7 @@ def test_the_shield_learns_online_and_starts_each_episode_from_the_offline_model
             obs, *_, info = env.step(policy.predict(obs)[0])
         assert online.updates[0] >= 50 and info["cbf"]["status"] != "fallback"
         assert not np.array_equal(online.J[0], task.models[0].interaction_matrix)
+        assert np.all(np.abs(online.J[0] - task.models[0].interaction_matrix) <= 0.5 + 1e-12)
     venv = CBFSafetyVectorFilter(gym.make_vec(dbb_gym.ENV_ID, num_envs=2,
                                               vectorization_mode="vector_entry_point"),
                                  model="online")

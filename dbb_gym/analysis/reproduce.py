@@ -28,7 +28,13 @@ from dbb_gym.engine.config import FORMATION_GAIN
 from dbb_gym.engine.plant import TransportCore, _grasp_shape_projector
 from dbb_gym.model.dbb import DBBModel, rotation_2d
 from dbb_gym.model.identification import identify_model
-from dbb_gym.model.online import RecursiveLeastSquares, box_rates
+from dbb_gym.model.online import (
+    LEARNED_ROWS,
+    TRUST_RADIUS,
+    RecursiveLeastSquares,
+    box_rates,
+    excitation_gate,
+)
 from dbb_gym.safety.filter import CBFQPFilter
 from dbb_gym.scenarios import Scenario
 
@@ -108,7 +114,8 @@ def run_scenario(
     shield_filter = CBFQPFilter(model, scenario.filter) if shield else None
     resolver = None if deadlock is None else DeadlockResolver(
         1, scenario.control_dt, min(scenario.sheet.size), deadlock)
-    rls = RecursiveLeastSquares(model) if online else None
+    rls = RecursiveLeastSquares(model, min_excitation=excitation_gate(scenario.filter.alpha),
+                                trust=TRUST_RADIUS, rows=LEARNED_ROWS) if online else None
     log = RunLog(scenario, shield, model, formation_gain=float(formation_gain),
                  deadlock=deadlock)
     snapshot_every = snapshot_every or scenario.duration / 12
@@ -151,9 +158,10 @@ def run_scenario(
             if resolver is not None:  # the push is part of what the shield certifies
                 u_n = resolver(state.center, state.yaw, state.dims, core.targets.position,
                                pos, core.safety_distances, sensed, u_n)
-            models = None if rls is None else rls.models()
+            models = None if rls is None else rls.models()  # online: kept safe for both
             u, (res,) = shield_filter(state, pos, vel, core.safety_distances, u_n,
-                                      scenario.control_dt, sensed, models)
+                                      scenario.control_dt, sensed, models,
+                                      None if rls is None else [model])
             status, solve_time = res.status, res.solve_time
         else:
             u, status, solve_time = u_n, "none", 0.0

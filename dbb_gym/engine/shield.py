@@ -46,7 +46,13 @@ from numpy.typing import NDArray
 
 from dbb_gym import _validation as check
 from dbb_gym.control.deadlock import DeadlockConfig, DeadlockResolver
-from dbb_gym.model.online import RecursiveLeastSquares, box_rates
+from dbb_gym.model.online import (
+    LEARNED_ROWS,
+    TRUST_RADIUS,
+    RecursiveLeastSquares,
+    box_rates,
+    excitation_gate,
+)
 from dbb_gym.safety.decentralised import SHARE_RULES, gripper_qp, split_rows
 from dbb_gym.safety.filter import CBFQPFilter, FilterConfig, FilterResult
 
@@ -148,7 +154,9 @@ class Shield:
         self.task = task
         self.online: RecursiveLeastSquares | None = None
         if check.one_of("model", model, MODELS) == "online":
-            self.online = RecursiveLeastSquares(self._offline_priors(), task.num_envs)
+            self.online = RecursiveLeastSquares(self._offline_priors(), task.num_envs,
+                                                min_excitation=excitation_gate(task.scale),
+                                                trust=TRUST_RADIUS, rows=LEARNED_ROWS)
             self._last_u = np.full((task.num_envs, 5), np.nan)
             self._last_rates = np.zeros((task.num_envs, 4))
         config = DeadlockConfig.of(deadlock)
@@ -199,10 +207,12 @@ class Shield:
         snap, core = task.snapshot, task.core
         pos, vel = snap.obstacles
         models = task.models if task.varies_sheet else None
-        if self.online is not None:
+        offline = None
+        if self.online is not None:  # kept safe for the online and the offline J
+            offline = models or [task.model] * task.num_envs
             models = self._learn()
         u, results = self.filter(core.state, pos, vel, shield_distances(task), u_n, core.dt,
-                                 snap.sensed, models)
+                                 snap.sensed, models, offline)
         if self.online is not None:
             self._last_u = np.array(u, dtype=np.float64)
             self._last_rates = box_rates(core.state)

@@ -24,6 +24,18 @@ from numpy.typing import NDArray
 from dbb_gym import _validation as check
 from dbb_gym.model.dbb import DBBModel
 
+#: Least input norm of an update per unit of the input bound (the bound capped at
+#: 1 m/s^2, the environments' action scale): below it a step carries little information.
+EXCITATION_PER_BOUND = 1e-3
+#: The environments' and the presets' online J stays within this of the offline J, entry
+#: by entry: without it, d_z'' (the sag, driven by the sheet's own dynamics more than by
+#: the input) drifted to -35 x G_y'' in a shielded run and the d_z rows held the box back.
+TRUST_RADIUS = 0.5
+#: The rows of J the environments and presets re-estimate: d_x'', d_y'', theta''. The sag
+#: d_z follows the sheet's own dynamics far more than the inputs (eq. 13's d_z'' row is
+#: the weakest of the offline fit too); re-estimated, it took in that drift, and two
+#: d_z'' rows of opposite slopes left no input that keeps both models' d_z limits.
+LEARNED_ROWS = (0, 1, 3)
 #: Regressor columns of each output row (eq. 13): d_x'', d_y'', d_z'' on (G_x'', G_y''),
 #: theta'' on (G_x'', G_y'', phi'').
 ROW_INPUTS = ((0, 1), (0, 1), (0, 1), (0, 1, 2))
@@ -41,11 +53,16 @@ class RecursiveLeastSquares:
         min_excitation: least input norm of an update (>= 0).
         max_trace: cap on each row's trace(P) (> 0); ``None``: its starting value,
             ``prior_variance`` x the row's parameter count.
+        trust: each estimate is kept within ``trust`` of the prior, entry by entry
+            (projection onto that box after every update; > 0); ``None``: unbounded.
+        rows: the rows of J to re-estimate (of 0-3: d_x'', d_y'', d_z'', theta''); the
+            others keep the prior.
     """
 
     def __init__(self, prior: Any, num_envs: int = 1, forgetting: float = 0.995,
                  prior_variance: float = 10.0, min_excitation: float = 1e-3,
-                 max_trace: float | None = None) -> None:
+                 max_trace: float | None = None, trust: float | None = None,
+                 rows: tuple[int, ...] = (0, 1, 2, 3)) -> None:
         self.num_envs = check.integer_at_least("num_envs", num_envs, 1)
         if not 0.0 < forgetting <= 1.0:
             raise ValueError(f"forgetting must be in (0, 1], got {forgetting!r}")
@@ -54,6 +71,10 @@ class RecursiveLeastSquares:
         self.min_excitation = check.non_negative("min_excitation", min_excitation)
         self.max_trace = None if max_trace is None else check.positive("max_trace",
                                                                         max_trace)
+        self.trust = None if trust is None else check.positive("trust", trust)
+        if not rows or any(r not in range(4) for r in rows):
+            raise ValueError(f"rows must be a non-empty subset of (0, 1, 2, 3), got {rows!r}")
+        self.rows = tuple(sorted(set(rows)))
         J = prior.interaction_matrix if isinstance(prior, DBBModel) else np.asarray(prior,
                                                                                     float)
         J = np.broadcast_to(J, (num_envs, 4, 3)).copy()
@@ -100,6 +121,8 @@ class RecursiveLeastSquares:
             ok &= np.asarray(mask, bool)
         lam = self.forgetting
         for row, (P, cols) in enumerate(zip(self.P, ROW_INPUTS, strict=True)):
+            if row not in self.rows:
+                continue
             xr = x[:, cols]
             use = ok & (np.linalg.norm(xr, axis=1) >= max(self.min_excitation, 1e-12))
             if not use.any():
@@ -107,8 +130,12 @@ class RecursiveLeastSquares:
             Pu, xu = P[use], xr[use]
             Px = np.einsum("bij,bj->bi", Pu, xu)
             gain = Px / (lam + np.einsum("bi,bi->b", xu, Px))[:, None]
-            self.J[np.flatnonzero(use)[:, None], row, np.asarray(cols)[None]] += (
-                gain * error[use, row][:, None])
+            envs, cols_ = np.flatnonzero(use)[:, None], np.asarray(cols)[None]
+            self.J[envs, row, cols_] += gain * error[use, row][:, None]
+            if self.trust is not None:  # projected onto the box around the prior
+                prior = self._prior[envs, row, cols_]
+                self.J[envs, row, cols_] = np.clip(self.J[envs, row, cols_],
+                                                   prior - self.trust, prior + self.trust)
             Pu = (Pu - np.einsum("bi,bj->bij", gain, Px)) / lam
             Pu = 0.5 * (Pu + np.transpose(Pu, (0, 2, 1)))  # keep it symmetric
             cap = self.max_trace or self.prior_variance * len(cols)
@@ -130,6 +157,15 @@ def box_rates(state: Any) -> NDArray[np.float64]:
     Their change over a control period, divided by it, is the measured response of eq. (4).
     """
     return np.concatenate([state.dims_rate, np.asarray(state.yaw_rate)[:, None]], axis=1)
+
+
+def excitation_gate(bound: float) -> float:
+    """``min_excitation`` for inputs bounded by ``bound``: ``EXCITATION_PER_BOUND min(bound, 1)``.
+
+    The paper-scale presets' bound (alpha = 10, 15) gives 1e-3; the cloth's (0.05), whose
+    deformation inputs are a few 1e-4, gives 5e-5.
+    """
+    return EXCITATION_PER_BOUND * min(check.positive("bound", bound), 1.0)
 
 
 def identity_prior() -> NDArray[np.float64]:

@@ -277,7 +277,8 @@ def braking_input(yaw: float, center_rate: Any, dims_rate: Any, yaw_rate: float,
 @njit(cache=True)
 def filter_batch(center: Any, dims: Any, yaw: Any, center_rate: Any, dims_rate: Any,
                  yaw_rate: Any, q: Any, qd: Any, D: Any, sensed: Any, u_n: Any, points: Any,
-                 J: Any, limit_matrix: Any, h: float, dims_min: Any, dims_max: Any,
+                 J: Any, limit_matrix: Any, J2: Any, limit_matrix2: Any, paired: bool,
+                 paired_rows: Any, h: float, dims_min: Any, dims_max: Any,
                  yaw_rate_max: float, center_speed_max: float, dims_rate_max: float,
                  dims_barrier_rate: float, alpha: float, exact: bool, cubic: bool,
                  gain: float, recovery_rate: float, bound: Any, w: Any, slack_penalty: float,
@@ -285,7 +286,9 @@ def filter_batch(center: Any, dims: Any, yaw: Any, center_rate: Any, dims_rate: 
                  ) -> tuple[Any, Any, Any, Any, Any]:
     """The whole filter for B environments in one call: rows, limits, QPs, fallback.
 
-    Each environment has its own model: J ``(B, 4, 3)`` and limit_matrix ``(B, 8, 5)``.
+    Each environment has its own model: J ``(B, 4, 3)`` and limit_matrix ``(B, 8, 5)``;
+    with ``paired``, the input is also kept safe for a second model (J2, limit_matrix2):
+    its CBF rows and its limit rows ``paired_rows`` (those that depend on J) are added.
     Returns ``u (B, 5)`` and per environment the status code, slack, CBF slack and the
     number of active rows.
     """
@@ -307,6 +310,14 @@ def filter_batch(center: Any, dims: Any, yaw: Any, center_rate: Any, dims_rate: 
                                    dims_rate[e], yaw_rate[e], h, dims_min, dims_max,
                                    yaw_rate_max, center_speed_max, dims_rate_max,
                                    dims_barrier_rate)
+        if paired:
+            if sel.shape[0] > 0:
+                a2, b2, _ = constraint_rows(center[e], dims[e], yaw[e], center_rate[e],
+                                            dims_rate[e], yaw_rate[e], points, J2[e], qe, qde,
+                                            De, alpha, exact, cubic, gain, recovery_rate)
+                a, b = np.vstack((a, a2)), np.concatenate((b, b2))
+            A_lim = np.vstack((A_lim, limit_matrix2[e][paired_rows]))
+            lo, hi = np.concatenate((lo, lo[paired_rows])), np.concatenate((hi, hi[paired_rows]))
         braking = braking_input(yaw[e], center_rate[e], dims_rate[e], yaw_rate[e], h,
                                 J[e, 3, 2], bound)
         u, status[e], slack[e], cbf_slack[e], active[e] = filter_rows(

@@ -63,6 +63,8 @@ QP_BACKENDS = ("auto", "osqp", "active-set")
 _FEASIBILITY_TOL = 1e-5  # accepted row violation after a solve (normalised units)
 _ACTIVE_TOL = 1e-4  # a row within this of its bound counts as active
 _LIMIT_ROWS = 8  # d'' (3), theta'' (1), world c'' (2), d''_xy for the d' bound (2)
+#: The limit rows that depend on J (d'', theta'', d''_xy): a second model adds these.
+PAIRED_LIMIT_ROWS = np.array([0, 1, 2, 3, 6, 7])
 
 
 @dataclass(frozen=True)
@@ -294,7 +296,8 @@ class CBFQPFilter:
             backend = "active-set" if kernels.AVAILABLE else "osqp"
         self.backend = backend  # the one used
         self.points = face_points(self.config.num_points, self.config.box_dims)
-        self._workspaces: list[tuple[_Workspace | _DenseWorkspace, ...]] = []
+        # per environment: (limit rows, workspaces), rebuilt when the row count changes
+        self._workspaces: list[tuple[int, tuple[_Workspace | _DenseWorkspace, ...]] | None] = []
         self._limit_matrix = _limit_matrix(model)
         self._batch_matrices: tuple[NDArray[np.float64], NDArray[np.float64]] | None = None
         self._batch_models: tuple[DBBModel, ...] = ()  # the models _batch_matrices hold
@@ -309,7 +312,8 @@ class CBFQPFilter:
         """Number L of virtual points."""
         return int(self.points.shape[0])
 
-    def _new_workspaces(self) -> tuple[_Workspace | _DenseWorkspace, ...]:
+    def _new_workspaces(self, limit_rows: int = _LIMIT_ROWS
+                        ) -> tuple[_Workspace | _DenseWorkspace, ...]:
         """The hard QP's workspace, the relaxed QP's, and (staged) the limit-relaxed QP's.
 
         Each stage has its own: an infeasible solve leaves OSQP's step size adapted to the
@@ -319,18 +323,23 @@ class CBFQPFilter:
         cfg = self.config
         workspace = _WORKSPACES[self.backend]
         w = 2.0 * np.asarray(cfg.weights)
-        hard = workspace(w, cfg.working_set + _LIMIT_ROWS + 5)
+        hard = workspace(w, cfg.working_set + limit_rows + 5)
         p_relaxed, m_relaxed = np.r_[w, cfg.slack_penalty, cfg.slack_penalty], \
-            cfg.working_set + 2 * _LIMIT_ROWS + 5 + 2
+            cfg.working_set + 2 * limit_rows + 5 + 2
         relaxed = workspace(p_relaxed, m_relaxed)
         if not cfg.staged_relaxation:
             return hard, relaxed
         return hard, relaxed, workspace(p_relaxed, m_relaxed)
 
-    def _workspace(self, k: int) -> tuple[_Workspace | _DenseWorkspace, ...]:
+    def _workspace(self, k: int, limit_rows: int = _LIMIT_ROWS
+                   ) -> tuple[_Workspace | _DenseWorkspace, ...]:
         while len(self._workspaces) <= k:
-            self._workspaces.append(self._new_workspaces())
-        return self._workspaces[k]
+            self._workspaces.append(None)
+        held = self._workspaces[k]
+        if held is None or held[0] != limit_rows:
+            held = (limit_rows, self._new_workspaces(limit_rows))
+            self._workspaces[k] = held
+        return held[1]
 
     def reset(self, env_indices: Any = None) -> None:
         """Forget the warm starts of some (default: all) environments.
@@ -343,7 +352,7 @@ class CBFQPFilter:
             return
         for k in np.atleast_1d(env_indices):
             if k < len(self._workspaces):
-                self._workspaces[k] = self._new_workspaces()
+                self._workspaces[k] = None
 
     def __getstate__(self) -> dict[str, Any]:
         state = self.__dict__.copy()
@@ -361,6 +370,7 @@ class CBFQPFilter:
         dt: float,
         sensed: NDArray[np.bool_] | None = None,
         models: Sequence[DBBModel] | None = None,
+        also_models: Sequence[DBBModel] | None = None,
     ) -> tuple[NDArray[np.float64], list[FilterResult]]:
         """Filter a batch of nominal inputs.
 
@@ -374,6 +384,9 @@ class CBFQPFilter:
             sensed: ``(B, K)`` obstacles within the sensing range (default: all).
             models: each environment's DBB model (B of them; default: this filter's
                 model for all), for batches of different sheets or grasps.
+            also_models: a second model per environment that the input must be safe for
+                too (its CBF rows and J-dependent limit rows are added); every row is
+                linear in J, so the input is then safe for every J between the two.
 
         Returns:
             ``(u_safe (B, 5), results)`` with one :class:`FilterResult` per environment.
@@ -390,10 +403,12 @@ class CBFQPFilter:
             D = np.broadcast_to(D, (b, k))
         mask = np.ones((b, k), bool) if sensed is None else np.asarray(sensed, bool)
         dt = check.positive("dt", dt)
-        if models is not None and len(models) != b:
-            raise ValueError(f"models: need one per environment ({b}), got {len(models)}")
+        for name, given in (("models", models), ("also_models", also_models)):
+            if given is not None and len(given) != b:
+                raise ValueError(f"{name}: need one per environment ({b}), got {len(given)}")
         if self.backend == "active-set" and kernels.AVAILABLE:
-            u_out, results = self._filter_batch(state, q, qd, D, mask, u_n, dt, models)
+            u_out, results = self._filter_batch(state, q, qd, D, mask, u_n, dt, models,
+                                                also_models)
             return self._guarded(u_out, results, state, u_n, dt, models)
         u_out = np.empty((b, 5))
         results = []
@@ -404,7 +419,8 @@ class CBFQPFilter:
                     state.center[e], state.dims[e], float(state.yaw[e]), state.center_rate[e],
                     state.dims_rate[e], float(state.yaw_rate[e]), q[e, sel], qd[e, sel],
                     D[e, sel], u_n[e], dt, env_index=e,
-                    model=None if models is None else models[e])
+                    model=None if models is None else models[e],
+                    also_model=None if also_models is None else also_models[e])
             except Exception as err:  # noqa: BLE001 - e.g. OSQP's setup: brake instead
                 self.reset([e])
                 u_out[e] = np.nan  # replaced by the braking input below
@@ -507,19 +523,25 @@ class CBFQPFilter:
         center_rate: NDArray[np.float64], dims_rate: NDArray[np.float64], yaw_rate: float,
         q: NDArray[np.float64], qd: NDArray[np.float64], D: NDArray[np.float64],
         u_nominal: NDArray[np.float64], dt: float, env_index: int = 0,
-        model: DBBModel | None = None,
+        model: DBBModel | None = None, also_model: DBBModel | None = None,
     ) -> tuple[NDArray[np.float64], FilterResult]:
         """Filter one nominal input (see :meth:`__call__`).
 
         ``q``, ``qd`` and ``D`` hold the sensed obstacles only; ``model``: this box's DBB
-        model (default: the filter's).
+        model (default: the filter's); ``also_model``: a second one the input must be safe
+        for too.
         """
         start = time.perf_counter()
         if self.backend == "active-set" and kernels.AVAILABLE:
             return self._solve_compiled(center, dims, yaw, center_rate, dims_rate, yaw_rate,
-                                        q, qd, D, u_nominal, dt, start, model or self.model)
+                                        q, qd, D, u_nominal, dt, start, model or self.model,
+                                        also_model)
         a, b, _ = self.constraint_rows(center, dims, yaw, center_rate, dims_rate, yaw_rate,
                                        q, qd, D, model)
+        if also_model is not None:
+            a2, b2, _ = self.constraint_rows(center, dims, yaw, center_rate, dims_rate,
+                                             yaw_rate, q, qd, D, also_model)
+            a, b = np.vstack([a, a2]), np.r_[b, b2]
         norm = np.sqrt(np.einsum("ij,ij->i", a, a))
         flat = norm < 1e-9
         stuck = float(np.max(-b[flat], initial=0.0))  # violated rows no input can change
@@ -528,7 +550,9 @@ class CBFQPFilter:
         reachable = np.abs(a) @ self._bound > b  # prune rows inactive on the box
         a, b, norm = a[reachable], b[reachable], norm[reachable]
         A_lim, lo, hi = self.limit_rows(dims, yaw, center_rate, dims_rate, yaw_rate, dt, model)
-        hard, relaxed, *limits_relaxed = self._workspace(env_index)
+        if also_model is not None:
+            A_lim, lo, hi = self._paired_limits(A_lim, lo, hi, also_model)
+        hard, relaxed, *limits_relaxed = self._workspace(env_index, A_lim.shape[0])
         for ws in (hard, relaxed, *limits_relaxed):
             ws.error = ""
         staged = self.config.staged_relaxation
@@ -569,7 +593,7 @@ class CBFQPFilter:
     def _filter_batch(
         self, state: DBBState, q: NDArray[np.float64], qd: NDArray[np.float64],
         D: NDArray[np.float64], sensed: NDArray[np.bool_], u_n: NDArray[np.float64], dt: float,
-        models: Sequence[DBBModel] | None,
+        models: Sequence[DBBModel] | None, also_models: Sequence[DBBModel] | None = None,
     ) -> tuple[NDArray[np.float64], list[FilterResult]]:
         """:meth:`__call__` for every environment in one compiled call (``"active-set"``).
 
@@ -578,6 +602,10 @@ class CBFQPFilter:
         start = time.perf_counter()
         cfg, lim = self.config, self.config.limits
         J, limit_matrix = self._matrices(u_n.shape[0], models)
+        paired = also_models is not None
+        J2, limit_matrix2 = (J, limit_matrix) if also_models is None else (
+            np.stack([m.interaction_matrix for m in also_models]),
+            np.stack([_limit_matrix(m) for m in also_models]))
         if self._kernel_constants is None:  # the configuration's part of the arguments
             self._kernel_constants = (
                 np.asarray(lim.dims_min, dtype=np.float64),
@@ -595,7 +623,8 @@ class CBFQPFilter:
         u, codes, slack, cbf_slack, active = compiled_filter.filter_batch(
             c(state.center), c(state.dims), c(state.yaw), c(state.center_rate),
             c(state.dims_rate), c(state.yaw_rate), c(q), c(qd), c(D), c(sensed), c(u_n),
-            self.points, J, limit_matrix, float(cfg.limit_horizon or dt), dims_min, dims_max,
+            self.points, J, limit_matrix, J2, limit_matrix2, paired, PAIRED_LIMIT_ROWS,
+            float(cfg.limit_horizon or dt), dims_min, dims_max,
             yaw_rate_max, speed_max, dims_rate_max, dims_barrier_rate, alpha, exact, cubic,
             gain, recovery_rate, bound, weights, slack_penalty, working_set, staged,
             feasibility_tol, active_tol)
@@ -627,21 +656,26 @@ class CBFQPFilter:
         center_rate: NDArray[np.float64], dims_rate: NDArray[np.float64], yaw_rate: float,
         q: NDArray[np.float64], qd: NDArray[np.float64], D: NDArray[np.float64],
         u_nominal: NDArray[np.float64], dt: float, start: float, model: DBBModel,
+        also_model: DBBModel | None = None,
     ) -> tuple[NDArray[np.float64], FilterResult]:
         """:meth:`solve` with the rows and the QP logic compiled (``backend="active-set"``)."""
         cfg = self.config
         f64 = lambda x: np.ascontiguousarray(x, dtype=np.float64)  # noqa: E731
         K = q.shape[0]
-        if K:
-            a, b, _ = compiled_rows.constraint_rows(
+        a, b = np.zeros((0, 5)), np.zeros(0)
+        for J in [m.interaction_matrix for m in (model, also_model) if m is not None]:
+            if not K:
+                break
+            a_m, b_m, _ = compiled_rows.constraint_rows(
                 f64(center), f64(dims), float(yaw), f64(center_rate), f64(dims_rate),
-                float(yaw_rate), self.points, model.interaction_matrix, f64(q), f64(qd),
+                float(yaw_rate), self.points, J, f64(q), f64(qd),
                 f64(D).reshape(-1), float(cfg.braking or cfg.alpha), cfg.form == "exact",
                 cfg.class_k.kind == "cubic", float(cfg.class_k.gain),
                 float(cfg.recovery_rate or 0.0))
-        else:
-            a, b = np.zeros((0, 5)), np.zeros(0)
+            a, b = np.vstack([a, a_m]), np.r_[b, b_m]
         A_lim, lo, hi = self.limit_rows(dims, yaw, center_rate, dims_rate, yaw_rate, dt, model)
+        if also_model is not None:
+            A_lim, lo, hi = self._paired_limits(A_lim, lo, hi, also_model)
         braking = self.braking_input(yaw, center_rate, dims_rate, yaw_rate, dt, model)
         u, code, slack, cbf_slack, active = compiled_filter.filter_rows(
             a, b, A_lim, lo, hi, f64(u_nominal), self._bound, 2.0 * np.asarray(cfg.weights),
@@ -653,6 +687,15 @@ class CBFQPFilter:
         return u, result
 
     # ------------------------------------------------------------------ internals
+    @staticmethod
+    def _paired_limits(A_lim: NDArray[np.float64], lo: NDArray[np.float64],
+                       hi: NDArray[np.float64], also_model: DBBModel
+                       ) -> tuple[NDArray[np.float64], NDArray[np.float64], NDArray[np.float64]]:
+        """The limit rows with the second model's J-dependent rows added (same bounds)."""
+        extra = _limit_matrix(also_model)[PAIRED_LIMIT_ROWS]
+        return (np.vstack([A_lim, extra]), np.r_[lo, lo[PAIRED_LIMIT_ROWS]],
+                np.r_[hi, hi[PAIRED_LIMIT_ROWS]])
+
     def _feasible(self, u: NDArray[np.float64], a: NDArray[np.float64], b: NDArray[np.float64],
                   A_lim: NDArray[np.float64], lo: NDArray[np.float64],
                   hi: NDArray[np.float64]) -> bool:
@@ -720,7 +763,7 @@ class CBFQPFilter:
         ``hold_cbf_slack``: the relaxed QP's CBF slack is bounded to zero (only the limit
         rows relax).
         """
-        relax, M = n == 7, _LIMIT_ROWS
+        relax, M = n == 7, A_lim.shape[0]
         m = K + (2 * M if relax else M) + 5 + (2 if relax else 0)
         A = np.zeros((m, n))
         low, high = np.full(m, -np.inf), np.full(m, np.inf)
