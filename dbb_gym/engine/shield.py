@@ -26,11 +26,13 @@ order of the wrappers.
 | ``reason`` | why a ``"fallback"`` was applied (``""`` otherwise) |
 | ``resolving`` | the deadlock resolution's push is on (always False without ``deadlock``) |
 
-With ``model="online"`` the CBF-QP uses, in each environment, J re-estimated every step by
-recursive least squares (:class:`~dbb_gym.model.online.RecursiveLeastSquares`) from the
-input it certified last and the box's measured accelerations since, starting each episode
-from the task's offline model. Experimental: measured on the held-out tasks it let the
-fast controller collide on 2 of 35 (README, *Beyond the paper*); off by default.
+With ``model="online"`` the CBF-QP keeps, in each environment, the rows of J re-estimated
+every step by recursive least squares (:class:`~dbb_gym.model.online.RecursiveLeastSquares`:
+d_x'', d_y'', theta'' within ``TRUST_RADIUS`` of the offline J) from the input it certified
+last and the box's measured accelerations since, *and* the rows of the task's offline J
+(``also_models``): the input is safe for every J between the two, never less certified than
+with the offline model alone. Each episode starts from the offline model. Off by default
+(docs/design.md §14).
 """
 
 from __future__ import annotations
