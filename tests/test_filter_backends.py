@@ -85,11 +85,27 @@ def test_compiled_active_set_path_equals_its_numpy_logic(monkeypatch):
     assert statuses["optimal"] > 0
 
 
+def _squeezed_instance(rng):
+    """A random box squeezed, fast and near (or inside) 1-3 obstacles."""
+    from dbb_gym.model.bbox import DBBState
+
+    state = DBBState(
+        center=np.array([[0.0, 0.0, 1.2]]), dims=np.array([[2.0, 3.0, 0.95]])
+        * rng.uniform(0.7, 1.35, (1, 3)), yaw=rng.uniform(-3, 3, 1),
+        center_rate=rng.normal(size=(1, 3)) * 0.3, dims_rate=rng.normal(size=(1, 3)) * 0.1,
+        yaw_rate=rng.normal(size=1) * 0.5)
+    k = int(rng.integers(1, 4))
+    angle = rng.uniform(0, 2 * np.pi, k)
+    radius = rng.uniform(1.0, 4.0, k)
+    pos = np.c_[radius * np.cos(angle), radius * np.sin(angle), np.full(k, 1.2)][None]
+    vel = rng.normal(size=(1, k, 3)) * 0.3
+    return state, pos, vel, rng.uniform(0.5, 1.2, (1, k)), rng.uniform(-1, 1, (1, 5))
+
+
 def test_compiled_path_equals_numpy_logic_on_hard_instances(monkeypatch):
     """Random boxes squeezed, fast and close to (or inside) obstacles: relaxed and
     fallback answers too."""
     import dbb_gym.safety.filter as filter_module
-    from dbb_gym.model.bbox import DBBState
     from dbb_gym.sim import kernels
 
     if not kernels.AVAILABLE:
@@ -99,18 +115,7 @@ def test_compiled_path_equals_numpy_logic_on_hard_instances(monkeypatch):
     rng = np.random.default_rng(11)
     statuses: Counter[str] = Counter()
     for _ in range(300):
-        state = DBBState(
-            center=np.array([[0.0, 0.0, 1.2]]), dims=np.array([[2.0, 3.0, 0.95]])
-            * rng.uniform(0.7, 1.35, (1, 3)), yaw=rng.uniform(-3, 3, 1),
-            center_rate=rng.normal(size=(1, 3)) * 0.3, dims_rate=rng.normal(size=(1, 3)) * 0.1,
-            yaw_rate=rng.normal(size=1) * 0.5)
-        k = int(rng.integers(1, 4))
-        angle = rng.uniform(0, 2 * np.pi, k)
-        radius = rng.uniform(1.0, 4.0, k)
-        pos = np.c_[radius * np.cos(angle), radius * np.sin(angle), np.full(k, 1.2)][None]
-        vel = rng.normal(size=(1, k, 3)) * 0.3
-        D = rng.uniform(0.5, 1.2, (1, k))
-        u_n = rng.uniform(-1, 1, (1, 5))
+        state, pos, vel, D, u_n = _squeezed_instance(rng)
         u_fast, (r_fast,) = dense(state, pos, vel, D, u_n, 0.05)
         monkeypatch.setattr(filter_module.kernels, "AVAILABLE", False)
         u_ref, (r_ref,) = dense(state, pos, vel, D, u_n, 0.05)
@@ -133,22 +138,6 @@ def test_working_set_selection_is_the_stable_argsort_prefix():
         expect = np.argsort(values, kind="stable")[:k]
         np.testing.assert_array_equal(smallest(values, k), expect)
 
-
-def _squeezed_instance(rng):
-    """A random box squeezed, fast and near (or inside) 1-3 obstacles."""
-    from dbb_gym.model.bbox import DBBState
-
-    state = DBBState(
-        center=np.array([[0.0, 0.0, 1.2]]), dims=np.array([[2.0, 3.0, 0.95]])
-        * rng.uniform(0.7, 1.35, (1, 3)), yaw=rng.uniform(-3, 3, 1),
-        center_rate=rng.normal(size=(1, 3)) * 0.3, dims_rate=rng.normal(size=(1, 3)) * 0.1,
-        yaw_rate=rng.normal(size=1) * 0.5)
-    k = int(rng.integers(1, 4))
-    angle = rng.uniform(0, 2 * np.pi, k)
-    radius = rng.uniform(1.0, 4.0, k)
-    pos = np.c_[radius * np.cos(angle), radius * np.sin(angle), np.full(k, 1.2)][None]
-    vel = rng.normal(size=(1, k, 3)) * 0.3
-    return state, pos, vel, rng.uniform(0.5, 1.2, (1, k)), rng.uniform(-1, 1, (1, 5))
 
 
 @pytest.mark.parametrize("backend", ["active-set", "osqp"])
