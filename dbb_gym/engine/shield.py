@@ -423,10 +423,10 @@ class DecentralisedShield(Shield):
                 around, agreed = None, "optimal"
                 if self.shares == "agreed":  # the box's CBF-QP on the obstacles i senses
                     sel = sees[b, i]
-                    u_i, box_qp = filt.solve(st.center[b], st.dims[b], float(st.yaw[b]),
-                                        st.center_rate[b], st.dims_rate[b],
-                                        float(st.yaw_rate[b]), pos[b, sel], vel[b, sel],
-                                        D[b, sel], u_n, core.dt, env_index=b, model=models[b])
+                    u_i, box_qp = filt.solve(
+                        st.center[b], st.dims[b], float(st.yaw[b]), st.center_rate[b],
+                        st.dims_rate[b], float(st.yaw_rate[b]), pos[b, sel], vel[b, sel],
+                        D[b, sel], u_n, core.dt, env_index=b, model=models[b])
                     around, agreed = G[b] @ u_i + f[b], box_qp.status
                     fallback |= agreed == "fallback"
                 shares = split_rows(W[mine], beta[mine], G[b], f[b], self.margin,

@@ -69,11 +69,6 @@ class GripperRows:
     b: NDArray[np.float64]
     soft: NDArray[np.bool_] | None = None
 
-    def subset(self, keep: NDArray[np.bool_]) -> GripperRows:
-        """The rows ``keep`` selects."""
-        return GripperRows(self.A[keep], self.b[keep],
-                           None if self.soft is None else self.soft[keep])
-
 
 def joint_rows(w: NDArray[np.float64], b: NDArray[np.float64], G: NDArray[np.float64],
                f: NDArray[np.float64], margin: float = 0.0
