@@ -89,6 +89,10 @@ class PolicySpec:
                              f"deadlock and a PettingZoo kind {MULTI_AGENT_KINDS}")
         check.one_of("shares", self.shares, SHARE_RULES)
         check.one_of("sensing", self.sensing, SENSING)
+        if self.shield_mode != "decentralised" and (self.shares, self.sensing) != (
+                "agreed", "own"):
+            raise ValueError("PolicySpec.shares and .sensing are the decentralised shield's "
+                             "options: they need shield_mode='decentralised'")
         check.one_of("model", self.model, ("offline", "online"))
         if self.model == "online" and (not self.shield or self.shield_mode != "centralised"):
             raise ValueError("PolicySpec.model='online' is the centralised shield's option")

@@ -227,6 +227,14 @@ def test_the_shared_parameter_vec_env_takes_the_decentralised_shield():
     assert infos[0]["cbf"]["status"] in ("optimal", "relaxed")
     with pytest.raises(ValueError, match="shield_mode"):
         SharedParameterVecEnv(2, shield=True, shield_mode="local", scenario="random")
+    with pytest.raises(ValueError, match="shares"):
+        SharedParameterVecEnv(2, shield=True, shield_mode="decentralised", shares="even",
+                              scenario="random")
+    with pytest.raises(ValueError, match="decentralised"):
+        SharedParameterVecEnv(2, shield=True, sensing="shared", scenario="random")
+    venv = SharedParameterVecEnv(1, seed=0, shield=True, shield_mode="decentralised",
+                                 shares="fixed", sensing="shared", scenario="random")
+    assert (venv.shield.shares, venv.shield.sensing) == ("fixed", "shared")
 
 
 def test_the_study_command_writes_its_table(tmp_path, monkeypatch):
@@ -256,9 +264,15 @@ def test_policy_specs_name_the_shield_options_and_refuse_impossible_ones():
     assert PolicySpec("decentralised-nominal", True, shield_mode="decentralised").name \
         == "decentralised-nominal+dshield"
     assert PolicySpec("fast-nominal", True, model="online").name == "fast-nominal+shield+online"
+    assert PolicySpec("decentralised-nominal", True, shield_mode="decentralised",
+                      shares="fixed", sensing="shared").name \
+        == "decentralised-nominal+dshield(fixed,shared)"
     for bad in (dict(kind="nominal", shield=True, shield_mode="decentralised"),
                 dict(kind="decentralised-nominal", shield=False, shield_mode="decentralised"),
                 dict(kind="nominal", shield=False, model="online"),
-                dict(kind="nominal", shield=True, model="learned")):
+                dict(kind="nominal", shield=True, model="learned"),
+                dict(kind="decentralised-nominal", shield=True, shares="fixed"),
+                dict(kind="decentralised-nominal", shield=True, shield_mode="decentralised",
+                     sensing="radio")):
         with pytest.raises(ValueError):
             PolicySpec(**bad)
