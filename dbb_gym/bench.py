@@ -392,11 +392,70 @@ def render_rate(frames: int = 60, repeats: int = 3) -> list[dict[str, Any]]:
              "frames_per_s": float(np.median(rates))}]
 
 
+def shield_option_rates(steps: int = 400, repeats: int = 3) -> list[dict[str, Any]]:
+    """Env-steps/s of the shields beyond the paper beside the centralised, offline one.
+
+    The ``static`` preset (obstacles in range from the start), the first ``steps`` steps
+    of an episode per timed run: the PettingZoo env under the decentralised nominal
+    controller with the centralised shield and the per-gripper one (agreed shares with
+    each gripper's own or shared detections, fixed shares); the Gymnasium env under the
+    fast controller with the offline and the online J.
+    """
+    import gymnasium as gym
+
+    import dbb_gym
+    from dbb_gym import marl
+    from dbb_gym.policies import DecentralisedNominalPolicy, NominalPolicy
+    from dbb_gym.safety import (
+        CBFSafetyFilter,
+        DecentralisedCBFSafetyFilter,
+        ParallelCBFSafetyFilter,
+    )
+
+    def parallel(shield: Callable[[Any], Any]) -> Callable[[], None]:
+        penv = shield(marl.parallel_env(scenario="static"))
+        policy = DecentralisedNominalPolicy(penv)
+
+        def run() -> None:
+            obs, _ = penv.reset(seed=0)
+            for _ in range(steps):
+                obs, *_ = penv.step({a: policy.predict(obs[a])[0] for a in penv.agents})
+        return run
+
+    def single(model: str) -> Callable[[], None]:
+        env = CBFSafetyFilter(gym.make(dbb_gym.ENV_ID, scenario="static"), model=model)
+        policy = NominalPolicy(env, gains="fast")
+
+        def run() -> None:
+            obs, _ = env.reset(seed=0)
+            for _ in range(steps):
+                obs, *_ = env.step(policy.predict(obs)[0])
+        return run
+
+    cases = {
+        "PettingZoo step, centralised shield": parallel(ParallelCBFSafetyFilter),
+        "PettingZoo step, per-gripper shield (agreed, own detections)":
+            parallel(DecentralisedCBFSafetyFilter),
+        "PettingZoo step, per-gripper shield (agreed, shared detections)":
+            parallel(lambda e: DecentralisedCBFSafetyFilter(e, sensing="shared")),
+        "PettingZoo step, per-gripper shield (fixed shares)":
+            parallel(lambda e: DecentralisedCBFSafetyFilter(e, shares="fixed")),
+        "env step, shield with the offline J": single("offline"),
+        "env step, shield with the online J": single("online"),
+    }
+    rows = []
+    for label, run in cases.items():
+        run()  # compiled kernels and caches outside the timing
+        rows.append({"benchmark": label, "batch": 1,
+                     "env_steps_per_s": _median_rate(run, steps, repeats)})
+    return rows
+
+
 def run_benchmarks(repeats: int = 5) -> list[dict[str, Any]]:
     """All benchmarks, as rows of a table."""
     return (compile_times() + physics_step_rates(repeats=repeats) + physics_node_scaling()
             + memory_per_env() + qp_times() + filter_times() + env_step_rates()
-            + render_rate())
+            + render_rate() + shield_option_rates())
 
 
 def _cell(value: Any) -> str:

@@ -276,3 +276,11 @@ def test_policy_specs_name_the_shield_options_and_refuse_impossible_ones():
                      sensing="radio")):
         with pytest.raises(ValueError):
             PolicySpec(**bad)
+
+
+def test_the_bench_measures_the_shield_options():
+    from dbb_gym.bench import shield_option_rates
+
+    rows = shield_option_rates(steps=3, repeats=1)
+    assert len(rows) == 6 and all(row["env_steps_per_s"] > 0 for row in rows)
+    assert any("per-gripper" in row["benchmark"] for row in rows)

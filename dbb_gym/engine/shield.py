@@ -55,7 +55,7 @@ from dbb_gym.model.online import (
     box_rates,
     excitation_gate,
 )
-from dbb_gym.safety.decentralised import SHARE_RULES, gripper_qp, split_rows
+from dbb_gym.safety.decentralised import SHARE_RULES, GripperRows, gripper_qp, split_rows
 from dbb_gym.safety.filter import CBFQPFilter, FilterConfig, FilterResult
 
 if TYPE_CHECKING:
@@ -418,19 +418,26 @@ class DecentralisedShield(Shield):
             soft_rows = np.concatenate(soft)
             relaxed, active, fallback = 0, 0, False
             u_n = np.clip(np.linalg.pinv(G[b]) @ (a[b] - f[b]), -task.scale, task.scale)
+            # Grippers that sense the same obstacles build the same rows and compute the same
+            # box QP and shares: computed once per distinct set.
+            known: dict[bytes, tuple[list[GripperRows], NDArray[np.float64] | None, str]] = {}
             for i in range(n):  # gripper i, from what it knows: the rows it builds
-                mine = own[:, i]
-                around, agreed = None, "optimal"
-                if self.shares == "agreed":  # the box's CBF-QP on the obstacles i senses
-                    sel = sees[b, i]
-                    u_i, box_qp = filt.solve(
-                        st.center[b], st.dims[b], float(st.yaw[b]), st.center_rate[b],
-                        st.dims_rate[b], float(st.yaw_rate[b]), pos[b, sel], vel[b, sel],
-                        D[b, sel], u_n, core.dt, env_index=b, model=models[b])
-                    around, agreed = G[b] @ u_i + f[b], box_qp.status
-                    fallback |= agreed == "fallback"
-                shares = split_rows(W[mine], beta[mine], G[b], f[b], self.margin,
-                                    soft_rows[mine], around, own[mine])
+                key = sees[b, i].tobytes()
+                if key not in known:
+                    mine = own[:, i]
+                    around, agreed = None, "optimal"
+                    if self.shares == "agreed":  # the box's CBF-QP on the obstacles i senses
+                        sel = sees[b, i]
+                        u_i, box_qp = filt.solve(
+                            st.center[b], st.dims[b], float(st.yaw[b]), st.center_rate[b],
+                            st.dims_rate[b], float(st.yaw_rate[b]), pos[b, sel], vel[b, sel],
+                            D[b, sel], u_n, core.dt, env_index=b, model=models[b])
+                        around, agreed = G[b] @ u_i + f[b], box_qp.status
+                        fallback |= agreed == "fallback"
+                    known[key] = (split_rows(W[mine], beta[mine], G[b], f[b], self.margin,
+                                             soft_rows[mine], around, own[mine]),
+                                  around, agreed)
+                shares, around, agreed = known[key]
                 target = a[b, 2 * i:2 * i + 2] if around is None else around[2 * i:2 * i + 2]
                 a_i, was_relaxed = gripper_qp(shares[i], target, task.gripper_scale)
                 safe[b, 2 * i:2 * i + 2] = a_i
