@@ -284,3 +284,18 @@ def test_the_bench_measures_the_shield_options():
     rows = shield_option_rates(steps=3, repeats=1)
     assert len(rows) == 6 and all(row["env_steps_per_s"] > 0 for row in rows)
     assert any("per-gripper" in row["benchmark"] for row in rows)
+
+
+def test_the_decentralised_shield_pickles_with_its_options():
+    import pickle
+
+    env = DecentralisedCBFSafetyFilter(marl.parallel_env(scenario="static"), shares="fixed",
+                                       sensing="shared")
+    env.reset(seed=0)
+    copy = pickle.loads(pickle.dumps(env))
+    assert (copy.shield.shares, copy.shield.sensing) == ("fixed", "shared")
+    actions = {a: np.zeros(2, np.float32) for a in env.agents}
+    obs, *_ = env.step(actions)
+    obs_copy, *_ = copy.step(actions)
+    for a in env.agents:
+        np.testing.assert_array_equal(obs[a], obs_copy[a])
