@@ -28,6 +28,13 @@ from dbb_gym.engine.config import FORMATION_GAIN
 # Each raises argparse.ArgumentTypeError, which argparse turns into a usage error (exit 2).
 
 
+def _held_out_tasks(p: argparse.ArgumentParser, default: int, help_text: str) -> None:
+    """``--num-random`` and ``--scenario-seed`` of a study on the held-out random tasks."""
+    p.add_argument("--num-random", type=_int_at_least(1), default=default, help=help_text)
+    p.add_argument("--scenario-seed", type=int, default=1234,
+                   help="seed of the tasks (1234: the evaluation's held-out set)")
+
+
 def _int_at_least(low: int) -> Any:
     def parse(text: str) -> int:
         try:
@@ -335,10 +342,7 @@ def build_parser() -> argparse.ArgumentParser:
 
     p = command("deadlocks", "the deadlock resolution on held-out random tasks")
     p.add_argument("--out", default="out/deadlocks", type=_output_dir, help="output folder")
-    p.add_argument("--num-random", type=_int_at_least(1), default=32,
-                   help="held-out random tasks (dbb_gym.evaluation.evaluation_scenarios)")
-    p.add_argument("--scenario-seed", type=int, default=1234,
-                   help="seed of the tasks (1234: the evaluation's held-out set)")
+    _held_out_tasks(p, 32, "held-out random tasks (dbb_gym.evaluation.evaluation_scenarios)")
     p.add_argument("--jobs", type=_int_at_least(1), default=1, help="processes")
     p.add_argument("--quiet", action="store_true", help="no progress bar")
     p.set_defaults(func=_deadlocks)
@@ -346,10 +350,7 @@ def build_parser() -> argparse.ArgumentParser:
     p = command("decentralised", "the per-gripper shield against the centralised one")
     p.add_argument("--out", default="out/decentralised", type=_output_dir,
                    help="output folder")
-    p.add_argument("--num-random", type=_int_at_least(1), default=16,
-                   help="held-out random tasks, each run with 3, 4 and 5 grippers")
-    p.add_argument("--scenario-seed", type=int, default=1234,
-                   help="seed of the tasks (1234: the evaluation's held-out set)")
+    _held_out_tasks(p, 16, "held-out random tasks, each run with 3, 4 and 5 grippers")
     p.add_argument("--models", nargs="*", default=[],
                    help="shared-parameter SB3 models to add (four grippers; train extra)")
     p.add_argument("--jobs", type=_int_at_least(1), default=1, help="processes")

@@ -28,11 +28,10 @@ from dbb_gym import _validation as check
 from dbb_gym._extras import require
 from dbb_gym.control.deadlock import StallRule
 from dbb_gym.engine.generator import RandomScenarioGenerator
-from dbb_gym.engine.shield import SENSING
+from dbb_gym.engine.shield import MODELS, check_shield_mode
 from dbb_gym.envs.residual import ResidualAction, ResidualPolicy
 from dbb_gym.policies import DecentralisedNominalPolicy, NominalPolicy, RandomPolicy
 from dbb_gym.safety import CBFSafetyFilter
-from dbb_gym.safety.decentralised import SHARE_RULES
 from dbb_gym.scenarios import PRESET_NAMES, Scenario, preset
 from dbb_gym.training import run_parts
 
@@ -82,18 +81,12 @@ class PolicySpec:
     def __post_init__(self) -> None:
         if self.deadlock and not self.shield:
             raise ValueError("PolicySpec.deadlock needs shield=True (the shield resolves it)")
-        check.one_of("shield_mode", self.shield_mode, ("centralised", "decentralised"))
+        check_shield_mode(self.shield_mode, self.shares, self.sensing)
         if self.shield_mode == "decentralised" and (
                 not self.shield or self.deadlock or self.kind not in MULTI_AGENT_KINDS):
             raise ValueError("PolicySpec.shield_mode='decentralised' needs shield=True, no "
                              f"deadlock and a PettingZoo kind {MULTI_AGENT_KINDS}")
-        check.one_of("shares", self.shares, SHARE_RULES)
-        check.one_of("sensing", self.sensing, SENSING)
-        if self.shield_mode != "decentralised" and (self.shares, self.sensing) != (
-                "agreed", "own"):
-            raise ValueError("PolicySpec.shares and .sensing are the decentralised shield's "
-                             "options: they need shield_mode='decentralised'")
-        check.one_of("model", self.model, ("offline", "online"))
+        check.one_of("model", self.model, MODELS)
         if self.model == "online" and (not self.shield or self.shield_mode != "centralised"):
             raise ValueError("PolicySpec.model='online' is the centralised shield's option")
 
@@ -235,7 +228,7 @@ def _episode_parallel(spec: PolicySpec, scenario: Scenario, seed: int,
 
         policy = RLlibPolicy(str(spec.path))
     elif spec.kind == "decentralised-random":
-        policy = _SeededRandom(penv.action_space(penv.possible_agents[0]), seed)
+        policy = RandomPolicy(penv, seed=seed)
     else:
         policy = DecentralisedNominalPolicy(penv)
     agents = {a: policy.for_agent(a) if hasattr(policy, "for_agent") else policy
@@ -248,17 +241,6 @@ def _episode_parallel(spec: PolicySpec, scenario: Scenario, seed: int,
         obs, _, _, _, infos = penv.step(actions)
         record.step(infos[first])
     return record.result(infos[first], penv.unwrapped.task.core.dt, min(scenario.sheet.size))
-
-
-class _SeededRandom:
-    """Uniform random actions of one agent's space, from a seeded generator."""
-
-    def __init__(self, space: Any, seed: int) -> None:
-        self.space, self.rng = space, np.random.default_rng(seed)
-
-    def predict(self, observation: Any, deterministic: bool = True) -> tuple[Any, None]:
-        low, high = self.space.low, self.space.high
-        return self.rng.uniform(low, high).astype(self.space.dtype), None
 
 
 def _observation_options(args: dict[str, Any]) -> dict[str, Any]:

@@ -26,9 +26,9 @@ def parallel_env(shield: bool = False, shield_timing: bool = False, deadlock: An
     """
     if deadlock and not shield:
         raise ValueError("deadlock resolution needs the shield (shield=True)")
-    penv = DeformableTransportParallelEnv(**kwargs)
     if model != "offline" and not shield:
         raise ValueError("model='online' is the shield's option (shield=True)")
+    penv = DeformableTransportParallelEnv(**kwargs)
     return ParallelCBFSafetyFilter(penv, timing=shield_timing, deadlock=deadlock,
                                    model=model) if shield else penv
 

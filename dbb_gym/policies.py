@@ -109,10 +109,14 @@ def resolve_gains(gains: NominalGains | str | None, scenario: NominalGains) -> N
 
 
 class RandomPolicy:
-    """Uniform random actions (seeded), with SB3's ``predict`` interface."""
+    """Uniform random actions (seeded), with SB3's ``predict`` interface.
+
+    For a PettingZoo env, one agent's action space (the agents share it).
+    """
 
     def __init__(self, env: Any, seed: int | None = None) -> None:
-        self.space = env.action_space
+        space = env.action_space
+        self.space = space(env.possible_agents[0]) if callable(space) else space
         self.rng = np.random.default_rng(seed)
 
     def predict(self, observation: Any, state: Any = None, episode_start: Any = None,

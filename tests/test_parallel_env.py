@@ -168,3 +168,16 @@ def test_shared_parameter_vec_env_batches_random_sheets():
         assert np.all(np.isfinite(obs)) and infos[0]["cbf"]["status"] in ("optimal", "relaxed")
         sheets |= {(sc.sheet, sc.grasp) for sc in venv.task.core.scenarios}
     assert len(sheets) >= 6
+
+
+def test_the_random_policy_acts_in_one_agents_space_of_the_pettingzoo_env():
+    from dbb_gym import marl
+    from dbb_gym.policies import RandomPolicy
+
+    penv = marl.parallel_env(scenario="static")
+    obs, _ = penv.reset(seed=0)
+    agent = penv.possible_agents[0]
+    a, b = RandomPolicy(penv, seed=3), RandomPolicy(penv, seed=3)
+    action = a.predict(obs[agent])[0]
+    assert penv.action_space(agent).contains(action)
+    assert np.array_equal(action, b.predict(obs[agent])[0])  # seeded

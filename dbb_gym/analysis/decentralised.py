@@ -17,6 +17,7 @@ from pathlib import Path
 from typing import Any
 
 from dbb_gym.analysis import write_table_study
+from dbb_gym.engine.shield import SHIELD_MODES
 from dbb_gym.evaluation import PolicySpec, evaluate, evaluation_scenarios
 
 #: Grasp layouts compared (the paper's configurations: 4 corners, 3 and 5 grippers).
@@ -36,7 +37,7 @@ def decentralised_study(num_random: int = 16, scenario_seed: int = 1234,
         if n == 4:  # the shipped / given models act for four grippers
             kinds += [("marl-model", path) for path in models]
         specs = [PolicySpec(kind, True, path, shield_mode=mode)
-                 for kind, path in kinds for mode in ("centralised", "decentralised")]
+                 for kind, path in kinds for mode in SHIELD_MODES]
         specs[4:4] = [PolicySpec("decentralised-nominal", True, shield_mode="decentralised",
                                  shares=shares, sensing=sensing)
                       for shares, sensing in (("fixed", "own"), ("agreed", "shared"))]

@@ -62,6 +62,8 @@ if TYPE_CHECKING:
     from dbb_gym.engine.task import TaskBatch
 
 RESIDUAL_MODES = ("drop", "keep")
+#: One CBF-QP for the box (:class:`Shield`) or one QP per gripper (:class:`DecentralisedShield`).
+SHIELD_MODES = ("centralised", "decentralised")
 #: ``DecentralisedShield(sensing=...)``: each gripper's own detections, or all of them.
 SENSING = ("own", "shared")
 #: ``Shield(model=...)``: the task's identified J, or J re-estimated online.
@@ -113,6 +115,16 @@ def filter_config(task: TaskBatch, **overrides: Any) -> FilterConfig:
     return replace(cfg, input_bound=(task.scale,) * 5, braking=braking, limits=limits,
                    recovery_rate=recovery, dims_barrier_rate=dims_rate,
                    staged_relaxation=True, **overrides)
+
+
+def check_shield_mode(shield_mode: str, shares: str = "agreed", sensing: str = "own") -> None:
+    """Refuse an unknown mode, share rule or sensing, and shares or sensing without it."""
+    check.one_of("shield_mode", shield_mode, SHIELD_MODES)
+    check.one_of("shares", shares, SHARE_RULES)
+    check.one_of("sensing", sensing, SENSING)
+    if shield_mode != "decentralised" and (shares, sensing) != ("agreed", "own"):
+        raise ValueError("shares and sensing are the decentralised shield's options: they "
+                         "need shield_mode='decentralised'")
 
 
 def shield_distances(task: TaskBatch) -> NDArray[np.float64]:
@@ -211,7 +223,7 @@ class Shield:
         models = task.models if task.varies_sheet else None
         offline = None
         if self.online is not None:  # kept safe for the online and the offline J
-            offline = models or [task.model] * task.num_envs
+            offline = self._offline_models()
             models = self._learn()
         u, results = self.filter(core.state, pos, vel, shield_distances(task), u_n, core.dt,
                                  snap.sensed, models, offline)
@@ -224,11 +236,14 @@ class Shield:
         """``(B,)`` each environment's sheet's shorter side (m)."""
         return np.array([min(sc.sheet.size) for sc in self.task.core.scenarios])
 
+    def _offline_models(self) -> list[Any]:
+        """Each environment's offline (identified) DBB model."""
+        task = self.task
+        return list(task.models) if task.varies_sheet else [task.model] * task.num_envs
+
     def _offline_priors(self) -> NDArray[np.float64]:
         """``(B, 4, 3)`` each environment's offline J."""
-        task = self.task
-        models = task.models if task.varies_sheet else [task.model] * task.num_envs
-        return np.stack([m.interaction_matrix for m in models])
+        return np.stack([m.interaction_matrix for m in self._offline_models()])
 
     def _learn(self) -> list[Any]:
         """One RLS update from the last certified input; the models to filter with."""
@@ -389,7 +404,7 @@ class DecentralisedShield(Shield):
         pos, vel = snap.obstacles
         D = shield_distances(task)
         sees = self.gripper_senses()
-        models = task.models if task.varies_sheet else [task.model] * task.num_envs
+        models = self._offline_models()
         n = task.num_grippers
         safe = np.empty_like(a)
         results = []

@@ -22,9 +22,13 @@ from dbb_gym._extras import require
 from dbb_gym._validation import one_of
 from dbb_gym.engine.config import TaskConfig
 from dbb_gym.engine.layout import OBS_LIMIT
-from dbb_gym.engine.shield import RESIDUAL_MODES, SENSING, DecentralisedShield, Shield
+from dbb_gym.engine.shield import (
+    RESIDUAL_MODES,
+    DecentralisedShield,
+    Shield,
+    check_shield_mode,
+)
 from dbb_gym.engine.task import TaskBatch, select
-from dbb_gym.safety.decentralised import SHARE_RULES
 
 require("stable_baselines3", "train", "SharedParameterVecEnv")
 from stable_baselines3.common.vec_env import VecEnv  # noqa: E402
@@ -64,12 +68,7 @@ class SharedParameterVecEnv(VecEnv):
         self.agent_id, self.residual = agent_id, one_of("residual", residual, RESIDUAL_MODES)
         if deadlock and not shield:
             raise ValueError("deadlock resolution needs the shield (shield=True)")
-        one_of("shield_mode", shield_mode, ("centralised", "decentralised"))
-        one_of("shares", shares, SHARE_RULES)
-        one_of("sensing", sensing, SENSING)
-        if shield_mode != "decentralised" and (shares, sensing) != ("agreed", "own"):
-            raise ValueError("shares and sensing are the decentralised shield's options: "
-                             "they need shield_mode='decentralised'")
+        check_shield_mode(shield_mode, shares, sensing)
         if shield_mode == "decentralised" and deadlock:
             raise ValueError("the decentralised shield has no deadlock resolution")
         self.shield: Shield | None = None
