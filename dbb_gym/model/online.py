@@ -75,9 +75,7 @@ class RecursiveLeastSquares:
         if not rows or any(r not in range(4) for r in rows):
             raise ValueError(f"rows must be a non-empty subset of (0, 1, 2, 3), got {rows!r}")
         self.rows = tuple(sorted(set(rows)))
-        J = prior.interaction_matrix if isinstance(prior, DBBModel) else np.asarray(prior,
-                                                                                    float)
-        J = np.broadcast_to(J, (num_envs, 4, 3)).copy()
+        J = np.broadcast_to(_matrix(prior), (num_envs, 4, 3)).copy()
         for b in range(num_envs):
             DBBModel(J[b])  # the prior's shape, finiteness and structural zeros
         self._prior = J.copy()
@@ -97,9 +95,7 @@ class RecursiveLeastSquares:
     def set_prior(self, prior: Any, env_indices: Any = None) -> None:
         """Replace the prior of some (default: all) environments (applies at their reset)."""
         idx = slice(None) if env_indices is None else env_indices
-        J = prior.interaction_matrix if isinstance(prior, DBBModel) else np.asarray(prior,
-                                                                                    float)
-        self._prior[idx] = J
+        self._prior[idx] = _matrix(prior)
 
     def update(self, inputs: NDArray[np.float64], responses: NDArray[np.float64],
                mask: NDArray[np.bool_] | None = None) -> NDArray[np.float64]:
@@ -149,6 +145,11 @@ class RecursiveLeastSquares:
     def models(self) -> list[DBBModel]:
         """The current estimates as models, one per environment."""
         return [DBBModel(self.J[b]) for b in range(self.num_envs)]
+
+
+def _matrix(prior: Any) -> NDArray[np.float64]:
+    """A prior's J: a :class:`~dbb_gym.model.dbb.DBBModel`'s, or the array itself."""
+    return prior.interaction_matrix if isinstance(prior, DBBModel) else np.asarray(prior, float)
 
 
 def box_rates(state: Any) -> NDArray[np.float64]:
