@@ -58,9 +58,18 @@ def finite_array(
 ) -> NDArray[np.float64]:
     """Return ``value`` as a float64 array, checking finiteness and (optionally) shape.
 
-    ``None`` entries in ``shape`` accept any length along that axis.
+    ``None`` entries in ``shape`` accept any length along that axis. Strings (``"abc"``,
+    or ``"1.5"``), booleans and other non-numbers are refused with the field's name.
     """
-    array = np.asarray(value, dtype=np.float64)
+    try:
+        raw = np.asarray(value)
+        if raw.dtype.kind not in "iuf":
+            raise TypeError(raw.dtype)
+        array = raw.astype(np.float64)
+    except (TypeError, ValueError):
+        want = ("numbers" if shape is None else "a number" if shape == ()
+                else f"numbers of shape {shape}")
+        raise ValueError(f"{name} must be {want}, got {value!r}") from None
     if shape is not None:
         ok = array.ndim == len(shape)
         if ok:

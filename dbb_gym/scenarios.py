@@ -41,6 +41,24 @@ from dbb_gym.sim.obstacles import Obstacle
 from dbb_gym.sim.sheet import GraspLayout, SheetConfig
 
 GRASP_LAYOUTS = ("corners", "three", "five")
+#: Control periods (s) the DBB model and the CBF-QP serve. Both hold one input for one
+#: period and certify the next state only; from 0.4 s the closed loop of the ``dynamic``
+#: preset diverges within 60 s, while 0.2 and 0.3 s stay safe on every preset under random
+#: and nominal actions (120 s each). The upper end keeps a factor 2 from the divergence;
+#: at the lower end, 1 ms (checked on ``static`` and ``realistic``), an episode second is
+#: already 1000 steps.
+CONTROL_DT_RANGE = (0.001, 0.2)
+
+
+def control_period(name: str, value: Any) -> float:
+    """``value`` as a control period (s) within :data:`CONTROL_DT_RANGE`, else raise."""
+    value = check.number(name, value)
+    low, high = CONTROL_DT_RANGE
+    if not low <= value <= high:
+        raise ValueError(f"{name} must lie in [{low}, {high}] s (the DBB model and the CBF-QP "
+                         f"certify one control period ahead; longer periods let the closed "
+                         f"loop diverge), got {value!r}")
+    return value
 
 
 @dataclass(frozen=True)
@@ -130,11 +148,12 @@ class Scenario:
         object.__setattr__(self, "start_position", tuple(
             check.finite_array("start_position", self.start_position, (2,)).tolist()))
         object.__setattr__(self, "obstacles", tuple(self.obstacles))
-        check.finite_array("start_yaw", self.start_yaw, ())
+        object.__setattr__(self, "start_yaw", float(check.finite_array("start_yaw",
+                                                                       self.start_yaw, ())))
         self._refuse_impossible()
         check.positive("sensing_range", self.sensing_range)
         check.positive("duration", self.duration)
-        check.positive("control_dt", self.control_dt)
+        control_period("control_dt", self.control_dt)
         check.non_negative("rate_time_constant", self.rate_time_constant)
         check.integer_at_least("identification_samples", self.identification_samples, 3)
         if self.rate_source not in ("mesh", "grasp"):
@@ -237,7 +256,7 @@ def _build(cls: type, data: Any, where: str) -> Any:
         kwargs[key] = value
     try:
         return cls(**kwargs)
-    except TypeError as err:  # missing required fields
+    except (TypeError, ValueError) as err:  # missing required fields, bad values
         raise ValueError(f"{where}: {err}") from None
 
 

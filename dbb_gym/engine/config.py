@@ -14,6 +14,7 @@ from dataclasses import dataclass, field
 from typing import Any
 
 from dbb_gym import _validation as check
+from dbb_gym.scenarios import control_period
 
 ACTION_MODES = ("dbb", "grippers")
 #: What the observation's time feature divides the elapsed time by (:class:`TaskConfig`).
@@ -77,7 +78,9 @@ class TaskConfig:
             ``.json`` / ``.yaml`` path.
         action_mode: ``"dbb"`` (u of eq. 18) or ``"grippers"`` (one planar acceleration
             per gripper).
-        control_dt: control period (s, > 0); ``None``: the scenario's.
+        control_dt: control period (s, within
+            :data:`~dbb_gym.scenarios.CONTROL_DT_RANGE`, 0.001-0.2); ``None``: the
+            scenario's.
         num_obstacles: obstacle slots in the observation (the K nearest sensed), >= 0.
         max_obstacles: obstacle slots in the simulation per environment, >= 0 (raised to
             the scenario's own count).
@@ -122,7 +125,7 @@ class TaskConfig:
         put = lambda name, value: object.__setattr__(self, name, value)  # noqa: E731
         check.one_of("action_mode", self.action_mode, ACTION_MODES)
         if self.control_dt is not None:
-            put("control_dt", check.positive("control_dt", self.control_dt))
+            put("control_dt", control_period("control_dt", self.control_dt))
         put("num_obstacles", check.integer_at_least("num_obstacles", self.num_obstacles, 0))
         put("max_obstacles", check.integer_at_least("max_obstacles", self.max_obstacles, 0))
         if self.action_scale is not None:

@@ -75,6 +75,10 @@ class DeformableTransportParallelEnv(RenderingMixin, ParallelEnv):
             raise ValueError("the PettingZoo env's agents act in 'grippers' mode, got "
                              f"action_mode={task_args['action_mode']!r}")
         task_args["action_mode"] = "grippers"
+        if "max_episode_steps" in task_args:  # the task's argument, under PettingZoo's name
+            raise TypeError("the PettingZoo env's episode limit is max_cycles (PettingZoo's "
+                            f"spelling of max_episode_steps): pass max_cycles="
+                            f"{task_args['max_episode_steps']!r}")
         if max_cycles is not None:  # checked here, to name the argument as the user gave it
             _validation.integer_at_least("max_cycles", max_cycles, 1)
         self.task = TaskBatch(TaskConfig.of(scenario=scenario, max_episode_steps=max_cycles,

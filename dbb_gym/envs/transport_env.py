@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import sys
 from typing import Any
 
 import gymnasium as gym
@@ -131,6 +132,8 @@ class DeformableTransportEnv(RenderingMixin, gym.Env):
                              f"None, got {render_mode!r}")
         if observation_mode not in ("flat", "dict"):
             raise ValueError(f"observation_mode must be 'flat' or 'dict', got {observation_mode!r}")
+        if "max_episode_steps" not in task_args:
+            task_args["max_episode_steps"] = gym_make_time_limit()
         self.task = TaskBatch(TaskConfig.of(scenario=scenario, action_mode=action_mode,
                                             **task_args))
         self.render_mode = render_mode
@@ -172,6 +175,30 @@ class DeformableTransportEnv(RenderingMixin, gym.Env):
             parts = self.task.observation_parts()
             return {k: np.clip(v[0], -OBS_LIMIT, OBS_LIMIT) for k, v in parts.items()}
         return self.task.observation()[0]
+
+
+def gym_make_time_limit() -> int | None:
+    """The ``max_episode_steps`` that ``gym.make`` is wrapping this env's ``TimeLimit`` with.
+
+    Gymnasium keeps ``gym.make(ID, max_episode_steps=n)`` for its ``TimeLimit`` and does not
+    pass it to the env, so the observation's ``time_feature="episode"`` would divide by the
+    scenario's duration while the vector env (which takes the argument) divides by ``n``.
+    The env reads it from the ``gym.make`` call that is constructing it (the frames above
+    this constructor: a subclass's or ``make_vec``'s, up to ``gymnasium.make``), so that a
+    ``gym.make`` env and the vector env give the same observations. ``None`` when not made
+    by ``gym.make`` or without a limit (``-1``: no ``TimeLimit``).
+    """
+    from gymnasium.envs.registration import make
+
+    frame = sys._getframe(1)
+    for _ in range(8):  # this constructor, a subclass's, gym.make
+        frame = frame.f_back  # type: ignore[assignment]
+        if frame is None:
+            return None
+        if frame.f_code is make.__code__:
+            limit = frame.f_locals.get("max_episode_steps")
+            return limit if isinstance(limit, int) and limit > 0 else None
+    return None
 
 
 def observation_space(task: TaskBatch, mode: str) -> spaces.Space[Any]:
