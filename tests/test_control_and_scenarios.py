@@ -139,3 +139,66 @@ def test_static_route_is_blocked():
         q = np.asarray(obstacle.position[:2]) - a
         offset = abs(q[0] * direction[1] - q[1] * direction[0])
         assert offset < half_width + obstacle.safety_distance
+
+
+# ---------------------------------------------------------------- seams found as a user (issue 25)
+@pytest.mark.parametrize("field, value, name", [
+    ("start_yaw", "north", "start_yaw"), ("start_yaw", True, "start_yaw"),
+    ("start_yaw", "1.5", "start_yaw"), ("start_position", [1.0, "x"], "start_position"),
+    ("start_position", "ab", "start_position")])
+def test_non_numbers_in_a_scenario_name_their_field(field, value, name):
+    with pytest.raises(ValueError, match=f"{name} must be"):
+        preset("static").replace(**{field: value})
+
+
+@pytest.mark.parametrize("position", ["abc", ("1", "2", "3"), None, {"x": 1.0}])
+def test_an_obstacle_position_that_is_not_numbers_names_the_field(position):
+    from dbb_gym.sim.obstacles import Obstacle
+
+    with pytest.raises(ValueError, match="position must be"):
+        Obstacle(position=position, radius=0.1, safety_distance=0.2)
+    data = {"base": "static",
+            "obstacles": [{"position": position, "radius": 0.1, "safety_distance": 0.2}]}
+    with pytest.raises(ValueError, match=r"scenario\.obstacles\[0\]: position must be"):
+        scenario_from_dict(data)
+
+
+def test_start_yaw_is_stored_as_a_float():
+    assert type(preset("static").replace(start_yaw=1).start_yaw) is float
+
+
+@pytest.mark.parametrize("control_dt", [10.0, 0.5, 0.0005, -0.05, float("nan")])
+def test_a_control_period_the_model_cannot_serve_is_refused_with_the_range(control_dt):
+    import gymnasium as gym
+
+    import dbb_gym
+    from dbb_gym.scenarios import CONTROL_DT_RANGE
+
+    with pytest.raises(ValueError, match=r"control_dt must lie in \[0\.001, 0\.2\]"):
+        gym.make(dbb_gym.ENV_ID, control_dt=control_dt)
+    with pytest.raises(ValueError, match="control_dt must lie in"):
+        preset("static").replace(control_dt=control_dt)
+    low, high = CONTROL_DT_RANGE
+    for ok in (low, high):
+        assert preset("static").replace(control_dt=ok).control_dt == ok
+
+
+def test_a_target_beyond_reach_within_the_duration_is_allowed_and_truncates():
+    """The env's docstring (Episode End): a target farther than the speed limit x duration
+    is a long transport cut short (evaluation horizons, curricula); the episode truncates
+    with the observation clipped inside its space and finite rewards."""
+    import dataclasses
+
+    import gymnasium as gym
+
+    import dbb_gym
+
+    sc = preset("static")
+    far = sc.replace(target=dataclasses.replace(sc.target, position=(1e6, 0.0)), duration=1.0)
+    env = gym.make(dbb_gym.ENV_ID, scenario=far)
+    obs, _ = env.reset(seed=0)
+    assert env.observation_space.contains(obs)
+    for _ in range(far.num_steps):
+        obs, reward, term, trunc, info = env.step(env.action_space.sample())
+        assert env.observation_space.contains(obs) and np.isfinite(reward)
+    assert trunc and not term and info["errors"]["center"] > 9e5

@@ -273,3 +273,47 @@ def test_shields_are_importable_from_dbb_gym_safety():
 
     assert (CBFQPFilter, CBFSafetyFilter, CBFSafetyVectorFilter, ParallelCBFSafetyFilter) == \
         (qp, single, vector, parallel)
+
+
+# ---------------------------------------------------------------- seams found as a user (issue 25)
+@pytest.mark.parametrize("vectorization_mode", ["vector_entry_point", "sync"])
+@pytest.mark.parametrize("time_feature", ["episode", "scenario"])
+def test_make_and_make_vec_with_max_episode_steps_give_the_same_observations(
+        vectorization_mode, time_feature):
+    """gym.make keeps max_episode_steps for its TimeLimit; the env still learns the limit,
+    so that B single envs seeded seed + i and the vector env agree step for step."""
+    kwargs = {"scenario": "random", "max_episode_steps": 6, "time_feature": time_feature}
+    venv = gym.make_vec(ENV_ID, num_envs=3, vectorization_mode=vectorization_mode, **kwargs)
+    singles = [gym.make(ENV_ID, **kwargs) for _ in range(3)]
+    assert all(e.unwrapped.task.config.max_episode_steps == 6 for e in singles)
+    obs, _ = venv.reset(seed=40)
+    for i, env in enumerate(singles):
+        np.testing.assert_array_equal(obs[i], env.reset(seed=40 + i)[0])
+    rng = np.random.default_rng(0)
+    for _ in range(6):
+        actions = rng.uniform(-1, 1, venv.action_space.shape).astype(np.float32)
+        obs, _, _, trunc, infos = venv.step(actions)
+        final = infos.get("final_obs", obs)  # same-step autoreset: the ended episode's last
+        for i, env in enumerate(singles):
+            single_obs, _, _, single_trunc, _ = env.step(actions[i])
+            np.testing.assert_allclose(final[i] if trunc[i] else obs[i], single_obs, atol=1e-6)
+            assert single_trunc == trunc[i]
+    assert trunc.all()
+
+
+def test_the_time_limit_of_gym_make_is_the_envs_own():
+    env = gym.make(ENV_ID, max_episode_steps=4)
+    assert env.spec.max_episode_steps == 4 and env.unwrapped.task.config.max_episode_steps == 4
+    obs, _ = env.reset(seed=0)
+    steps = 0
+    while True:
+        obs, _, term, trunc, _ = env.step(np.zeros(5, np.float32))
+        steps += 1
+        if term or trunc:
+            break
+    assert steps == 4
+    assert gym.make(ENV_ID).unwrapped.task.config.max_episode_steps is None
+    assert gym.make(ENV_ID, max_episode_steps=-1).unwrapped.task.config.max_episode_steps \
+        is None
+    # An explicit task argument wins over nothing, and the direct constructor has no limit.
+    assert dbb_gym.envs.DeformableTransportEnv().task.config.max_episode_steps is None

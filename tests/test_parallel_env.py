@@ -181,3 +181,45 @@ def test_the_random_policy_acts_in_one_agents_space_of_the_pettingzoo_env():
     action = a.predict(obs[agent])[0]
     assert penv.action_space(agent).contains(action)
     assert np.array_equal(action, b.predict(obs[agent])[0])  # seeded
+
+
+def test_every_task_argument_works_on_every_face():
+    """The task arguments (TaskConfig's fields) on the Gymnasium, vector, PettingZoo and
+    shared-parameter faces; the PettingZoo env names its own spelling of the limit."""
+    import dataclasses
+
+    from dbb_gym.engine.config import TaskConfig
+
+    values = {"scenario": "random", "action_mode": "grippers", "control_dt": 0.1,
+              "num_obstacles": 2, "max_obstacles": 5, "action_scale": 0.5,
+              "success_tolerance": (0.2, 0.1, 0.05), "hold_time": 0.5,
+              "terminate_on_collision": True, "reward_weights": {"progress": 5.0},
+              "formation_gain": 0.5, "max_episode_steps": 2, "time_feature": "scenario",
+              "observe_correction": True}
+    assert set(values) == {f.name for f in dataclasses.fields(TaskConfig)}
+    for name, value in values.items():
+        kw = {name: value}
+        env = gym.make(dbb_gym.ENV_ID, **kw)
+        env.reset(seed=0)
+        env.step(env.action_space.sample())
+        venv = gym.make_vec(dbb_gym.ENV_ID, num_envs=2, vectorization_mode="vector_entry_point",
+                            **kw)
+        venv.reset(seed=0)
+        venv.step(venv.action_space.sample())
+        if name == "action_mode":
+            continue  # the PettingZoo and shared faces act in "grippers" mode only
+        if name == "max_episode_steps":
+            with pytest.raises(TypeError, match="max_cycles"):
+                dbb_gym.parallel_env(scenario="static", max_episode_steps=value)
+            kw = {"max_cycles": value}
+        penv = dbb_gym.parallel_env(**kw)
+        penv.reset(seed=0)
+        penv.step({a: penv.action_space(a).sample() for a in penv.agents})
+    shared = SharedParameterVecEnv(2, seed=0, **{k: v for k, v in values.items()
+                                                  if k != "action_mode"})
+    shared.reset()
+    shared.step(np.zeros((shared.num_envs, 2), np.float32))
+    penv = dbb_gym.parallel_env(max_cycles=1, scenario="static")
+    penv.reset(seed=0)
+    penv.step({a: np.zeros(2, np.float32) for a in penv.agents})
+    assert not penv.agents  # truncated after one cycle

@@ -90,6 +90,14 @@ class DeformableTransportEnv(RenderingMixin, gym.Env):
     ``success_tolerance`` for ``hold_time`` s) and, if ``terminate_on_collision``, on a
     step with cost 1. Truncated at the scenario's duration (or after ``max_episode_steps``,
     if sooner), or when the simulation diverges (``info["sim_diverged"] = True``).
+    ``gym.make(ID, max_episode_steps=n)`` is that limit too: Gymnasium's ``TimeLimit`` and
+    the env truncate at the same step, and the time feature spans the n steps as in the
+    vector env.
+
+    A target farther than the speed limit times the duration is allowed: a long transport
+    cut short is how evaluation horizons (``--max-seconds``), curricula and smoke tests
+    shorten a task. The episode then truncates; the observation's distances are clipped at
+    ``OBS_LIMIT`` (it stays inside its space) and the rewards stay finite.
 
     ## Info
 
