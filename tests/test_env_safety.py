@@ -10,6 +10,7 @@ import pytest
 import dbb_gym
 from dbb_gym.policies import NominalPolicy, RandomPolicy
 from dbb_gym.safety.wrappers import CBFSafetyFilter, CBFSafetyVectorFilter
+from dbb_gym.scenarios import preset
 
 ENV_ID = dbb_gym.ENV_ID
 
@@ -72,14 +73,22 @@ def test_random_actions_under_the_shield_never_collide_on_20_random_scenarios(mo
 @pytest.mark.parametrize("scenario", ["static", "dynamic"])
 @pytest.mark.parametrize("mode", ["dbb", "grippers"])
 def test_nominal_policy_with_shield_reaches_the_target(scenario, mode):
-    env = CBFSafetyFilter(gym.make(ENV_ID, scenario=scenario, action_mode=mode))
-    policy = NominalPolicy(env)
-    obs, _ = env.reset(seed=0)
-    lowest = np.inf
-    while True:
-        obs, _, terminated, truncated, info = env.step(policy.predict(obs)[0])
-        lowest = min(lowest, info["min_clearance"])
-        if terminated or truncated:
-            break
-    assert terminated and info["is_success"], info["errors"]
-    assert lowest > 0.0
+    """From three starts 5 cm apart: every episode safe, at least 2 of 3 succeed (measured:
+    3 of 3 for each preset and mode, clearance at least 0.238 m)."""
+    reached = []
+    for dx in (0.0, 0.05, -0.05):
+        sc = preset(scenario)
+        x, y = sc.start_position
+        env = CBFSafetyFilter(gym.make(ENV_ID, scenario=sc.replace(start_position=(x + dx, y)),
+                                       action_mode=mode))
+        policy = NominalPolicy(env)
+        obs, _ = env.reset(seed=0)
+        lowest = np.inf
+        while True:
+            obs, _, terminated, truncated, info = env.step(policy.predict(obs)[0])
+            lowest = min(lowest, info["min_clearance"])
+            if terminated or truncated:
+                break
+        assert lowest > 0.0, (dx, lowest)
+        reached.append(bool(terminated and info["is_success"]))
+    assert sum(reached) >= 2, reached

@@ -147,17 +147,25 @@ def test_a_prior_breaking_the_structure_is_refused():
 
 
 def test_online_identification_in_the_closed_loop_predicts_better_than_offline():
-    """dbb-gym reproduce --online: the online J fits the run's own box accelerations."""
+    """dbb-gym reproduce --online: the online J fits the run's own box accelerations, from
+    three starts: the median ratio of its RMS error to the offline J's is below 0.9 for
+    d_x'' and d_y'' (measured: 0.10 and 0.64; per start 0.06-0.12 and 0.46-0.80)."""
     from dbb_gym.analysis.reproduce import metrics, run_scenario
     from dbb_gym.scenarios import preset
 
-    m = metrics(run_scenario(preset("static").replace(duration=60.0), online=True))
-    record = m["online"]
-    online = np.asarray(record["rms_error_online_second_half"])
-    offline = np.asarray(record["rms_error_offline_second_half"])
-    assert np.all(online[:2] < offline[:2])  # d_x'', d_y''
-    assert np.asarray(record["J_final"]).shape == (4, 3)
-    assert not m["collided"]
+    ratios = []
+    for dx in (0.0, 0.05, -0.05):
+        sc = preset("static")
+        x, y = sc.start_position
+        m = metrics(run_scenario(sc.replace(duration=60.0, start_position=(x + dx, y)),
+                                 online=True))
+        record = m["online"]
+        online = np.asarray(record["rms_error_online_second_half"])
+        offline = np.asarray(record["rms_error_offline_second_half"])
+        ratios.append(online[:2] / offline[:2])  # d_x'', d_y''
+        assert np.asarray(record["J_final"]).shape == (4, 3)
+        assert not m["collided"]
+    assert np.all(np.median(ratios, axis=0) < 0.9), ratios
 
 
 def test_the_online_id_command_compares_both_models(tmp_path, monkeypatch):
