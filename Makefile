@@ -6,8 +6,8 @@ PY := $(VENV)/bin/python
 RLLIB_VENV ?= .venv-rllib
 RLLIB_PY := $(RLLIB_VENV)/bin/python
 
-.PHONY: setup main learned identify test test-slow lint typecheck bench figures \
-	rllib-setup test-rllib rllib-speed
+.PHONY: setup main learned identify test test-slow test-numerics lint typecheck bench \
+	figures rllib-setup test-rllib rllib-speed
 
 setup:
 	python3 -m venv $(VENV)
@@ -49,6 +49,20 @@ test:
 
 test-slow:
 	$(PY) -m pytest -m slow
+
+# The numerics-sensitive tests again under another code-generation target, so that a test
+# passing only on one CPU fails here first: numba compiles for its generic CPU (into its
+# own cache), numpy's SIMD dispatch targets are off (its baseline kernels run) and glibc's
+# AVX2/FMA variants of libm are off. OpenBLAS keeps its kernel (docs/design.md §0).
+NUMERICS_TESTS := tests/test_reference_rollouts.py tests/test_reproduce.py \
+	tests/test_sheet.py tests/test_model_kernels.py tests/test_compiled_rows.py \
+	tests/test_filter_backends.py
+NPY_DISPATCH = $(shell $(PY) -c "from numpy._core._multiarray_umath \
+	import __cpu_dispatch__ as d; print(' '.join(d))")
+test-numerics:
+	NUMBA_CPU_NAME=generic NUMBA_CACHE_DIR=.numba-generic \
+	NPY_DISABLE_CPU_FEATURES="$(NPY_DISPATCH)" GLIBC_TUNABLES=glibc.cpu.hwcaps=-AVX2,-FMA \
+	$(PY) -m pytest $(NUMERICS_TESTS)
 
 lint:
 	$(VENV)/bin/ruff check dbb_gym tests agents

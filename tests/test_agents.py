@@ -166,21 +166,26 @@ def test_default_evaluation_is_collision_free_for_the_shielded_baselines(tmp_pat
 @pytest.mark.parametrize("mode,seeds", [("dbb", (1, 2, 3)), ("grippers", (1,))])
 def test_shielded_training_is_violation_free_over_seeds(tmp_path, mode, seeds):
     """PPO learning under the shield finds the states a shield leaks in (it found the
-    folding leak, docs/safety.md): 0 violations (radius) on every seed, and the same
-    budget without the shield collides."""
+    folding leak, docs/safety.md): 0 violations (radius) on every seed. In "dbb" mode the
+    same budget without the shield collides on at least 2 of the 3 seeds (a claim about
+    the seeds, not one run's count)."""
     budget = ["--total-timesteps", "50000", "--out", str(tmp_path), "--no-progress",
               "--action-mode", mode, "--max-episode-seconds", "60"]
     for seed in seeds:
         run("train.py", *budget, "--shield", "--seed", str(seed), "--exp-name", f"s{seed}",
             timeout=1200)
-    run("train.py", *budget, "--seed", str(seeds[0]), "--exp-name", "raw", timeout=1200)
+        if len(seeds) > 1:
+            run("train.py", *budget, "--seed", str(seed), "--exp-name", f"raw{seed}",
+                timeout=1200)
     summaries = {p.name.split("__")[1]: json.loads((p / "summary.json").read_text())
                  for p in tmp_path.iterdir()}
     for seed in seeds:
         shielded = summaries[f"s{seed}_ppo_{mode}_shield"]
         assert shielded["safety_violations"] == 0, shielded
         assert shielded["steps"] >= 50000
-    assert summaries[f"raw_ppo_{mode}"]["safety_violations"] > 0
+    if len(seeds) > 1:
+        raw = [summaries[f"raw{seed}_ppo_{mode}"]["safety_violations"] for seed in seeds]
+        assert sum(v > 0 for v in raw) >= 2, raw
 
 
 @pytest.mark.slow

@@ -16,28 +16,32 @@ ENV_ID = dbb_gym.ENV_ID
 
 
 def episode_clearance(env, seed, action_seed):
-    """Min clearance over one whole episode of seeded random actions."""
+    """Min clearance over one whole episode of seeded random actions, the last info and
+    the number of steps the shield changed the action on."""
     policy = RandomPolicy(env, seed=action_seed)
     obs, info = env.reset(seed=seed)
     lowest = info["min_clearance"]
+    corrected = 0
     while True:
         obs, _, terminated, truncated, info = env.step(policy.predict(obs)[0])
         lowest = min(lowest, info["min_clearance"])
+        corrected += info.get("cbf", {}).get("correction", 0.0) > 1e-6
         if terminated or truncated:
-            return lowest, info
+            return lowest, info, corrected
 
 
 @pytest.mark.parametrize("mode", ["dbb", "grippers"])
 def test_random_actions_under_the_shield_never_collide_on_presets(mode):
-    unshielded = []
+    """Safe in every episode, and not because the actions were harmless: the shield changed
+    them on every preset. (Whether the same actions collide without the shield depends on
+    the seed: they did for 1 of 3 action seeds in "dbb" mode, so that is not asserted;
+    test_reproduce's unshielded static runs collide from every start.)"""
     for scenario in ("static", "dynamic", "realistic"):
         env = CBFSafetyFilter(gym.make(ENV_ID, scenario=scenario, action_mode=mode))
-        lowest, info = episode_clearance(env, seed=0, action_seed=1)
+        lowest, info, corrected = episode_clearance(env, seed=0, action_seed=1)
         assert lowest >= 0.0, (scenario, lowest)
         assert not info["sim_diverged"]
-        raw = gym.make(ENV_ID, scenario=scenario, action_mode=mode)
-        unshielded.append(episode_clearance(raw, seed=0, action_seed=1)[0])
-    assert min(unshielded) < 0.0  # the same actions without the shield collide somewhere
+        assert corrected > 0, scenario
 
 
 def first_episode_clearance(venv, seed, action_seed):

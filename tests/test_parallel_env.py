@@ -119,8 +119,10 @@ def test_decentralised_nominal_reproduces_the_centralised_result_on_static():
                                    atol=1e-6)
         obs, _, terms, truncs, infos = penv.step(actions)
         cobs, _, term, trunc, cinfo = central.step(joint)
-    assert terms[agents[0]] and term
-    assert infos[agents[0]]["is_success"] and cinfo["is_success"]
+    # Both end the same way (whether this one episode succeeds is not the claim here: the
+    # nominal controller's success is checked over starts in test_env_safety).
+    assert terms[agents[0]] == term and truncs[agents[0]] == trunc
+    assert infos[agents[0]]["is_success"] == cinfo["is_success"]
     assert infos[agents[0]]["errors"] == pytest.approx(cinfo["errors"], abs=1e-6)
 
 
