@@ -6,8 +6,8 @@ PY := $(VENV)/bin/python
 RLLIB_VENV ?= .venv-rllib
 RLLIB_PY := $(RLLIB_VENV)/bin/python
 
-.PHONY: setup main learned identify test test-slow test-numerics lint typecheck bench \
-	figures rllib-setup test-rllib rllib-speed
+.PHONY: setup main learned identify test test-slow test-numerics spread spread-run lint typecheck \
+	bench figures rllib-setup test-rllib rllib-speed
 
 setup:
 	python3 -m venv $(VENV)
@@ -53,16 +53,30 @@ test-slow:
 # The numerics-sensitive tests again under another code-generation target, so that a test
 # passing only on one CPU fails here first: numba compiles for its generic CPU (into its
 # own cache), numpy's SIMD dispatch targets are off (its baseline kernels run) and glibc's
-# AVX2/FMA variants of libm are off. OpenBLAS keeps its kernel (docs/design.md §0).
+# AVX2/FMA variants of libm are off. OpenBLAS keeps its kernel (docs/design.md §0,
+# Numerics across CPUs).
 NUMERICS_TESTS := tests/test_reference_rollouts.py tests/test_reproduce.py \
 	tests/test_sheet.py tests/test_model_kernels.py tests/test_compiled_rows.py \
 	tests/test_filter_backends.py
 NPY_DISPATCH = $(shell $(PY) -c "from numpy._core._multiarray_umath \
 	import __cpu_dispatch__ as d; print(' '.join(d))")
+SECOND_TARGET = NUMBA_CPU_NAME=generic NUMBA_CACHE_DIR=.numba-generic \
+	NPY_DISABLE_CPU_FEATURES='$(NPY_DISPATCH)' GLIBC_TUNABLES=glibc.cpu.hwcaps=-AVX2,-FMA
 test-numerics:
-	NUMBA_CPU_NAME=generic NUMBA_CACHE_DIR=.numba-generic \
-	NPY_DISABLE_CPU_FEATURES="$(NPY_DISPATCH)" GLIBC_TUNABLES=glibc.cpu.hwcaps=-AVX2,-FMA \
-	$(PY) -m pytest $(NUMERICS_TESTS)
+	$(SECOND_TARGET) $(PY) -m pytest $(NUMERICS_TESTS)
+
+# README, "The same figures on another machine": each preset's spread over 8 starts 1 um
+# apart (and static without formation keeping), on this CPU's target and on the second.
+spread:
+	$(MAKE) spread-run SPREAD_OUT=out/spread/native
+	$(SECOND_TARGET) $(MAKE) spread-run SPREAD_OUT=out/spread/second
+
+spread-run:
+	for s in static dynamic realistic; do \
+	  $(VENV)/bin/dbb-gym reproduce $$s --out $(SPREAD_OUT)/$$s --quiet --spread 8; \
+	done
+	$(VENV)/bin/dbb-gym reproduce static --formation-gain 0 --quiet --spread 8 \
+	  --out $(SPREAD_OUT)/static-no-formation
 
 lint:
 	$(VENV)/bin/ruff check dbb_gym tests agents

@@ -67,9 +67,9 @@ def finite_array(
             raise TypeError(raw.dtype)
         array = raw.astype(np.float64)
     except (TypeError, ValueError):
-        want = ("numbers" if shape is None else "a number" if shape == ()
-                else f"numbers of shape {shape}")
-        raise ValueError(f"{name} must be {want}, got {value!r}") from None
+        expected = ("numbers" if shape is None else "a number" if shape == () else
+                    f"numbers of shape {tuple('*' if s is None else s for s in shape)}")
+        raise ValueError(f"{name} must be {expected}, got {value!r}") from None
     if shape is not None:
         ok = array.ndim == len(shape)
         if ok:

@@ -8,10 +8,11 @@ machines is not a property the code can have.
   environment and its wrappers are restored from the pickled state the file holds (every
   reset and every 4th event) and the recorded event is applied once more. No closed loop
   lies between the recording and the check, so chaos cannot amplify round-off.
-- **The first steps of each rollout from a fresh build** (``test_the_first_steps_from_a_fresh_build``):
-  the first ``FIRST_EVENTS`` events of each rollout from construction (identification of
-  J included), which needs no pickle: it holds across a refactor that changes a class's
-  layout, when the recorded states stop loading and the file must be recorded anew.
+- **The first steps of each rollout from a fresh build**
+  (``test_the_first_steps_from_a_fresh_build``): the first ``FIRST_EVENTS`` events of
+  each rollout from construction (identification of J included). It needs no pickle, so
+  it holds across a refactor that changes a class's layout, when the recorded states stop
+  loading and the file must be recorded anew.
 
 Tolerance ``TOLERANCE = 1e-9`` on each array's largest difference, divided by
 ``max(1, max |recorded|)`` (relative for large values, absolute for small ones). Measured

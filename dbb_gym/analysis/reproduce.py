@@ -507,6 +507,7 @@ def spread(scenario: Scenario, runs: int = 8, offset: float = 1e-6, **kwargs: An
                                              if k != "optimal"),
         "time_to_target": lambda m: m["timeline"]["time_to_target"],
         "longest_stall": lambda m: m["longest_stall"],
+        "diagonal_ratio_min": lambda m: m["formation"].get("diagonal_ratio_min"),
     }
     out: dict[str, Any] = {"runs": runs, "offset": offset}
     for key, get in figures.items():
