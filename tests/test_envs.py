@@ -315,5 +315,14 @@ def test_the_time_limit_of_gym_make_is_the_envs_own():
     assert gym.make(ENV_ID).unwrapped.task.config.max_episode_steps is None
     assert gym.make(ENV_ID, max_episode_steps=-1).unwrapped.task.config.max_episode_steps \
         is None
-    # An explicit task argument wins over nothing, and the direct constructor has no limit.
     assert dbb_gym.envs.DeformableTransportEnv().task.config.max_episode_steps is None
+    # An id registered with a limit: its TimeLimit and the env agree too.
+    gym.register("dbb_gym_test/Short-v0", entry_point=gym.spec(ENV_ID).entry_point,
+                 max_episode_steps=7)
+    try:
+        short = gym.make("dbb_gym_test/Short-v0")
+        assert short.unwrapped.task.config.max_episode_steps == 7
+        assert gym.make("dbb_gym_test/Short-v0", max_episode_steps=3
+                        ).unwrapped.task.config.max_episode_steps == 3
+    finally:
+        del gym.registry["dbb_gym_test/Short-v0"]

@@ -193,8 +193,9 @@ def gym_make_time_limit() -> int | None:
     scenario's duration while the vector env (which takes the argument) divides by ``n``.
     The env reads it from the ``gym.make`` call that is constructing it (the frames above
     this constructor: a subclass's or ``make_vec``'s, up to ``gymnasium.make``), so that a
-    ``gym.make`` env and the vector env give the same observations. ``None`` when not made
-    by ``gym.make`` or without a limit (``-1``: no ``TimeLimit``).
+    ``gym.make`` env and the vector env give the same observations. The registered spec's
+    ``max_episode_steps`` counts when the call gives none; ``None`` when not made by
+    ``gym.make`` or without a limit (``-1``: no ``TimeLimit``).
     """
     from gymnasium.envs.registration import make
 
@@ -205,6 +206,8 @@ def gym_make_time_limit() -> int | None:
             return None
         if frame.f_code is make.__code__:
             limit = frame.f_locals.get("max_episode_steps")
+            if limit is None:  # the registered spec's limit (an id registered with one)
+                limit = getattr(frame.f_locals.get("env_spec"), "max_episode_steps", None)
             return limit if isinstance(limit, int) and limit > 0 else None
     return None
 
