@@ -8,7 +8,11 @@ Two parts, written to ``{out}/safety.json`` and ``{out}/safety.md`` (also printe
   node inside an obstacle's radius), steps with the mesh inside a safety distance D;
 * soaks (``dbb_gym.analysis.stress.soak``) of the random and the obstacle-seeking policy on
   random tasks of each ``--difficulties``, both action modes, with and without the
-  shield, ``--num-envs`` tasks for ``--steps`` steps each.
+  shield, ``--num-envs`` tasks for ``--steps`` steps each; ``--traps`` makes that share of
+  the tasks traps (``RandomScenarioGenerator.traps``: closing gaps, chasers, crossings).
+
+    python agents/safety_table.py --traps 1 --difficulties 1 --steps 2400 \
+        --episode-seconds 120 --out docs/safety/traps
 """
 
 from __future__ import annotations
@@ -36,6 +40,8 @@ class Args:
     num_envs: int = field(default=16, metadata={"help": "tasks per soak"})
     steps: int = field(default=1200, metadata={"help": "steps per soak (60 s at 50 ms)"})
     seed: int = field(default=0, metadata={"help": "seed of the soaks"})
+    traps: float = field(default=0.0, metadata={"help": "share of the soaks' tasks that are traps"})
+    episode_seconds: float = field(default=60.0, metadata={"help": "episode cap of the soaks (s)"})
     jobs: int = field(default=2, metadata={"help": "processes running soaks"})
     progress: bool = field(default=True, metadata={"help": "show a progress bar"})
 
@@ -62,8 +68,9 @@ def _soak(job: tuple) -> dict:
     import torch
 
     torch.set_num_threads(1)
-    policy, mode, difficulty, shield, num_envs, steps, seed = job
-    return soak(policy, mode, difficulty, shield, num_envs, steps, seed)
+    policy, mode, difficulty, shield, num_envs, steps, seed, episode_seconds, traps = job
+    return soak(policy, mode, difficulty, shield, num_envs, steps, seed,
+                episode_seconds=episode_seconds, traps=traps)
 
 
 def to_markdown(train: list[dict], soaks: list[dict]) -> str:
@@ -73,11 +80,12 @@ def to_markdown(train: list[dict], soaks: list[dict]) -> str:
         lines.append(f"| {r['kind']} | {'yes' if r['shield'] else 'no'} | {r['seed']} | "
                      f"{r['steps']:,} | {r['violations']:.0f} | "
                      f"{r['inside_safety_distance'] or 0:.0f} |")
-    lines += ["", "| soak | mode | difficulty | shield | env-steps | violation steps | "
+    lines += ["", "| soak | mode | difficulty | traps | shield | env-steps | violation steps | "
               "steps inside D | worst clearance (m) | worst margin to D (m) | relaxed |",
-              "|---|---|---|---|---|---|---|---|---|---|"]
+              "|---|---|---|---|---|---|---|---|---|---|---|"]
     for r in soaks:
         lines.append(f"| {r['policy']} | {r['action_mode']} | {r['difficulty']:g} | "
+                     f"{r['traps']:g} | "
                      f"{'yes' if r['shield'] else 'no'} | {r['env_steps']:,} | "
                      f"{r['violation_steps']} | {r['inside_safety_distance_steps']} | "
                      f"{r['worst_clearance']:+.3f} | {r['worst_safety_margin']:+.3f} | "
@@ -89,7 +97,8 @@ def main(argv: list[str] | None = None) -> dict:
     args = parse_args(Args, argv, __doc__ or "")
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)  # fail before the long work if unwritable
-    jobs = [(p, m, float(d), shield, args.num_envs, args.steps, args.seed)
+    jobs = [(p, m, float(d), shield, args.num_envs, args.steps, args.seed,
+             args.episode_seconds, args.traps)
             for p, m, d, shield in product(args.policies, ("dbb", "grippers"),
                                            args.difficulties, (True, False))]
     with ProcessPoolExecutor(args.jobs) as pool:

@@ -36,7 +36,7 @@ _STICKY_SECONDS = 2.0
 def soak(
     policy: str = "seeking", action_mode: str = "dbb", difficulty: float = 0.5,
     shield: bool = True, num_envs: int = 16, steps: int = 1200, seed: int = 0,
-    episode_seconds: float = 60.0, control_dt: float = 0.05,
+    episode_seconds: float = 60.0, control_dt: float = 0.05, traps: float = 0.0,
 ) -> dict[str, Any]:
     """Run ``steps`` batched steps of a stress policy on random tasks (module docstring).
 
@@ -50,13 +50,14 @@ def soak(
         seed: seed of the tasks (sub-env i: ``seed + i``) and of the policy.
         episode_seconds: episode cap (s).
         control_dt: control period (s).
+        traps: share of the tasks that are traps (``RandomScenarioGenerator.traps``).
     """
     if policy not in STRESS_POLICIES:
         raise ValueError(f"policy must be one of {STRESS_POLICIES}, got {policy!r}")
     check.integer_at_least("num_envs", num_envs, 1)
     check.integer_at_least("steps", steps, 1)
     env: Any = DeformableTransportVectorEnv(
-        num_envs, scenario=RandomScenarioGenerator(difficulty=difficulty),
+        num_envs, scenario=RandomScenarioGenerator(difficulty=difficulty, traps=traps),
         action_mode=action_mode, control_dt=control_dt,
         max_episode_steps=int(round(episode_seconds / control_dt)))
     if shield:
@@ -94,7 +95,7 @@ def soak(
             counts["fallback"] += int(np.sum(status == "fallback"))
     env_steps = steps * num_envs
     return {
-        "policy": policy, "action_mode": action_mode, "difficulty": difficulty,
+        "policy": policy, "action_mode": action_mode, "difficulty": difficulty, "traps": traps,
         "shield": shield, "seed": seed, "env_steps": env_steps, **counts,
         "relaxed": counts["relaxed"] / env_steps, "fallback": counts["fallback"] / env_steps,
         "worst_clearance": worst_clearance, "worst_safety_margin": worst_margin,

@@ -14,12 +14,28 @@ corners and places a start pose, a target and obstacles at random:
 
 Duration: the time the paper's nominal translation loop needs for the distance (about
 15 s per metre) plus 60 s, capped at 240 s.
+
+**Traps** (``traps``, the share of draws that are one; off by default): the obstacles
+near the route are replaced by one of the layouts a shield that certifies each obstacle
+alone, one step ahead, can be caught in (:data:`TRAP_KINDS`):
+
+* ``"closing_gap"``: two obstacles start on either side of the route and move towards it,
+  closing the way from both sides;
+* ``"chaser"``: a static blocker on the route and an obstacle that follows the sheet from
+  behind along the route;
+* ``"crossing"``: two obstacles cross the route from opposite sides at different points.
+
+Every trap obstacle moves at most :data:`TRAP_SPEED_MAX` (a third of the box's 0.5 m/s
+speed limit, so that the box can always move away) and starts clear of the start box.
+:func:`trap_obstacles` maps a parameter vector in ``[0, 1]^TRAP_PARAMETERS`` to a trap, so
+that a search (a falsifier) can move through the traps as the generator draws them.
 """
 
 from __future__ import annotations
 
 import itertools
 from dataclasses import dataclass, replace
+from typing import Any
 
 import numpy as np
 
@@ -28,6 +44,13 @@ from dbb_gym.control.nominal import Target
 from dbb_gym.scenarios import Scenario, preset
 from dbb_gym.sim.obstacles import Obstacle
 from dbb_gym.sim.sheet import GraspLayout, SheetConfig, grasp_reach, settled_rest_state
+
+#: The trap layouts of :class:`RandomScenarioGenerator` (module docstring).
+TRAP_KINDS = ("closing_gap", "chaser", "crossing")
+#: Fastest trap obstacle (m/s): a third of the box's speed limit (``center_speed_max``).
+TRAP_SPEED_MAX = 0.15
+#: Length of the parameter vector of :func:`trap_obstacles`.
+TRAP_PARAMETERS = 6
 
 
 @dataclass(frozen=True)
@@ -42,15 +65,26 @@ class RandomScenarioGenerator:
             +-30 % (in a vector env each sub-environment draws its own).
         random_grasp: also draw the four grasp nodes, each up to two nodes along the edges
             from its corner (checked against Proposition 1).
+        traps: share in [0, 1] of the draws that are traps (module docstring); 0 draws
+            none and leaves the stream of tasks as without the option.
+        trap_kinds: the trap layouts drawn (a non-empty subset of :data:`TRAP_KINDS`).
     """
 
     difficulty: float = 0.5
     base: str = "dynamic"
     random_material: bool = False
     random_grasp: bool = False
+    traps: float = 0.0
+    trap_kinds: tuple[str, ...] = TRAP_KINDS
 
     def __post_init__(self) -> None:
         check.in_range("difficulty", self.difficulty, 0.0, 1.0)
+        check.in_range("traps", self.traps, 0.0, 1.0)
+        kinds = self.trap_kinds
+        if isinstance(kinds, str) or not kinds or any(k not in TRAP_KINDS for k in kinds):
+            raise ValueError(f"trap_kinds must be a non-empty tuple of {TRAP_KINDS}, got "
+                             f"{kinds!r}")
+        object.__setattr__(self, "trap_kinds", tuple(kinds))
 
     def __call__(self, rng: np.random.Generator) -> Scenario:
         """One random task."""
@@ -77,6 +111,13 @@ class RandomScenarioGenerator:
                         yaw=float(start_yaw + rng.uniform(-np.pi / 2, np.pi / 2) * d))
         duration = float(min(60.0 + 15.0 * distance, 240.0))
         half_diag = 0.5 * float(np.hypot(*sheet.size))
+        task = replace(base, name="random", sheet=sheet, grasp=grasp, start_position=(0.0, 0.0),
+                       start_yaw=start_yaw, target=target, duration=duration)
+        if self.traps > 0.0 and rng.uniform() < self.traps:  # no draw when off
+            kind = self.trap_kinds[int(rng.integers(len(self.trap_kinds)))]
+            params = rng.uniform(0.0, 1.0, TRAP_PARAMETERS)
+            return task.replace(name=f"trap-{kind}",
+                                obstacles=trap_obstacles(kind, params, task))
         obstacles: list[Obstacle] = []
         for _ in range(int(round(1 + 3 * d))):
             for _attempt in range(100):
@@ -85,9 +126,7 @@ class RandomScenarioGenerator:
                                half_diag + 0.1, duration, obstacles):
                     obstacles.append(candidate)
                     break
-        return replace(base, name="random", sheet=sheet, grasp=grasp, start_position=(0.0, 0.0),
-                       start_yaw=start_yaw, target=target, obstacles=tuple(obstacles),
-                       duration=duration)
+        return task.replace(obstacles=tuple(obstacles))
 
     @staticmethod
     def _grasp_options(sheet: SheetConfig) -> list[list[list[int]]]:
@@ -145,6 +184,70 @@ class RandomScenarioGenerator:
             if gap < o.safety_distance + other.safety_distance:
                 return False
         return True
+
+
+def trap_obstacles(kind: str, params: Any, scenario: Scenario) -> tuple[Obstacle, ...]:
+    """The obstacles of a trap of ``kind`` on ``scenario``'s route (module docstring).
+
+    Args:
+        kind: one of :data:`TRAP_KINDS`.
+        params: ``(TRAP_PARAMETERS,)`` in [0, 1]: where along the route, sizes, speeds
+            (up to :data:`TRAP_SPEED_MAX`) and distances, each scaled to its range below.
+        scenario: the task whose start, target and sheet place the trap.
+
+    Returns:
+        The trap's obstacles; each starts with its safety sphere at least 0.3 m clear of
+        the sheet's start footprint (its half diagonal around the start).
+    """
+    check.one_of("kind", kind, TRAP_KINDS)
+    u = check.finite_array("params", params, (TRAP_PARAMETERS,))
+    if np.any(u < 0.0) or np.any(u > 1.0):
+        raise ValueError(f"params must lie in [0, 1], got {u.tolist()}")
+    start = np.asarray(scenario.start_position, dtype=float)
+    route = np.asarray(scenario.target.position, dtype=float) - start
+    length = float(np.linalg.norm(route))
+    if length < 1e-6:
+        raise ValueError("a trap needs a route: the scenario's target is at its start")
+    along_route = route / length
+    normal = np.array([-along_route[1], along_route[0]])
+    half_diag = 0.5 * float(np.hypot(*scenario.sheet.size))
+    z = scenario.sheet.gripper_height - 0.5
+    margin = 0.3
+
+    def obstacle(xy: Any, radius: float, velocity: Any = (0.0, 0.0)) -> Obstacle:
+        return Obstacle((float(xy[0]), float(xy[1]), z), radius, radius + margin,
+                        velocity=(float(velocity[0]), float(velocity[1]), 0.0))
+
+    radius = lambda x: float(0.2 + 0.4 * x)  # noqa: E731 - m, the random tasks' range
+    speed = lambda x, low: float(low + (TRAP_SPEED_MAX - low) * x)  # noqa: E731 - m/s
+    if kind == "closing_gap":
+        centre = start + (0.3 + 0.4 * u[0]) * route
+        out = []
+        for side, r in ((1.0, radius(u[1])), (-1.0, radius(u[2]))):
+            offset = half_diag + r + margin + 0.5 + 2.5 * u[3]  # m from the route
+            out.append(obstacle(centre + side * offset * normal, r,
+                                -side * speed(u[4], 0.03) * normal))
+        return tuple(out)
+    if kind == "chaser":
+        r_block, r_chase = radius(u[2]), radius(u[5])
+        # On the route, its safety sphere clear of the start and (where the route is long
+        # enough) of the target footprints.
+        low = half_diag + r_block + margin + 0.3
+        target_half_diag = 0.5 * float(np.hypot(*scenario.target.dims[:2]))
+        high = max(length - (target_half_diag + r_block + margin + 0.2), low)
+        block = (start + (low + (high - low) * u[0]) * along_route
+                 + (u[1] - 0.5) * 0.6 * half_diag * normal)
+        behind = half_diag + r_chase + margin + 1.0 + 2.0 * u[3]  # m behind the start
+        return (obstacle(block, r_block),
+                obstacle(start - behind * along_route, r_chase,
+                         speed(u[4], 0.05) * along_route))
+    out = []
+    for side, where, r in ((1.0, 0.25 + 0.25 * u[0], radius(u[4])),
+                           (-1.0, 0.5 + 0.25 * u[1], radius(u[5]))):
+        offset = half_diag + r + margin + 1.0 + 4.0 * u[3]
+        out.append(obstacle(start + where * route + side * offset * normal, r,
+                            -side * speed(u[2], 0.05) * normal))
+    return tuple(out)
 
 
 def _rest_sag(base: Scenario) -> float:

@@ -1,0 +1,119 @@
+"""The random task generator's traps (issue 26, first part): layouts the shield must hold in."""
+
+import pickle
+
+import gymnasium as gym
+import numpy as np
+import pytest
+
+import dbb_gym
+from dbb_gym.engine.generator import (
+    TRAP_KINDS,
+    TRAP_PARAMETERS,
+    TRAP_SPEED_MAX,
+    RandomScenarioGenerator,
+    trap_obstacles,
+)
+
+
+def _frame(sc):
+    """Start, unit route direction and its normal of a task."""
+    start = np.asarray(sc.start_position)
+    route = np.asarray(sc.target.position) - start
+    along = route / np.linalg.norm(route)
+    return start, along, np.array([-along[1], along[0]])
+
+
+def test_without_traps_the_stream_of_tasks_is_unchanged():
+    for difficulty in (0.0, 0.5, 1.0):
+        plain, off = (np.random.default_rng(3), np.random.default_rng(3))
+        a = RandomScenarioGenerator(difficulty=difficulty)
+        b = RandomScenarioGenerator(difficulty=difficulty, traps=0.0, trap_kinds=("chaser",))
+        for _ in range(5):
+            assert a(plain) == b(off)
+
+
+@pytest.mark.parametrize("difficulty", [0.0, 0.5, 1.0])
+def test_every_draw_is_a_trap_of_the_chosen_kinds(difficulty):
+    rng = np.random.default_rng(0)
+    seen = set()
+    for _ in range(40):
+        sc = RandomScenarioGenerator(difficulty=difficulty, traps=1.0)(rng)
+        kind = sc.name.removeprefix("trap-")
+        assert kind in TRAP_KINDS
+        seen.add(kind)
+        start, along, normal = _frame(sc)
+        half_diag = 0.5 * np.hypot(*sc.sheet.size)
+        for o in sc.obstacles:
+            assert np.linalg.norm(o.velocity) <= TRAP_SPEED_MAX + 1e-12
+            gap = np.linalg.norm(np.asarray(o.position[:2]) - start) - o.safety_distance
+            assert gap >= half_diag + 0.3 - 1e-9  # clear of the start footprint at t = 0
+        rel = [np.asarray(o.position[:2]) - start for o in sc.obstacles]
+        vel = [np.asarray(o.velocity[:2]) for o in sc.obstacles]
+        if kind in ("closing_gap", "crossing"):
+            sides = [np.sign(r @ normal) for r in rel]
+            assert sorted(sides) == [-1.0, 1.0]  # one on each side of the route
+            for r, v in zip(rel, vel, strict=True):
+                assert (v @ normal) * (r @ normal) < 0  # heading for the route
+        else:
+            blocker, chaser = sc.obstacles
+            assert np.linalg.norm(blocker.velocity) == 0.0
+            assert abs(rel[0] @ normal) <= 0.3 * half_diag + 1e-9 and rel[0] @ along > 0
+            to_target = np.linalg.norm(np.subtract(blocker.position[:2], sc.target.position))
+            reach = 0.5 * np.hypot(*sc.target.dims[:2]) + blocker.safety_distance
+            assert to_target >= reach + 0.2 - 1e-9  # the target stays reachable
+            assert rel[1] @ along < 0 and vel[1] @ along > 0  # behind, following
+    assert seen == set(TRAP_KINDS)
+    only = RandomScenarioGenerator(traps=1.0, trap_kinds=("crossing",))
+    assert {only(rng).name for _ in range(5)} == {"trap-crossing"}
+
+
+def test_a_share_of_traps():
+    rng = np.random.default_rng(1)
+    names = [RandomScenarioGenerator(traps=0.5)(rng).name for _ in range(200)]
+    share = sum(n.startswith("trap-") for n in names) / len(names)
+    assert 0.35 < share < 0.65  # binomial(200, 0.5): 4.2 standard deviations each side
+
+
+def test_the_trap_parameters_span_their_ranges():
+    sc = RandomScenarioGenerator(difficulty=1.0)(np.random.default_rng(2))
+    for kind in TRAP_KINDS:
+        low = trap_obstacles(kind, np.zeros(TRAP_PARAMETERS), sc)
+        high = trap_obstacles(kind, np.ones(TRAP_PARAMETERS), sc)
+        speeds = [np.linalg.norm(o.velocity) for o in high]
+        assert max(speeds) == pytest.approx(TRAP_SPEED_MAX)
+        assert min(o.radius for o in low) == pytest.approx(0.2)
+        assert max(o.radius for o in high) == pytest.approx(0.6)
+        assert sc.replace(obstacles=high).obstacles == high  # a valid scenario
+
+
+@pytest.mark.parametrize("kwargs, match", [
+    ({"traps": 1.5}, "traps"), ({"traps": -0.1}, "traps"), ({"trap_kinds": ()}, "trap_kinds"),
+    ({"trap_kinds": ("maze",)}, "trap_kinds"), ({"trap_kinds": "chaser"}, "trap_kinds")])
+def test_bad_trap_options_name_the_field(kwargs, match):
+    with pytest.raises(ValueError, match=match):
+        RandomScenarioGenerator(**kwargs)
+
+
+def test_bad_trap_parameters_name_the_field():
+    sc = RandomScenarioGenerator()(np.random.default_rng(0))
+    with pytest.raises(ValueError, match="kind"):
+        trap_obstacles("maze", np.zeros(TRAP_PARAMETERS), sc)
+    with pytest.raises(ValueError, match="params"):
+        trap_obstacles("chaser", np.full(TRAP_PARAMETERS, 1.5), sc)
+    with pytest.raises(ValueError, match="params"):
+        trap_obstacles("chaser", np.zeros(3), sc)
+    with pytest.raises(ValueError, match="route"):
+        trap_obstacles("chaser", np.zeros(TRAP_PARAMETERS),
+                       sc.replace(target=sc.target.__class__((0.0, 0.0), sc.target.dims,
+                                                             sc.target.yaw)))
+
+
+def test_environments_take_a_trap_generator_and_pickle():
+    generator = RandomScenarioGenerator(traps=1.0)
+    env = gym.make(dbb_gym.ENV_ID, scenario=generator)
+    env.reset(seed=0)
+    assert env.unwrapped.scenario.name.startswith("trap-")
+    env.step(env.action_space.sample())
+    clone = pickle.loads(pickle.dumps(env))
+    assert clone.unwrapped.task.generator == generator
