@@ -64,12 +64,24 @@ class Event:
 
     kind: str
     seed: int | None = None
-    action: np.ndarray | None = None
+    action: Any = None  # (dim,) or (B, dim) float32; a dict per agent when applied
 
 
 def _actions(rng: np.random.Generator, shape: tuple[int, ...]) -> np.ndarray:
     # Within [-1, 1] mostly, with some values outside to exercise the clip.
     return rng.uniform(-1.2, 1.2, size=shape).astype(np.float32)
+
+
+class _Recorder:
+    """Applies events and remembers the last outputs (the event streams read them)."""
+
+    def __init__(self, apply: Callable[[Any, Event], Outputs]) -> None:
+        self.apply_fn = apply
+        self.last: Outputs = {}
+
+    def __call__(self, env: Any, event: Event) -> Outputs:
+        self.last = self.apply_fn(env, event)
+        return self.last
 
 
 # ---------------------------------------------------------------- the faces
@@ -94,13 +106,13 @@ def apply_single(env: Any, event: Event) -> Outputs:
     return out
 
 
-def events_single(env: Any, apply: Callable[[Any, Event], Outputs]) -> Iterator[Event]:
+def events_single(env: Any, apply: _Recorder) -> Iterator[Event]:
     rng = np.random.default_rng(1)
     yield Event("reset", seed=3)
     for _ in range(STEPS):
         event = Event("step", action=_actions(rng, env.action_space.shape))
         yield event
-        if apply.last["terminated"] or apply.last["truncated"]:  # type: ignore[attr-defined]
+        if apply.last["terminated"] or apply.last["truncated"]:
             yield Event("reset")
 
 
@@ -110,7 +122,7 @@ def build_vector(mode: str, shielded: bool) -> Any:
     return CBFSafetyVectorFilter(env, timing=False) if shielded else env
 
 
-def events_vector(env: Any, apply: Any) -> Iterator[Event]:
+def events_vector(env: Any, apply: _Recorder) -> Iterator[Event]:
     rng = np.random.default_rng(2)
     yield Event("reset", seed=5)
     for _ in range(STEPS):
@@ -123,23 +135,16 @@ def build_parallel(shielded: bool) -> Any:
 
 
 def apply_parallel(env: Any, event: Event) -> Outputs:
-    out: Outputs = {}
-    if event.kind == "reset":
-        obs, info = env.reset(seed=event.seed)
-        flatten("obs", obs, out)
-        flatten("reset_info", info, out)
-    else:
-        assert event.action is not None
+    if event.kind == "step":  # one row of the joint action per agent
         joint = {a: event.action[i] for i, a in enumerate(env.agents)}
-        names = ("obs", "reward", "terminated", "truncated", "info")
-        for name, value in zip(names, env.step(joint), strict=True):
-            flatten(name, value, out)
+        event = dataclasses.replace(event, action=joint)
+    out = apply_single(env, event)  # the same results, per agent
     flatten("state", env.state(), out)
     out["done"] = np.float64(not env.agents)
     return out
 
 
-def events_parallel(env: Any, apply: Any) -> Iterator[Event]:
+def events_parallel(env: Any, apply: _Recorder) -> Iterator[Event]:
     rng = np.random.default_rng(3)
     yield Event("reset", seed=7)
     for _ in range(STEPS):
@@ -165,7 +170,7 @@ def apply_shared(env: Any, event: Event) -> Outputs:
     return out
 
 
-def events_shared(env: Any, apply: Any) -> Iterator[Event]:
+def events_shared(env: Any, apply: _Recorder) -> Iterator[Event]:
     rng = np.random.default_rng(4)
     yield Event("reset")
     for _ in range(STEPS):
@@ -178,7 +183,7 @@ class Face:
 
     build: Callable[[], Any]
     apply: Callable[[Any, Event], Outputs]
-    events: Callable[[Any, Any], Iterator[Event]]
+    events: Callable[[Any, _Recorder], Iterator[Event]]
 
 
 def faces() -> dict[str, Face]:
@@ -196,18 +201,6 @@ def faces() -> dict[str, Face]:
         out[f"shared-{tag}"] = Face(lambda s=shielded: build_shared(s), apply_shared,
                                     events_shared)
     return out
-
-
-class _Recorder:
-    """Applies events and remembers the last outputs (the event streams read them)."""
-
-    def __init__(self, apply: Callable[[Any, Event], Outputs]) -> None:
-        self.apply_fn = apply
-        self.last: Outputs = {}
-
-    def __call__(self, env: Any, event: Event) -> Outputs:
-        self.last = self.apply_fn(env, event)
-        return self.last
 
 
 def rollout(face: Face, keep_states: bool = False) -> list[dict[str, Any]]:
