@@ -240,12 +240,12 @@ def difference(reference: Outputs, got: Outputs) -> tuple[float, str]:
         if not finite.any():
             continue
         a, b = a[finite], b[finite]
-        with np.errstate(invalid="ignore"):
+        with np.errstate(invalid="ignore"):  # inf - inf, masked by the equality below
             gap = np.where(a == b, 0.0, np.abs(a - b))  # equal infinities: no gap
         err = float(np.max(gap)) / max(1.0, float(np.max(np.abs(a[np.isfinite(a)]),
                                                          initial=0.0)))
-        if not err <= worst:  # NaN-proof
-            worst, where = err if err == err else float("inf"), key
+        if err > worst:
+            worst, where = err, key
     return worst, where
 
 

@@ -111,13 +111,14 @@ class RandomScenarioGenerator:
                         yaw=float(start_yaw + rng.uniform(-np.pi / 2, np.pi / 2) * d))
         duration = float(min(60.0 + 15.0 * distance, 240.0))
         half_diag = 0.5 * float(np.hypot(*sheet.size))
-        task = replace(base, name="random", sheet=sheet, grasp=grasp, start_position=(0.0, 0.0),
-                       start_yaw=start_yaw, target=target, duration=duration)
+        fields: dict[str, Any] = {"sheet": sheet, "grasp": grasp, "start_position": (0.0, 0.0),
+                                  "start_yaw": start_yaw, "target": target,
+                                  "duration": duration}
         if self.traps > 0.0 and rng.uniform() < self.traps:  # no draw when off
             kind = self.trap_kinds[int(rng.integers(len(self.trap_kinds)))]
             params = rng.uniform(0.0, 1.0, TRAP_PARAMETERS)
-            return task.replace(name=f"trap-{kind}",
-                                obstacles=trap_obstacles(kind, params, task))
+            task = replace(base, name=f"trap-{kind}", **fields)
+            return task.replace(obstacles=trap_obstacles(kind, params, task))
         obstacles: list[Obstacle] = []
         for _ in range(int(round(1 + 3 * d))):
             for _attempt in range(100):
@@ -126,7 +127,7 @@ class RandomScenarioGenerator:
                                half_diag + 0.1, duration, obstacles):
                     obstacles.append(candidate)
                     break
-        return task.replace(obstacles=tuple(obstacles))
+        return replace(base, name="random", obstacles=tuple(obstacles), **fields)
 
     @staticmethod
     def _grasp_options(sheet: SheetConfig) -> list[list[list[int]]]:
