@@ -11,6 +11,7 @@ counts what the shield promises and what it does not:
 | ``worst_clearance`` | minimum of ``info["min_clearance"]`` (m) |
 | ``worst_safety_margin`` | minimum of ``info["min_safety_margin"]`` (m) |
 | ``relaxed`` / ``fallback`` | share of shielded steps with that filter status |
+| ``backup`` / ``uncertified`` | share of shielded steps on the gatekeeper's backup / without the full certificate (``info["cbf"]``) |
 
 Policies (``STRESS_POLICIES``): ``"random"`` (uniform actions each step), ``"sticky"``
 (uniform actions held for 2 s, which swings the sheet harder) and ``"seeking"``
@@ -69,7 +70,7 @@ def soak(
     shape = env.action_space.shape
     held = rng.uniform(-1.0, 1.0, shape)
     counts = {"violation_steps": 0, "inside_safety_distance_steps": 0, "episodes": 0,
-              "relaxed": 0, "fallback": 0}
+              "relaxed": 0, "fallback": 0, "backup": 0, "uncertified": 0}
     worst_clearance = worst_margin = np.inf
     for k in range(steps):
         if policy == "seeking":
@@ -93,10 +94,13 @@ def soak(
             status = infos["cbf"]["status"]
             counts["relaxed"] += int(np.sum(status == "relaxed"))
             counts["fallback"] += int(np.sum(status == "fallback"))
+            counts["backup"] += int(np.sum(infos["cbf"]["backup"]))
+            counts["uncertified"] += int(np.sum(~infos["cbf"]["certified"]))
     env_steps = steps * num_envs
     return {
         "policy": policy, "action_mode": action_mode, "difficulty": difficulty, "traps": traps,
         "shield": shield, "seed": seed, "env_steps": env_steps, **counts,
-        "relaxed": counts["relaxed"] / env_steps, "fallback": counts["fallback"] / env_steps,
+        **{key: counts[key] / env_steps for key in ("relaxed", "fallback", "backup",
+                                                     "uncertified")},
         "worst_clearance": worst_clearance, "worst_safety_margin": worst_margin,
     }

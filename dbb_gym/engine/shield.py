@@ -25,6 +25,14 @@ order of the wrappers.
 | ``solve_time`` | seconds with ``timing=True`` (default 0.0: deterministic infos) |
 | ``reason`` | why a ``"fallback"`` was applied (``""`` otherwise) |
 | ``resolving`` | the deadlock resolution's push is on (always False without ``deadlock``) |
+| ``certified`` | the applied input carries the full certificate: a plan valid against every sensed obstacle over the horizon and after (:mod:`dbb_gym.safety.backup`) |
+| ``backup`` | the gatekeeper's backup manoeuvre replaced the CBF-QP's input |
+
+**The certificate over the obstacle set and a horizon** (:mod:`dbb_gym.safety.backup`,
+docs/design.md §15): the CBF-QP's input is applied only if, from the state it leads to,
+a backup manoeuvre (braking, or an escape chosen against all sensed obstacles at once)
+keeps the box model clear of every D for all time; else the backup of the last valid plan
+is applied. On by default (``certificate=True``).
 
 With ``model="online"`` the CBF-QP keeps, in each environment, the rows of J re-estimated
 every step by recursive least squares (:class:`~dbb_gym.model.online.RecursiveLeastSquares`:
@@ -55,6 +63,7 @@ from dbb_gym.model.online import (
     box_rates,
     excitation_gate,
 )
+from dbb_gym.safety.backup import BackupConfig, Gatekeeper
 from dbb_gym.safety.decentralised import SHARE_RULES, GripperRows, gripper_qp, split_rows
 from dbb_gym.safety.filter import CBFQPFilter, FilterConfig, FilterResult
 
@@ -158,13 +167,17 @@ class Shield:
             ``True`` or a :class:`~dbb_gym.control.deadlock.DeadlockConfig`; off by default,
             as in the paper. The resolver turns the proposed translation input before the
             CBF-QP, which certifies the result.
+        certificate: the gatekeeper over the obstacle set and a horizon (module
+            docstring): ``True`` (default), ``False`` (the CBF-QP alone, as before issue
+            26) or a :class:`~dbb_gym.safety.backup.BackupConfig`.
     """
 
     def __init__(self, task: TaskBatch, form: str | None = None,
                  working_set: int | None = None, residual: str = "drop",
                  timing: bool = False, backend: str | None = None,
                  deadlock: bool | DeadlockConfig | None = None,
-                 model: str = "offline") -> None:
+                 model: str = "offline",
+                 certificate: bool | BackupConfig = True) -> None:
         self.task = task
         self.online: RecursiveLeastSquares | None = None
         if check.one_of("model", model, MODELS) == "online":
@@ -187,6 +200,14 @@ class Shield:
             self.overrides["backend"] = backend
         self._filter = self._build()
         self.last_results: list[FilterResult] | None = None
+        self.gatekeeper: Gatekeeper | None = None
+        if not isinstance(certificate, BackupConfig):
+            certificate = BackupConfig() if check.boolean("certificate", certificate) else None
+        if certificate is not None:
+            self.gatekeeper = Gatekeeper(task.num_envs, certificate, self._filter.bound,
+                                         self._filter.config.limits.center_speed_max)
+        self.certified = np.zeros(task.num_envs, bool)
+        self.backup = np.zeros(task.num_envs, bool)
         if task.generator is None:
             self._refuse_unreachable_target()
 
@@ -225,12 +246,37 @@ class Shield:
         if self.online is not None:  # kept safe for the online and the offline J
             offline = self._offline_models()
             models = self._learn()
-        u, results = self.filter(core.state, pos, vel, shield_distances(task), u_n, core.dt,
-                                 snap.sensed, models, offline)
+        D = shield_distances(task)
+        u, results = self.filter(core.state, pos, vel, D, u_n, core.dt, snap.sensed, models,
+                                 offline)
+        u, results = self._gatekeep(u, u_n, results, models)
         if self.online is not None:
             self._last_u = np.array(u, dtype=np.float64)
             self._last_rates = box_rates(core.state)
         return u, results
+
+    def _gatekeep(self, u: NDArray[np.float64], u_n: NDArray[np.float64],
+                  results: list[FilterResult], models: Any = None
+                  ) -> tuple[NDArray[np.float64], list[FilterResult]]:
+        """The CBF-QP's inputs ``u`` certified, or replaced by the backup (module docstring).
+
+        ``models``: the J each environment's plan is predicted with (default: the task's).
+        """
+        if self.gatekeeper is None:
+            self.certified[:] = False
+            self.backup[:] = False
+            return u, results
+        task, snap = self.task, self.task.snapshot
+        if models is None:
+            models = self._offline_models()
+        J = np.stack([m.interaction_matrix for m in models])
+        pos, vel = snap.obstacles
+        cert = self.gatekeeper(task.core.state, pos, vel, shield_distances(task), snap.sensed,
+                               u, task.core.dt, J)
+        self.certified, self.backup = cert.certified, cert.backup
+        results = [replace(r, correction=float(np.linalg.norm(cert.u[i] - u_n[i])))
+                   if cert.backup[i] else r for i, r in enumerate(results)]
+        return cert.u, results
 
     def _shorter_sides(self) -> NDArray[np.float64]:
         """``(B,)`` each environment's sheet's shorter side (m)."""
@@ -257,6 +303,8 @@ class Shield:
     def reset(self, env_indices: Any = None) -> None:
         """Forget the warm starts (and stall histories) of some (default: all) environments."""
         self.filter.reset(env_indices)
+        if self.gatekeeper is not None:
+            self.gatekeeper.reset(env_indices)
         if self.resolver is not None:  # a new episode (and sheet): its history and side
             idx = slice(None) if env_indices is None else env_indices
             self.resolver.reset(idx)
@@ -335,6 +383,8 @@ class Shield:
         if not self.timing:
             out["solve_time"] = np.zeros(len(results))
         out["resolving"] = self._resolving(len(results))
+        out["certified"] = self.certified[:len(results)].copy()
+        out["backup"] = self.backup[:len(results)].copy()
         return out
 
     def record_of(self, i: int, results: list[FilterResult] | None = None) -> dict[str, Any]:
@@ -343,6 +393,8 @@ class Shield:
         if not self.timing:
             out["solve_time"] = 0.0
         out["resolving"] = bool(self._resolving(i + 1)[i])
+        out["certified"] = bool(self.certified[i])
+        out["backup"] = bool(self.backup[i])
         return out
 
     def _resolving(self, n: int) -> NDArray[np.bool_]:
@@ -462,7 +514,30 @@ class DecentralisedShield(Shield):
             results.append(FilterResult(
                 status, relaxed / n,
                 float(np.linalg.norm(safe[b] - a[b])), active, time.perf_counter() - start))
+        safe = self._gatekeep_joint(safe, a, results)
         return np.clip(safe / task.gripper_scale, -1.0, 1.0), results
+
+    def _gatekeep_joint(self, safe: NDArray[np.float64], a: NDArray[np.float64],
+                        results: list[FilterResult]) -> NDArray[np.float64]:
+        """The grippers' joint answer certified, or each gripper's part of the backup.
+
+        Every gripper computes the same gatekeeper from the box state, the broadcast
+        proposals and the union of the grippers' detections: the box input the joint
+        answer expresses (``u = G^+ (a - f)``) is certified, or replaced by the backup,
+        of which each gripper applies its part ``G u + f``.
+        """
+        task = self.task
+        G, f = task.snapshot.gripper_map
+        u = np.clip(np.einsum("bij,bj->bi", np.linalg.pinv(G), safe - f),
+                    -task.scale, task.scale)
+        out, _ = self._gatekeep(u, u, results)
+        if self.gatekeeper is None:
+            return safe
+        safe = np.where(self.backup[:, None], np.einsum("bij,bj->bi", G, out) + f, safe)
+        for i in np.flatnonzero(self.backup):
+            results[i] = replace(results[i],
+                                 correction=float(np.linalg.norm(safe[i] - a[i])))
+        return safe
 
     def gripper_senses(self) -> NDArray[np.bool_]:
         """``(B, N, K)`` the obstacles each gripper builds rows for (``sensing``)."""

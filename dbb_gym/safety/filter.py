@@ -308,6 +308,11 @@ class CBFQPFilter:
         self._dims_max_scaled = 2.0 * np.asarray(self.config.limits.dims_max)
 
     @property
+    def bound(self) -> NDArray[np.float64]:
+        """``(5,)`` the bound on |u_i| (``input_bound``, else alpha)."""
+        return self._bound.copy()
+
+    @property
     def num_points(self) -> int:
         """Number L of virtual points."""
         return int(self.points.shape[0])

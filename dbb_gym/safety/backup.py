@@ -1,0 +1,318 @@
+"""A certificate over the whole obstacle set and a horizon: the gatekeeper (issue 26).
+
+The CBF-QP (:mod:`dbb_gym.safety.filter`) certifies each obstacle separately and one
+control period ahead; where two obstacles' rows ask for opposite pushes (a closing gap, a
+blocker ahead and a chaser behind), every stage is infeasible and the relaxed QP gives up
+the CBF rows. The gatekeeper (after Agrawal and Panagou, "Safe and robust observer-
+controller synthesis using control barrier functions", and the backup-set filters it
+generalises) adds what the QP cannot see: **a way out, from the next state, against every
+sensed obstacle at once.** docs/design.md §15 and docs/safety.md give the reasons and the
+guarantee; in short, each control period and each environment:
+
+1. *Plan.* For a candidate input u (the CBF-QP's answer), predict the box model one
+   control period under u, then under a backup manoeuvre for the horizon T: the centre's
+   velocity driven (at the input bound) to a *terminal velocity* v_m, the deformation
+   rates d'_x, d'_y and the yaw rate braked to zero through J (eq. 4). The candidates are
+   v_0 = 0 (brake to rest) and ``directions`` escapes at ``escape_speed`` times the speed
+   limit c'^max; each obstacle moves on at its measured velocity.
+2. *Check.* The plan is **valid** when the box's footprint (the rectangle c, d_x, d_y,
+   theta, which holds every mesh node's horizontal position) keeps every sensed obstacle's
+   centre at least D_j (plus the motion possible between two samples) away over [0, T],
+   and ends, at T, with v = v_m, d' = 0, theta' = 0 and every distance non-decreasing.
+   From there the box translates at v_m and each obstacle at its velocity: the distance
+   from a point moving on a line to a fixed convex set is convex in time, so a distance
+   that does not decrease at T never decreases after, and the plan is safe for all time.
+3. *Gatekeep.* If some candidate's plan from u is valid, u is applied and certified. Else
+   the backup of the last valid plan is applied (its tail is still valid: the plan carries
+   over from step to step, the recursive feasibility of the gatekeeper), also certified.
+   Only when no plan is valid (an assumption broke: an obstacle newly sensed too close,
+   one that turned, model error beyond the margin) is the step *uncertified*; then the
+   input whose plan keeps the most clearance is applied.
+
+Everything runs compiled (numba) for a whole batch in one call; a candidate that passes
+ends the search, the last valid candidate is tried first, and an environment with no
+sensed obstacle costs nothing.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+from numpy.typing import NDArray
+
+from dbb_gym import _validation as check
+from dbb_gym.model.bbox import DBBState
+from dbb_gym.sim.kernels import njit
+
+_SETTLED = 1e-6  # |v - v_m|, |d'|, |theta'| (m/s, rad/s) counted as reached at T
+
+
+@dataclass(frozen=True)
+class BackupConfig:
+    """The gatekeeper's horizon and backup manoeuvres.
+
+    Attributes:
+        horizon: T (s), how far the backup is checked before its terminal condition.
+        directions: number of escape directions (evenly spaced, world frame), besides
+            braking to rest.
+        escape_speed: the escapes' terminal speed as a fraction of c'^max, in (0, 1].
+    """
+
+    horizon: float = 6.0
+    directions: int = 16
+    escape_speed: float = 0.9
+
+    def __post_init__(self) -> None:
+        check.positive("horizon", self.horizon)
+        check.integer_at_least("directions", self.directions, 0)
+        check.in_range("escape_speed", self.escape_speed, 1e-3, 1.0)
+
+    def terminal_velocities(self, speed_max: float) -> NDArray[np.float64]:
+        """``(1 + directions, 2)`` the candidates' v_m (world, m/s): rest, then escapes."""
+        angles = 2.0 * np.pi * np.arange(self.directions) / max(self.directions, 1)
+        speed = self.escape_speed * speed_max
+        escapes = speed * np.stack([np.cos(angles), np.sin(angles)], axis=1)
+        return np.vstack([np.zeros((1, 2)), escapes])
+
+
+@dataclass(frozen=True)
+class Certificate:
+    """The gatekeeper's answer for a batch.
+
+    Attributes:
+        u: ``(B, 5)`` the input to apply.
+        certified: ``(B,)`` the applied input's plan is valid (module docstring).
+        backup: ``(B,)`` the backup replaced the candidate input.
+        margin: ``(B,)`` least clearance beyond D of the applied input's plan (m; +inf
+            with no sensed obstacle).
+    """
+
+    u: NDArray[np.float64]
+    certified: NDArray[np.bool_]
+    backup: NDArray[np.bool_]
+    margin: NDArray[np.float64]
+
+
+class Gatekeeper:
+    """The certificate of a batch of B boxes (module docstring).
+
+    Args:
+        num_envs: B.
+        config: horizon and candidates.
+        input_bound: ``(5,)`` the bound on |u_i| the backup respects.
+        speed_max: c'^max (m/s), which sets the escapes' speed.
+    """
+
+    def __init__(self, num_envs: int, config: BackupConfig, input_bound: Any,
+                 speed_max: float) -> None:
+        self.config = config
+        self.bound = check.finite_array("input_bound", input_bound, (5,))
+        self.velocities = config.terminal_velocities(check.positive("speed_max", speed_max))
+        self.committed = np.zeros(check.integer_at_least("num_envs", num_envs, 1), np.int64)
+
+    def reset(self, env_indices: Any = None) -> None:
+        """Forget the committed backups of some (default: all) environments."""
+        self.committed[slice(None) if env_indices is None else env_indices] = 0
+
+    def __call__(self, state: DBBState, obstacle_positions: NDArray[np.float64],
+                 obstacle_velocities: NDArray[np.float64],
+                 safety_distances: NDArray[np.float64], sensed: NDArray[np.bool_],
+                 u: NDArray[np.float64], dt: float,
+                 interaction_matrices: NDArray[np.float64]) -> Certificate:
+        """Certify the candidate inputs ``u`` ``(B, 5)`` or replace them by the backup.
+
+        Args:
+            state: the boxes now. obstacle_positions, obstacle_velocities: ``(B, K, 3)``.
+            safety_distances: ``(B, K)`` D_j (m). sensed: ``(B, K)``.
+            u: ``(B, 5)`` candidate inputs (eq. 18). dt: control period (s).
+            interaction_matrices: ``(B, 4, 3)`` each box's J.
+        """
+        b = u.shape[0]
+        steps = max(1, int(np.ceil(self.config.horizon / dt)))
+        out = np.empty((b, 5))
+        certified = np.empty(b, np.bool_)
+        backup = np.empty(b, np.bool_)
+        margin = np.empty(b)
+        gatekeep(np.ascontiguousarray(state.center), np.ascontiguousarray(state.center_rate),
+                 np.ascontiguousarray(state.dims), np.ascontiguousarray(state.dims_rate),
+                 np.ascontiguousarray(state.yaw, dtype=np.float64),
+                 np.ascontiguousarray(state.yaw_rate, dtype=np.float64),
+                 np.ascontiguousarray(obstacle_positions, dtype=np.float64),
+                 np.ascontiguousarray(obstacle_velocities, dtype=np.float64),
+                 np.ascontiguousarray(safety_distances, dtype=np.float64),
+                 np.ascontiguousarray(sensed, dtype=np.bool_),
+                 np.ascontiguousarray(u, dtype=np.float64),
+                 np.ascontiguousarray(interaction_matrices, dtype=np.float64),
+                 self.bound, self.velocities, float(dt), steps, self.committed,
+                 out, certified, backup, margin)
+        return Certificate(out, certified, backup, margin)
+
+
+@njit(cache=True)
+def footprint_distance(cx: float, cy: float, dx: float, dy: float, cos_t: float,
+                       sin_t: float, qx: float, qy: float) -> tuple[float, float, float]:
+    """Distance from (qx, qy) to the rectangle (centre, d_x, d_y, yaw); its direction.
+
+    Returns ``(distance, nx, ny)``: ``n`` the unit vector from the rectangle's nearest
+    point to q in the box's axes (zero inside).
+    """
+    lx = cos_t * (qx - cx) + sin_t * (qy - cy)  # R^T (q - c)
+    ly = -sin_t * (qx - cx) + cos_t * (qy - cy)
+    ex = max(abs(lx) - 0.5 * dx, 0.0)
+    ey = max(abs(ly) - 0.5 * dy, 0.0)
+    dist = np.sqrt(ex * ex + ey * ey)
+    if dist == 0.0:
+        return 0.0, 0.0, 0.0
+    return dist, np.copysign(ex, lx) / dist, np.copysign(ey, ly) / dist
+
+
+@njit(cache=True)
+def backup_input(vx: float, vy: float, ddx: float, ddy: float, w: float, yaw: float,
+                 target_x: float, target_y: float, brake: Any, bound: Any,
+                 h: float, out: Any) -> None:
+    """The backup's u (eq. 18) for one step h: deadbeat towards v_m, d' = 0, theta' = 0.
+
+    ``brake`` ``(3, 3)`` maps the wanted ``[d_x'', d_y'', theta'']`` to ``[G_x'', G_y'',
+    phi'']`` (the inverse of J's rows d_x, d_y, theta). Each part is scaled down as one
+    vector to the input bound, so its direction is kept.
+    """
+    c, s = np.cos(yaw), np.sin(yaw)
+    ax, ay = (target_x - vx) / h, (target_y - vy) / h
+    u4, u5 = c * ax + s * ay, -s * ax + c * ay  # R^T c''
+    k = 1.0
+    if abs(u4) > bound[3]:
+        k = bound[3] / abs(u4)
+    if abs(u5) * k > bound[4]:
+        k = bound[4] / abs(u5)
+    out[3], out[4] = k * u4, k * u5
+    want0, want1, want2 = -ddx / h, -ddy / h, -w / h
+    k = 1.0
+    for i in range(3):
+        out[i] = brake[i, 0] * want0 + brake[i, 1] * want1 + brake[i, 2] * want2
+    for i in range(3):
+        if abs(out[i]) * k > bound[i]:
+            k = bound[i] / abs(out[i])
+    for i in range(3):
+        out[i] *= k
+
+
+@njit(cache=True)
+def plan_margin(x0: Any, first: Any, use_first: bool, target_x: float, target_y: float,
+                J: Any, brake: Any, bound: Any, q: Any, qv: Any, D: Any, sensed: Any,
+                dt: float, steps: int) -> tuple[float, bool]:
+    """``(margin, settled)`` of one plan: ``first`` for dt (if ``use_first``), then the backup.
+
+    ``x0`` = ``[c_x, c_y, c'_x, c'_y, d_x, d_y, d'_x, d'_y, theta, theta']``. The margin is
+    the least ``distance - D_j - (speed bound) dt / 2`` over the samples (every dt) and
+    sensed obstacles; ``settled`` that the plan ends at v_m, d' = 0, theta' = 0 with every
+    distance non-decreasing (module docstring).
+    """
+    cx, cy, vx, vy, dx, dy, ddx, ddy, th, w = x0[0], x0[1], x0[2], x0[3], x0[4], x0[5], \
+        x0[6], x0[7], x0[8], x0[9]
+    K = q.shape[0]
+    u = np.empty(5)
+    margin = np.inf
+    speed_prev = 0.0
+    for i in range(steps + 1):
+        t = i * dt
+        c, s = np.cos(th), np.sin(th)
+        # Fastest a footprint point moves now: |c'| + |theta'| r + |d'| / 2 (r its half
+        # diagonal); under constant accelerations speeds are largest at a step's ends.
+        half_diag = 0.5 * np.sqrt(dx * dx + dy * dy)
+        speed = np.sqrt(vx * vx + vy * vy) + abs(w) * half_diag \
+            + 0.5 * np.sqrt(ddx * ddx + ddy * ddy)
+        reach = 0.5 * dt * max(speed, speed_prev)
+        speed_prev = speed
+        for j in range(K):
+            if not sensed[j]:
+                continue
+            qx, qy = q[j, 0] + qv[j, 0] * t, q[j, 1] + qv[j, 1] * t
+            dist, _, _ = footprint_distance(cx, cy, dx, dy, c, s, qx, qy)
+            slack = dist - D[j] - reach - 0.5 * dt * np.sqrt(qv[j, 0] ** 2 + qv[j, 1] ** 2)
+            margin = min(margin, slack)
+        if i == steps:
+            break
+        if i == 0 and use_first:
+            for m in range(5):
+                u[m] = first[m]
+        else:
+            backup_input(vx, vy, ddx, ddy, w, th, target_x, target_y, brake, bound, dt, u)
+        # The box model (eqs. 4, 18): c''_xy = R [u4, u5], [d'', theta''] = J u[:3].
+        ax, ay = c * u[3] - s * u[4], s * u[3] + c * u[4]
+        adx = J[0, 0] * u[0] + J[0, 1] * u[1] + J[0, 2] * u[2]
+        ady = J[1, 0] * u[0] + J[1, 1] * u[1] + J[1, 2] * u[2]
+        aw = J[3, 0] * u[0] + J[3, 1] * u[1] + J[3, 2] * u[2]
+        half = 0.5 * dt * dt
+        cx += vx * dt + ax * half
+        cy += vy * dt + ay * half
+        dx += ddx * dt + adx * half
+        dy += ddy * dt + ady * half
+        th += w * dt + aw * half
+        vx += ax * dt
+        vy += ay * dt
+        ddx += adx * dt
+        ddy += ady * dt
+        w += aw * dt
+    settled = (abs(vx - target_x) < _SETTLED and abs(vy - target_y) < _SETTLED
+               and abs(ddx) < _SETTLED and abs(ddy) < _SETTLED and abs(w) < _SETTLED)
+    if settled:
+        t = steps * dt
+        c, s = np.cos(th), np.sin(th)
+        for j in range(K):
+            if not sensed[j]:
+                continue
+            qx, qy = q[j, 0] + qv[j, 0] * t, q[j, 1] + qv[j, 1] * t
+            _, nx, ny = footprint_distance(cx, cy, dx, dy, c, s, qx, qy)
+            rx, ry = qv[j, 0] - vx, qv[j, 1] - vy  # the obstacle's velocity seen by the box
+            if nx * (c * rx + s * ry) + ny * (-s * rx + c * ry) < 0.0:
+                settled = False
+    return margin, settled
+
+
+@njit(cache=True)
+def gatekeep(center: Any, center_rate: Any, dims: Any, dims_rate: Any, yaw: Any,
+             yaw_rate: Any, q: Any, qv: Any, D: Any, sensed: Any, u: Any, J: Any,
+             bound: Any, velocities: Any, dt: float, steps: int, committed: Any,
+             out: Any, certified: Any, backup: Any, margin: Any) -> None:
+    """The gatekeeper for B boxes (module docstring); ``committed`` is updated in place."""
+    B, M = u.shape[0], velocities.shape[0]
+    x0 = np.empty(10)
+    brake = np.empty((3, 3))
+    rows = np.empty((3, 3))
+    for b in range(B):
+        for m in range(5):
+            out[b, m] = u[b, m]
+        certified[b], backup[b], margin[b] = True, False, np.inf
+        if not sensed[b].any():
+            continue
+        x0[0], x0[1], x0[2], x0[3] = center[b, 0], center[b, 1], center_rate[b, 0], \
+            center_rate[b, 1]
+        x0[4], x0[5], x0[6], x0[7] = dims[b, 0], dims[b, 1], dims_rate[b, 0], dims_rate[b, 1]
+        x0[8], x0[9] = yaw[b], yaw_rate[b]
+        for i, r in enumerate((0, 1, 3)):  # J's rows d_x, d_y, theta
+            for m in range(3):
+                rows[i, m] = J[b, r, m]
+        brake[:, :] = np.linalg.pinv(rows)
+        best, best_m, best_first = -np.inf, 0, True
+        found = False
+        for use_first in (True, False):  # u then the backup; else the backup from now
+            for k in range(M):
+                m = (committed[b] + k) % M  # the last valid candidate first
+                value, settled = plan_margin(x0, u[b], use_first, velocities[m, 0],
+                                             velocities[m, 1], J[b], brake, bound, q[b],
+                                             qv[b], D[b], sensed[b], dt, steps)
+                if value >= 0.0 and settled:
+                    committed[b], best, best_m, best_first, found = m, value, m, use_first, True
+                    break
+                if value > best:
+                    best, best_m, best_first = value, m, use_first
+            if found:
+                break
+        certified[b], margin[b] = found, best
+        if not best_first:
+            backup[b] = True
+            backup_input(x0[2], x0[3], x0[6], x0[7], x0[9], x0[8],
+                         velocities[best_m, 0], velocities[best_m, 1], brake, bound, dt,
+                         out[b])
