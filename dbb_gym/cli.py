@@ -256,6 +256,22 @@ def _gif(args: argparse.Namespace) -> int:
     return 0
 
 
+def _falsify(args: argparse.Namespace) -> int:
+    from dbb_gym.analysis.falsify import falsify, replay, to_markdown
+
+    if args.replay is not None:
+        result = replay(args.replay, model_path=args.model)
+        print(json.dumps({k: v for k, v in result.items() if k != "params"}, indent=1))
+        return 0
+    out = Path(args.out) / f"{args.policy}-{args.action_mode}"
+    report = falsify(args.policy, args.action_mode, args.generations, args.population,
+                     args.elite, args.seed, args.episode_seconds, tuple(args.kinds),
+                     args.model, out, progress=not args.quiet, shield=not args.no_shield)
+    paths = [out / "report.json", out / "cases.json"] + [out / c["file"]
+                                                         for c in report["cases"]]
+    return _report(to_markdown([report]), paths)
+
+
 def _bench(args: argparse.Namespace) -> int:
     from dbb_gym.bench import format_rows, plot_throughput, run_benchmarks
 
@@ -380,6 +396,33 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--no-shield", action="store_true", help="nominal controllers alone")
     p.add_argument("--quiet", action="store_true", help="no progress bar")
     p.set_defaults(func=_gif)
+
+    from dbb_gym.analysis.falsify import FALSIFY_POLICIES
+    from dbb_gym.engine.generator import TRAP_KINDS
+
+    p = command("falsify", "search trap tasks for a leak of the shield (cross-entropy)")
+    p.add_argument("--policy", choices=FALSIFY_POLICIES, default="seeking",
+                   help="the policy under the shield")
+    p.add_argument("--action-mode", choices=("dbb", "grippers"), default="dbb",
+                   help="action mode (a model's own is read from its summary.json)")
+    p.add_argument("--generations", type=_int_at_least(1), default=8, help="search steps")
+    p.add_argument("--population", type=_int_at_least(2), default=32,
+                   help="candidates per generation, run side by side in one vector env")
+    p.add_argument("--elite", type=_positive_float, default=0.25,
+                   help="share of a generation that refits the search distribution")
+    p.add_argument("--seed", type=int, default=0, help="seed of the search and episodes")
+    p.add_argument("--episode-seconds", type=_positive_float, default=60.0,
+                   help="length of each episode (s)")
+    p.add_argument("--kinds", nargs="+", choices=TRAP_KINDS, default=list(TRAP_KINDS),
+                   help="trap kinds searched")
+    p.add_argument("--model", metavar="ZIP", help="the SB3 model of --policy model")
+    p.add_argument("--no-shield", action="store_true",
+                   help="the policy alone (for comparison)")
+    p.add_argument("--out", default="out/falsify", type=_output_dir,
+                   help="output folder (a subfolder per policy and action mode)")
+    p.add_argument("--replay", metavar="CASE", help="replay a saved case JSON and exit")
+    p.add_argument("--quiet", action="store_true", help="no progress bar")
+    p.set_defaults(func=_falsify)
 
     p = command("bench", "benchmark the hot paths")
     p.add_argument("--repeats", type=_int_at_least(1), default=5,

@@ -12,6 +12,7 @@ from dbb_gym.engine.generator import (
     TRAP_PARAMETERS,
     TRAP_SPEED_MAX,
     RandomScenarioGenerator,
+    default_trap_share,
     trap_obstacles,
 )
 
@@ -25,12 +26,23 @@ def _frame(sc):
 
 
 def test_without_traps_the_stream_of_tasks_is_unchanged():
-    for difficulty in (0.0, 0.5, 1.0):
+    """traps=0 is the stream before traps; up to difficulty 0.75 it is also the default's."""
+    for difficulty in (0.0, 0.5, 0.75, 1.0):
         plain, off = (np.random.default_rng(3), np.random.default_rng(3))
-        a = RandomScenarioGenerator(difficulty=difficulty)
+        a = RandomScenarioGenerator(difficulty=difficulty,
+                                    traps=None if difficulty <= 0.75 else 0.0)
         b = RandomScenarioGenerator(difficulty=difficulty, traps=0.0, trap_kinds=("chaser",))
         for _ in range(5):
-            assert a(plain) == b(off)
+            sa, sb = a(plain), b(off)
+            assert sa == sb and sa.name == "random"
+
+
+def test_at_high_difficulty_the_default_draws_a_share_of_traps():
+    assert default_trap_share(0.5) == 0.0 and default_trap_share(1.0) == 0.25
+    rng = np.random.default_rng(4)
+    names = [RandomScenarioGenerator(difficulty=1.0)(rng).name for _ in range(400)]
+    share = np.mean([n.startswith("trap-") for n in names])
+    assert 0.18 < share < 0.32  # binomial(400, 0.25): +-3.5 sigma
 
 
 @pytest.mark.parametrize("difficulty", [0.0, 0.5, 1.0])

@@ -27,8 +27,10 @@ alone, one step ahead, can be caught in (:data:`TRAP_KINDS`):
 
 Every trap obstacle moves at most :data:`TRAP_SPEED_MAX` (a third of the box's 0.5 m/s
 speed limit, so that the box can always move away) and starts clear of the start box.
-:func:`trap_obstacles` maps a parameter vector in ``[0, 1]^TRAP_PARAMETERS`` to a trap, so
-that a search (a falsifier) can move through the traps as the generator draws them.
+:func:`trap_obstacles` maps a parameter vector in ``[0, 1]^TRAP_PARAMETERS`` to a trap, and
+:func:`trap_scenario` a vector in ``[0, 1]^TASK_PARAMETERS`` to a whole trap task (route,
+start yaw, target and trap), so that a search (``dbb-gym falsify``,
+:mod:`dbb_gym.analysis.falsify`) can move through the tasks the generator draws.
 """
 
 from __future__ import annotations
@@ -49,8 +51,20 @@ from dbb_gym.sim.sheet import GraspLayout, SheetConfig, grasp_reach, settled_res
 TRAP_KINDS = ("closing_gap", "chaser", "crossing")
 #: Fastest trap obstacle (m/s): a third of the box's speed limit (``center_speed_max``).
 TRAP_SPEED_MAX = 0.15
+#: The default share of traps at difficulty 1 (:func:`default_trap_share`).
+TRAP_SHARE_AT_HARDEST = 0.25
+
+
+def default_trap_share(difficulty: float) -> float:
+    """Share of traps when ``traps`` is not given: 0 up to difficulty 0.75, then up to 1/4."""
+    return TRAP_SHARE_AT_HARDEST * max(0.0, (float(difficulty) - 0.75) / 0.25)
+
+
 #: Length of the parameter vector of :func:`trap_obstacles`.
 TRAP_PARAMETERS = 6
+#: Length of the parameter vector of :func:`trap_scenario`: the trap's, then heading,
+#: start yaw, route length, target yaw and the target's two dimensions.
+TASK_PARAMETERS = TRAP_PARAMETERS + 6
 
 
 @dataclass(frozen=True)
@@ -66,7 +80,9 @@ class RandomScenarioGenerator:
         random_grasp: also draw the four grasp nodes, each up to two nodes along the edges
             from its corner (checked against Proposition 1).
         traps: share in [0, 1] of the draws that are traps (module docstring); 0 draws
-            none and leaves the stream of tasks as without the option.
+            none (the stream of tasks is then the one before traps existed); ``None``
+            (default): :func:`default_trap_share` of the difficulty, none up to 0.75 and a
+            quarter at 1, so that training at high difficulty meets them.
         trap_kinds: the trap layouts drawn (a non-empty subset of :data:`TRAP_KINDS`).
     """
 
@@ -74,12 +90,13 @@ class RandomScenarioGenerator:
     base: str = "dynamic"
     random_material: bool = False
     random_grasp: bool = False
-    traps: float = 0.0
+    traps: float | None = None
     trap_kinds: tuple[str, ...] = TRAP_KINDS
 
     def __post_init__(self) -> None:
         check.in_range("difficulty", self.difficulty, 0.0, 1.0)
-        check.in_range("traps", self.traps, 0.0, 1.0)
+        if self.traps is not None:
+            check.in_range("traps", self.traps, 0.0, 1.0)
         kinds = self.trap_kinds
         if isinstance(kinds, str) or not kinds or any(k not in TRAP_KINDS for k in kinds):
             raise ValueError(f"trap_kinds must be a non-empty tuple of {TRAP_KINDS}, got "
@@ -114,7 +131,8 @@ class RandomScenarioGenerator:
         fields: dict[str, Any] = {"sheet": sheet, "grasp": grasp, "start_position": (0.0, 0.0),
                                   "start_yaw": start_yaw, "target": target,
                                   "duration": duration}
-        if self.traps > 0.0 and rng.uniform() < self.traps:  # no draw when off
+        share = self.trap_share
+        if share > 0.0 and rng.uniform() < share:  # no draw when off
             kind = self.trap_kinds[int(rng.integers(len(self.trap_kinds)))]
             params = rng.uniform(0.0, 1.0, TRAP_PARAMETERS)
             task = replace(base, name=f"trap-{kind}", **fields)
@@ -128,6 +146,11 @@ class RandomScenarioGenerator:
                     obstacles.append(candidate)
                     break
         return replace(base, name="random", obstacles=tuple(obstacles), **fields)
+
+    @property
+    def trap_share(self) -> float:
+        """The share of draws that are traps (``traps``, else :func:`default_trap_share`)."""
+        return default_trap_share(self.difficulty) if self.traps is None else self.traps
 
     @staticmethod
     def _grasp_options(sheet: SheetConfig) -> list[list[list[int]]]:
@@ -249,6 +272,34 @@ def trap_obstacles(kind: str, params: Any, scenario: Scenario) -> tuple[Obstacle
         out.append(obstacle(start + where * route + side * offset * normal, r,
                             -side * speed(u[2], 0.05) * normal))
     return tuple(out)
+
+
+def trap_scenario(kind: str, params: Any, base: str = "dynamic",
+                  duration: float = 120.0) -> Scenario:
+    """A trap task of ``kind`` from ``params`` in ``[0, 1]^TASK_PARAMETERS``.
+
+    ``params[:TRAP_PARAMETERS]`` place the trap (:func:`trap_obstacles`); the rest set the
+    route's heading (uniform over the circle), the start yaw (likewise), the route's length
+    (6-12 m, the generator's range), the target yaw (within +-pi/2 of the start) and the
+    target d_x, d_y (within +-20 % of the rest sheet), each as the generator draws them at
+    difficulty 1. ``base``: the preset whose sheet, gains and filter the task uses.
+    """
+    check.one_of("kind", kind, TRAP_KINDS)
+    x = check.finite_array("params", params, (TASK_PARAMETERS,))
+    if np.any(x < 0.0) or np.any(x > 1.0):
+        raise ValueError(f"params must lie in [0, 1], got {x.tolist()}")
+    check.positive("duration", duration)
+    task = preset(base)
+    heading, start_yaw, length, turn, sx, sy = x[TRAP_PARAMETERS:]
+    heading, start_yaw = np.pi * (2.0 * heading - 1.0), float(np.pi * (2.0 * start_yaw - 1.0))
+    goal = (6.0 + 6.0 * length) * np.array([np.cos(heading), np.sin(heading)])
+    rest = (task.sheet.size[0], task.sheet.size[1], _rest_sag(task))
+    target = Target(position=(float(goal[0]), float(goal[1])),
+                    dims=(rest[0] * (0.8 + 0.4 * sx), rest[1] * (0.8 + 0.4 * sy), rest[2]),
+                    yaw=float(start_yaw + np.pi / 2 * (2.0 * turn - 1.0)))
+    task = replace(task, name=f"trap-{kind}", start_position=(0.0, 0.0), start_yaw=start_yaw,
+                   target=target, duration=float(duration))
+    return task.replace(obstacles=trap_obstacles(kind, x[:TRAP_PARAMETERS], task))
 
 
 def _rest_sag(base: Scenario) -> float:

@@ -71,6 +71,8 @@ if TYPE_CHECKING:
     from dbb_gym.engine.task import TaskBatch
 
 RESIDUAL_MODES = ("drop", "keep")
+#: The boolean keys the shield adds to the filter's report in ``info["cbf"]``.
+SHIELD_FLAGS = ("resolving", "certified", "backup")
 #: One CBF-QP for the box (:class:`Shield`) or one QP per gripper (:class:`DecentralisedShield`).
 SHIELD_MODES = ("centralised", "decentralised")
 #: ``DecentralisedShield(sensing=...)``: each gripper's own detections, or all of them.
@@ -273,7 +275,7 @@ class Shield:
         pos, vel = snap.obstacles
         cert = self.gatekeeper(task.core.state, pos, vel, shield_distances(task), snap.sensed,
                                u, task.core.dt, J)
-        self.certified, self.backup = cert.certified, cert.backup
+        self.certified, self.backup, self.plan_margin = cert.certified, cert.backup, cert.margin
         results = [replace(r, correction=float(np.linalg.norm(cert.u[i] - u_n[i])))
                    if cert.backup[i] else r for i, r in enumerate(results)]
         return cert.u, results

@@ -188,14 +188,52 @@ class TaskBatch:
         return self._snapshot
 
     # ---------------------------------------------------------------- reset
-    def reset(self, mask: NDArray[np.bool_], rngs: list[np.random.Generator]) -> None:
-        """Draw new tasks for the selected environments from their generators."""
+    def _check_given(self, given: Any, count: int) -> list[Scenario]:
+        """``options["scenarios"]`` checked: ``count`` scenarios the template's model fits."""
+        if isinstance(given, Scenario) or not isinstance(given, (list, tuple)):
+            raise ValueError("options['scenarios'] must be a list of Scenario, one per "
+                             f"environment reset, got {type(given).__name__}")
+        if len(given) != count:
+            raise ValueError(f"options['scenarios']: need {count} (one per environment "
+                             f"reset), got {len(given)}")
+        t = self.template
+        for n, sc in enumerate(given):
+            if not isinstance(sc, Scenario):
+                raise ValueError(f"options['scenarios'][{n}] must be a Scenario, got "
+                                 f"{type(sc).__name__}")
+            if (sc.sheet, sc.grasp) != (t.sheet, t.grasp) and not self.varies_sheet:
+                raise ValueError(f"options['scenarios'][{n}]: its sheet and grasp must be "
+                                 "the environment's scenario's (the identified model is "
+                                 "that sheet's)")
+            if sc.sensing_range != t.sensing_range:
+                raise ValueError(f"options['scenarios'][{n}]: sensing_range must be the "
+                                 f"environment's ({t.sensing_range} m), got "
+                                 f"{sc.sensing_range}")
+            if len(sc.obstacles) > self.core.obstacles.max_obstacles:
+                raise ValueError(f"options['scenarios'][{n}] has {len(sc.obstacles)} "
+                                 f"obstacles, at most {self.core.obstacles.max_obstacles} "
+                                 "fit (max_obstacles)")
+        return [sc.replace(control_dt=t.control_dt) for sc in given]
+
+    def reset(self, mask: NDArray[np.bool_], rngs: list[np.random.Generator],
+              given: list[Scenario] | None = None) -> None:
+        """Draw new tasks for the selected environments from their generators.
+
+        ``given``: the selected environments' tasks instead, one each, in order (each with
+        the template's sheet, grasp and control period: the identified model is the
+        template's; its control period is the environment's).
+        """
         chosen = np.flatnonzero(mask)
+        if given is not None:
+            given = self._check_given(given, len(chosen))
         scenarios = []
-        for i in chosen:
+        for n, i in enumerate(chosen):
             rng = rngs[i]
-            sc = self.generator(rng) if self.generator is not None else self.template
-            if self.generator is not None and self.template.control_dt != sc.control_dt:
+            if given is not None:
+                sc = given[n]
+            else:
+                sc = self.generator(rng) if self.generator is not None else self.template
+            if self.template.control_dt != sc.control_dt:
                 sc = sc.replace(control_dt=self.template.control_dt)
             scenarios.append(sc)
             self.core.rngs[i] = np.random.default_rng(int(rng.integers(2**63 - 1)))

@@ -19,13 +19,15 @@ import gymnasium as gym
 import numpy as np
 from pettingzoo.utils import BaseParallelWrapper
 
+from dbb_gym.engine.shield import SHIELD_FLAGS
 from dbb_gym.engine.task import REWARD_TERMS
 from dbb_gym.safety.filter import STATUSES, FilterResult
 
 __all__ = ["FlatInfo", "ParallelFlatInfo", "flatten_info"]
 
-#: The numeric ``info["cbf"]`` keys: the filter's report and the shield's ``resolving``.
-_CBF_FIELDS = (*(f for f in FilterResult.__dataclass_fields__ if f != "reason"), "resolving")
+#: The numeric ``info["cbf"]`` keys: the filter's report and the shield's own flags.
+_CBF_FIELDS = (*(f for f in FilterResult.__dataclass_fields__ if f != "reason"),
+               *SHIELD_FLAGS)
 
 
 def step_defaults(action_dim: int, shielded: bool) -> dict[str, Any]:
@@ -34,7 +36,7 @@ def step_defaults(action_dim: int, shielded: bool) -> dict[str, Any]:
     out["applied_action"] = np.zeros(action_dim)
     if shielded:
         out.update({f"cbf/{key}": 0 if key in ("status", "active") else
-                    False if key == "resolving" else 0.0 for key in _CBF_FIELDS})
+                    False if key in SHIELD_FLAGS else 0.0 for key in _CBF_FIELDS})
     return out
 
 

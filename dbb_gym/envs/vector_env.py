@@ -83,7 +83,12 @@ class DeformableTransportVectorEnv(VectorEnv):
 
     def reset(self, *, seed: int | list[int] | None = None,
               options: dict[str, Any] | None = None) -> tuple[Any, dict[str, Any]]:
-        """Reset all sub-environments (``options["reset_mask"]`` selects some)."""
+        """Reset all sub-environments (``options["reset_mask"]`` selects some).
+
+        ``options["scenarios"]``: a list of :class:`~dbb_gym.scenarios.Scenario`, one per
+        sub-environment reset, to run instead of drawing tasks (each with this env's
+        sheet, grasp and control period); later autoresets draw as usual.
+        """
         if seed is not None:
             seeds = [seed + i for i in range(self.num_envs)] if isinstance(seed, int) else seed
             if len(seeds) != self.num_envs:
@@ -92,7 +97,7 @@ class DeformableTransportVectorEnv(VectorEnv):
         mask = np.ones(self.num_envs, bool)
         if options and "reset_mask" in options:
             mask = np.asarray(options["reset_mask"], bool)
-        self.task.reset(mask, self._rngs)
+        self.task.reset(mask, self._rngs, (options or {}).get("scenarios"))
         self._pending &= ~mask
         self.autoreset_mask = np.zeros(self.num_envs, bool)
         return self.task.observation(), with_masks(self.task.infos(after_step=False), mask)

@@ -47,6 +47,8 @@ from dbb_gym.model.bbox import DBBState
 from dbb_gym.sim.kernels import njit
 
 _SETTLED = 1e-6  # |v - v_m|, |d'|, |theta'| (m/s, rad/s) counted as reached at T
+_RESOLUTION = 1e-4  # m: the check's resolution, the most a valid plan may go deeper per step
+_NEAREST = 0.05  # m: least distance in the curvature bound (closer counts as this close)
 
 
 @dataclass(frozen=True)
@@ -204,36 +206,30 @@ def plan_margin(x0: Any, first: Any, use_first: bool, target_x: float, target_y:
                 dt: float, steps: int) -> tuple[float, bool]:
     """``(margin, settled)`` of one plan: ``first`` for dt (if ``use_first``), then the backup.
 
-    ``x0`` = ``[c_x, c_y, c'_x, c'_y, d_x, d_y, d'_x, d'_y, theta, theta']``. The margin is
-    the least ``distance - D_j - (speed bound) dt / 2`` over the samples (every dt) and
-    sensed obstacles; ``settled`` that the plan ends at v_m, d' = 0, theta' = 0 with every
-    distance non-decreasing (module docstring).
+    ``x0`` = ``[c_x, c_y, c'_x, c'_y, d_x, d_y, d'_x, d'_y, theta, theta']``. Each sensed
+    obstacle's footprint distance f(t) is sampled every dt; between two samples it stays
+    above the lower one less ``A dt^2 / 8``, A a bound on |f''| over the step (the box's
+    acceleration, rotation and deformation, and the relative speed squared over the
+    distance, the curvature of a distance to a convex set). The margin is the least
+    ``f - min(D_j, f(0)) - A dt^2 / 8`` over the steps and obstacles (a box that model
+    error has carried inside D_j must not go deeper; the step that starts now is counted
+    from its end, the present being what it is); ``settled``: the plan ends at v_m,
+    d' = 0, theta' = 0 with every distance non-decreasing (module docstring).
     """
     cx, cy, vx, vy, dx, dy, ddx, ddy, th, w = x0[0], x0[1], x0[2], x0[3], x0[4], x0[5], \
         x0[6], x0[7], x0[8], x0[9]
     K = q.shape[0]
     u = np.empty(5)
     margin = np.inf
-    speed_prev = 0.0
-    for i in range(steps + 1):
-        t = i * dt
-        c, s = np.cos(th), np.sin(th)
-        # Fastest a footprint point moves now: |c'| + |theta'| r + |d'| / 2 (r its half
-        # diagonal); under constant accelerations speeds are largest at a step's ends.
-        half_diag = 0.5 * np.sqrt(dx * dx + dy * dy)
-        speed = np.sqrt(vx * vx + vy * vy) + abs(w) * half_diag \
-            + 0.5 * np.sqrt(ddx * ddx + ddy * ddy)
-        reach = 0.5 * dt * max(speed, speed_prev)
-        speed_prev = speed
-        for j in range(K):
-            if not sensed[j]:
-                continue
-            qx, qy = q[j, 0] + qv[j, 0] * t, q[j, 1] + qv[j, 1] * t
-            dist, _, _ = footprint_distance(cx, cy, dx, dy, c, s, qx, qy)
-            slack = dist - D[j] - reach - 0.5 * dt * np.sqrt(qv[j, 0] ** 2 + qv[j, 1] ** 2)
-            margin = min(margin, slack)
-        if i == steps:
-            break
+    keep = np.empty(K)  # min(D_j, f_j(0)): never deeper than model error has put it
+    last = np.empty(K)  # f_j at the step's start
+    c, s = np.cos(th), np.sin(th)
+    for j in range(K):
+        if sensed[j]:
+            last[j], _, _ = footprint_distance(cx, cy, dx, dy, c, s, q[j, 0], q[j, 1])
+            keep[j] = min(D[j], last[j])
+    half = 0.5 * dt * dt
+    for i in range(steps):
         if i == 0 and use_first:
             for m in range(5):
                 u[m] = first[m]
@@ -244,7 +240,16 @@ def plan_margin(x0: Any, first: Any, use_first: bool, target_x: float, target_y:
         adx = J[0, 0] * u[0] + J[0, 1] * u[1] + J[0, 2] * u[2]
         ady = J[1, 0] * u[0] + J[1, 1] * u[1] + J[1, 2] * u[2]
         aw = J[3, 0] * u[0] + J[3, 1] * u[1] + J[3, 2] * u[2]
-        half = 0.5 * dt * dt
+        # Largest speed and acceleration of a footprint point over the step (at its ends,
+        # under constant accelerations): r the half diagonal.
+        r = 0.5 * np.sqrt(dx * dx + dy * dy) + 0.5 * dt * np.sqrt(ddx * ddx + ddy * ddy)
+        w_max = max(abs(w), abs(w + aw * dt))
+        dd_max = max(np.sqrt(ddx * ddx + ddy * ddy),
+                      np.sqrt((ddx + adx * dt) ** 2 + (ddy + ady * dt) ** 2))
+        speed = max(np.sqrt(vx * vx + vy * vy),
+                    np.sqrt((vx + ax * dt) ** 2 + (vy + ay * dt) ** 2)) + w_max * r + dd_max
+        accel = np.sqrt(ax * ax + ay * ay) + abs(aw) * r + w_max * w_max * r \
+            + 2.0 * w_max * dd_max + np.sqrt(adx * adx + ady * ady)
         cx += vx * dt + ax * half
         cy += vy * dt + ay * half
         dx += ddx * dt + adx * half
@@ -255,6 +260,18 @@ def plan_margin(x0: Any, first: Any, use_first: bool, target_x: float, target_y:
         ddx += adx * dt
         ddy += ady * dt
         w += aw * dt
+        c, s = np.cos(th), np.sin(th)
+        t = (i + 1) * dt
+        for j in range(K):
+            if not sensed[j]:
+                continue
+            qx, qy = q[j, 0] + qv[j, 0] * t, q[j, 1] + qv[j, 1] * t
+            dist, _, _ = footprint_distance(cx, cy, dx, dy, c, s, qx, qy)
+            low = dist if i == 0 else min(dist, last[j])
+            rel = speed + np.sqrt(qv[j, 0] ** 2 + qv[j, 1] ** 2)
+            A = accel + rel * rel / max(min(dist, last[j]), _NEAREST)
+            margin = min(margin, low - keep[j] - A * dt * dt / 8.0 + _RESOLUTION)
+            last[j] = dist
     settled = (abs(vx - target_x) < _SETTLED and abs(vy - target_y) < _SETTLED
                and abs(ddx) < _SETTLED and abs(ddy) < _SETTLED and abs(w) < _SETTLED)
     if settled:
