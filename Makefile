@@ -7,7 +7,7 @@ RLLIB_VENV ?= .venv-rllib
 RLLIB_PY := $(RLLIB_VENV)/bin/python
 
 .PHONY: setup main learned identify test test-slow test-numerics spread spread-run lint typecheck \
-	bench figures rllib-setup test-rllib rllib-speed
+	bench figures traps rllib-setup test-rllib rllib-speed
 
 setup:
 	python3 -m venv $(VENV)
@@ -106,6 +106,30 @@ figures:
 		--models agents/models/*parallel*/model.zip
 	$(PY) agents/evaluate.py --out docs/evaluation/beyond --jobs 2 --beyond
 	$(VENV)/bin/dbb-gym bench --json docs/bench.json --plot docs/bench.png
+
+# docs/safety.md, "The certificate under attack": a census of the generator's traps (640
+# episodes per row, each kind in turn) and cross-entropy searches (2,048 episodes each).
+FALSIFY := $(VENV)/bin/dbb-gym falsify --out docs/safety/falsify --quiet
+MODEL_ZIP := agents/models/DeformableTransport-v0__residual_ppo_dbb_shield__0__1797309218/model.zip
+traps:
+	for p in seeking random fast-nominal; do for m in dbb grippers; do \
+		$(FALSIFY) --method uniform --policy $$p --action-mode $$m --generations 10 \
+			--population 64 --episode-seconds 60; \
+	done; done
+	$(FALSIFY) --method uniform --policy model --model $(MODEL_ZIP) --generations 10 \
+		--population 64 --episode-seconds 60
+	$(FALSIFY) --method uniform --policy seeking --online --generations 10 --population 64 \
+		--episode-seconds 60
+	for p in seeking fast-nominal; do \
+		$(FALSIFY) --policy $$p --generations 32 --population 64 --episode-seconds 40; \
+	done
+	$(FALSIFY) --policy seeking --action-mode grippers --generations 32 --population 64 \
+		--episode-seconds 40
+	$(FALSIFY) --policy model --model $(MODEL_ZIP) --generations 32 --population 64 \
+		--episode-seconds 40
+	$(FALSIFY) --policy seeking --no-shield --generations 4 --population 64 \
+		--episode-seconds 40
+	$(VENV)/bin/dbb-gym falsify --table docs/safety/falsify
 
 # Ray RLlib in its own venv: the rllib extra pins gymnasium as RLlib does.
 rllib-setup:

@@ -318,10 +318,12 @@ def env_step_rates(steps: int = 300, repeats: int = 3) -> list[dict[str, Any]]:
         (b, label, shield, "random") for b in (1, 16, 64, 256, 1024)
         for label, shield in (("vector env", False), ("vector env + shield", True))]
     cases.append((64, "vector env + shield, random material and grasp", True, randomised))
+    cases.append((256, "vector env + shield, CBF-QP alone (no certificate)", True, "random"))
     for b, label, shield, scenario in cases:
         venv = gym.make_vec(dbb_gym.ENV_ID, num_envs=b, vectorization_mode="vector_entry_point",
                             scenario=scenario)
-        venv = CBFSafetyVectorFilter(venv) if shield else venv
+        if shield:
+            venv = CBFSafetyVectorFilter(venv, certificate="no certificate" not in label)
         venv.reset(seed=0)
         n = max(5, min(steps, 20_000 // b))
         acts = np.random.default_rng(0).uniform(-1, 1, (n, b, 5)).astype(np.float32)

@@ -259,14 +259,22 @@ def _gif(args: argparse.Namespace) -> int:
 def _falsify(args: argparse.Namespace) -> int:
     from dbb_gym.analysis.falsify import falsify, replay, to_markdown
 
+    if args.table is not None:
+        reports = [json.loads(p.read_text()) for p in sorted(Path(args.table).rglob(
+            "report.json"))]
+        print(to_markdown(reports))
+        return 0
     if args.replay is not None:
         result = replay(args.replay, model_path=args.model)
         print(json.dumps({k: v for k, v in result.items() if k != "params"}, indent=1))
         return 0
-    out = Path(args.out) / f"{args.policy}-{args.action_mode}"
+    name = f"{args.policy}-{args.action_mode}-{args.method}" + (
+        "-plain" if args.no_shield else "-online" if args.online else "")
+    out = Path(args.out) / name
     report = falsify(args.policy, args.action_mode, args.generations, args.population,
                      args.elite, args.seed, args.episode_seconds, tuple(args.kinds),
-                     args.model, out, progress=not args.quiet, shield=not args.no_shield)
+                     args.model, out, progress=not args.quiet, shield=not args.no_shield,
+                     method=args.method, shield_model="online" if args.online else "offline")
     paths = [out / "report.json", out / "cases.json"] + [out / c["file"]
                                                          for c in report["cases"]]
     return _report(to_markdown([report]), paths)
@@ -397,7 +405,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--quiet", action="store_true", help="no progress bar")
     p.set_defaults(func=_gif)
 
-    from dbb_gym.analysis.falsify import FALSIFY_POLICIES
+    from dbb_gym.analysis.falsify import FALSIFY_POLICIES, SEARCH_METHODS
     from dbb_gym.engine.generator import TRAP_KINDS
 
     p = command("falsify", "search trap tasks for a leak of the shield (cross-entropy)")
@@ -405,6 +413,9 @@ def build_parser() -> argparse.ArgumentParser:
                    help="the policy under the shield")
     p.add_argument("--action-mode", choices=("dbb", "grippers"), default="dbb",
                    help="action mode (a model's own is read from its summary.json)")
+    p.add_argument("--method", choices=SEARCH_METHODS, default="cem",
+                   help="cem: cross-entropy search; uniform: a census of the generator's "
+                        "traps")
     p.add_argument("--generations", type=_int_at_least(1), default=8, help="search steps")
     p.add_argument("--population", type=_int_at_least(2), default=32,
                    help="candidates per generation, run side by side in one vector env")
@@ -418,6 +429,10 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--model", metavar="ZIP", help="the SB3 model of --policy model")
     p.add_argument("--no-shield", action="store_true",
                    help="the policy alone (for comparison)")
+    p.add_argument("--online", action="store_true",
+                   help="the shield with J re-estimated online (model='online')")
+    p.add_argument("--table", metavar="DIR",
+                   help="print the table of every report.json under DIR and exit")
     p.add_argument("--out", default="out/falsify", type=_output_dir,
                    help="output folder (a subfolder per policy and action mode)")
     p.add_argument("--replay", metavar="CASE", help="replay a saved case JSON and exit")

@@ -42,6 +42,9 @@ from dbb_gym.engine.generator import TASK_PARAMETERS, TRAP_KINDS, trap_scenario
 from dbb_gym.scenarios import load_scenario
 
 FALSIFY_POLICIES = ("seeking", "random", "fast-nominal", "model")
+#: ``"cem"``: the cross-entropy search; ``"uniform"``: every candidate drawn as the
+#: generator draws traps at difficulty 1 (parameters uniform, the kinds in turn), a census.
+SEARCH_METHODS = ("cem", "uniform")
 _KIND_FLOOR = 0.2  # share of the kinds' probabilities kept uniform
 _SPREAD_MIN = 0.02  # least standard deviation of a parameter (of [0, 1])
 
@@ -101,7 +104,8 @@ def _model_env_options(model_path: str | None) -> tuple[dict[str, Any], dict[str
 
 def run_episodes(scenarios: list[Any], seeds: list[int], policy: str = "seeking",
                  action_mode: str = "dbb", model_path: str | None = None,
-                 shield: bool = True) -> dict[str, NDArray[Any]]:
+                 shield: bool = True, shield_model: str = "offline"
+                 ) -> dict[str, NDArray[Any]]:
     """One episode of each scenario, side by side in one (shielded) vector env.
 
     Returns ``(B,)`` arrays: ``min_clearance`` (m), ``violation_steps`` and
@@ -116,7 +120,7 @@ def run_episodes(scenarios: list[Any], seeds: list[int], policy: str = "seeking"
     env_args.setdefault("action_mode", action_mode)
     env: Any = DeformableTransportVectorEnv(num_envs=b, scenario=scenarios[0], **env_args)
     if shield:
-        env = CBFSafetyVectorFilter(env)
+        env = CBFSafetyVectorFilter(env, model=shield_model)
     if residual:
         env = ResidualVectorAction(env, **residual)
     act = _policy(policy, env, seeds, model_path)
@@ -145,7 +149,8 @@ def falsify(policy: str = "seeking", action_mode: str = "dbb", generations: int 
             population: int = 32, elite: float = 0.25, seed: int = 0,
             episode_seconds: float = 60.0, kinds: tuple[str, ...] = TRAP_KINDS,
             model_path: str | None = None, out: str | Path | None = None,
-            progress: bool = True, shield: bool = True) -> dict[str, Any]:
+            progress: bool = True, shield: bool = True, method: str = "cem",
+            shield_model: str = "offline") -> dict[str, Any]:
     """The cross-entropy search of the module docstring.
 
     Args:
@@ -160,12 +165,15 @@ def falsify(policy: str = "seeking", action_mode: str = "dbb", generations: int 
             violating episode (``None``: write nothing).
         progress: a progress bar over the generations.
         shield: run under the shield (``False``: the policy alone, for comparison).
+        method: one of :data:`SEARCH_METHODS`.
+        shield_model: the shield's J, ``"offline"`` or ``"online"``.
 
     Returns:
         The report: episodes, worst clearance, violating episodes and steps, the
         uncertified steps, the worst candidate, each generation's worst, and the cases.
     """
     check.one_of("policy", policy, FALSIFY_POLICIES)
+    check.one_of("method", method, SEARCH_METHODS)
     if policy == "model" and (model_path is None or not Path(model_path).exists()):
         raise ValueError(f"policy='model' needs model_path, an SB3 .zip; got {model_path!r}")
     check.integer_at_least("generations", generations, 1)
@@ -184,21 +192,31 @@ def falsify(policy: str = "seeking", action_mode: str = "dbb", generations: int 
     history: list[float] = []
     totals = {"episodes": 0, "violating_episodes": 0, "violation_steps": 0,
               "uncertified_steps": 0}
+    per_kind = dict.fromkeys(kinds, 0)
     worst: dict[str, Any] = {"min_clearance": np.inf}
     folder = None if out is None else Path(out)
     if folder is not None:
         folder.mkdir(parents=True, exist_ok=True)
     for g in tqdm(range(generations), desc=f"falsify {policy}/{action_mode}",
                   disable=not progress):
-        choice = rng.choice(n_kinds, size=population, p=weights)
-        params = np.clip(means[choice] + spreads[choice] * rng.standard_normal(
-            (population, TASK_PARAMETERS)), 0.0, 1.0)
+        if method == "uniform":  # the kinds in turn: a census with equal shares
+            choice = (np.arange(population) + g * population) % n_kinds
+        else:
+            choice = rng.choice(n_kinds, size=population, p=weights)
+        if method == "uniform":
+            params = rng.uniform(0.0, 1.0, (population, TASK_PARAMETERS))
+        else:
+            params = np.clip(means[choice] + spreads[choice] * rng.standard_normal(
+                (population, TASK_PARAMETERS)), 0.0, 1.0)
         scenarios = [trap_scenario(kinds[c], x, duration=episode_seconds)
                      for c, x in zip(choice, params, strict=True)]
         seeds = [_episode_seed(seed, g, i) for i in range(population)]
-        result = run_episodes(scenarios, seeds, policy, action_mode, model_path, shield)
+        result = run_episodes(scenarios, seeds, policy, action_mode, model_path, shield,
+                              shield_model)
         score = result["min_clearance"]
         totals["episodes"] += population
+        for c in choice:
+            per_kind[kinds[c]] += 1
         totals["violating_episodes"] += int(np.sum(result["violation_steps"] > 0))
         totals["violation_steps"] += int(result["violation_steps"].sum())
         totals["uncertified_steps"] += int(result["uncertified_steps"].sum())
@@ -206,7 +224,7 @@ def falsify(policy: str = "seeking", action_mode: str = "dbb", generations: int 
         for i in np.argsort(score):
             entry = {"kind": kinds[choice[i]], "params": params[i].tolist(),
                      "seed": seeds[i], "policy": policy, "action_mode": action_mode,
-                     "shield": shield,
+                     "shield": shield, "shield_model": shield_model,
                      "episode_seconds": episode_seconds, "min_clearance": float(score[i]),
                      "violation_steps": int(result["violation_steps"][i]), "generation": g}
             if score[i] < worst["min_clearance"]:
@@ -218,6 +236,8 @@ def falsify(policy: str = "seeking", action_mode: str = "dbb", generations: int 
             if folder is not None:
                 (folder / entry["file"]).write_text(
                     json.dumps(scenarios[i].to_dict(), indent=1))
+        if method == "uniform":
+            continue
         best = np.argsort(score)[:n_elite]  # refit towards the smallest clearance
         for k in range(n_kinds):
             mine = params[best[choice[best] == k]]
@@ -226,9 +246,10 @@ def falsify(policy: str = "seeking", action_mode: str = "dbb", generations: int 
                 spreads[k] = np.maximum(mine.std(axis=0), _SPREAD_MIN)
         counts = np.bincount(choice[best], minlength=n_kinds)
         weights = (1.0 - _KIND_FLOOR) * counts / counts.sum() + _KIND_FLOOR / n_kinds
-    report = {"policy": policy, "action_mode": action_mode, "shield": shield, "seed": seed,
-              "generations": generations, "population": population,
-              "episode_seconds": episode_seconds, **totals,
+    report = {"policy": policy, "action_mode": action_mode, "shield": shield,
+              "shield_model": shield_model, "seed": seed,
+              "method": method, "generations": generations, "population": population,
+              "episode_seconds": episode_seconds, **totals, "episodes_per_kind": per_kind,
               "worst_clearance": float(worst["min_clearance"]), "worst": worst,
               "generation_worst": history, "cases": cases}
     if folder is not None:
@@ -249,17 +270,22 @@ def replay(case: str | Path, model_path: str | None = None) -> dict[str, Any]:
         raise ValueError(f"case {path.name!r} is not listed in {path.parent / 'cases.json'}")
     scenario = load_scenario(path)
     result = run_episodes([scenario], [entry["seed"]], entry["policy"],
-                          entry["action_mode"], model_path, entry.get("shield", True))
+                          entry["action_mode"], model_path, entry.get("shield", True),
+                          entry.get("shield_model", "offline"))
     return {**entry, "replayed_clearance": float(result["min_clearance"][0]),
             "replayed_violation_steps": int(result["violation_steps"][0])}
 
 
 def to_markdown(reports: list[dict[str, Any]]) -> str:
     """One row per search: policy, mode, episodes, violations, worst clearance."""
-    lines = ["| policy | action mode | episodes | violating episodes | violation steps | "
-             "uncertified steps | worst clearance (m) |", "|---|---|---|---|---|---|---|"]
+    lines = ["| policy | action mode | search | episodes | violating episodes | "
+             "violation steps | uncertified steps | worst clearance (m) |",
+             "|---|---|---|---|---|---|---|---|"]
     for r in reports:
-        lines.append(f"| {r['policy']} | {r['action_mode']} | {r['episodes']:,} | "
+        shielded = " (no shield)" if not r.get("shield", True) else \
+            " (online J)" if r.get("shield_model") == "online" else ""
+        lines.append(f"| {r['policy']}{shielded} | {r['action_mode']} | "
+                     f"{r.get('method', 'cem')} | {r['episodes']:,} | "
                      f"{r['violating_episodes']} | {r['violation_steps']:,} | "
                      f"{r['uncertified_steps']:,} | {r['worst_clearance']:+.3f} |")
     return "\n".join(lines)

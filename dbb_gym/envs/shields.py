@@ -71,21 +71,24 @@ class CBFSafetyFilter(gym.Wrapper, gym.utils.RecordConstructorArgs):
             ``info["cbf"]["resolving"]`` says when its push is on).
         model: ``"offline"`` (the task's identified J) or ``"online"`` (J re-estimated
             every step by recursive least squares, :class:`~dbb_gym.engine.shield.Shield`).
+        certificate: the gatekeeper over every sensed obstacle and a horizon
+            (:mod:`dbb_gym.safety.backup`; ``info["cbf"]["certified"]``, ``["backup"]``);
+            ``False``: the CBF-QP alone, for comparison.
     """
 
     def __init__(self, env: gym.Env[Any, Any], form: str | None = None,
                  working_set: int | None = None, residual: str = "drop",
                  timing: bool = False, backend: str | None = None,
                  deadlock: bool | DeadlockConfig | None = None,
-                 model: str = "offline") -> None:
+                 model: str = "offline", certificate: bool = True) -> None:
         gym.utils.RecordConstructorArgs.__init__(self, form=form, working_set=working_set,
                                                  residual=residual, timing=timing,
                                                  backend=backend, deadlock=deadlock,
-                                                 model=model)
+                                                 model=model, certificate=certificate)
         gym.Wrapper.__init__(self, env)
         self.task = _task_under(env, "CBFSafetyFilter", "DeformableTransportEnv")
         self.shield = Shield(self.task, form, working_set, residual, timing, backend, deadlock,
-                             model)
+                             model, certificate)
 
     def reset(self, **kwargs: Any) -> tuple[Any, dict[str, Any]]:
         out = self.env.reset(**kwargs)
@@ -111,11 +114,11 @@ class CBFSafetyVectorFilter(VectorWrapper):
                  working_set: int | None = None, residual: str = "drop",
                  timing: bool = False, backend: str | None = None,
                  deadlock: bool | DeadlockConfig | None = None,
-                 model: str = "offline") -> None:
+                 model: str = "offline", certificate: bool = True) -> None:
         super().__init__(env)
         self.task = _task_under(env, "CBFSafetyVectorFilter", "DeformableTransportVectorEnv")
         self.shield = Shield(self.task, form, working_set, residual, timing, backend, deadlock,
-                             model)
+                             model, certificate)
 
     def reset(self, **kwargs: Any) -> tuple[Any, dict[str, Any]]:
         out = self.env.reset(**kwargs)
@@ -145,12 +148,12 @@ class ParallelCBFSafetyFilter(BaseParallelWrapper):
                  residual: str = "drop", timing: bool = False,
                  backend: str | None = None,
                  deadlock: bool | DeadlockConfig | None = None,
-                 model: str = "offline") -> None:
+                 model: str = "offline", certificate: bool = True) -> None:
         super().__init__(env)
         self.task = _task_under(env, "ParallelCBFSafetyFilter",
                                 "DeformableTransportParallelEnv")
         self.shield = Shield(self.task, form, working_set, residual, timing, backend, deadlock,
-                             model)
+                             model, certificate)
 
     def reset(self, seed: int | None = None, options: dict[str, Any] | None = None
               ) -> tuple[dict[str, Any], dict[str, Any]]:
