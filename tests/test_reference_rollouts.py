@@ -33,6 +33,9 @@ History of the reference file, so that a difference is never explained away:
 5. Re-recorded in this form (issue 25: states and tolerances instead of bit-identity) from
    the unchanged code; the arrays it shares with the previous ``.npz`` agree with it
    within 1.8e-14 (scaled as above).
+6. Re-recorded when the shield gained the certificate over the obstacle set (issue 26):
+   ``info["cbf"]`` has two more keys (``certified``, ``backup``); every array the previous
+   file held came out identical (difference 0: no backup was needed on these rollouts).
 """
 
 from __future__ import annotations
