@@ -19,6 +19,7 @@ from pathlib import Path
 import torch
 
 from dbb_gym.training import (
+    TRAPS_HELP,
     LearnerOptions,
     ResidualOptions,
     TaskOptions,
@@ -26,6 +27,7 @@ from dbb_gym.training import (
     cost_callback,
     parse_args,
     run_name,
+    trap_share,
     write_summary,
 )
 
@@ -38,6 +40,7 @@ class Args(TaskOptions, LearnerOptions, ResidualOptions):
                                                       "choices": ("dbb", "grippers")})
     shield: bool = field(default=False, metadata={"help": "filter actions with the CBF-QP"})
     difficulty: float = field(default=0.5, metadata={"help": "random scenario difficulty"})
+    traps: str = field(default="default", metadata={"help": TRAPS_HELP})
     num_envs: int = field(default=16, metadata={"help": "parallel environments (one batch)"})
     total_timesteps: int = field(default=200_000, metadata={"help": "environment steps"})
     learning_rate: float = field(default=3e-4, metadata={"help": "optimiser step size"})
@@ -55,7 +58,8 @@ def make_env(args: Args):  # noqa: ANN201 - returns an SB3 VecEnv
     from dbb_gym.envs.vector_env import DeformableTransportVectorEnv
     from dbb_gym.safety import CBFSafetyVectorFilter
 
-    scenario = (RandomScenarioGenerator(difficulty=args.difficulty)
+    scenario = (RandomScenarioGenerator(difficulty=args.difficulty,
+                                        traps=trap_share(args.traps))
                 if args.scenario == "random" else args.scenario)
     venv = DeformableTransportVectorEnv(
         args.num_envs, scenario=scenario, action_mode=args.action_mode,

@@ -19,6 +19,7 @@ from pathlib import Path
 import torch
 
 from dbb_gym.training import (
+    TRAPS_HELP,
     LearnerOptions,
     ResidualOptions,
     TaskOptions,
@@ -26,6 +27,7 @@ from dbb_gym.training import (
     cost_callback,
     parse_args,
     run_name,
+    trap_share,
     write_summary,
 )
 
@@ -35,6 +37,7 @@ class Args(TaskOptions, LearnerOptions, ResidualOptions):
     scenario: str = field(default="random", metadata={"help": "preset, 'random' or a file"})
     shield: bool = field(default=False, metadata={"help": "filter the joint action (CBF-QP)"})
     difficulty: float = field(default=0.5, metadata={"help": "random scenario difficulty"})
+    traps: str = field(default="default", metadata={"help": TRAPS_HELP})
     num_tasks: int = field(default=4, metadata={"help": "tasks per batch (slots = tasks x N)"})
     total_timesteps: int = field(default=200_000, metadata={"help": "slot steps"})
     agent_id: bool = field(default=True, metadata={"help": "one-hot agent identity feature"})
@@ -50,7 +53,8 @@ def make_env(args: Args):  # noqa: ANN201 - returns an SB3 VecEnv
     from dbb_gym.engine.generator import RandomScenarioGenerator
     from dbb_gym.envs.shared_vec_env import SharedParameterVecEnv
 
-    scenario = (RandomScenarioGenerator(difficulty=args.difficulty)
+    scenario = (RandomScenarioGenerator(difficulty=args.difficulty,
+                                        traps=trap_share(args.traps))
                 if args.scenario == "random" else args.scenario)
     from stable_baselines3.common.vec_env import VecMonitor
 

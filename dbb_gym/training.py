@@ -164,6 +164,24 @@ def parse_args(cls: type[T], argv: list[str] | None = None, description: str = "
     return cls(**vars(parser.parse_args(argv)))
 
 
+def trap_share(text: str) -> float | None:
+    """``--traps``: a share in [0, 1], or ``"default"`` (the generator's: ``None``)."""
+    if text == "default":
+        return None
+    try:
+        share = float(text)
+    except ValueError:
+        share = float("nan")
+    if not 0.0 <= share <= 1.0:
+        raise SystemExit(f"--traps must be 'default' or a share in [0, 1], got {text!r}")
+    return share
+
+
+#: The ``--traps`` option of both training scripts.
+TRAPS_HELP = ("share of the random tasks that are traps, in [0, 1] (RandomScenarioGenerator."
+              "traps); 'default': the generator's (none below difficulty 0.75)")
+
+
 def with_recipe(argv: list[str] | None) -> list[str]:
     """``argv`` (default: the command line) with a ``--recipe NAME`` expanded in front."""
     import sys

@@ -10,8 +10,8 @@ import pytest
 from dbb_gym import marl
 from dbb_gym.analysis.falsify import falsify, replay, run_episodes
 from dbb_gym.engine.generator import TASK_PARAMETERS, TRAP_KINDS, trap_scenario
-from dbb_gym.scenarios import load_scenario
 from dbb_gym.safety import DecentralisedCBFSafetyFilter, ParallelCBFSafetyFilter
+from dbb_gym.scenarios import load_scenario
 
 
 def traps(count, seed, seconds):
@@ -115,3 +115,17 @@ def test_falsify_saves_cases_that_replay(tmp_path):
 def test_falsify_refuses_bad_options_by_name(kwargs, match):
     with pytest.raises(ValueError, match=match):
         falsify(**kwargs, progress=False)
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("policy, action_mode", [("seeking", "dbb"), ("fast-nominal", "dbb"),
+                                                 ("seeking", "grippers")])
+def test_a_short_search_finds_no_leak(policy, action_mode, tmp_path):
+    """CI's falsification: 4 generations x 32 trap tasks x 40 s, cross-entropy search.
+
+    The README's long searches (2,048 episodes each, ``make traps``) found none either.
+    """
+    report = falsify(policy, action_mode, generations=4, population=32,
+                     episode_seconds=40.0, seed=2027, out=tmp_path, progress=False)
+    assert report["episodes"] == 128
+    assert report["violation_steps"] == 0 and report["worst_clearance"] > 0.0

@@ -11,7 +11,7 @@ counts what the shield promises and what it does not:
 | ``worst_clearance`` | minimum of ``info["min_clearance"]`` (m) |
 | ``worst_safety_margin`` | minimum of ``info["min_safety_margin"]`` (m) |
 | ``relaxed`` / ``fallback`` | share of shielded steps with that filter status |
-| ``backup`` / ``uncertified`` | share of shielded steps on the gatekeeper's backup / without the full certificate (``info["cbf"]``) |
+| ``backup`` / ``uncertified`` | share of shielded steps on the backup / uncertified |
 
 Policies (``STRESS_POLICIES``): ``"random"`` (uniform actions each step), ``"sticky"``
 (uniform actions held for 2 s, which swings the sheet harder) and ``"seeking"``

@@ -25,7 +25,7 @@ order of the wrappers.
 | ``solve_time`` | seconds with ``timing=True`` (default 0.0: deterministic infos) |
 | ``reason`` | why a ``"fallback"`` was applied (``""`` otherwise) |
 | ``resolving`` | the deadlock resolution's push is on (always False without ``deadlock``) |
-| ``certified`` | the applied input carries the full certificate: a plan valid against every sensed obstacle over the horizon and after (:mod:`dbb_gym.safety.backup`) |
+| ``certified`` | the applied input carries the full certificate (below) |
 | ``backup`` | the gatekeeper's backup manoeuvre replaced the CBF-QP's input |
 
 **The certificate over the obstacle set and a horizon** (:mod:`dbb_gym.safety.backup`,
@@ -203,10 +203,10 @@ class Shield:
         self._filter = self._build()
         self.last_results: list[FilterResult] | None = None
         self.gatekeeper: Gatekeeper | None = None
-        if not isinstance(certificate, BackupConfig):
-            certificate = BackupConfig() if check.boolean("certificate", certificate) else None
-        if certificate is not None:
-            self.gatekeeper = Gatekeeper(task.num_envs, certificate, self._filter.bound,
+        backup = certificate if isinstance(certificate, BackupConfig) else \
+            BackupConfig() if check.boolean("certificate", certificate) else None
+        if backup is not None:
+            self.gatekeeper = Gatekeeper(task.num_envs, backup, self._filter.bound,
                                          self._filter.config.limits.center_speed_max)
         self.certified = np.zeros(task.num_envs, bool)
         self.backup = np.zeros(task.num_envs, bool)
