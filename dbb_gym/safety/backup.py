@@ -22,12 +22,14 @@ guarantee; in short, each control period and each environment:
    From there the box translates at v_m and each obstacle at its velocity: the distance
    from a point moving on a line to a fixed convex set is convex in time, so a distance
    that does not decrease at T never decreases after, and the plan is safe for all time.
-3. *Gatekeep.* If some candidate's plan from u is valid, u is applied and certified. Else
-   the backup of the last valid plan is applied (its tail is still valid: the plan carries
-   over from step to step, the recursive feasibility of the gatekeeper), also certified.
-   Only when no plan is valid (an assumption broke: an obstacle newly sensed too close,
-   one that turned, model error beyond the margin) is the step *uncertified*; then the
-   input whose plan keeps the most clearance is applied.
+3. *Gatekeep.* If some candidate's plan from u is valid with ``switch_margin`` to spare,
+   u is applied and certified. Else the backup of the last valid plan is applied (its
+   tail is still valid: the plan carries over from step to step, the recursive
+   feasibility of the gatekeeper), also certified; the margin it starts with is what the
+   box's model error may eat before the plan breaks. Only when no plan is valid (an
+   assumption broke: an obstacle newly sensed too close, one that turned, model error
+   beyond the margin) is the step *uncertified*; then the backup whose plan keeps the
+   most clearance is applied.
 
 Everything runs compiled (numba) for a whole batch in one call; a candidate that passes
 ends the search, the last valid candidate is tried first, and an environment with no
@@ -60,14 +62,19 @@ class BackupConfig:
         directions: number of escape directions (evenly spaced, world frame), besides
             braking to rest.
         escape_speed: the escapes' terminal speed as a fraction of c'^max, in (0, 1].
+        switch_margin: the margin (m) a plan from the CBF-QP's input must keep to be
+            taken; below it the backup takes over, while its own plan still has this
+            much to lose to the box's model error.
     """
 
     horizon: float = 6.0
     directions: int = 16
     escape_speed: float = 0.9
+    switch_margin: float = 0.1
 
     def __post_init__(self) -> None:
         check.positive("horizon", self.horizon)
+        check.non_negative("switch_margin", self.switch_margin)
         check.integer_at_least("directions", self.directions, 0)
         check.in_range("escape_speed", self.escape_speed, 1e-3, 1.0)
 
@@ -147,8 +154,9 @@ class Gatekeeper:
                  np.ascontiguousarray(sensed, dtype=np.bool_),
                  np.ascontiguousarray(u, dtype=np.float64),
                  np.ascontiguousarray(interaction_matrices, dtype=np.float64),
-                 self.bound, self.velocities, float(dt), steps, self.committed,
-                 out, certified, backup, margin)
+                 self.bound, self.velocities, float(dt), steps,
+                 float(self.config.switch_margin), self.committed, out, certified, backup,
+                 margin)
         return Certificate(out, certified, backup, margin)
 
 
@@ -291,8 +299,8 @@ def plan_margin(x0: Any, first: Any, use_first: bool, target_x: float, target_y:
 @njit(cache=True)
 def gatekeep(center: Any, center_rate: Any, dims: Any, dims_rate: Any, yaw: Any,
              yaw_rate: Any, q: Any, qv: Any, D: Any, sensed: Any, u: Any, J: Any,
-             bound: Any, velocities: Any, dt: float, steps: int, committed: Any,
-             out: Any, certified: Any, backup: Any, margin: Any) -> None:
+             bound: Any, velocities: Any, dt: float, steps: int, switch_margin: float,
+             committed: Any, out: Any, certified: Any, backup: Any, margin: Any) -> None:
     """The gatekeeper for B boxes (module docstring); ``committed`` is updated in place."""
     B, M = u.shape[0], velocities.shape[0]
     x0 = np.empty(10)
@@ -312,19 +320,22 @@ def gatekeep(center: Any, center_rate: Any, dims: Any, dims_rate: Any, yaw: Any,
             for m in range(3):
                 rows[i, m] = J[b, r, m]
         brake[:, :] = np.linalg.pinv(rows)
-        best, best_m, best_first = -np.inf, 0, True
+        best, best_m, best_first = -np.inf, 0, False
         found = False
         for use_first in (True, False):  # u then the backup; else the backup from now
+            # u only with margin to spare (model error eats into a plan as it is followed);
+            # the backup from now with any.
+            need = switch_margin if use_first else 0.0
             for k in range(M):
                 m = (committed[b] + k) % M  # the last valid candidate first
                 value, settled = plan_margin(x0, u[b], use_first, velocities[m, 0],
                                              velocities[m, 1], J[b], brake, bound, q[b],
                                              qv[b], D[b], sensed[b], dt, steps)
-                if value >= 0.0 and settled:
+                if value >= need and settled:
                     committed[b], best, best_m, best_first, found = m, value, m, use_first, True
                     break
-                if value > best:
-                    best, best_m, best_first = value, m, use_first
+                if not use_first and value > best:  # uncertified: the safest backup
+                    best, best_m = value, m
             if found:
                 break
         certified[b], margin[b] = found, best
