@@ -10,6 +10,7 @@ Subcommands:
 ``online-id``      online identification of J against the offline model (table)
 ``yaw-study``      compare the bounding-box yaw estimators on the simulated sheet
 ``gif``            a GIF of one episode of the paper's method through ``gym.make``
+``falsify``        search trap tasks for a leak of the shield (report + violating cases)
 ``bench``          speed of the hot paths (medians)
 """
 

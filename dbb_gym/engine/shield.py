@@ -208,8 +208,10 @@ class Shield:
         if backup is not None:
             self.gatekeeper = Gatekeeper(task.num_envs, backup, self._filter.bound,
                                          self._filter.config.limits.center_speed_max)
+        # The last step's certificate (info["cbf"]) and its plan's least margin (m).
         self.certified = np.zeros(task.num_envs, bool)
         self.backup = np.zeros(task.num_envs, bool)
+        self.plan_margin = np.full(task.num_envs, np.inf)
         if task.generator is None:
             self._refuse_unreachable_target()
 
@@ -248,9 +250,8 @@ class Shield:
         if self.online is not None:  # kept safe for the online and the offline J
             offline = self._offline_models()
             models = self._learn()
-        D = shield_distances(task)
-        u, results = self.filter(core.state, pos, vel, D, u_n, core.dt, snap.sensed, models,
-                                 offline)
+        u, results = self.filter(core.state, pos, vel, shield_distances(task), u_n, core.dt,
+                                 snap.sensed, models, offline)
         u, results = self._gatekeep(u, u_n, results, models)
         if self.online is not None:
             self._last_u = np.array(u, dtype=np.float64)
