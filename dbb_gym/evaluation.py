@@ -289,6 +289,7 @@ class _Recorder:
         self.steps = 0
         self.interventions = 0
         self.uncertified = 0  # shielded steps without the full certificate
+        self.backups = 0  # shielded steps on which the backup replaced the CBF-QP's input
         self.statuses: Counter[str] = Counter()
         self.distance = [float(info["errors"]["center"])]
         self.start = time.perf_counter()
@@ -303,6 +304,7 @@ class _Recorder:
             self.statuses[cbf["status"]] += 1
             self.interventions += cbf["correction"] > 1e-9
             self.uncertified += not cbf["certified"]
+            self.backups += cbf["backup"]
 
     def result(self, info: dict[str, Any], dt: float, side: float) -> dict[str, Any]:
         success = bool(info["is_success"])
@@ -311,7 +313,7 @@ class _Recorder:
                 "errors": info["errors"], "time_to_target": self.steps * dt if success
                 else math.nan, "interventions": self.interventions / max(self.steps, 1),
                 "statuses": dict(self.statuses), "steps": self.steps,
-                "uncertified_steps": self.uncertified,
+                "uncertified_steps": self.uncertified, "backup_steps": self.backups,
                 "longest_stall": stalls.longest, "stalled_at_end": stalls.at_end,
                 "wall_per_step": (time.perf_counter() - self.start) / max(self.steps, 1)}
 
