@@ -140,7 +140,7 @@ def test_under_the_exact_model_every_step_is_certified_and_clear(seed):
 
     The candidate input is an adversary's (full push along +x into the trap, random
     deformation and yaw inputs); the gatekeeper must certify every step (recursive
-    feasibility) and the footprint must keep D from both obstacles.
+    feasibility) and the footprint must keep D, less the backup's depth, from both.
     """
     rng = np.random.default_rng(seed)
     q0, qv, D = traps(rng)
@@ -156,7 +156,7 @@ def test_under_the_exact_model_every_step_is_certified_and_clear(seed):
         cs, sn = np.cos(x[8]), np.sin(x[8])
         for j in range(2):
             dist = footprint_distance(x[0], x[1], x[4], x[5], cs, sn, q[j, 0], q[j, 1])[0]
-            assert dist >= D[j], f"step {k}, obstacle {j}"
+            assert dist >= D[j] - keeper.config.backup_depth, f"step {k}, obstacle {j}"
         x = model_step(x, cert.u[0])
         # The deformation input the adversary gives is what the backup brakes: keep the
         # sheet's size in a plausible range as the real shield's limits would.
@@ -180,7 +180,8 @@ def test_without_sensed_obstacles_the_input_passes_unchanged():
 
 @pytest.mark.parametrize("field, value", [("horizon", 0.0), ("horizon", float("nan")),
                                           ("directions", -1), ("escape_speed", 0.0),
-                                          ("escape_speed", 1.5)])
+                                          ("escape_speed", 1.5), ("input_depth", -0.1),
+                                          ("backup_depth", 0.01)])
 def test_bad_config_is_refused_by_name(field, value):
     with pytest.raises(ValueError, match=field):
         BackupConfig(**{field: value})

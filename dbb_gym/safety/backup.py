@@ -22,11 +22,12 @@ guarantee; in short, each control period and each environment:
    From there the box translates at v_m and each obstacle at its velocity: the distance
    from a point moving on a line to a fixed convex set is convex in time, so a distance
    that does not decrease at T never decreases after, and the plan is safe for all time.
-3. *Gatekeep.* If some candidate's plan from u is valid with ``switch_margin`` to spare,
-   u is applied and certified. Else the backup of the last valid plan is applied (its
-   tail is still valid: the plan carries over from step to step, the recursive
-   feasibility of the gatekeeper), also certified; the margin it starts with is what the
-   box's model error may eat before the plan breaks. Only when no plan is valid (an
+3. *Gatekeep.* If some candidate's plan from u is valid, u is applied and certified.
+   Else the backup of the last valid plan is applied (its tail is still valid: the plan
+   carries over from step to step, the recursive feasibility of the gatekeeper), also
+   certified. The input's plans are checked against ``D_j - input_depth``, the backup's
+   against ``D_j - backup_depth`` (deeper), so the plan in force starts with the
+   difference for the box's model error to eat. Only when no plan is valid (an
    assumption broke: an obstacle newly sensed too close, one that turned, model error
    beyond the margin) is the step *uncertified*; then the backup whose plan keeps the
    most clearance is applied.
@@ -62,19 +63,26 @@ class BackupConfig:
         directions: number of escape directions (evenly spaced, world frame), besides
             braking to rest.
         escape_speed: the escapes' terminal speed as a fraction of c'^max, in (0, 1].
-        switch_margin: the margin (m) a plan from the CBF-QP's input must keep to be
-            taken; below it the backup takes over, while its own plan still has this
-            much to lose to the box's model error.
+        input_depth: how far inside D_j (m) the plans of the CBF-QP's input may take the
+            footprint: the QP keeps its virtual points outside D_j, and the footprint's
+            rectangle (2D, continuous) can come a few centimetres closer.
+        backup_depth: the same for the backup's plans, > ``input_depth``: the backup in
+            force starts with the difference for the box's model error to eat as it is
+            followed.
     """
 
     horizon: float = 6.0
     directions: int = 16
     escape_speed: float = 0.9
-    switch_margin: float = 0.1
+    input_depth: float = 0.05
+    backup_depth: float = 0.1
 
     def __post_init__(self) -> None:
         check.positive("horizon", self.horizon)
-        check.non_negative("switch_margin", self.switch_margin)
+        check.non_negative("input_depth", self.input_depth)
+        if not self.backup_depth > self.input_depth:
+            raise ValueError(f"backup_depth must exceed input_depth = {self.input_depth}, "
+                             f"got {self.backup_depth}")
         check.integer_at_least("directions", self.directions, 0)
         check.in_range("escape_speed", self.escape_speed, 1e-3, 1.0)
 
@@ -155,7 +163,8 @@ class Gatekeeper:
                  np.ascontiguousarray(u, dtype=np.float64),
                  np.ascontiguousarray(interaction_matrices, dtype=np.float64),
                  self.bound, self.velocities, float(dt), steps,
-                 float(self.config.switch_margin), self.committed, out, certified, backup,
+                 float(self.config.input_depth), float(self.config.backup_depth),
+                 self.committed, out, certified, backup,
                  margin)
         return Certificate(out, certified, backup, margin)
 
@@ -211,7 +220,7 @@ def backup_input(vx: float, vy: float, ddx: float, ddy: float, w: float, yaw: fl
 @njit(cache=True)
 def plan_margin(x0: Any, first: Any, use_first: bool, target_x: float, target_y: float,
                 J: Any, brake: Any, bound: Any, q: Any, qv: Any, D: Any, sensed: Any,
-                dt: float, steps: int) -> tuple[float, bool]:
+                dt: float, steps: int, depth: float = 0.0) -> tuple[float, bool]:
     """``(margin, settled)`` of one plan: ``first`` for dt (if ``use_first``), then the backup.
 
     ``x0`` = ``[c_x, c_y, c'_x, c'_y, d_x, d_y, d'_x, d'_y, theta, theta']``. Each sensed
@@ -219,8 +228,8 @@ def plan_margin(x0: Any, first: Any, use_first: bool, target_x: float, target_y:
     above the lower one less ``A dt^2 / 8``, A a bound on |f''| over the step (the box's
     acceleration, rotation and deformation, and the relative speed squared over the
     distance, the curvature of a distance to a convex set). The margin is the least
-    ``f - min(D_j, f(0)) - A dt^2 / 8`` over the steps and obstacles (a box that model
-    error has carried inside D_j must not go deeper; the step that starts now is counted
+    ``f - min(D_j - depth, f(0)) - A dt^2 / 8`` over the steps and obstacles (a box that
+    model error has carried inside must not go deeper; the step that starts now is counted
     from its end, the present being what it is); ``settled``: the plan ends at v_m,
     d' = 0, theta' = 0 with every distance non-decreasing (module docstring).
     """
@@ -229,13 +238,13 @@ def plan_margin(x0: Any, first: Any, use_first: bool, target_x: float, target_y:
     K = q.shape[0]
     u = np.empty(5)
     margin = np.inf
-    keep = np.empty(K)  # min(D_j, f_j(0)): never deeper than model error has put it
+    keep = np.empty(K)  # min(D_j - depth, f_j(0)): never deeper than model error put it
     last = np.empty(K)  # f_j at the step's start
     c, s = np.cos(th), np.sin(th)
     for j in range(K):
         if sensed[j]:
             last[j], _, _ = footprint_distance(cx, cy, dx, dy, c, s, q[j, 0], q[j, 1])
-            keep[j] = min(D[j], last[j])
+            keep[j] = min(D[j] - depth, last[j])
     half = 0.5 * dt * dt
     for i in range(steps):
         if i == 0 and use_first:
@@ -299,7 +308,8 @@ def plan_margin(x0: Any, first: Any, use_first: bool, target_x: float, target_y:
 @njit(cache=True)
 def gatekeep(center: Any, center_rate: Any, dims: Any, dims_rate: Any, yaw: Any,
              yaw_rate: Any, q: Any, qv: Any, D: Any, sensed: Any, u: Any, J: Any,
-             bound: Any, velocities: Any, dt: float, steps: int, switch_margin: float,
+             bound: Any, velocities: Any, dt: float, steps: int, input_depth: float,
+             backup_depth: float,
              committed: Any, out: Any, certified: Any, backup: Any, margin: Any) -> None:
     """The gatekeeper for B boxes (module docstring); ``committed`` is updated in place."""
     B, M = u.shape[0], velocities.shape[0]
@@ -323,15 +333,17 @@ def gatekeep(center: Any, center_rate: Any, dims: Any, dims_rate: Any, yaw: Any,
         best, best_m, best_first = -np.inf, 0, False
         found = False
         for use_first in (True, False):  # u then the backup; else the backup from now
-            # u only with margin to spare (model error eats into a plan as it is followed);
-            # the backup from now with any.
-            need = switch_margin if use_first else 0.0
+            # u's plans may use input_depth of D (the CBF-QP's own rows ride D on virtual
+            # points, which the footprint's rectangle can undercut by a few centimetres);
+            # the backup's backup_depth > input_depth, so that the plan in force starts
+            # with the difference for model error to eat as it is followed.
+            depth = input_depth if use_first else backup_depth
             for k in range(M):
                 m = (committed[b] + k) % M  # the last valid candidate first
                 value, settled = plan_margin(x0, u[b], use_first, velocities[m, 0],
                                              velocities[m, 1], J[b], brake, bound, q[b],
-                                             qv[b], D[b], sensed[b], dt, steps)
-                if value >= need and settled:
+                                             qv[b], D[b], sensed[b], dt, steps, depth)
+                if value >= 0.0 and settled:
                     committed[b], best, best_m, best_first, found = m, value, m, use_first, True
                     break
                 if not use_first and value > best:  # uncertified: the safest backup
