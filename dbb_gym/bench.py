@@ -13,6 +13,7 @@ from typing import Any
 
 import numpy as np
 
+from dbb_gym import _validation as check
 from dbb_gym._extras import require
 from dbb_gym.model.configurations import paper_configuration
 
@@ -453,11 +454,23 @@ def shield_option_rates(steps: int = 400, repeats: int = 3) -> list[dict[str, An
     return rows
 
 
-def run_benchmarks(repeats: int = 5) -> list[dict[str, Any]]:
-    """All benchmarks, as rows of a table."""
-    return (compile_times() + physics_step_rates(repeats=repeats) + physics_node_scaling()
-            + memory_per_env() + qp_times() + filter_times() + env_step_rates()
-            + render_rate() + shield_option_rates())
+#: ``dbb-gym bench --only``: the groups of rows, in the order the full bench runs them.
+BENCH_GROUPS = ("compile", "physics", "memory", "qp", "filter", "env-steps", "render",
+                "shield-options")
+
+
+def run_benchmarks(repeats: int = 5, only: tuple[str, ...] = BENCH_GROUPS
+                   ) -> list[dict[str, Any]]:
+    """The benchmarks of the ``only`` groups (default: all), as rows of a table."""
+    for group in only:
+        check.one_of("only", group, BENCH_GROUPS)
+    groups: dict[str, Any] = {
+        "compile": compile_times,
+        "physics": lambda: physics_step_rates(repeats=repeats) + physics_node_scaling(),
+        "memory": memory_per_env, "qp": qp_times, "filter": filter_times,
+        "env-steps": env_step_rates, "render": render_rate,
+        "shield-options": shield_option_rates}
+    return [row for group in BENCH_GROUPS if group in only for row in groups[group]()]
 
 
 def _cell(value: Any) -> str:

@@ -284,7 +284,7 @@ def _falsify(args: argparse.Namespace) -> int:
 def _bench(args: argparse.Namespace) -> int:
     from dbb_gym.bench import format_rows, plot_throughput, run_benchmarks
 
-    rows = run_benchmarks(repeats=args.repeats)
+    rows = run_benchmarks(repeats=args.repeats, only=tuple(args.only))
     print(format_rows(rows))
     if args.json:
         Path(args.json).write_text(json.dumps(rows, indent=2))
@@ -440,7 +440,11 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--quiet", action="store_true", help="no progress bar")
     p.set_defaults(func=_falsify)
 
+    from dbb_gym.bench import BENCH_GROUPS
+
     p = command("bench", "benchmark the hot paths")
+    p.add_argument("--only", nargs="+", choices=BENCH_GROUPS, default=list(BENCH_GROUPS),
+                   help="groups of rows to run")
     p.add_argument("--repeats", type=_int_at_least(1), default=5,
                    help="timed repeats per row (medians)")
     p.add_argument("--json", metavar="FILE", type=_output_file,

@@ -150,6 +150,9 @@ def test_pettingzoo_actions_are_checked(shield):
     ["observability", "--out", "/proc/x"], ["bench", "--repeats", "0"],
     ["bench", "--json", "/proc/x.json"], ["reproduce", "statik", "--out", "x"],
     ["reproduce", "static"], ["yaw-study", "--out", "/proc/x"], ["nonsense"],
+    ["bench", "--only", "gpu"], ["falsify", "--population", "1"],
+    ["falsify", "--policy", "nobody"], ["falsify", "--out", "/proc/x"],
+    ["falsify", "--elite", "0"], ["falsify", "--policy", "model"],
 ])
 def test_cli_user_errors_exit_2_with_a_usage_message(argv, capsys):
     from dbb_gym.cli import main
