@@ -3,9 +3,9 @@
 The CBF-QP (:mod:`dbb_gym.safety.filter`) certifies each obstacle separately and one
 control period ahead; where two obstacles' rows ask for opposite pushes (a closing gap, a
 blocker ahead and a chaser behind), every stage is infeasible and the relaxed QP gives up
-the CBF rows. The gatekeeper (after Agrawal and Panagou, "Safe and robust observer-
-controller synthesis using control barrier functions", and the backup-set filters it
-generalises) adds what the QP cannot see: **a way out, from the next state, against every
+the CBF rows. The gatekeeper (after Agrawal, Chen and Panagou, "gatekeeper: Online safety
+verification and control for nonlinear systems in dynamic environments", a form of the
+backup-set safety filters) adds what the QP cannot see: **a way out, from the next state, against every
 sensed obstacle at once.** docs/design.md §15 and docs/safety.md give the reasons and the
 guarantee; in short, each control period and each environment:
 
@@ -17,7 +17,7 @@ guarantee; in short, each control period and each environment:
    limit c'^max; each obstacle moves on at its measured velocity.
 2. *Check.* The plan is **valid** when the box's footprint (the rectangle c, d_x, d_y,
    theta, which holds every mesh node's horizontal position) keeps every sensed obstacle's
-   centre at least D_j (plus the motion possible between two samples) away over [0, T],
+   centre at least D_j (plus what the distance can dip between samples) away over [0, T],
    and ends, at T, with v = v_m, d' = 0, theta' = 0 and every distance non-decreasing.
    From there the box translates at v_m and each obstacle at its velocity: the distance
    from a point moving on a line to a fixed convex set is convex in time, so a distance
