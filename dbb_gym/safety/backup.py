@@ -5,9 +5,9 @@ control period ahead; where two obstacles' rows ask for opposite pushes (a closi
 blocker ahead and a chaser behind), every stage is infeasible and the relaxed QP gives up
 the CBF rows. The gatekeeper (after Agrawal, Chen and Panagou, "gatekeeper: Online safety
 verification and control for nonlinear systems in dynamic environments", a form of the
-backup-set safety filters) adds what the QP cannot see: **a way out, from the next state, against every
-sensed obstacle at once.** docs/design.md §15 and docs/safety.md give the reasons and the
-guarantee; in short, each control period and each environment:
+backup-set safety filters) adds what the QP cannot see: **a way out, from the next state,
+against every sensed obstacle at once.** docs/design.md §15 and docs/safety.md give the
+reasons and the guarantee; in short, each control period and each environment:
 
 1. *Plan.* For a candidate input u (the CBF-QP's answer), predict the box model one
    control period under u, then under a backup manoeuvre for the horizon T: the centre's
