@@ -324,7 +324,8 @@ def env_step_rates(steps: int = 300, repeats: int = 3) -> list[dict[str, Any]]:
         venv = gym.make_vec(dbb_gym.ENV_ID, num_envs=b, vectorization_mode="vector_entry_point",
                             scenario=scenario)
         if shield:
-            venv = CBFSafetyVectorFilter(venv, certificate="no certificate" not in label)
+            venv = CBFSafetyVectorFilter(venv, certificate=False if "no certificate" in label
+                                         else None)
         venv.reset(seed=0)
         n = max(5, min(steps, 20_000 // b))
         acts = np.random.default_rng(0).uniform(-1, 1, (n, b, 5)).astype(np.float32)

@@ -32,7 +32,7 @@ order of the wrappers.
 docs/design.md §15): the CBF-QP's input is applied only if, from the state it leads to,
 a backup manoeuvre (braking, or an escape chosen against all sensed obstacles at once)
 keeps the box model clear of every D for all time; else the backup of the last valid plan
-is applied. On by default (``certificate=True``).
+is applied. On by default, except with random materials or grasps (``certificate=None``).
 
 With ``model="online"`` the CBF-QP keeps, in each environment, the rows of J re-estimated
 every step by recursive least squares (:class:`~dbb_gym.model.online.RecursiveLeastSquares`:
@@ -170,8 +170,11 @@ class Shield:
             as in the paper. The resolver turns the proposed translation input before the
             CBF-QP, which certifies the result.
         certificate: the gatekeeper over the obstacle set and a horizon (module
-            docstring): ``True`` (default), ``False`` (the CBF-QP alone, as before issue
-            26) or a :class:`~dbb_gym.safety.backup.BackupConfig`.
+            docstring): ``True``, ``False`` (the CBF-QP alone, as before issue 26), a
+            :class:`~dbb_gym.safety.backup.BackupConfig`, or ``None`` (default): on,
+            except where the environments draw random materials or grasps — there its
+            plans, made on the box model, made the adversary's soak leak
+            (docs/safety.md).
     """
 
     def __init__(self, task: TaskBatch, form: str | None = None,
@@ -179,7 +182,7 @@ class Shield:
                  timing: bool = False, backend: str | None = None,
                  deadlock: bool | DeadlockConfig | None = None,
                  model: str = "offline",
-                 certificate: bool | BackupConfig = True) -> None:
+                 certificate: bool | BackupConfig | None = None) -> None:
         self.task = task
         self.online: RecursiveLeastSquares | None = None
         if check.one_of("model", model, MODELS) == "online":
@@ -203,6 +206,8 @@ class Shield:
         self._filter = self._build()
         self.last_results: list[FilterResult] | None = None
         self.gatekeeper: Gatekeeper | None = None
+        if certificate is None:  # off where each environment draws its own sheet
+            certificate = not task.varies_sheet
         backup = certificate if isinstance(certificate, BackupConfig) else \
             BackupConfig() if check.boolean("certificate", certificate) else None
         if backup is not None:

@@ -73,14 +73,15 @@ class CBFSafetyFilter(gym.Wrapper, gym.utils.RecordConstructorArgs):
             every step by recursive least squares, :class:`~dbb_gym.engine.shield.Shield`).
         certificate: the gatekeeper over every sensed obstacle and a horizon
             (:mod:`dbb_gym.safety.backup`; ``info["cbf"]["certified"]``, ``["backup"]``);
-            ``False``: the CBF-QP alone, for comparison.
+            ``False``: the CBF-QP alone, for comparison; ``None`` (default): on, except
+            with random materials or grasps (:class:`~dbb_gym.engine.shield.Shield`).
     """
 
     def __init__(self, env: gym.Env[Any, Any], form: str | None = None,
                  working_set: int | None = None, residual: str = "drop",
                  timing: bool = False, backend: str | None = None,
                  deadlock: bool | DeadlockConfig | None = None,
-                 model: str = "offline", certificate: bool = True) -> None:
+                 model: str = "offline", certificate: bool | None = None) -> None:
         gym.utils.RecordConstructorArgs.__init__(self, form=form, working_set=working_set,
                                                  residual=residual, timing=timing,
                                                  backend=backend, deadlock=deadlock,
@@ -114,7 +115,7 @@ class CBFSafetyVectorFilter(VectorWrapper):
                  working_set: int | None = None, residual: str = "drop",
                  timing: bool = False, backend: str | None = None,
                  deadlock: bool | DeadlockConfig | None = None,
-                 model: str = "offline", certificate: bool = True) -> None:
+                 model: str = "offline", certificate: bool | None = None) -> None:
         super().__init__(env)
         self.task = _task_under(env, "CBFSafetyVectorFilter", "DeformableTransportVectorEnv")
         self.shield = Shield(self.task, form, working_set, residual, timing, backend, deadlock,
@@ -148,7 +149,7 @@ class ParallelCBFSafetyFilter(BaseParallelWrapper):
                  residual: str = "drop", timing: bool = False,
                  backend: str | None = None,
                  deadlock: bool | DeadlockConfig | None = None,
-                 model: str = "offline", certificate: bool = True) -> None:
+                 model: str = "offline", certificate: bool | None = None) -> None:
         super().__init__(env)
         self.task = _task_under(env, "ParallelCBFSafetyFilter",
                                 "DeformableTransportParallelEnv")
