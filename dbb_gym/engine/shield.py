@@ -255,20 +255,22 @@ class Shield:
         if self.online is not None:  # kept safe for the online and the offline J
             offline = self._offline_models()
             models = self._learn()
-        u, results = self.filter(core.state, pos, vel, shield_distances(task), u_n, core.dt,
-                                 snap.sensed, models, offline)
-        u, results = self._gatekeep(u, u_n, results, models)
+        D = shield_distances(task)
+        u, results = self.filter(core.state, pos, vel, D, u_n, core.dt, snap.sensed, models,
+                                 offline)
+        u, results = self._gatekeep(u, u_n, results, D, models)
         if self.online is not None:
             self._last_u = np.array(u, dtype=np.float64)
             self._last_rates = box_rates(core.state)
         return u, results
 
     def _gatekeep(self, u: NDArray[np.float64], u_n: NDArray[np.float64],
-                  results: list[FilterResult], models: Any = None
+                  results: list[FilterResult], D: NDArray[np.float64], models: Any = None
                   ) -> tuple[NDArray[np.float64], list[FilterResult]]:
         """The CBF-QP's inputs ``u`` certified, or replaced by the backup (module docstring).
 
-        ``models``: the J each environment's plan is predicted with (default: the task's).
+        ``D``: the step's :func:`shield_distances`; ``models``: the J each environment's
+        plan is predicted with (default: the task's).
         """
         if self.gatekeeper is None:
             self.certified[:] = False
@@ -279,8 +281,7 @@ class Shield:
             models = self._offline_models()
         J = np.stack([m.interaction_matrix for m in models])
         pos, vel = snap.obstacles
-        cert = self.gatekeeper(task.core.state, pos, vel, shield_distances(task), snap.sensed,
-                               u, task.core.dt, J)
+        cert = self.gatekeeper(task.core.state, pos, vel, D, snap.sensed, u, task.core.dt, J)
         self.certified, self.backup, self.plan_margin = cert.certified, cert.backup, cert.margin
         results = [replace(r, correction=float(np.linalg.norm(cert.u[i] - u_n[i])))
                    if cert.backup[i] else r for i, r in enumerate(results)]
@@ -522,11 +523,12 @@ class DecentralisedShield(Shield):
             results.append(FilterResult(
                 status, relaxed / n,
                 float(np.linalg.norm(safe[b] - a[b])), active, time.perf_counter() - start))
-        safe = self._gatekeep_joint(safe, a, results)
+        safe = self._gatekeep_joint(safe, a, results, D)
         return np.clip(safe / task.gripper_scale, -1.0, 1.0), results
 
     def _gatekeep_joint(self, safe: NDArray[np.float64], a: NDArray[np.float64],
-                        results: list[FilterResult]) -> NDArray[np.float64]:
+                        results: list[FilterResult], D: NDArray[np.float64]
+                        ) -> NDArray[np.float64]:
         """The grippers' joint answer certified, or each gripper's part of the backup.
 
         Every gripper computes the same gatekeeper from the box state, the broadcast
@@ -538,7 +540,7 @@ class DecentralisedShield(Shield):
         G, f = task.snapshot.gripper_map
         u = np.clip(np.einsum("bij,bj->bi", np.linalg.pinv(G), safe - f),
                     -task.scale, task.scale)
-        out, _ = self._gatekeep(u, u, results)
+        out, _ = self._gatekeep(u, u, results, D)
         if self.gatekeeper is None:
             return safe
         safe = np.where(self.backup[:, None], np.einsum("bij,bj->bi", G, out) + f, safe)
