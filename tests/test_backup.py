@@ -9,6 +9,7 @@ from dbb_gym.model.bbox import DBBState
 from dbb_gym.safety.backup import (
     BackupConfig,
     Gatekeeper,
+    backup_input,
     footprint_distance,
     plan_margin,
 )
@@ -93,6 +94,66 @@ def test_gap_closing_from_both_sides_has_no_way_out_sideways():
     margin, settled = plan(x0, q, qv, [1.0, 1.0], target=(0.45, 0.0))  # along the gap
     assert margin > 0 and settled
 
+
+
+def test_shrinking_sides_are_left_to_shrink_and_growing_ones_braked():
+    """The backup brakes d' > 0 through J and leaves d' < 0: shrinking needs no input."""
+    brake = np.linalg.pinv(J[[0, 1, 3]])
+    out = np.empty(5)
+    backup_input(0.0, 0.0, -0.5, -0.2, 0.0, 0.0, 0.0, 0.0, brake, BOUND, DT, out)
+    np.testing.assert_array_equal(out, 0.0)
+    backup_input(0.0, 0.0, 0.3, -0.2, 0.0, 0.0, 0.0, 0.0, brake, BOUND, DT, out)
+    acc = J @ out[:3]
+    assert acc[0] < 0 and acc[1] == pytest.approx(0.0, abs=1e-12)  # only d_x braked
+
+
+def test_shrinking_sides_neither_help_nor_hurt_the_plan():
+    """The plan's footprint is floored at today's sides: a shrinking box's margin is a
+    rigid one's less only the curvature allowance its side rates add, and its plan is
+    terminal though d' < 0 at T (its footprint only shrinks after T, so no distance falls)."""
+    q, qv, D = [[4.0, 0.5, 0.0], [-3.0, 0.0, 0.0]], [[0.0, 0.0, 0.0], [0.1, 0.0, 0.0]], [1.0, 1.0]
+    rigid = plan(state_vector(), q, qv, D, target=(0.0, 0.45))
+    shrinking = plan(state_vector(dd=(-0.9, -0.4)), q, qv, D, target=(0.0, 0.45))
+    assert rigid[1] and shrinking[1]
+    assert rigid[0] - 1e-3 < shrinking[0] <= rigid[0]
+
+
+def test_a_weakly_actuated_shrinking_sheet_still_has_a_way_out():
+    """Regression: a soft sheet (J's side rows small) collapsing at ~1 m/s, met by the random
+    sheets' soak. Braking the shrinking at the bound would outlast the horizon (the plan
+    never settled, the step went uncertified and the backup drove into an obstacle)."""
+    weak = np.array([[-0.177, -0.361, 0.0], [0.028, 0.996, 0.0], [0.037, -0.115, 0.0],
+                     [0.020, -0.009, 0.998]])
+    brake = np.linalg.pinv(weak[[0, 1, 3]])
+    x0 = np.array([-0.40, 0.55, -0.51, 0.54, 1.64, 3.12, -0.96, -0.38, -1.03, 0.022])
+    q = np.array([[-1.87, 4.62, 1.08], [-0.14, 5.33, 1.01]])
+    qv = np.array([[-0.018, -0.042, 0.0], [0.076, 0.011, 0.0]])
+    margin, settled = plan_margin(x0, np.zeros(5), False, -0.45, 0.0, weak, brake, BOUND, q,
+                                  qv, np.array([0.76, 0.84]), np.ones(2, bool), DT, 120, 0.1)
+    assert settled and margin > 0
+    # Growing at 1.1 m/s instead: braked at the bound it outlasts T, unless the side stops
+    # at d^max (2.6 m, 1.3 x the 2 m rest side), as the sheet's does.
+    x0[4:8] = [1.89, 3.28, 1.1, 0.10]
+    args = (x0, np.zeros(5), False, -0.45, 0.0, weak, brake, BOUND, q, qv,
+            np.array([0.76, 0.84]), np.ones(2, bool), DT, 120, 0.1)
+    assert not plan_margin(*args)[1]
+    margin, settled = plan_margin(*args, 2.6, 3.9)
+    assert settled and margin > 0
+
+
+def test_the_sides_cap_and_floor_bound_the_footprint_checked():
+    """The margin is monotone in the cap (a larger footprint is never clearer) and a cap
+    below today's sides changes nothing (today's are kept)."""
+    q, qv, D = [[4.0, 0.5, 0.0]], [[0.0, 0.0, 0.0]], [1.0]
+    x0 = state_vector(dd=(0.4, 0.2))
+    brake = np.linalg.pinv(J[[0, 1, 3]])
+    margins = [plan_margin(x0, np.zeros(5), False, 0.0, 0.0, J, brake, BOUND,
+                           np.asarray(q, float), np.asarray(qv, float), np.asarray(D, float),
+                           np.ones(1, bool), DT, 120, 0.0, cap, cap)[0]
+               for cap in (0.1, 2.0, 2.2, 2.6, np.inf)]
+    assert margins[0] == margins[1]  # a cap below the sides: today's sides
+    assert all(a >= b for a, b in zip(margins, margins[1:]))
+    assert margins[0] > margins[-1]
 
 def model_step(x, u, dt=DT):
     """The box model (eqs. 4, 18), one control period at constant input: the plant."""

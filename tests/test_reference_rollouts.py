@@ -36,6 +36,9 @@ History of the reference file, so that a difference is never explained away:
 6. Re-recorded when the shield gained the certificate over the obstacle set (issue 26):
    ``info["cbf"]`` has two more keys (``certified``, ``backup``); every array the previous
    file held came out identical (difference 0: no backup was needed on these rollouts).
+7. Re-recorded when the gatekeeper gained its bound on the sides (``Gatekeeper.dims_cap``,
+   a new attribute the pickled states lacked): every output came out identical to the
+   previous file's (difference 0).
 """
 
 from __future__ import annotations

@@ -269,10 +269,11 @@ def test_soak_of_random_sheets_raises_nothing_and_stays_finite_and_safe():
     obstacle-seeking actions): no exception, no non-finite observation or reward, no
     collision, and the process's memory flat after the first episodes.
 
-    The stream without traps (``traps=0``, as before issue 26), under the shield's default,
-    which leaves the certificate off with random sheets: with it on, this soak leaked 60
-    violation steps (grippers mode, the adversary; 21 on the default stream with 5 % of
-    traps), docs/safety.md, *What the shield still does not promise*.
+    Under the certificate and the default stream (5 % of traps at difficulty 0.8); and the
+    stream without traps on the seed where, before the gatekeeper's backup let shrinking
+    sides shrink, the certificate met a sheet whose sides it could not brake within its
+    horizon and leaked 60 violation steps (grippers mode, the adversary; docs/design.md
+    §15).
     """
     import resource
 
@@ -285,10 +286,11 @@ def test_soak_of_random_sheets_raises_nothing_and_stays_finite_and_safe():
             return int(f.read().split()[1]) * resource.getpagesize() / 2**20
 
     episodes, collisions, fallbacks, rss = 0, 0, 0, []
-    for mode, policy in (("dbb", "random"), ("grippers", "seeking")):
+    for mode, policy, traps in (("dbb", "random", None), ("grippers", "seeking", None),
+                                ("grippers", "seeking", 0.0)):
         venv = CBFSafetyVectorFilter(DeformableTransportVectorEnv(
             16, action_mode=mode, max_episode_steps=200, scenario=RandomScenarioGenerator(
-                difficulty=0.8, random_material=True, random_grasp=True, traps=0.0)))
+                difficulty=0.8, random_material=True, random_grasp=True, traps=traps)))
         obs, _ = venv.reset(seed=7)
         rng = np.random.default_rng(7)
         seeker = ObstacleSeekingPolicy(venv, seed=7)

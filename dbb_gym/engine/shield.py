@@ -32,7 +32,7 @@ order of the wrappers.
 docs/design.md §15): the CBF-QP's input is applied only if, from the state it leads to,
 a backup manoeuvre (braking, or an escape chosen against all sensed obstacles at once)
 keeps the box model clear of every D for all time; else the backup of the last valid plan
-is applied. On by default, except with random materials or grasps (``certificate=None``).
+is applied. On by default.
 
 With ``model="online"`` the CBF-QP keeps, in each environment, the rows of J re-estimated
 every step by recursive least squares (:class:`~dbb_gym.model.online.RecursiveLeastSquares`:
@@ -171,10 +171,8 @@ class Shield:
             CBF-QP, which certifies the result.
         certificate: the gatekeeper over the obstacle set and a horizon (module
             docstring): ``True``, ``False`` (the CBF-QP alone, as before issue 26), a
-            :class:`~dbb_gym.safety.backup.BackupConfig`, or ``None`` (default): on,
-            except where the environments draw random materials or grasps — there its
-            plans, made on the box model, made the adversary's soak leak
-            (docs/safety.md).
+            :class:`~dbb_gym.safety.backup.BackupConfig`, or ``None`` (default): on, with
+            the default :class:`~dbb_gym.safety.backup.BackupConfig`.
     """
 
     def __init__(self, task: TaskBatch, form: str | None = None,
@@ -206,13 +204,14 @@ class Shield:
         self._filter = self._build()
         self.last_results: list[FilterResult] | None = None
         self.gatekeeper: Gatekeeper | None = None
-        if certificate is None:  # off where each environment draws its own sheet
-            certificate = not task.varies_sheet
+        if certificate is None:
+            certificate = True
         backup = certificate if isinstance(certificate, BackupConfig) else \
             BackupConfig() if check.boolean("certificate", certificate) else None
         if backup is not None:
+            limits = self._filter.config.limits
             self.gatekeeper = Gatekeeper(task.num_envs, backup, self._filter.bound,
-                                         self._filter.config.limits.center_speed_max)
+                                         limits.center_speed_max, limits.dims_max[:2])
         # The last step's certificate (info["cbf"]) and its plan's least margin (m).
         self.certified = np.zeros(task.num_envs, bool)
         self.backup = np.zeros(task.num_envs, bool)

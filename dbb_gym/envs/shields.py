@@ -73,8 +73,7 @@ class CBFSafetyFilter(gym.Wrapper, gym.utils.RecordConstructorArgs):
             every step by recursive least squares, :class:`~dbb_gym.engine.shield.Shield`).
         certificate: the gatekeeper over every sensed obstacle and a horizon
             (:mod:`dbb_gym.safety.backup`; ``info["cbf"]["certified"]``, ``["backup"]``);
-            ``False``: the CBF-QP alone, for comparison; ``None`` (default): on, except
-            with random materials or grasps (:class:`~dbb_gym.engine.shield.Shield`).
+            ``False``: the CBF-QP alone, for comparison; ``None`` (default): on.
     """
 
     def __init__(self, env: gym.Env[Any, Any], form: str | None = None,

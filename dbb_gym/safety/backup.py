@@ -11,17 +11,20 @@ reasons and the guarantee; in short, each control period and each environment:
 
 1. *Plan.* For a candidate input u (the CBF-QP's answer), predict the box model one
    control period under u, then under a backup manoeuvre for the horizon T: the centre's
-   velocity driven (at the input bound) to a *terminal velocity* v_m, the deformation
-   rates d'_x, d'_y and the yaw rate braked to zero through J (eq. 4). The candidates are
+   velocity driven (at the input bound) to a *terminal velocity* v_m, the yaw rate and
+   the sides' growth braked to zero through J (eq. 4; a shrinking side is left to shrink,
+   a side at d^max needs no braking). The candidates are
    v_0 = 0 (brake to rest) and ``directions`` escapes at ``escape_speed`` times the speed
    limit c'^max; each obstacle moves on at its measured velocity.
 2. *Check.* The plan is **valid** when the box's footprint (the rectangle c, d_x, d_y,
-   theta, which holds every mesh node's horizontal position) keeps every sensed obstacle's
-   centre at least D_j (plus what the distance can dip between samples) away over [0, T],
-   and ends, at T, with v = v_m, d' = 0, theta' = 0 and every distance non-decreasing.
-   From there the box translates at v_m and each obstacle at its velocity: the distance
-   from a point moving on a line to a fixed convex set is convex in time, so a distance
-   that does not decrease at T never decreases after, and the plan is safe for all time.
+   theta, which holds every mesh node's horizontal position; its sides the model's
+   clipped to [today's, d^max]) keeps every sensed obstacle's centre at least D_j (plus
+   what the distance can dip between samples) away over [0, T], and ends, at T, with
+   v = v_m, theta' = 0, each side shrinking or at d^max and every distance
+   non-decreasing. From there the footprint translates at v_m and only shrinks, and each
+   obstacle moves at its velocity: the distance from a point moving on a line to a fixed
+   convex set is convex in time, so a distance that does not decrease at T never
+   decreases after, and the plan is safe for all time.
 3. *Gatekeep.* If some candidate's plan from u is valid, u is applied and certified.
    Else the backup of the last valid plan is applied (its tail is still valid: the plan
    carries over from step to step, the recursive feasibility of the gatekeeper), also
@@ -120,12 +123,18 @@ class Gatekeeper:
         config: horizon and candidates.
         input_bound: ``(5,)`` the bound on |u_i| the backup respects.
         speed_max: c'^max (m/s), which sets the escapes' speed.
+        dims_max: ``(2,)`` d^max of d_x, d_y (m), past which the plans' footprint does not
+            grow (the CBF-QP's deformation rows keep the sheet within it; default: no cap).
     """
 
     def __init__(self, num_envs: int, config: BackupConfig, input_bound: Any,
-                 speed_max: float) -> None:
+                 speed_max: float, dims_max: Any = (np.inf, np.inf)) -> None:
         self.config = config
         self.bound = check.finite_array("input_bound", input_bound, (5,))
+        self.dims_cap = np.asarray(dims_max, dtype=np.float64)
+        if self.dims_cap.shape != (2,) or np.isnan(self.dims_cap).any() \
+                or not (self.dims_cap > 0).all():
+            raise ValueError(f"dims_max must be two positive lengths (m), got {dims_max!r}")
         self.velocities = config.terminal_velocities(check.positive("speed_max", speed_max))
         self.committed = np.zeros(check.integer_at_least("num_envs", num_envs, 1), np.int64)
 
@@ -164,7 +173,7 @@ class Gatekeeper:
                  np.ascontiguousarray(interaction_matrices, dtype=np.float64),
                  self.bound, self.velocities, float(dt), steps,
                  float(self.config.input_depth), float(self.config.backup_depth),
-                 self.committed, out, certified, backup,
+                 self.dims_cap, self.committed, out, certified, backup,
                  margin)
         return Certificate(out, certified, backup, margin)
 
@@ -191,7 +200,8 @@ def footprint_distance(cx: float, cy: float, dx: float, dy: float, cos_t: float,
 def backup_input(vx: float, vy: float, ddx: float, ddy: float, w: float, yaw: float,
                  target_x: float, target_y: float, brake: Any, bound: Any,
                  h: float, out: Any) -> None:
-    """The backup's u (eq. 18) for one step h: deadbeat towards v_m, d' = 0, theta' = 0.
+    """The backup's u (eq. 18) for one step h: deadbeat towards v_m, theta' = 0, and the
+    sides' growth ``ddx``, ``ddy`` (> 0; a shrinking side is left to shrink) to 0.
 
     ``brake`` ``(3, 3)`` maps the wanted ``[d_x'', d_y'', theta'']`` to ``[G_x'', G_y'',
     phi'']`` (the inverse of J's rows d_x, d_y, theta). Each part is scaled down as one
@@ -206,7 +216,7 @@ def backup_input(vx: float, vy: float, ddx: float, ddy: float, w: float, yaw: fl
     if abs(u5) * k > bound[4]:
         k = bound[4] / abs(u5)
     out[3], out[4] = k * u4, k * u5
-    want0, want1, want2 = -ddx / h, -ddy / h, -w / h
+    want0, want1, want2 = -max(ddx, 0.0) / h, -max(ddy, 0.0) / h, -w / h
     k = 1.0
     for i in range(3):
         out[i] = brake[i, 0] * want0 + brake[i, 1] * want1 + brake[i, 2] * want2
@@ -220,7 +230,8 @@ def backup_input(vx: float, vy: float, ddx: float, ddy: float, w: float, yaw: fl
 @njit(cache=True)
 def plan_margin(x0: Any, first: Any, use_first: bool, target_x: float, target_y: float,
                 J: Any, brake: Any, bound: Any, q: Any, qv: Any, D: Any, sensed: Any,
-                dt: float, steps: int, depth: float = 0.0) -> tuple[float, bool]:
+                dt: float, steps: int, depth: float = 0.0, cap_x: float = np.inf,
+                cap_y: float = np.inf) -> tuple[float, bool]:
     """``(margin, settled)`` of one plan: ``first`` for dt (if ``use_first``), then the backup.
 
     ``x0`` = ``[c_x, c_y, c'_x, c'_y, d_x, d_y, d'_x, d'_y, theta, theta']``. Each sensed
@@ -231,15 +242,21 @@ def plan_margin(x0: Any, first: Any, use_first: bool, target_x: float, target_y:
     ``f - min(D_j - depth, f(0)) - A dt^2 / 8`` over the steps and obstacles (a box that
     model error has carried inside must not go deeper; the step that starts now is counted
     from its end, the present being what it is); ``settled``: the plan ends at v_m,
-    d' = 0, theta' = 0 with every distance non-decreasing (module docstring).
+    theta' = 0, each side shrinking or at its cap, with every distance non-decreasing
+    (module docstring). The footprint's sides are the model's clipped to [today's,
+    ``cap``]: the sheet's sides neither run through zero nor past d^max as the model's
+    would; a step is checked with each side at its largest over the step, so that the
+    clipping's kinks cannot hide a dip between samples.
     """
     cx, cy, vx, vy, dx, dy, ddx, ddy, th, w = x0[0], x0[1], x0[2], x0[3], x0[4], x0[5], \
         x0[6], x0[7], x0[8], x0[9]
     K = q.shape[0]
     u = np.empty(5)
     margin = np.inf
+    floor_x, floor_y = dx, dy  # the footprint never shrinks below today's sides
+    cap_x, cap_y = max(cap_x, dx), max(cap_y, dy)
     keep = np.empty(K)  # min(D_j - depth, f_j(0)): never deeper than model error put it
-    last = np.empty(K)  # f_j at the step's start
+    last = np.empty(K)  # f_j at the step's start, with the step's sides
     c, s = np.cos(th), np.sin(th)
     for j in range(K):
         if sensed[j]:
@@ -250,8 +267,9 @@ def plan_margin(x0: Any, first: Any, use_first: bool, target_x: float, target_y:
         if i == 0 and use_first:
             for m in range(5):
                 u[m] = first[m]
-        else:
-            backup_input(vx, vy, ddx, ddy, w, th, target_x, target_y, brake, bound, dt, u)
+        else:  # a side at its cap has stopped growing: no input spent on it
+            backup_input(vx, vy, ddx if dx < cap_x else 0.0, ddy if dy < cap_y else 0.0, w,
+                         th, target_x, target_y, brake, bound, dt, u)
         # The box model (eqs. 4, 18): c''_xy = R [u4, u5], [d'', theta''] = J u[:3].
         ax, ay = c * u[3] - s * u[4], s * u[3] + c * u[4]
         adx = J[0, 0] * u[0] + J[0, 1] * u[1] + J[0, 2] * u[2]
@@ -267,6 +285,17 @@ def plan_margin(x0: Any, first: Any, use_first: bool, target_x: float, target_y:
                     np.sqrt((vx + ax * dt) ** 2 + (vy + ay * dt) ** 2)) + w_max * r + dd_max
         accel = np.sqrt(ax * ax + ay * ay) + abs(aw) * r + w_max * w_max * r \
             + 2.0 * w_max * dd_max + np.sqrt(adx * adx + ady * ady)
+        # Each side's largest value over the step (a quadratic: its ends plus |d''| dt^2/8),
+        # clipped: the footprint the step is checked with, at both of its ends.
+        hi_x = min(max(max(dx, dx + ddx * dt + adx * half) + abs(adx) * dt * dt / 8.0,
+                       floor_x), cap_x)
+        hi_y = min(max(max(dy, dy + ddy * dt + ady * half) + abs(ady) * dt * dt / 8.0,
+                       floor_y), cap_y)
+        if i > 0:  # (the step that starts now is counted from its end)
+            for j in range(K):
+                if sensed[j]:
+                    qx, qy = q[j, 0] + qv[j, 0] * i * dt, q[j, 1] + qv[j, 1] * i * dt
+                    last[j], _, _ = footprint_distance(cx, cy, hi_x, hi_y, c, s, qx, qy)
         cx += vx * dt + ax * half
         cy += vy * dt + ay * half
         dx += ddx * dt + adx * half
@@ -283,22 +312,25 @@ def plan_margin(x0: Any, first: Any, use_first: bool, target_x: float, target_y:
             if not sensed[j]:
                 continue
             qx, qy = q[j, 0] + qv[j, 0] * t, q[j, 1] + qv[j, 1] * t
-            dist, _, _ = footprint_distance(cx, cy, dx, dy, c, s, qx, qy)
+            dist, _, _ = footprint_distance(cx, cy, hi_x, hi_y, c, s, qx, qy)
             low = dist if i == 0 else min(dist, last[j])
             rel = speed + np.sqrt(qv[j, 0] ** 2 + qv[j, 1] ** 2)
             A = accel + rel * rel / max(min(dist, last[j]), _NEAREST)
             margin = min(margin, low - keep[j] - A * dt * dt / 8.0 + _RESOLUTION)
-            last[j] = dist
+    # A side shrinking, or grown to its cap, is settled: the clipped footprint only
+    # shrinks after T.
     settled = (abs(vx - target_x) < _SETTLED and abs(vy - target_y) < _SETTLED
-               and abs(ddx) < _SETTLED and abs(ddy) < _SETTLED and abs(w) < _SETTLED)
+               and (ddx < _SETTLED or dx >= cap_x) and (ddy < _SETTLED or dy >= cap_y)
+               and abs(w) < _SETTLED)
     if settled:
         t = steps * dt
         c, s = np.cos(th), np.sin(th)
+        fx, fy = min(max(dx, floor_x), cap_x), min(max(dy, floor_y), cap_y)
         for j in range(K):
             if not sensed[j]:
                 continue
             qx, qy = q[j, 0] + qv[j, 0] * t, q[j, 1] + qv[j, 1] * t
-            _, nx, ny = footprint_distance(cx, cy, dx, dy, c, s, qx, qy)
+            _, nx, ny = footprint_distance(cx, cy, fx, fy, c, s, qx, qy)
             rx, ry = qv[j, 0] - vx, qv[j, 1] - vy  # the obstacle's velocity seen by the box
             if nx * (c * rx + s * ry) + ny * (-s * rx + c * ry) < 0.0:
                 settled = False
@@ -309,7 +341,7 @@ def plan_margin(x0: Any, first: Any, use_first: bool, target_x: float, target_y:
 def gatekeep(center: Any, center_rate: Any, dims: Any, dims_rate: Any, yaw: Any,
              yaw_rate: Any, q: Any, qv: Any, D: Any, sensed: Any, u: Any, J: Any,
              bound: Any, velocities: Any, dt: float, steps: int, input_depth: float,
-             backup_depth: float,
+             backup_depth: float, dims_cap: Any,
              committed: Any, out: Any, certified: Any, backup: Any, margin: Any) -> None:
     """The gatekeeper for B boxes (module docstring); ``committed`` is updated in place."""
     B, M = u.shape[0], velocities.shape[0]
@@ -342,7 +374,8 @@ def gatekeep(center: Any, center_rate: Any, dims: Any, dims_rate: Any, yaw: Any,
                 m = (committed[b] + k) % M  # the last valid candidate first
                 value, settled = plan_margin(x0, u[b], use_first, velocities[m, 0],
                                              velocities[m, 1], J[b], brake, bound, q[b],
-                                             qv[b], D[b], sensed[b], dt, steps, depth)
+                                             qv[b], D[b], sensed[b], dt, steps, depth,
+                                             dims_cap[0], dims_cap[1])
                 if value >= 0.0 and settled:
                     committed[b], best, best_m, best_first, found = m, value, m, use_first, True
                     break
@@ -353,6 +386,7 @@ def gatekeep(center: Any, center_rate: Any, dims: Any, dims_rate: Any, yaw: Any,
         certified[b], margin[b] = found, best
         if not best_first:
             backup[b] = True
-            backup_input(x0[2], x0[3], x0[6], x0[7], x0[9], x0[8],
+            backup_input(x0[2], x0[3], x0[6] if x0[4] < dims_cap[0] else 0.0,
+                         x0[7] if x0[5] < dims_cap[1] else 0.0, x0[9], x0[8],
                          velocities[best_m, 0], velocities[best_m, 1], brake, bound, dt,
                          out[b])
