@@ -152,7 +152,7 @@ def test_the_sides_cap_and_floor_bound_the_footprint_checked():
                            np.ones(1, bool), DT, 120, 0.0, cap, cap)[0]
                for cap in (0.1, 2.0, 2.2, 2.6, np.inf)]
     assert margins[0] == margins[1]  # a cap below the sides: today's sides
-    assert all(a >= b for a, b in zip(margins, margins[1:]))
+    assert all(a >= b for a, b in zip(margins, margins[1:], strict=False))
     assert margins[0] > margins[-1]
 
 def model_step(x, u, dt=DT):

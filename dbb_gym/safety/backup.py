@@ -200,9 +200,9 @@ def footprint_distance(cx: float, cy: float, dx: float, dy: float, cos_t: float,
 def backup_input(vx: float, vy: float, ddx: float, ddy: float, w: float, yaw: float,
                  target_x: float, target_y: float, brake: Any, bound: Any,
                  h: float, out: Any) -> None:
-    """The backup's u (eq. 18) for one step h: deadbeat towards v_m, theta' = 0, and the
-    sides' growth ``ddx``, ``ddy`` (> 0; a shrinking side is left to shrink) to 0.
+    """The backup's u (eq. 18) for one step h: deadbeat towards v_m, theta' = 0, d'_+ = 0.
 
+    Only a side's growth ``ddx``, ``ddy`` > 0 is braked; a shrinking side is left to shrink.
     ``brake`` ``(3, 3)`` maps the wanted ``[d_x'', d_y'', theta'']`` to ``[G_x'', G_y'',
     phi'']`` (the inverse of J's rows d_x, d_y, theta). Each part is scaled down as one
     vector to the input bound, so its direction is kept.
