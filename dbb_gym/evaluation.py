@@ -132,6 +132,36 @@ class PolicySpec:
             summary = Path(self.path).with_name("summary.json")
         return json.loads(summary.read_text())["args"] if summary.exists() else {}
 
+    def observation_options(self) -> dict[str, Any]:
+        """The env's observation options the model was trained with.
+
+        ``time_feature`` and ``observe_correction``; runs older than these options had
+        ``"scenario"`` and False.
+        """
+        args = self.training_args()
+        return {"time_feature": args.get("time_feature", "scenario"),
+                "observe_correction": bool(args.get("observe_correction", False))}
+
+    def residual_options(self) -> dict[str, float]:
+        """The residual wrapper's ``scale`` and ``fade`` the model was trained with."""
+        args = self.training_args()
+        return {"scale": float(args.get("residual_scale", 0.3)),
+                "fade": float(args.get("residual_fade", 0.0))}
+
+    def load_model(self) -> Any:
+        """The stable-baselines3 model at ``path``.
+
+        Its observations are normalised by the saved ``vecnormalize.pkl`` statistics if it
+        was trained with them.
+        """
+        require("stable_baselines3", "train", "loading trained models")
+        from stable_baselines3 import PPO, SAC
+
+        algo: Any = {"ppo": PPO, "sac": SAC}[self.training_args().get("algo", "ppo")]
+        model = algo.load(self.path, device="cpu")
+        stats = Path(str(self.path)).with_name("vecnormalize.pkl")
+        return _Normalised(model, stats) if stats.exists() else model
+
 
 #: Policy kinds that act through the PettingZoo env, one agent per gripper.
 MULTI_AGENT_KINDS = ("marl-model", "decentralised-nominal", "decentralised-random",
@@ -171,7 +201,7 @@ def _episode_single(spec: PolicySpec, scenario: Scenario, seed: int,
     if max_seconds is not None:
         scenario = scenario.replace(duration=min(scenario.duration, max_seconds))
     env: gym.Env[Any, Any] = gym.make(dbb_gym.ENV_ID, scenario=scenario, action_mode=mode,
-                                      **_observation_options(args))
+                                      **spec.observation_options())
     if spec.shield:
         env = CBFSafetyFilter(env, deadlock=spec.deadlock, model=spec.model)
     if spec.kind == "random":
@@ -179,9 +209,9 @@ def _episode_single(spec: PolicySpec, scenario: Scenario, seed: int,
     elif spec.kind in ("nominal", "fast-nominal"):
         policy = NominalPolicy(env, gains="fast" if spec.kind == "fast-nominal" else None)
     elif spec.kind == "model":
-        policy = _load_model(spec)
+        policy = spec.load_model()
         if args.get("residual", "none") != "none":
-            env = ResidualAction(env, gains=args["residual"], **_residual_options(args))
+            env = ResidualAction(env, gains=args["residual"], **spec.residual_options())
     elif spec.kind == "rllib":
         from dbb_gym.rllib import RLlibPolicy
 
@@ -213,16 +243,16 @@ def _episode_parallel(spec: PolicySpec, scenario: Scenario, seed: int,
     penv = marl.parallel_env(scenario=scenario, shield=spec.shield and not per_gripper,
                              deadlock=spec.deadlock, model=spec.model,
                              agent_id=bool(args.get("agent_id", learned)),
-                             **_observation_options(args))
+                             **spec.observation_options())
     if per_gripper:
         from dbb_gym.safety import DecentralisedCBFSafetyFilter
 
         penv = DecentralisedCBFSafetyFilter(penv, shares=spec.shares, sensing=spec.sensing)
     if spec.kind == "marl-model":
-        policy: Any = _load_model(spec)
+        policy: Any = spec.load_model()
         if args.get("residual", "none") != "none":
             nominal = DecentralisedNominalPolicy(penv, gains=args["residual"])
-            policy = ResidualPolicy(policy, nominal, **_residual_options(args))
+            policy = ResidualPolicy(policy, nominal, **spec.residual_options())
     elif spec.kind == "rllib-marl":
         from dbb_gym.rllib import RLlibPolicy
 
@@ -241,28 +271,6 @@ def _episode_parallel(spec: PolicySpec, scenario: Scenario, seed: int,
         obs, _, _, _, infos = penv.step(actions)
         record.step(infos[first])
     return record.result(infos[first], penv.unwrapped.task.core.dt, min(scenario.sheet.size))
-
-
-def _observation_options(args: dict[str, Any]) -> dict[str, Any]:
-    """The observation a model was trained on (runs before these options: ``"scenario"``)."""
-    return {"time_feature": args.get("time_feature", "scenario"),
-            "observe_correction": bool(args.get("observe_correction", False))}
-
-
-def _residual_options(args: dict[str, Any]) -> dict[str, float]:
-    """The residual wrapper's ``scale`` and ``fade`` a model was trained with."""
-    return {"scale": float(args.get("residual_scale", 0.3)),
-            "fade": float(args.get("residual_fade", 0.0))}
-
-
-def _load_model(spec: PolicySpec) -> Any:
-    require("stable_baselines3", "train", "loading trained models")
-    from stable_baselines3 import PPO, SAC
-
-    algo: Any = {"ppo": PPO, "sac": SAC}[spec.training_args().get("algo", "ppo")]
-    model = algo.load(spec.path, device="cpu")
-    stats = Path(str(spec.path)).with_name("vecnormalize.pkl")
-    return _Normalised(model, stats) if stats.exists() else model
 
 
 class _Normalised:

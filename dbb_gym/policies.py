@@ -9,6 +9,7 @@ the paper's method. :class:`RandomPolicy` samples the action space;
 
 from __future__ import annotations
 
+from collections.abc import Sequence
 from typing import Any
 
 import numpy as np
@@ -108,16 +109,41 @@ def resolve_gains(gains: NominalGains | str | None, scenario: NominalGains) -> N
     raise ValueError(f"gains must be a NominalGains or one of {GAIN_CHOICES}, got {gains!r}")
 
 
+class _RowGenerators:
+    """One generator per row of a batch, drawn from as one ``(B, ...)`` generator.
+
+    A row's draws then do not depend on which other rows share its batch.
+    """
+
+    def __init__(self, seeds: Sequence[int]) -> None:
+        self.rngs = [np.random.default_rng(s) for s in seeds]
+
+    def uniform(self, low: float = 0.0, high: float = 1.0, size: Any = None
+                ) -> NDArray[np.float64]:
+        size = tuple(np.atleast_1d(size))
+        if size[0] != len(self.rngs):
+            raise ValueError(f"a batch of {size[0]} rows, but {len(self.rngs)} seeds were given")
+        return np.stack([g.uniform(low, high, size[1:]) for g in self.rngs])
+
+
+def _generator(seed: int | Sequence[int] | None) -> Any:
+    """``np.random.default_rng(seed)``, or one generator per row for a sequence of seeds."""
+    if seed is None or isinstance(seed, (int, np.integer)):
+        return np.random.default_rng(seed)
+    return _RowGenerators([int(s) for s in seed])
+
+
 class RandomPolicy:
     """Uniform random actions (seeded), with SB3's ``predict`` interface.
 
-    For a PettingZoo env, one agent's action space (the agents share it).
+    For a PettingZoo env, one agent's action space (the agents share it). ``seed``: an
+    int, or one seed per row of a batch (each row then draws from its own generator).
     """
 
-    def __init__(self, env: Any, seed: int | None = None) -> None:
+    def __init__(self, env: Any, seed: int | Sequence[int] | None = None) -> None:
         space = env.action_space
         self.space = space(env.possible_agents[0]) if callable(space) else space
-        self.rng = np.random.default_rng(seed)
+        self.rng = _generator(seed)
 
     def predict(self, observation: Any, state: Any = None, episode_start: Any = None,
                 deterministic: bool = True) -> tuple[NDArray[np.float32], Any]:
@@ -142,12 +168,12 @@ class ObstacleSeekingPolicy(NominalPolicy):
 
     Args:
         env: the environment (as :class:`NominalPolicy`).
-        seed: seed of the random deformation inputs.
+        seed: seed of the random deformation inputs, or one seed per row of a batch.
     """
 
-    def __init__(self, env: Any, seed: int | None = None) -> None:
+    def __init__(self, env: Any, seed: int | Sequence[int] | None = None) -> None:
         super().__init__(env)
-        self.rng = np.random.default_rng(seed)
+        self.rng = _generator(seed)
 
     def _u(self, obs: NDArray[np.float64]) -> NDArray[np.float64]:
         if self.layout.num_obstacles == 0:

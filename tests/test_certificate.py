@@ -107,6 +107,23 @@ def test_falsify_saves_cases_that_replay(tmp_path):
     assert again["replayed_clearance"] == again["min_clearance"] < 0.0
 
 
+@pytest.mark.parametrize("policy", ["random", "seeking"])
+def test_a_row_seeded_policy_draws_the_same_whatever_shares_its_batch(policy):
+    """Seeds per row (as ``falsify`` gives its candidates): a row's draws are its own."""
+    from dbb_gym.envs.vector_env import DeformableTransportVectorEnv
+    from dbb_gym.policies import ObstacleSeekingPolicy, RandomPolicy
+
+    make = RandomPolicy if policy == "random" else ObstacleSeekingPolicy
+    env = DeformableTransportVectorEnv(3, scenario="dynamic")
+    obs, _ = env.reset(seed=0)
+    together = make(env, seed=[5, 6, 7]).predict(obs)[0]
+    alone = make(env, seed=[7, 8, 9]).predict(obs[[2, 0, 1]])[0]
+    np.testing.assert_array_equal(together[2], alone[0])
+    assert not np.array_equal(together[0], together[1])
+    with pytest.raises(ValueError, match="2 seeds"):
+        make(env, seed=[1, 2]).predict(obs)
+
+
 @pytest.mark.parametrize("kwargs, match", [
     ({"policy": "nobody"}, "policy"), ({"generations": 0}, "generations"),
     ({"population": 1}, "population"), ({"elite": 0.0}, "elite"),

@@ -49,40 +49,27 @@ _KIND_FLOOR = 0.2  # share of the kinds' probabilities kept uniform
 _SPREAD_MIN = 0.02  # least standard deviation of a parameter (of [0, 1])
 
 
-class _RowGenerators:
-    """One generator per sub-environment, drawn from as one (B, ...) generator."""
-
-    def __init__(self, seeds: list[int]) -> None:
-        self.rngs = [np.random.default_rng(s) for s in seeds]
-
-    def uniform(self, low: float = 0.0, high: float = 1.0, size: Any = None
-                ) -> NDArray[np.float64]:
-        size = tuple(np.atleast_1d(size))
-        return np.stack([g.uniform(low, high, size[1:]) for g in self.rngs])
-
-
 def _episode_seed(seed: int, generation: int, index: int) -> int:
     """The candidate's seed: its sub-environment's reset and its policy's draws."""
     return int(np.random.SeedSequence((seed, generation, index)).generate_state(1)[0])
 
 
 def _policy(policy: str, env: Any, seeds: list[int], model_path: str | None) -> Any:
-    from dbb_gym.policies import NominalPolicy, ObstacleSeekingPolicy
+    from dbb_gym.policies import NominalPolicy, ObstacleSeekingPolicy, RandomPolicy
 
+    rows = [s + 1 for s in seeds]  # each candidate's own draws, whatever shares its batch
     if policy == "seeking":
-        seeker = ObstacleSeekingPolicy(env)
-        seeker.rng = _RowGenerators([s + 1 for s in seeds])  # type: ignore[assignment]
+        seeker = ObstacleSeekingPolicy(env, seed=rows)
         return lambda obs: seeker.predict(obs)[0]
     if policy == "random":
-        rows = _RowGenerators([s + 1 for s in seeds])
-        shape = env.action_space.shape
-        return lambda obs: rows.uniform(-1.0, 1.0, shape)
+        uniform = RandomPolicy(env, seed=rows)
+        return lambda obs: uniform.predict(obs)[0]
     if policy == "fast-nominal":
         nominal = NominalPolicy(env, gains="fast")
         return lambda obs: nominal.predict(obs)[0]
-    from dbb_gym.evaluation import PolicySpec, _load_model
+    from dbb_gym.evaluation import PolicySpec
 
-    model = _load_model(PolicySpec("model", path=model_path))
+    model = PolicySpec("model", path=model_path).load_model()
     return lambda obs: model.predict(obs, deterministic=True)[0]
 
 
@@ -90,15 +77,16 @@ def _model_env_options(model_path: str | None) -> tuple[dict[str, Any], dict[str
     """A model's training options: the env's arguments and the residual's (if any)."""
     if model_path is None:
         return {}, {}
-    from dbb_gym.evaluation import PolicySpec, _observation_options, _residual_options
+    from dbb_gym.evaluation import PolicySpec
 
-    args = PolicySpec("model", path=model_path).training_args()
-    env_args = {"action_mode": args.get("action_mode", "dbb"), **_observation_options(args)}
+    spec = PolicySpec("model", path=model_path)
+    args = spec.training_args()
+    env_args = {"action_mode": args.get("action_mode", "dbb"), **spec.observation_options()}
     if args.get("control_dt") is not None:
         env_args["control_dt"] = float(args["control_dt"])
     residual = {}
     if args.get("residual", "none") != "none":
-        residual = {"gains": args["residual"], **_residual_options(args)}
+        residual = {"gains": args["residual"], **spec.residual_options()}
     return env_args, residual
 
 
