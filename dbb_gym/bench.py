@@ -210,8 +210,8 @@ def filter_times(obstacle_counts: tuple[int, ...] = (1, 3, 6, 12, 24), instances
     import gymnasium as gym
 
     import dbb_gym
+    from dbb_gym.cbf.filter import CBFQPFilter
     from dbb_gym.engine.shield import filter_config
-    from dbb_gym.safety.filter import CBFQPFilter
 
     env = gym.make(dbb_gym.ENV_ID, scenario="static")
     task: Any = env.unwrapped.task  # type: ignore[attr-defined]

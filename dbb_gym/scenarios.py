@@ -33,10 +33,10 @@ from typing import Any
 import numpy as np
 
 from dbb_gym import _validation as check
+from dbb_gym.cbf.filter import FilterConfig, SafetyLimits
+from dbb_gym.cbf.rows import ClassK
 from dbb_gym.control.nominal import GAIN_PRESETS, NominalGains, Target
 from dbb_gym.model.bbox import YAW_METHODS
-from dbb_gym.safety.cbf import ClassK
-from dbb_gym.safety.filter import FilterConfig, SafetyLimits
 from dbb_gym.sim.obstacles import Obstacle
 from dbb_gym.sim.sheet import GraspLayout, SheetConfig
 

@@ -1,18 +1,18 @@
-"""The gatekeeper's certificate (dbb_gym.safety.backup): geometry, plans, the guarantee."""
+"""The gatekeeper's certificate (dbb_gym.cbf.backup): geometry, plans, the guarantee."""
 
 from __future__ import annotations
 
 import numpy as np
 import pytest
 
-from dbb_gym.model.bbox import DBBState
-from dbb_gym.safety.backup import (
+from dbb_gym.cbf.backup import (
     BackupConfig,
     Gatekeeper,
     backup_input,
     footprint_distance,
     plan_margin,
 )
+from dbb_gym.model.bbox import DBBState
 
 J = np.array([[0.8, -0.1, 0.0], [-0.2, 0.9, 0.0], [0.3, 0.3, 0.0], [0.05, -0.04, 0.7]])
 BOUND = np.ones(5)

@@ -4,9 +4,9 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 from scipy.integrate import solve_ivp
 
+from dbb_gym.cbf.rows import ClassK, cbf_rows, virtual_point_positions
 from dbb_gym.model.dbb import DBBModel, rotation_2d
 from dbb_gym.model.virtual_points import face_points
-from dbb_gym.safety.cbf import ClassK, cbf_rows, virtual_point_positions
 
 J = np.array([[0.8, 0.05, 0], [-0.1, 0.75, 0], [-0.1, -0.4, 0], [0.02, -0.01, 0.97]])
 MODEL = DBBModel(J)

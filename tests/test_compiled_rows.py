@@ -3,10 +3,10 @@
 import numpy as np
 import pytest
 
+from dbb_gym.cbf.compiled_rows import constraint_rows
+from dbb_gym.cbf.filter import CBFQPFilter, FilterConfig
+from dbb_gym.cbf.rows import ClassK
 from dbb_gym.model.dbb import DBBModel
-from dbb_gym.safety.cbf import ClassK
-from dbb_gym.safety.compiled_rows import constraint_rows
-from dbb_gym.safety.filter import CBFQPFilter, FilterConfig
 
 J = np.array([[0.81, 0.0, 0.0], [-0.19, 0.68, 0.0], [-0.09, -0.40, 0.0], [0.0, 0.0, 0.98]])
 

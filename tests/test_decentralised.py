@@ -6,8 +6,8 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from dbb_gym import marl
+from dbb_gym.cbf.decentralised import GripperRows, gripper_qp, joint_rows, split_rows
 from dbb_gym.safety import DecentralisedCBFSafetyFilter
-from dbb_gym.safety.decentralised import GripperRows, gripper_qp, joint_rows, split_rows
 
 
 def _random_map(rng, n):

@@ -5,7 +5,7 @@ import osqp
 import pytest
 import scipy.sparse as sp
 
-from dbb_gym.safety.dense_qp import INFEASIBLE, SOLVED, solve_dense
+from dbb_gym.cbf.dense_qp import INFEASIBLE, SOLVED, solve_dense
 
 
 def osqp_reference(p, q, A, lo, hi):

@@ -30,22 +30,25 @@ from tests.call_counts import table
 STEPS = 12
 
 
-def test_public_names_and_old_paths():
-    import dbb_gym.envs.parallel_env as old_parallel
-    import dbb_gym.envs.task as old_task
-    import dbb_gym.safety.filter as filter_module
-    import dbb_gym.safety.wrappers as old_wrappers
-    import dbb_gym.transport as old_transport
+def test_public_names_are_their_homes_and_the_shims_are_gone():
+    import importlib
+
+    import dbb_gym.cbf.filter as filter_module
+    import dbb_gym.envs.parallel_env as parallel_env
+    import dbb_gym.envs.shields as shields
     from dbb_gym import safety
 
-    assert old_wrappers.CBFSafetyFilter is CBFSafetyFilter
-    assert old_wrappers.CBFSafetyVectorFilter is CBFSafetyVectorFilter
-    assert old_parallel.ParallelCBFSafetyFilter is ParallelCBFSafetyFilter
+    assert (safety.CBFSafetyFilter, safety.CBFSafetyVectorFilter) == \
+        (shields.CBFSafetyFilter, CBFSafetyVectorFilter)
+    assert parallel_env.ParallelCBFSafetyFilter is ParallelCBFSafetyFilter
     assert filter_module.CBFQPFilter is CBFQPFilter
-    assert old_task.TaskBatch is TaskBatch
-    assert old_transport.TransportCore is dbb_gym.engine.TransportCore
     assert set(safety.__all__) >= {"CBFSafetyFilter", "CBFSafetyVectorFilter",
-                                   "ParallelCBFSafetyFilter", "CBFQPFilter"}
+                                   "ParallelCBFSafetyFilter", "DecentralisedCBFSafetyFilter",
+                                   "CBFQPFilter"}
+    for old in ("dbb_gym.transport", "dbb_gym.envs.task", "dbb_gym.envs.generator",
+                "dbb_gym.safety.wrappers", "dbb_gym.safety.stress", "dbb_gym.safety.filter"):
+        with pytest.raises(ModuleNotFoundError):  # moved in 0.x (CHANGELOG)
+            importlib.import_module(old)
 
 
 # ---------------------------------------------------------------- wrapper order
@@ -352,7 +355,7 @@ def test_decentralised_nominal_equals_the_centralised_one():
 
 def test_shield_follows_a_new_sheet(monkeypatch):
     """Random material redraws the sheet at reset: the shield filters with its model."""
-    from dbb_gym.safety.filter import CBFQPFilter
+    from dbb_gym.cbf.filter import CBFQPFilter
 
     given = []
     original = CBFQPFilter.__call__
@@ -388,51 +391,88 @@ LAYERS = [
     ("dbb_gym._validation", "dbb_gym._extras"),
     ("dbb_gym.sim",),
     ("dbb_gym.model",),
-    ("dbb_gym.control", "dbb_gym.safety"),
+    ("dbb_gym.control", "dbb_gym.cbf"),
     ("dbb_gym.scenarios",),
     ("dbb_gym.engine",),
-    ("dbb_gym.envs", "dbb_gym.policies", "dbb_gym.marl"),
-    ("dbb_gym.evaluation", "dbb_gym.training", "dbb_gym.analysis", "dbb_gym.bench",
-     "dbb_gym.cli"),
+    ("dbb_gym.policies",),
+    ("dbb_gym.envs",),
+    ("dbb_gym.safety", "dbb_gym.marl", "dbb_gym.training"),
+    ("dbb_gym.rllib",),
+    ("dbb_gym",),
+    ("dbb_gym.evaluation",),
+    ("dbb_gym.analysis",),
+    ("dbb_gym.bench",),
+    ("dbb_gym.cli",),
 ]
-#: Kept old import paths: they re-export names that moved up (deliberate upward arrows).
-COMPAT_SHIMS = {"dbb_gym.safety.wrappers"}
 
 
 def layer_of(module):
-    for level, prefixes in enumerate(LAYERS):
-        if any(module == p or module.startswith(p + ".") for p in prefixes):
-            return level
-    return None
+    """The layer of a module: that of the longest prefix in LAYERS."""
+    best, level = -1, None
+    for i, prefixes in enumerate(LAYERS):
+        for p in prefixes:
+            if (module == p or module.startswith(p + ".")) and len(p) > best:
+                best, level = len(p), i
+    return level
 
 
-def module_level_imports(path):
+def every_import(path, module):
+    """Every module an ``import`` anywhere in the file names, with its line: function level
+    too, relative imports resolved, and ``from P import name`` as both P and P.name (name
+    may be a module)."""
     import ast
 
-    tree = ast.parse(path.read_text())
-    for node in tree.body:  # module level only: lazy imports inside functions are local
-        if isinstance(node, ast.ImportFrom) and node.module:
-            yield node.module
+    package = module if path.name == "__init__.py" else module.rpartition(".")[0]
+    for node in ast.walk(ast.parse(path.read_text())):
+        if isinstance(node, ast.ImportFrom):
+            base = node.module or ""
+            if node.level:
+                parts = package.split(".")
+                base = ".".join(parts[:len(parts) - node.level + 1] + ([base] if base else []))
+            yield node.lineno, base
+            for alias in node.names:  # ``from dbb_gym import safety`` imports a module
+                yield node.lineno, f"{base}.{alias.name}"
         elif isinstance(node, ast.Import):
-            yield from (alias.name for alias in node.names)
+            for alias in node.names:
+                yield node.lineno, alias.name
 
 
-def test_no_module_imports_a_layer_above_its_own():
-    from pathlib import Path
-
-    root = Path(dbb_gym.__file__).parent
+def upward_imports(root):
     upward = []
-    for path in root.rglob("*.py"):
+    for path in sorted(root.rglob("*.py")):
         module = ".".join(("dbb_gym", *path.relative_to(root).with_suffix("").parts))
         module = module.removesuffix(".__init__")
         own = layer_of(module)
-        if own is None or module in COMPAT_SHIMS:
-            continue
-        for target in module_level_imports(path):
+        for line, target in every_import(path, module):
             level = layer_of(target)
-            if level is not None and level > own:
-                upward.append(f"{module} -> {target}")
-    assert not upward, upward
+            # The root package is the face every import runs (it registers the env and
+            # imports nothing of its own at module level): not a layer to point at.
+            if target == "dbb_gym" or level is None:
+                continue
+            if level > own:
+                upward.append(f"{path.relative_to(root)}:{line} {module} -> {target}")
+    return upward
+
+
+def test_no_module_imports_a_layer_above_its_own():
+    """docs/design.md §0: every import, at any depth of the file, runs down (or within)."""
+    from pathlib import Path
+
+    assert not upward_imports(Path(dbb_gym.__file__).parent)
+
+
+def test_the_layer_check_finds_a_planted_upward_import(tmp_path):
+    """The check has teeth: a function-level import of a higher layer is found."""
+    import shutil
+    from pathlib import Path
+
+    root = tmp_path / "dbb_gym"
+    shutil.copytree(Path(dbb_gym.__file__).parent, root,
+                    ignore=shutil.ignore_patterns("__pycache__"))
+    planted = root / "model" / "dbb.py"
+    planted.write_text(planted.read_text() + "\n\ndef _late():\n"
+                       "    from dbb_gym.envs import vector_env  # noqa\n")
+    assert [u for u in upward_imports(root) if "model/dbb.py" in u]
 
 
 def test_the_documented_observation_table_is_the_layout():

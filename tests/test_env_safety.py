@@ -9,7 +9,7 @@ import pytest
 
 import dbb_gym
 from dbb_gym.policies import NominalPolicy, RandomPolicy
-from dbb_gym.safety.wrappers import CBFSafetyFilter, CBFSafetyVectorFilter
+from dbb_gym.safety import CBFSafetyFilter, CBFSafetyVectorFilter
 from dbb_gym.scenarios import preset
 
 ENV_ID = dbb_gym.ENV_ID

@@ -8,9 +8,9 @@ from gymnasium.vector import AutoresetMode, SyncVectorEnv
 from stable_baselines3.common.env_checker import check_env as sb3_check_env
 
 import dbb_gym
-from dbb_gym.envs.vector_env import SB3VecEnv
+from dbb_gym.envs.sb3 import SB3VecEnv
 from dbb_gym.policies import NominalPolicy, RandomPolicy
-from dbb_gym.safety.wrappers import CBFSafetyFilter, CBFSafetyVectorFilter
+from dbb_gym.safety import CBFSafetyFilter, CBFSafetyVectorFilter
 
 ENV_ID = dbb_gym.ENV_ID
 SCENARIOS = ["static", "dynamic", "realistic", "random"]
@@ -261,16 +261,16 @@ def test_human_render_mode(monkeypatch):
 
 
 def test_shields_are_importable_from_dbb_gym_safety():
+    from dbb_gym.cbf.filter import CBFQPFilter as qp
     from dbb_gym.envs.parallel_env import ParallelCBFSafetyFilter as parallel
+    from dbb_gym.envs.shields import CBFSafetyFilter as single
+    from dbb_gym.envs.shields import CBFSafetyVectorFilter as vector
     from dbb_gym.safety import (
         CBFQPFilter,
         CBFSafetyFilter,
         CBFSafetyVectorFilter,
         ParallelCBFSafetyFilter,
     )
-    from dbb_gym.safety.filter import CBFQPFilter as qp
-    from dbb_gym.safety.wrappers import CBFSafetyFilter as single
-    from dbb_gym.safety.wrappers import CBFSafetyVectorFilter as vector
 
     assert (CBFQPFilter, CBFSafetyFilter, CBFSafetyVectorFilter, ParallelCBFSafetyFilter) == \
         (qp, single, vector, parallel)

@@ -7,9 +7,9 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 from scipy.optimize import minimize
 
+from dbb_gym.cbf.filter import CBFQPFilter, FilterConfig, SafetyLimits
 from dbb_gym.model.bbox import DBBState
 from dbb_gym.model.dbb import DBBModel
-from dbb_gym.safety.filter import CBFQPFilter, FilterConfig, SafetyLimits
 
 J = np.array([[0.8, 0.05, 0], [-0.1, 0.75, 0], [-0.1, -0.4, 0], [0.02, -0.01, 0.97]])
 MODEL = DBBModel(J)

@@ -55,7 +55,7 @@ def test_backend_is_validated():
 
 def test_compiled_active_set_path_equals_its_numpy_logic(monkeypatch):
     """The compiled rows + QP logic give the numpy path's answers (same dense solver)."""
-    import dbb_gym.safety.filter as filter_module
+    import dbb_gym.cbf.filter as filter_module
     from dbb_gym.sim import kernels
 
     if not kernels.AVAILABLE:
@@ -105,7 +105,7 @@ def _squeezed_instance(rng):
 def test_compiled_path_equals_numpy_logic_on_hard_instances(monkeypatch):
     """Random boxes squeezed, fast and close to (or inside) obstacles: relaxed and
     fallback answers too."""
-    import dbb_gym.safety.filter as filter_module
+    import dbb_gym.cbf.filter as filter_module
     from dbb_gym.sim import kernels
 
     if not kernels.AVAILABLE:
@@ -128,7 +128,7 @@ def test_compiled_path_equals_numpy_logic_on_hard_instances(monkeypatch):
 
 @pytest.mark.skipif(not kernels.AVAILABLE, reason="numba is not installed")
 def test_working_set_selection_is_the_stable_argsort_prefix():
-    from dbb_gym.safety.compiled_filter import smallest
+    from dbb_gym.cbf.compiled_filter import smallest
 
     rng = np.random.default_rng(4)
     for n, k in [(0, 3), (5, 32), (100, 32), (2000, 32), (50, 1)]:
@@ -145,7 +145,7 @@ def test_a_second_model_adds_its_rows_and_the_input_keeps_both(backend, monkeypa
     """``also_models``: the answer keeps both models' CBF and limit rows (so every J
     between them, the rows being linear in J); with the same model twice it is the single
     model's answer; the compiled batch equals the numpy logic."""
-    import dbb_gym.safety.filter as filter_module
+    import dbb_gym.cbf.filter as filter_module
     from dbb_gym.model.dbb import DBBModel
 
     env = CBFSafetyFilter(gym.make(ENV_ID, scenario="static"), timing=False)

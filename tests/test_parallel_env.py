@@ -12,7 +12,7 @@ from dbb_gym import marl
 from dbb_gym.envs.parallel_env import ParallelCBFSafetyFilter
 from dbb_gym.envs.shared_vec_env import SharedParameterVecEnv
 from dbb_gym.policies import DecentralisedNominalPolicy, NominalPolicy
-from dbb_gym.safety.wrappers import CBFSafetyFilter
+from dbb_gym.safety import CBFSafetyFilter
 
 
 def module(shield, scenario="random"):

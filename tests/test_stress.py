@@ -18,7 +18,7 @@ from dbb_gym.engine.shield import DEFORMATION_ENVELOPE, MODEL_ERROR_MARGIN, shie
 from dbb_gym.envs.vector_env import DeformableTransportVectorEnv
 from dbb_gym.model.dbb import rotation_2d
 from dbb_gym.policies import ObstacleSeekingPolicy
-from dbb_gym.safety.wrappers import CBFSafetyFilter, CBFSafetyVectorFilter
+from dbb_gym.safety import CBFSafetyFilter, CBFSafetyVectorFilter
 
 ENV_ID = dbb_gym.ENV_ID
 

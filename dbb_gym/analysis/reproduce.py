@@ -22,6 +22,7 @@ from numpy.typing import NDArray
 
 from dbb_gym import _validation as check
 from dbb_gym._extras import require
+from dbb_gym.cbf.filter import CBFQPFilter
 from dbb_gym.control.deadlock import DeadlockConfig, DeadlockResolver, StallRule
 from dbb_gym.control.nominal import NominalController, errors
 from dbb_gym.engine.config import FORMATION_GAIN
@@ -35,7 +36,6 @@ from dbb_gym.model.online import (
     box_rates,
     excitation_gate,
 )
-from dbb_gym.safety.filter import CBFQPFilter
 from dbb_gym.scenarios import Scenario
 
 

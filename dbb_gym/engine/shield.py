@@ -1,7 +1,7 @@
 """The shield: the CBF-QP in a task batch's action units, certifying what the task applies.
 
 :class:`Shield` owns everything between a policy's normalised action and the CBF-QP
-(:class:`~dbb_gym.safety.filter.CBFQPFilter`): the filter's configuration for the task
+(:class:`~dbb_gym.cbf.filter.CBFQPFilter`): the filter's configuration for the task
 (:func:`filter_config`), the action conversion of both action modes, the residual policy of
 ``"grippers"`` mode, the per-episode warm starts and the ``info["cbf"]`` record. The
 Gymnasium, vector, PettingZoo and shared-parameter shields are thin wrappers over it.
@@ -28,7 +28,7 @@ order of the wrappers.
 | ``certified`` | the applied input carries the full certificate (below) |
 | ``backup`` | the gatekeeper's backup manoeuvre replaced the CBF-QP's input |
 
-**The certificate over the obstacle set and a horizon** (:mod:`dbb_gym.safety.backup`,
+**The certificate over the obstacle set and a horizon** (:mod:`dbb_gym.cbf.backup`,
 docs/design.md §15): the CBF-QP's input is applied only if, from the state it leads to,
 a backup manoeuvre (braking, or an escape chosen against all sensed obstacles at once)
 keeps the box model clear of every D for all time; else the backup of the last valid plan
@@ -55,6 +55,9 @@ import numpy as np
 from numpy.typing import NDArray
 
 from dbb_gym import _validation as check
+from dbb_gym.cbf.backup import BackupConfig, Gatekeeper
+from dbb_gym.cbf.decentralised import SHARE_RULES, GripperRows, gripper_qp, split_rows
+from dbb_gym.cbf.filter import CBFQPFilter, FilterConfig, FilterResult
 from dbb_gym.control.deadlock import DeadlockConfig, DeadlockResolver
 from dbb_gym.model.online import (
     LEARNED_ROWS,
@@ -63,9 +66,6 @@ from dbb_gym.model.online import (
     box_rates,
     excitation_gate,
 )
-from dbb_gym.safety.backup import BackupConfig, Gatekeeper
-from dbb_gym.safety.decentralised import SHARE_RULES, GripperRows, gripper_qp, split_rows
-from dbb_gym.safety.filter import CBFQPFilter, FilterConfig, FilterResult
 
 if TYPE_CHECKING:
     from dbb_gym.engine.task import TaskBatch
@@ -98,7 +98,7 @@ def filter_config(task: TaskBatch, **overrides: Any) -> FilterConfig:
     The CBF's braking deceleration is at most the bound, so that what the barrier assumes
     the robots can do is within what the actions allow; the deformation rate |d'_x|,
     |d'_y| is bounded by the speed limit c'^max (an addition to the paper's limits, see
-    :class:`~dbb_gym.safety.filter.SafetyLimits`); recovery rows (``recovery_rate =
+    :class:`~dbb_gym.cbf.filter.SafetyLimits`); recovery rows (``recovery_rate =
     RECOVERY_RATE`` unless the scenario sets one) push a box that model error carried
     inside D back out, where the paper's rows are flat; d_x, d_y stay within
     ``DEFORMATION_ENVELOPE`` of the rest sheet through exponential-CBF rows
@@ -162,7 +162,7 @@ class Shield:
             through unfiltered).
         timing: report the wall-clock ``solve_time`` in ``info["cbf"]`` (default False: 0.0,
             so that infos are deterministic, as Gymnasium's and PettingZoo's checkers ask).
-        backend: the QP backend (:class:`~dbb_gym.safety.filter.FilterConfig`);
+        backend: the QP backend (:class:`~dbb_gym.cbf.filter.FilterConfig`);
             ``None``: the scenario's (``"auto"``).
         model: ``"offline"`` (the task's identified J) or ``"online"`` (module docstring).
         deadlock: resolve stalls behind obstacles (:mod:`dbb_gym.control.deadlock`):
@@ -171,8 +171,8 @@ class Shield:
             CBF-QP, which certifies the result.
         certificate: the gatekeeper over the obstacle set and a horizon (module
             docstring): ``True``, ``False`` (the CBF-QP alone, as before issue 26), a
-            :class:`~dbb_gym.safety.backup.BackupConfig`, or ``None`` (default): on, with
-            the default :class:`~dbb_gym.safety.backup.BackupConfig`.
+            :class:`~dbb_gym.cbf.backup.BackupConfig`, or ``None`` (default): on, with
+            the default :class:`~dbb_gym.cbf.backup.BackupConfig`.
     """
 
     def __init__(self, task: TaskBatch, form: str | None = None,
@@ -420,7 +420,7 @@ class Shield:
 
 
 class DecentralisedShield(Shield):
-    """The shield split per gripper (:mod:`dbb_gym.safety.decentralised`), grippers mode.
+    """The shield split per gripper (:mod:`dbb_gym.cbf.decentralised`), grippers mode.
 
     Each gripper keeps its share of the CBF rows of the obstacles it builds rows for
     (``sensing``) and of the limit rows, in a 2-variable QP: with ``shares="agreed"`` the
@@ -436,7 +436,7 @@ class DecentralisedShield(Shield):
         task: a ``"grippers"``-mode task batch.
         margin: each joint row kept with ``margin |W_r|`` to spare (>= 0, m/s^2).
         timing, backend: as :class:`Shield`.
-        shares: the rule of :data:`~dbb_gym.safety.decentralised.SHARE_RULES`.
+        shares: the rule of :data:`~dbb_gym.cbf.decentralised.SHARE_RULES`.
         sensing: ``"own"`` (each gripper builds the rows of the obstacles in its own range)
             or ``"shared"`` (the grippers also broadcast what they sense: every gripper
             builds the rows of every obstacle any of them senses), :data:`SENSING`.

@@ -13,7 +13,7 @@ tables are in the Gymnasium env's docstring) from one
 from __future__ import annotations
 
 import functools
-from typing import TYPE_CHECKING, Any
+from typing import Any, Protocol
 
 import numpy as np
 from numpy.typing import NDArray
@@ -33,12 +33,16 @@ from dbb_gym.engine.snapshot import StepSnapshot
 from dbb_gym.model import kernels as compiled
 from dbb_gym.model.dbb import DBBModel
 from dbb_gym.model.identification import identify_model
-from dbb_gym.safety.filter import FilterConfig
 from dbb_gym.scenarios import PRESET_NAMES, Scenario, preset, scenario_from_dict
 from dbb_gym.sim.sheet import GraspLayout, SheetConfig, grasp_reach
 
-if TYPE_CHECKING:
-    from dbb_gym.engine.shield import Shield
+
+class ArmedShield(Protocol):
+    """What the task needs of the shield armed on it (:class:`dbb_gym.engine.shield.Shield`)."""
+
+    def certify(self, actions: NDArray[np.float64], dtype: Any) -> NDArray[np.float64]:
+        """The safe actions for the proposed ``actions`` (normalised), rounded to ``dtype``."""
+        ...
 
 SCENARIO_NAMES = (*PRESET_NAMES, "random")
 #: The reward's terms, each in ``info`` as ``reward_<term>`` (the env docstring).
@@ -138,7 +142,7 @@ class TaskBatch:
             self.yaw_rate_scale, float(template.sensing_range),
             self.action_dim if config.observe_correction else 0)
         self.observation_dim = self.layout.size
-        self.armed_shield: Shield | None = None  # filters what step() applies (engine.shield)
+        self.armed_shield: ArmedShield | None = None  # filters what step() applies (engine.shield)
         self._models: list[DBBModel | None] = [None] * num_envs  # identified on first use
         self._snapshot: StepSnapshot | None = None
         self._potential = np.zeros(num_envs)
@@ -173,12 +177,6 @@ class TaskBatch:
                 models[i] = identified_model(sc.sheet, sc.grasp_layout(),
                                              sc.identification_samples)
         return models  # type: ignore[return-value]
-
-    def filter_config(self, **overrides: Any) -> FilterConfig:
-        """The shield's CBF-QP configuration (:func:`dbb_gym.engine.shield.filter_config`)."""
-        from dbb_gym.engine.shield import filter_config
-
-        return filter_config(self, **overrides)
 
     @property
     def snapshot(self) -> StepSnapshot:

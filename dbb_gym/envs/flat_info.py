@@ -5,7 +5,7 @@ The environments' ``info`` nests dicts (``errors``, ``cbf``), holds strings
 ``applied_action``, ``cbf``). Tools that read infos as flat tensors (TorchRL's readers, its
 ``PettingZooWrapper``) need one numeric dict whose keys never change. :func:`flatten_info`
 gives it: nested keys joined with ``/`` (``"errors/center"``, ``"cbf/slack"``), the
-status as its index in :data:`~dbb_gym.safety.filter.STATUSES` (``"cbf/status"``: 0
+status as its index in :data:`~dbb_gym.cbf.filter.STATUSES` (``"cbf/status"``: 0
 optimal, 1 relaxed, 2 fallback), the reason left out; the keys a step adds are present at
 reset with zeros. :class:`FlatInfo` (Gymnasium) and :class:`ParallelFlatInfo`
 (PettingZoo) apply it; the nested info stays the environments' default.
@@ -19,9 +19,9 @@ import gymnasium as gym
 import numpy as np
 from pettingzoo.utils import BaseParallelWrapper
 
+from dbb_gym.cbf.filter import STATUSES, FilterResult
 from dbb_gym.engine.shield import SHIELD_FLAGS
 from dbb_gym.engine.task import REWARD_TERMS
-from dbb_gym.safety.filter import STATUSES, FilterResult
 
 __all__ = ["FlatInfo", "ParallelFlatInfo", "flatten_info"]
 

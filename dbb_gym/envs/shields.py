@@ -72,7 +72,7 @@ class CBFSafetyFilter(gym.Wrapper, gym.utils.RecordConstructorArgs):
         model: ``"offline"`` (the task's identified J) or ``"online"`` (J re-estimated
             every step by recursive least squares, :class:`~dbb_gym.engine.shield.Shield`).
         certificate: the gatekeeper over every sensed obstacle and a horizon
-            (:mod:`dbb_gym.safety.backup`; ``info["cbf"]["certified"]``, ``["backup"]``);
+            (:mod:`dbb_gym.cbf.backup`; ``info["cbf"]["certified"]``, ``["backup"]``);
             ``False``: the CBF-QP alone, for comparison; ``None`` (default): on.
     """
 
@@ -174,7 +174,7 @@ class ParallelCBFSafetyFilter(BaseParallelWrapper):
 
 
 class DecentralisedCBFSafetyFilter(ParallelCBFSafetyFilter):
-    """Shields the PettingZoo env gripper by gripper (:mod:`dbb_gym.safety.decentralised`).
+    """Shields the PettingZoo env gripper by gripper (:mod:`dbb_gym.cbf.decentralised`).
 
     Each agent's acceleration is filtered by its own 2-variable QP: its share of the CBF
     rows of the obstacles within its own sensing range and of the limit rows, built from
@@ -191,7 +191,7 @@ class DecentralisedCBFSafetyFilter(ParallelCBFSafetyFilter):
         shares: ``"agreed"`` (each gripper solves the box's CBF-QP from the broadcast
             proposals and keeps its share around the answer) or ``"fixed"`` (by each
             gripper's contribution through eq. 9, nothing more broadcast; it holds the box
-            back), :data:`dbb_gym.safety.decentralised.SHARE_RULES`.
+            back), :data:`dbb_gym.cbf.decentralised.SHARE_RULES`.
         sensing: ``"own"`` (each gripper's rows from the obstacles in its own range) or
             ``"shared"`` (the grippers broadcast their detections too).
     """

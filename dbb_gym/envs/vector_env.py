@@ -199,12 +199,3 @@ def env_info(infos: dict[str, Any], i: int, skip: tuple[str, ...] = ()) -> dict[
             out[key] = item.item() if isinstance(item, np.generic) else item
     return out
 
-
-def __getattr__(name: str) -> Any:
-    # The stable-baselines3 adapter lives in dbb_gym.envs.sb3 (imported on first use, so
-    # that this module, gym.make_vec's entry point, needs no extra).
-    if name in ("SB3VecEnv", "make_sb3_vec_env"):
-        from dbb_gym.envs import sb3
-
-        return getattr(sb3, name)
-    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")

@@ -1,7 +1,7 @@
 """The CBF-QP safety filter, Section IV-C of the paper (eqs. 31, 34, 35).
 
 ``min sum_i k_wi (u_i - u_ni)^2`` subject to the CBF rows of every sensed obstacle and
-virtual point (eq. 25, :mod:`dbb_gym.safety.cbf`), the stretch and speed limits
+virtual point (eq. 25, :mod:`dbb_gym.cbf.rows`), the stretch and speed limits
 (eqs. 34-35) and ``|u|_inf <= alpha``; solved with OSQP.
 
 Departures from the paper, each for a reason (docs/design.md §8):
@@ -17,7 +17,7 @@ Departures from the paper, each for a reason (docs/design.md §8):
 * Optional recovery rows (``FilterConfig.recovery_rate``, set by the environments): an
   exponential CBF on ``|r| - D`` per (point, obstacle) pair, so that a box inside D is
   pushed out where the rows of eq. (25) have lost their input gain
-  (:mod:`dbb_gym.safety.cbf`); for a point inside D only its recovery row is kept.
+  (:mod:`dbb_gym.cbf.rows`); for a point inside D only its recovery row is kept.
 * Optional exponential-CBF deformation rows (``FilterConfig.dims_barrier_rate``) in
   place of eq. (34)'s one-horizon bound on d.
 * Infeasibility is handled, never raised: if the hard QP has no solution (or a row with
@@ -51,11 +51,11 @@ import scipy.sparse as sp
 from numpy.typing import NDArray
 
 from dbb_gym import _validation as check
+from dbb_gym.cbf import compiled_filter, compiled_rows, dense_qp
+from dbb_gym.cbf.rows import CBF_FORMS, ClassK, cbf_rows
 from dbb_gym.model.bbox import DBBState
 from dbb_gym.model.dbb import DBBModel, rotation_2d
 from dbb_gym.model.virtual_points import face_points
-from dbb_gym.safety import compiled_filter, compiled_rows, dense_qp
-from dbb_gym.safety.cbf import CBF_FORMS, ClassK, cbf_rows
 from dbb_gym.sim import kernels
 
 STATUSES = ("optimal", "relaxed", "fallback")
@@ -116,13 +116,13 @@ class FilterConfig:
         limits: the limits of eqs. (34)-(35).
         num_points: number L of virtual points (nearest lattice count is used).
         box_dims: nominal box dimensions that set the lattice of virtual points (m).
-        form: CBF derivative, ``"exact"`` or ``"paper"`` (:mod:`dbb_gym.safety.cbf`).
+        form: CBF derivative, ``"exact"`` or ``"paper"`` (:mod:`dbb_gym.cbf.rows`).
         limit_horizon: dt of eqs. (34)-(35) (s); ``None``: the control period.
         working_set: CBF rows held in the QP at once (screening).
         slack_penalty: weight rho of the squared slacks in the relaxed QP.
         recovery_rate: omega (1/s) of the recovery rows
             ``h_0'' >= -2 omega h_0' - omega^2 h_0`` added for every (point, obstacle)
-            pair, ``h_0 = |r| - D`` (:mod:`dbb_gym.safety.cbf`); ``None``: none (the
+            pair, ``h_0 = |r| - D`` (:mod:`dbb_gym.cbf.rows`); ``None``: none (the
             paper). Not in the paper: the environments' shield sets it, so that a box
             that model error has carried inside D is pushed back out.
         dims_barrier_rate: omega_d (1/s); when set, the d rows of eq. (34) become the
@@ -131,7 +131,7 @@ class FilterConfig:
             before the limit instead of within one horizon; ``None``: eq. (34) (the
             paper). Not in the paper: the environments' shield sets it (docs/safety.md).
         backend: the QP solver: ``"osqp"`` (the paper's; set up once, updated and
-            warm-started), ``"active-set"`` (:mod:`dbb_gym.safety.dense_qp`, exact, for
+            warm-started), ``"active-set"`` (:mod:`dbb_gym.cbf.dense_qp`, exact, for
             these small dense QPs; with numba the rows and the QP logic of all B
             environments run compiled in one call) or ``"auto"`` (the default:
             ``"active-set"`` when numba is installed, else ``"osqp"``). Both agree to 1e-6

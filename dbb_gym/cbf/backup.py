@@ -1,6 +1,6 @@
 """A certificate over the whole obstacle set and a horizon: the gatekeeper (issue 26).
 
-The CBF-QP (:mod:`dbb_gym.safety.filter`) certifies each obstacle separately and one
+The CBF-QP (:mod:`dbb_gym.cbf.filter`) certifies each obstacle separately and one
 control period ahead; where two obstacles' rows ask for opposite pushes (a closing gap, a
 blocker ahead and a chaser behind), every stage is infeasible and the relaxed QP gives up
 the CBF rows. The gatekeeper (after Agrawal, Chen and Panagou, "gatekeeper: Online safety

@@ -1,7 +1,7 @@
 """An exact dense solver for the filter's small QPs (Goldfarb-Idnani dual active set).
 
 ``min 1/2 x' diag(p) x + q' x`` subject to ``lo <= A x <= hi`` for n <= 8 variables and a few
-dozen rows, the shape of every QP :class:`~dbb_gym.safety.filter.CBFQPFilter` solves. With
+dozen rows, the shape of every QP :class:`~dbb_gym.cbf.filter.CBFQPFilter` solves. With
 ``y = sqrt(p) x`` the problem is the projection of the unconstrained optimum onto a
 polyhedron, which the dual active-set method of Goldfarb and Idnani (1983) solves exactly
 in a finite number of steps: start at the unconstrained optimum, add the most violated

@@ -1,7 +1,7 @@
 """The CBF rows of one box in one compiled pass (numba): eqs. (19)-(26) and recovery rows.
 
-:func:`constraint_rows` computes what :meth:`~dbb_gym.safety.filter.CBFQPFilter.
-constraint_rows` computes with numpy (:func:`~dbb_gym.safety.cbf.cbf_rows` plus the
+:func:`constraint_rows` computes what :meth:`~dbb_gym.cbf.filter.CBFQPFilter.
+constraint_rows` computes with numpy (:func:`~dbb_gym.cbf.rows.cbf_rows` plus the
 recovery rows), pair by pair without temporaries. Equal to the numpy path to rounding
 (``tests/test_compiled_rows.py``). A building block of the batched shield (issue 12).
 """

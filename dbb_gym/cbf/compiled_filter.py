@@ -1,9 +1,9 @@
 """The CBF-QP filter of B environments in one compiled call (numba).
 
-:func:`filter_rows` is :meth:`~dbb_gym.safety.filter.CBFQPFilter.solve` after the rows are
+:func:`filter_rows` is :meth:`~dbb_gym.cbf.filter.CBFQPFilter.solve` after the rows are
 built: normalise and prune the CBF rows, accept u_n when it is feasible, else solve the
 screened hard QP, then (staged) the limit-relaxed and the fully relaxed QPs, else brake —
-with the dense active-set solver (:mod:`dbb_gym.safety.dense_qp`) and the same
+with the dense active-set solver (:mod:`dbb_gym.cbf.dense_qp`) and the same
 tolerances, so that its answers are those of the numpy path with ``backend="active-set"``.
 :func:`limit_rows` and :func:`braking_input` are the filter's methods of the same names;
 :func:`filter_batch` runs rows, limits and QP logic for every environment
@@ -16,8 +16,8 @@ from typing import Any
 
 import numpy as np
 
-from dbb_gym.safety.compiled_rows import constraint_rows
-from dbb_gym.safety.dense_qp import SOLVED, solve_dense
+from dbb_gym.cbf.compiled_rows import constraint_rows
+from dbb_gym.cbf.dense_qp import SOLVED, solve_dense
 from dbb_gym.sim.kernels import njit
 
 OPTIMAL, RELAXED, FALLBACK = 0, 1, 2

@@ -26,7 +26,7 @@ Not in the paper: lg vanishes with r_perp', so a box that is inside D at rest (o
 tangentially) has rows no input can satisfy, and nothing pushes it out. The rows also
 carry the relative-degree-2 form of the same distance, ``h_0 = |r| - D``:
 ``h_0'' = r^T r'' / |r| + T = accel_drift + accel_gain u``, from which
-:class:`~dbb_gym.safety.filter.CBFQPFilter` builds the optional *recovery* rows
+:class:`~dbb_gym.cbf.filter.CBFQPFilter` builds the optional *recovery* rows
 ``h_0'' >= -2 omega h_0' - omega^2 h_0`` (an exponential CBF, critically damped), whose
 input gain is the point's radial acceleration and never vanishes.
 """

@@ -49,7 +49,7 @@ from dataclasses import dataclass
 import numpy as np
 from numpy.typing import NDArray
 
-from dbb_gym.safety.dense_qp import solve as solve_dense
+from dbb_gym.cbf.dense_qp import solve as solve_dense
 
 #: How the rows' room is shared among the grippers (module docstring).
 SHARE_RULES = ("agreed", "fixed")
