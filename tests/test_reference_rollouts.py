@@ -39,6 +39,9 @@ History of the reference file, so that a difference is never explained away:
 7. Re-recorded when the gatekeeper gained its bound on the sides (``Gatekeeper.dims_cap``,
    a new attribute the pickled states lacked): every output came out identical to the
    previous file's (difference 0).
+8. Re-recorded when the filter maths moved to ``dbb_gym.cbf`` (issue 27: the pickled states
+   name their classes' modules): every output identical to the previous file's
+   (difference 0).
 """
 
 from __future__ import annotations
