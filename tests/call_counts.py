@@ -17,25 +17,37 @@ import numpy as np
 import dbb_gym
 from dbb_gym.safety import CBFSafetyFilter
 
+#: (file, function) -> the work it does. ``kernels.py`` are the compiled (numba) kernels,
+#: seen when Python calls their dispatcher; the numpy references beside them in
+#: ``dbb.py`` are watched too, so that neither path can hide a second evaluation.
 WATCHED = {
     ("obstacles.py", "states"): "obstacle states",
     ("obstacles.py", "sensed"): "sensing test",
     ("nominal.py", "errors"): "target errors",
     ("dbb.py", "gripper_accelerations"): "eq. (9)",
     ("dbb.py", "gripper_map"): "eq. (9)",
+    ("kernels.py", "gripper_accelerations"): "eq. (9)",
+    ("kernels.py", "gripper_map"): "eq. (9)",
 }
 
 
-def count(step: Any, steps: int = 5) -> Counter[str]:
-    """Mean calls per step of the watched functions over ``steps`` calls of ``step()``."""
+def _watched(code: Any) -> str | None:
+    return WATCHED.get((code.co_filename.rsplit("/", 1)[-1], code.co_name))
+
+
+def count(step: Any, steps: int = 5) -> dict[str, float]:
+    """Calls of the watched functions over ``steps`` calls of ``step()``, as calls per step
+    (a fraction where the work is not the same every step)."""
     counts: Counter[str] = Counter()
 
     def hook(frame: Any, event: str, arg: Any) -> None:
+        name = None
         if event == "call":
-            code = frame.f_code
-            name = WATCHED.get((code.co_filename.rsplit("/", 1)[-1], code.co_name))
-            if name is not None:
-                counts[name] += 1
+            name = _watched(frame.f_code)
+        elif event == "c_call" and hasattr(arg, "py_func"):  # a numba dispatcher
+            name = _watched(arg.py_func.__code__)
+        if name is not None:
+            counts[name] += 1
 
     sys.setprofile(hook)
     try:
@@ -43,7 +55,7 @@ def count(step: Any, steps: int = 5) -> Counter[str]:
             step()
     finally:
         sys.setprofile(None)
-    return Counter({k: v // steps for k, v in counts.items()})
+    return {k: v / steps for k, v in counts.items()}  # type: ignore[return-value]
 
 
 def faces() -> dict[str, Any]:
@@ -66,7 +78,7 @@ def faces() -> dict[str, Any]:
     return out
 
 
-def table() -> dict[str, Counter[str]]:
+def table() -> dict[str, dict[str, float]]:
     """Calls per step for every face."""
     return {name: count(step) for name, step in faces().items()}
 
@@ -76,4 +88,4 @@ if __name__ == "__main__":
     print("| face | " + " | ".join(names) + " |")
     print("|---|" + "---|" * len(names))
     for face, counts in table().items():
-        print(f"| {face} | " + " | ".join(str(counts[n]) for n in names) + " |")
+        print(f"| {face} | " + " | ".join(f"{counts.get(n, 0):g}" for n in names) + " |")

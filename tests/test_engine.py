@@ -297,10 +297,46 @@ def test_snapshot_computes_each_quantity_once_per_state():
     assert task.snapshot is not snap
 
 
+#: Calls per step of each watched work (tests/call_counts.py): once where a face needs
+#: it, never twice. Plain "grippers" steps apply the actions as accelerations (no eq. 9);
+#: the plain PettingZoo env senses nothing (no shield rows to build).
+PER_STEP = {
+    "gymnasium dbb": {"obstacle states": 1, "sensing test": 1, "target errors": 1,
+                      "eq. (9)": 1},
+    "gymnasium dbb + shield": {"obstacle states": 1, "sensing test": 1, "target errors": 1,
+                               "eq. (9)": 1},
+    "gymnasium grippers": {"obstacle states": 1, "sensing test": 1, "target errors": 1},
+    "gymnasium grippers + shield": {"obstacle states": 1, "sensing test": 1,
+                                    "target errors": 1, "eq. (9)": 1},
+    "pettingzoo": {"obstacle states": 1, "target errors": 1},
+    "pettingzoo + shield": {"obstacle states": 1, "sensing test": 1, "target errors": 1,
+                            "eq. (9)": 1},
+}
+
+
 def test_per_step_work_is_done_once():
-    for face, counts in table().items():
-        for name, calls in counts.items():
-            assert calls <= 1, (face, name, calls)
+    assert table() == PER_STEP
+
+
+def test_the_call_count_sees_compiled_kernels_and_counts_exactly():
+    """The counter has teeth: two calls of the compiled eq. (9) map in a step count 2,
+    one of the numpy reference counts 1, and a step that does neither counts nothing."""
+    from dbb_gym.model import dbb, kernels
+    from tests.call_counts import count
+
+    rng = np.random.default_rng(0)
+    numpy_args = [rng.normal(size=s) for s in [(2, 4, 2), (2, 4, 2), (2, 3), (2, 3), (2,),
+                                                (2,)]]
+    args = [*numpy_args, np.zeros((0, 0, 0)), 0.0]
+    compiled = kernels.gripper_map
+
+    def twice():
+        compiled(*args)
+        compiled(*args)
+
+    assert count(twice, steps=2) == {"eq. (9)": 2.0}
+    assert count(lambda: dbb.gripper_map(*numpy_args), steps=3)["eq. (9)"] >= 1.0
+    assert count(lambda: None) == {}
 
 
 def test_closed_form_eq9_map_equals_eq9():
