@@ -7,8 +7,9 @@ import osqp
 import pytest
 
 from dbb_gym import ENV_ID
+from dbb_gym.cbf import compiled_filter
 from dbb_gym.model.bbox import DBBState
-from dbb_gym.safety import CBFQPFilter, CBFSafetyFilter, CBFSafetyVectorFilter, compiled_filter
+from dbb_gym.safety import CBFQPFilter, CBFSafetyFilter, CBFSafetyVectorFilter
 
 
 def _pushed(env, steps=40):
