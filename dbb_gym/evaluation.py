@@ -28,7 +28,7 @@ from dbb_gym import _validation as check
 from dbb_gym._extras import require
 from dbb_gym.control.deadlock import StallRule
 from dbb_gym.engine.generator import RandomScenarioGenerator
-from dbb_gym.engine.shield import MODELS, check_shield_mode
+from dbb_gym.engine.shield import ShieldConfig, shield_option
 from dbb_gym.envs.residual import ResidualAction, ResidualPolicy
 from dbb_gym.policies import DecentralisedNominalPolicy, NominalPolicy, RandomPolicy
 from dbb_gym.safety import CBFSafetyFilter
@@ -79,16 +79,19 @@ class PolicySpec:
     sensing: str = "own"
 
     def __post_init__(self) -> None:
-        if self.deadlock and not self.shield:
-            raise ValueError("PolicySpec.deadlock needs shield=True (the shield resolves it)")
-        check_shield_mode(self.shield_mode, self.shares, self.sensing)
-        if self.shield_mode == "decentralised" and (
-                not self.shield or self.deadlock or self.kind not in MULTI_AGENT_KINDS):
-            raise ValueError("PolicySpec.shield_mode='decentralised' needs shield=True, no "
-                             f"deadlock and a PettingZoo kind {MULTI_AGENT_KINDS}")
-        check.one_of("model", self.model, MODELS)
-        if self.model == "online" and (not self.shield or self.shield_mode != "centralised"):
-            raise ValueError("PolicySpec.model='online' is the centralised shield's option")
+        try:
+            self.shield_config()  # the shield's options and their cross-rules
+        except ValueError as exc:
+            raise ValueError(f"PolicySpec: {exc}") from None
+        if self.shield_mode == "decentralised" and self.kind not in MULTI_AGENT_KINDS:
+            raise ValueError("PolicySpec.shield_mode='decentralised' needs a PettingZoo kind "
+                             f"{MULTI_AGENT_KINDS}")
+
+    def shield_config(self) -> ShieldConfig | None:
+        """The shield the policy runs under (``None`` without one)."""
+        return shield_option(self.shield, shield_mode=self.shield_mode,
+                             deadlock=self.deadlock, model=self.model, shares=self.shares,
+                             sensing=self.sensing)
 
     @property
     def name(self) -> str:
@@ -203,7 +206,7 @@ def _episode_single(spec: PolicySpec, scenario: Scenario, seed: int,
     env: gym.Env[Any, Any] = gym.make(dbb_gym.ENV_ID, scenario=scenario, action_mode=mode,
                                       **spec.observation_options())
     if spec.shield:
-        env = CBFSafetyFilter(env, deadlock=spec.deadlock, model=spec.model)
+        env = CBFSafetyFilter(env, spec.shield_config())
     if spec.kind == "random":
         policy: Any = RandomPolicy(env, seed=seed)
     elif spec.kind in ("nominal", "fast-nominal"):
@@ -239,15 +242,16 @@ def _episode_parallel(spec: PolicySpec, scenario: Scenario, seed: int,
     if max_seconds is not None:
         scenario = scenario.replace(duration=min(scenario.duration, max_seconds))
     learned = spec.kind not in ("decentralised-nominal", "decentralised-random")
-    per_gripper = spec.shield_mode == "decentralised"
-    penv = marl.parallel_env(scenario=scenario, shield=spec.shield and not per_gripper,
-                             deadlock=spec.deadlock, model=spec.model,
-                             agent_id=bool(args.get("agent_id", learned)),
-                             **spec.observation_options())
-    if per_gripper:
-        from dbb_gym.safety import DecentralisedCBFSafetyFilter
+    penv: Any = marl.parallel_env(scenario=scenario,
+                                  agent_id=bool(args.get("agent_id", learned)),
+                                  **spec.observation_options())
+    config = spec.shield_config()
+    if config is not None:
+        from dbb_gym.safety import DecentralisedCBFSafetyFilter, ParallelCBFSafetyFilter
 
-        penv = DecentralisedCBFSafetyFilter(penv, shares=spec.shares, sensing=spec.sensing)
+        face = DecentralisedCBFSafetyFilter if config.shield_mode == "decentralised" \
+            else ParallelCBFSafetyFilter
+        penv = face(penv, config)
     if spec.kind == "marl-model":
         policy: Any = spec.load_model()
         if args.get("residual", "none") != "none":

@@ -13,6 +13,7 @@ from typing import Any
 
 from pettingzoo.utils.conversions import parallel_to_aec
 
+from dbb_gym.engine.shield import shield_option
 from dbb_gym.envs.parallel_env import DeformableTransportParallelEnv, ParallelCBFSafetyFilter
 
 
@@ -22,15 +23,11 @@ def parallel_env(shield: bool = False, shield_timing: bool = False, deadlock: An
 
     ``shield_timing`` is the shield's ``timing`` (default False: deterministic infos);
     ``deadlock`` its deadlock resolution (default off; needs the shield), ``model`` its J
-    (``"offline"`` or ``"online"``).
+    (``"offline"`` or ``"online"``): :class:`~dbb_gym.engine.shield.ShieldConfig` fields.
     """
-    if deadlock and not shield:
-        raise ValueError("deadlock resolution needs the shield (shield=True)")
-    if model != "offline" and not shield:
-        raise ValueError("model='online' is the shield's option (shield=True)")
+    config = shield_option(shield, timing=shield_timing, deadlock=deadlock, model=model)
     penv = DeformableTransportParallelEnv(**kwargs)
-    return ParallelCBFSafetyFilter(penv, timing=shield_timing, deadlock=deadlock,
-                                   model=model) if shield else penv
+    return penv if config is None else ParallelCBFSafetyFilter(penv, config)
 
 
 def env(shield: bool = False, shield_timing: bool = False, deadlock: Any = None,

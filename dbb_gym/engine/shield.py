@@ -48,7 +48,7 @@ from __future__ import annotations
 import time
 from collections.abc import Iterator
 from contextlib import contextmanager
-from dataclasses import replace
+from dataclasses import dataclass, fields, replace
 from typing import TYPE_CHECKING, Any
 
 import numpy as np
@@ -57,7 +57,8 @@ from numpy.typing import NDArray
 from dbb_gym import _validation as check
 from dbb_gym.cbf.backup import BackupConfig, Gatekeeper
 from dbb_gym.cbf.decentralised import SHARE_RULES, GripperRows, gripper_qp, split_rows
-from dbb_gym.cbf.filter import CBFQPFilter, FilterConfig, FilterResult
+from dbb_gym.cbf.filter import QP_BACKENDS, CBFQPFilter, FilterConfig, FilterResult
+from dbb_gym.cbf.rows import CBF_FORMS
 from dbb_gym.control.deadlock import DeadlockConfig, DeadlockResolver
 from dbb_gym.model.online import (
     LEARNED_ROWS,
@@ -128,14 +129,105 @@ def filter_config(task: TaskBatch, **overrides: Any) -> FilterConfig:
                    staged_relaxation=True, **overrides)
 
 
-def check_shield_mode(shield_mode: str, shares: str = "agreed", sensing: str = "own") -> None:
-    """Refuse an unknown mode, share rule or sensing, and shares or sensing without it."""
-    check.one_of("shield_mode", shield_mode, SHIELD_MODES)
-    check.one_of("shares", shares, SHARE_RULES)
-    check.one_of("sensing", sensing, SENSING)
-    if shield_mode != "decentralised" and (shares, sensing) != ("agreed", "own"):
-        raise ValueError("shares and sensing are the decentralised shield's options: they "
-                         "need shield_mode='decentralised'")
+@dataclass(frozen=True)
+class ShieldConfig:
+    """Every option of a shield, validated once (a bad field is named with its range).
+
+    One home for the options the wrappers, :class:`~dbb_gym.envs.shared_vec_env.
+    SharedParameterVecEnv`, :func:`dbb_gym.marl.parallel_env` and
+    :class:`~dbb_gym.evaluation.PolicySpec` take; :meth:`build` makes the shield.
+
+    Attributes:
+        shield_mode: ``"centralised"`` (one CBF-QP for the box, :class:`Shield`) or
+            ``"decentralised"`` (one QP per gripper, :class:`DecentralisedShield`).
+        form, working_set, residual, timing, backend, deadlock, model, certificate: as
+            :class:`Shield` (``timing`` and ``backend`` also for the decentralised mode).
+        shares, sensing, margin: the decentralised mode's, as
+            :class:`DecentralisedShield`.
+    """
+
+    shield_mode: str = "centralised"
+    form: str | None = None
+    working_set: int | None = None
+    residual: str = "drop"
+    timing: bool = False
+    backend: str | None = None
+    deadlock: bool | DeadlockConfig | None = None
+    model: str = "offline"
+    certificate: bool | BackupConfig | None = None
+    shares: str = "agreed"
+    sensing: str = "own"
+    margin: float = 0.0
+
+    def __post_init__(self) -> None:
+        check.one_of("shield_mode", self.shield_mode, SHIELD_MODES)
+        if self.form is not None:
+            check.one_of("form", self.form, CBF_FORMS)
+        if self.working_set is not None:
+            check.integer_at_least("working_set", self.working_set, 1)
+        check.one_of("residual", self.residual, RESIDUAL_MODES)
+        check.boolean("timing", self.timing)
+        if self.backend is not None:
+            check.one_of("backend", self.backend, QP_BACKENDS)
+        # deadlock: None, False, True or a DeadlockConfig; stored as None or a config
+        object.__setattr__(self, "deadlock", DeadlockConfig.of(self.deadlock))
+        check.one_of("model", self.model, MODELS)
+        if not isinstance(self.certificate, BackupConfig) and self.certificate is not None:
+            check.boolean("certificate", self.certificate)
+        check.one_of("shares", self.shares, SHARE_RULES)
+        check.one_of("sensing", self.sensing, SENSING)
+        check.non_negative("margin", self.margin)
+        given = {f.name for f in fields(self) if getattr(self, f.name) != f.default}
+        only = (CENTRALISED_OPTIONS if self.shield_mode == "decentralised"
+                else DECENTRALISED_OPTIONS) & given
+        if only:
+            other = "centralised" if self.shield_mode == "decentralised" else "decentralised"
+            raise ValueError(f"{', '.join(sorted(only))}: an option of the {other} shield, "
+                             f"not of shield_mode={self.shield_mode!r}")
+
+    @classmethod
+    def of(cls, config: ShieldConfig | None = None, **options: Any) -> ShieldConfig:
+        """``config`` (default: the defaults) with ``options`` replaced; unknown names refused."""
+        if config is not None and not isinstance(config, ShieldConfig):
+            raise TypeError(f"config must be a ShieldConfig, got {type(config).__name__} "
+                            "(pass the shield's options by name)")
+        known = {f.name for f in fields(cls)}
+        unknown = sorted(set(options) - known)
+        if unknown:
+            raise TypeError(f"unknown shield option(s) {unknown}; the options are "
+                            f"{sorted(known)} (ShieldConfig)")
+        return replace(config or cls(), **options)
+
+    def build(self, task: TaskBatch) -> Shield:
+        """The shield of ``task`` these options describe."""
+        if self.shield_mode == "decentralised":
+            return DecentralisedShield(task, self.margin, self.timing, self.backend,
+                                       self.shares, self.sensing)
+        return Shield(task, self.form, self.working_set, self.residual, self.timing,
+                      self.backend, self.deadlock, self.model, self.certificate)
+
+
+#: The options only one mode has (``ShieldConfig`` refuses them in the other).
+CENTRALISED_OPTIONS = frozenset({"form", "working_set", "residual", "deadlock", "model",
+                                 "certificate"})
+DECENTRALISED_OPTIONS = frozenset({"shares", "sensing", "margin"})
+
+
+def shield_option(shield: bool, **options: Any) -> ShieldConfig | None:
+    """The shield ``options`` describe if ``shield``; without it, options given are refused.
+
+    For the faces that take a ``shield`` flag beside the options (``marl.parallel_env``,
+    ``SharedParameterVecEnv``, ``PolicySpec``).
+    """
+    config = ShieldConfig.of(**options)
+    if not check.boolean("shield", shield):
+        given = sorted(f.name for f in fields(config) if getattr(config, f.name) != f.default
+                       and f.name != "timing")
+        if given:
+            raise ValueError(f"{', '.join(given)}: the shield's option(s), which need "
+                             "shield=True")
+        return None
+    return config
 
 
 def shield_distances(task: TaskBatch) -> NDArray[np.float64]:

@@ -19,14 +19,11 @@ import numpy as np
 from gymnasium import spaces
 
 from dbb_gym._extras import require
-from dbb_gym._validation import one_of
 from dbb_gym.engine.config import TaskConfig
 from dbb_gym.engine.layout import OBS_LIMIT
 from dbb_gym.engine.shield import (
-    RESIDUAL_MODES,
-    DecentralisedShield,
     Shield,
-    check_shield_mode,
+    shield_option,
 )
 from dbb_gym.engine.task import TaskBatch, select
 
@@ -65,19 +62,13 @@ class SharedParameterVecEnv(VecEnv):
         task_args["action_mode"] = "grippers"
         self.task = TaskBatch(TaskConfig.of(**task_args), num_tasks)
         self.num_tasks, self.num_agents = num_tasks, self.task.num_grippers
-        self.agent_id, self.residual = agent_id, one_of("residual", residual, RESIDUAL_MODES)
-        if deadlock and not shield:
-            raise ValueError("deadlock resolution needs the shield (shield=True)")
-        check_shield_mode(shield_mode, shares, sensing)
-        if shield_mode == "decentralised" and deadlock:
-            raise ValueError("the decentralised shield has no deadlock resolution")
+        self.agent_id = agent_id
+        self.shield_config = shield_option(shield, shield_mode=shield_mode, residual=residual,
+                                           timing=shield_timing, deadlock=deadlock,
+                                           shares=shares, sensing=sensing)
         self.shield: Shield | None = None
-        if shield and shield_mode == "decentralised":
-            self.shield = DecentralisedShield(self.task, timing=shield_timing, shares=shares,
-                                              sensing=sensing)
-        elif shield:
-            self.shield = Shield(self.task, residual=residual, timing=shield_timing,
-                                 deadlock=deadlock)
+        if self.shield_config is not None:
+            self.shield = self.shield_config.build(self.task)
         dim = self.task.layout.agent_size(agent_id)
         self.render_mode = None
         super().__init__(num_tasks * self.num_agents,

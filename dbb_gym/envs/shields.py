@@ -28,67 +28,74 @@ from gymnasium.vector import VectorEnv, VectorWrapper
 from numpy.typing import NDArray
 from pettingzoo.utils import BaseParallelWrapper
 
-from dbb_gym.control.deadlock import DeadlockConfig
-from dbb_gym.engine.shield import RESIDUAL_MODES, DecentralisedShield, Shield
+from dbb_gym.engine.shield import RESIDUAL_MODES, Shield, ShieldConfig
 from dbb_gym.engine.task import TaskBatch
 
 __all__ = ["RESIDUAL_MODES", "CBFSafetyFilter", "CBFSafetyVectorFilter",
-           "ParallelCBFSafetyFilter"]
+           "DecentralisedCBFSafetyFilter", "ParallelCBFSafetyFilter", "ShieldConfig"]
 
 
-def _task_under(env: Any, wrapper: str, base: str) -> TaskBatch:
-    """The task batch at the bottom of a wrapper stack; refuse a stack already shielded."""
-    layer = env
-    while layer is not None:
-        if isinstance(layer, (CBFSafetyFilter, CBFSafetyVectorFilter, ParallelCBFSafetyFilter)):
-            raise ValueError(f"{wrapper}: the environment is already shielded by "
-                             f"{type(layer).__name__}; a stack takes one shield")
-        layer = getattr(layer, "env", None)
-    task = getattr(env.unwrapped, "task", None)
-    if not isinstance(task, TaskBatch):
-        raise ValueError(f"{wrapper} needs a dbb_gym {base} at the bottom of the wrapper "
-                         f"stack, got {type(env.unwrapped).__name__}")
-    return task
+class _ShieldWrapper:
+    """What every shield wrapper shares: its options, the task under the stack, the shield.
+
+    ``config`` (a :class:`~dbb_gym.engine.shield.ShieldConfig`) and the options given by
+    name (its fields: ``form``, ``working_set``, ``residual``, ``timing``, ``backend``,
+    ``deadlock``, ``model``, ``certificate``; ``shares``, ``sensing``, ``margin`` for the
+    per-gripper shield) are validated once there.
+    """
+
+    _base = "DeformableTransportEnv"  # the env the stack must hold at its bottom
+    _mode = "centralised"
+    config: ShieldConfig
+    task: TaskBatch
+    shield: Shield
+
+    def _attach(self, env: Any, config: ShieldConfig | None, options: dict[str, Any]) -> None:
+        config = ShieldConfig.of(config, **options)
+        name = type(self).__name__
+        if config.shield_mode != self._mode:
+            other = "DecentralisedCBFSafetyFilter" if config.shield_mode == "decentralised" \
+                else "ParallelCBFSafetyFilter"
+            raise ValueError(f"{name} is the {self._mode} shield; shield_mode="
+                             f"{config.shield_mode!r} is "
+                             f"{other}'s")
+        layer = env
+        while layer is not None:
+            if isinstance(layer, _ShieldWrapper):
+                raise ValueError(f"{name}: the environment is already shielded by "
+                                 f"{type(layer).__name__}; a stack takes one shield")
+            layer = getattr(layer, "env", None)
+        task = getattr(env.unwrapped, "task", None)
+        if not isinstance(task, TaskBatch):
+            raise ValueError(f"{name} needs a dbb_gym {self._base} at the bottom of the "
+                             f"wrapper stack, got {type(env.unwrapped).__name__}")
+        self.config, self.task, self.shield = config, task, config.build(task)
 
 
-class CBFSafetyFilter(gym.Wrapper, gym.utils.RecordConstructorArgs):
+class CBFSafetyFilter(_ShieldWrapper, gym.Wrapper, gym.utils.RecordConstructorArgs):
     """Shield a transport environment's actions with the CBF-QP (module docstring).
 
     Args:
         env: an environment whose ``unwrapped`` is a ``DeformableTransportEnv``, under any
             wrappers (action wrappers included: the action they pass on is the one
             filtered).
-        form: CBF form, ``"exact"`` or ``"paper"``; ``None``: the scenario's.
-        working_set: QP working-set size; ``None``: the scenario's.
-        residual: ``"drop"`` or ``"keep"`` (``"grippers"`` mode only; see
-            :class:`~dbb_gym.engine.shield.Shield`).
-        timing: report the wall-clock ``solve_time`` (default False: 0.0, deterministic
-            infos).
-        backend: the QP backend (``"auto"``, ``"osqp"``, ``"active-set"``); ``None``: the
-            scenario's.
-        deadlock: resolve stalls behind obstacles (``True`` or a
-            :class:`~dbb_gym.control.deadlock.DeadlockConfig`; default off, as in the paper;
-            ``info["cbf"]["resolving"]`` says when its push is on).
-        model: ``"offline"`` (the task's identified J) or ``"online"`` (J re-estimated
-            every step by recursive least squares, :class:`~dbb_gym.engine.shield.Shield`).
-        certificate: the gatekeeper over every sensed obstacle and a horizon
-            (:mod:`dbb_gym.cbf.backup`; ``info["cbf"]["certified"]``, ``["backup"]``);
-            ``False``: the CBF-QP alone, for comparison; ``None`` (default): on.
+        config: the shield's options (:class:`~dbb_gym.engine.shield.ShieldConfig`);
+            options given by name replace its fields: ``form`` (``"exact"`` or
+            ``"paper"``), ``working_set``, ``residual`` (``"drop"`` or ``"keep"``, grippers
+            mode), ``timing`` (wall-clock ``solve_time``; default False, deterministic
+            infos), ``backend`` (``"auto"``, ``"osqp"``, ``"active-set"``), ``deadlock``
+            (stall resolution, :mod:`dbb_gym.control.deadlock`; off by default, as in the
+            paper; ``info["cbf"]["resolving"]``), ``model`` (``"offline"`` or
+            ``"online"``), ``certificate`` (the gatekeeper, :mod:`dbb_gym.cbf.backup`;
+            ``info["cbf"]["certified"]``, ``["backup"]``; on by default, ``False`` for the
+            CBF-QP alone).
     """
 
-    def __init__(self, env: gym.Env[Any, Any], form: str | None = None,
-                 working_set: int | None = None, residual: str = "drop",
-                 timing: bool = False, backend: str | None = None,
-                 deadlock: bool | DeadlockConfig | None = None,
-                 model: str = "offline", certificate: bool | None = None) -> None:
-        gym.utils.RecordConstructorArgs.__init__(self, form=form, working_set=working_set,
-                                                 residual=residual, timing=timing,
-                                                 backend=backend, deadlock=deadlock,
-                                                 model=model, certificate=certificate)
+    def __init__(self, env: gym.Env[Any, Any], config: ShieldConfig | None = None,
+                 **options: Any) -> None:
+        gym.utils.RecordConstructorArgs.__init__(self, config=config, **options)
         gym.Wrapper.__init__(self, env)
-        self.task = _task_under(env, "CBFSafetyFilter", "DeformableTransportEnv")
-        self.shield = Shield(self.task, form, working_set, residual, timing, backend, deadlock,
-                             model, certificate)
+        self._attach(env, config, options)
 
     def reset(self, **kwargs: Any) -> tuple[Any, dict[str, Any]]:
         out = self.env.reset(**kwargs)
@@ -102,7 +109,7 @@ class CBFSafetyFilter(gym.Wrapper, gym.utils.RecordConstructorArgs):
         return obs, reward, terminated, truncated, info
 
 
-class CBFSafetyVectorFilter(VectorWrapper):
+class CBFSafetyVectorFilter(_ShieldWrapper, VectorWrapper):
     """The shield for :class:`~dbb_gym.envs.vector_env.DeformableTransportVectorEnv`.
 
     Arguments as :class:`CBFSafetyFilter`. ``infos["cbf"]`` holds one dict of arrays (one
@@ -110,15 +117,12 @@ class CBFSafetyVectorFilter(VectorWrapper):
     their warm starts forgotten here.
     """
 
-    def __init__(self, env: VectorEnv, form: str | None = None,
-                 working_set: int | None = None, residual: str = "drop",
-                 timing: bool = False, backend: str | None = None,
-                 deadlock: bool | DeadlockConfig | None = None,
-                 model: str = "offline", certificate: bool | None = None) -> None:
+    _base = "DeformableTransportVectorEnv"
+
+    def __init__(self, env: VectorEnv, config: ShieldConfig | None = None,
+                 **options: Any) -> None:
         super().__init__(env)
-        self.task = _task_under(env, "CBFSafetyVectorFilter", "DeformableTransportVectorEnv")
-        self.shield = Shield(self.task, form, working_set, residual, timing, backend, deadlock,
-                             model, certificate)
+        self._attach(env, config, options)
 
     def reset(self, **kwargs: Any) -> tuple[Any, dict[str, Any]]:
         out = self.env.reset(**kwargs)
@@ -135,7 +139,7 @@ class CBFSafetyVectorFilter(VectorWrapper):
         return obs, reward, terminated, truncated, infos
 
 
-class ParallelCBFSafetyFilter(BaseParallelWrapper):
+class ParallelCBFSafetyFilter(_ShieldWrapper, BaseParallelWrapper):
     """Shields the joint action of the PettingZoo env (``DeformableTransportParallelEnv``).
 
     The agents' accelerations form the joint gripper action, which is projected on u
@@ -144,16 +148,11 @@ class ParallelCBFSafetyFilter(BaseParallelWrapper):
     the filter's record. Arguments as :class:`CBFSafetyFilter`.
     """
 
-    def __init__(self, env: Any, form: str | None = None, working_set: int | None = None,
-                 residual: str = "drop", timing: bool = False,
-                 backend: str | None = None,
-                 deadlock: bool | DeadlockConfig | None = None,
-                 model: str = "offline", certificate: bool | None = None) -> None:
-        super().__init__(env)
-        self.task = _task_under(env, "ParallelCBFSafetyFilter",
-                                "DeformableTransportParallelEnv")
-        self.shield = Shield(self.task, form, working_set, residual, timing, backend, deadlock,
-                             model, certificate)
+    _base = "DeformableTransportParallelEnv"
+
+    def __init__(self, env: Any, config: ShieldConfig | None = None, **options: Any) -> None:
+        BaseParallelWrapper.__init__(self, env)
+        self._attach(env, config, options)
 
     def reset(self, seed: int | None = None, options: dict[str, Any] | None = None
               ) -> tuple[dict[str, Any], dict[str, Any]]:
@@ -186,20 +185,22 @@ class DecentralisedCBFSafetyFilter(ParallelCBFSafetyFilter):
 
     Args:
         env: a ``DeformableTransportParallelEnv`` under any wrappers.
-        margin: each joint row kept with ``margin |W_r|`` to spare (>= 0).
-        timing, backend: as :class:`CBFSafetyFilter`.
-        shares: ``"agreed"`` (each gripper solves the box's CBF-QP from the broadcast
-            proposals and keeps its share around the answer) or ``"fixed"`` (by each
-            gripper's contribution through eq. 9, nothing more broadcast; it holds the box
-            back), :data:`dbb_gym.cbf.decentralised.SHARE_RULES`.
-        sensing: ``"own"`` (each gripper's rows from the obstacles in its own range) or
-            ``"shared"`` (the grippers broadcast their detections too).
+        config, options: as :class:`CBFSafetyFilter`'s, of the per-gripper shield
+            (:class:`~dbb_gym.engine.shield.ShieldConfig`, ``shield_mode="decentralised"``):
+            ``margin`` (each joint row kept with ``margin |W_r|`` to spare, >= 0),
+            ``timing``, ``backend``, ``shares`` (``"agreed"``: each gripper solves the
+            box's CBF-QP from the broadcast proposals and keeps its share around the
+            answer; ``"fixed"``: by each gripper's contribution through eq. 9, nothing
+            more broadcast, which holds the box back;
+            :data:`dbb_gym.cbf.decentralised.SHARE_RULES`), ``sensing`` (``"own"``: each
+            gripper's rows from the obstacles in its own range; ``"shared"``: the grippers
+            broadcast their detections too).
     """
 
-    def __init__(self, env: Any, margin: float = 0.0, timing: bool = False,
-                 backend: str | None = None, shares: str = "agreed",
-                 sensing: str = "own") -> None:
+    _mode = "decentralised"
+
+    def __init__(self, env: Any, config: ShieldConfig | None = None, **options: Any) -> None:
         BaseParallelWrapper.__init__(self, env)
-        self.task = _task_under(env, "DecentralisedCBFSafetyFilter",
-                                "DeformableTransportParallelEnv")
-        self.shield = DecentralisedShield(self.task, margin, timing, backend, shares, sensing)
+        if config is None:
+            config = ShieldConfig(shield_mode="decentralised")
+        self._attach(env, config, options)
