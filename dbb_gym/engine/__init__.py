@@ -7,15 +7,15 @@
 | :mod:`~dbb_gym.engine.layout` | ``ObservationLayout``: named slices of the observations |
 | :mod:`~dbb_gym.engine.snapshot` | ``StepSnapshot``: per-state quantities computed once |
 | :mod:`~dbb_gym.engine.task` | ``TaskBatch``: B tasks, actions, rewards, episodes, ``info`` |
-| :mod:`~dbb_gym.engine.shield` | ``Shield``: the CBF-QP in action units, on what is applied |
+| :mod:`~dbb_gym.engine.shield` | ``Shield``: the CBF-QP on what is applied; ``ShieldConfig`` |
 """
 
 from dbb_gym.engine.config import RewardWeights, TaskConfig
 from dbb_gym.engine.layout import ObservationLayout
 from dbb_gym.engine.plant import TransportCore
-from dbb_gym.engine.shield import Shield
+from dbb_gym.engine.shield import Shield, ShieldConfig
 from dbb_gym.engine.snapshot import StepSnapshot
 from dbb_gym.engine.task import TaskBatch
 
-__all__ = ["ObservationLayout", "RewardWeights", "Shield", "StepSnapshot", "TaskBatch",
+__all__ = ["ObservationLayout", "RewardWeights", "Shield", "ShieldConfig", "StepSnapshot", "TaskBatch",
            "TaskConfig", "TransportCore"]
