@@ -17,5 +17,5 @@ from dbb_gym.engine.shield import Shield, ShieldConfig
 from dbb_gym.engine.snapshot import StepSnapshot
 from dbb_gym.engine.task import TaskBatch
 
-__all__ = ["ObservationLayout", "RewardWeights", "Shield", "ShieldConfig", "StepSnapshot", "TaskBatch",
-           "TaskConfig", "TransportCore"]
+__all__ = ["ObservationLayout", "RewardWeights", "Shield", "ShieldConfig", "StepSnapshot",
+           "TaskBatch", "TaskConfig", "TransportCore"]
