@@ -91,8 +91,14 @@ def test_bad_options_are_refused(kwargs, match):
 @given(seed=st.integers(0, 10_000), trust=st.floats(0.05, 0.6))
 @settings(max_examples=20, deadline=None)
 def test_the_estimate_stays_in_the_trust_box_and_unlearned_rows_keep_the_prior(seed, trust):
-    """Data from a J far from the prior: each learned entry ends clipped at prior +- trust
-    (or at the truth inside it); the rows left out keep the prior."""
+    """Data from a J far from the prior: each learned entry stays within prior +- trust and
+    ends near the truth clipped to it; the rows left out keep the prior.
+
+    "Near": a row with no clipped entry is recovered (worst 0.0011 over 3,000 draws of seed
+    and trust; 0.01 asked). A row with a clipped entry is not exactly the clipped truth:
+    its other entries absorb, by the inputs' sample correlation, what the clipped one
+    cannot fit (worst 0.022 over the same draws, hypothesis found 0.020 at seed 2064;
+    0.05 asked)."""
     rng = np.random.default_rng(seed)
     prior = identity_prior()
     rls = RecursiveLeastSquares(prior, trust=trust, rows=(0, 1, 3))
@@ -101,8 +107,11 @@ def test_the_estimate_stays_in_the_trust_box_and_unlearned_rows_keep_the_prior(s
     J = rls.J[0]
     assert np.all(np.abs(J - prior) <= trust + 1e-12)
     assert np.array_equal(J[2], prior[2])  # d_z'' not learned
-    expected = np.clip(TRUE_J, prior - trust, prior + trust)
-    assert np.allclose(J[[0, 1, 3]], expected[[0, 1, 3]], atol=0.02)
+    low, high = prior - trust, prior + trust
+    expected = np.clip(TRUE_J, low, high)
+    clipped = ((TRUE_J < low) | (TRUE_J > high)).any(axis=1)
+    for r in (0, 1, 3):
+        np.testing.assert_allclose(J[r], expected[r], atol=0.05 if clipped[r] else 0.01)
 
 
 def test_the_excitation_gate_scales_with_the_input_bound():
