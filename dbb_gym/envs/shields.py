@@ -20,6 +20,7 @@ A stack takes one shield: a second one is refused.
 
 from __future__ import annotations
 
+from dataclasses import fields
 from typing import Any
 
 import gymnasium as gym
@@ -93,9 +94,11 @@ class CBFSafetyFilter(_ShieldWrapper, gym.Wrapper, gym.utils.RecordConstructorAr
 
     def __init__(self, env: gym.Env[Any, Any], config: ShieldConfig | None = None,
                  **options: Any) -> None:
-        gym.utils.RecordConstructorArgs.__init__(self, config=config, **options)
         gym.Wrapper.__init__(self, env)
         self._attach(env, config, options)
+        # the env spec records every option (gym.make(env.spec) rebuilds this shield)
+        gym.utils.RecordConstructorArgs.__init__(
+            self, **{f.name: getattr(self.config, f.name) for f in fields(self.config)})
 
     def reset(self, **kwargs: Any) -> tuple[Any, dict[str, Any]]:
         out = self.env.reset(**kwargs)
