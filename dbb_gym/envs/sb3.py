@@ -28,7 +28,49 @@ def make_sb3_vec_env(num_envs: int, seed: int | None = None, **kwargs: Any) -> A
     return SB3VecEnv(DeformableTransportVectorEnv(num_envs, **kwargs), seed=seed)
 
 
-class SB3VecEnv(SB3BaseVecEnv):
+class BatchedVecEnv(SB3BaseVecEnv):
+    """What both of the package's SB3 ``VecEnv`` share.
+
+    One batched object stands behind every slot, so attribute and method calls reach it
+    once and answer for each slot.
+
+    Subclasses set ``_holder`` (the object those calls reach) and ``_seed_count`` (how many
+    seeds ``seed`` hands out: environments or tasks) and implement ``reset`` and
+    ``step_wait``.
+    """
+
+    _holder: Any
+    _seed_count: int
+    _seed: int | None
+
+    def step_async(self, actions: Any) -> None:
+        self._actions = np.asarray(actions, dtype=np.float32)
+
+    def get_attr(self, attr_name: str, indices: Any = None) -> list[Any]:
+        return [getattr(self._holder, attr_name)] * len(self._indices(indices))
+
+    def set_attr(self, attr_name: str, value: Any, indices: Any = None) -> None:
+        setattr(self._holder, attr_name, value)
+
+    def env_method(self, method_name: str, *args: Any, indices: Any = None,
+                   **kwargs: Any) -> list[Any]:
+        result = getattr(self._holder, method_name)(*args, **kwargs)
+        return [result] * len(self._indices(indices))
+
+    def env_is_wrapped(self, wrapper_class: type, indices: Any = None) -> list[bool]:
+        return [False] * len(self._indices(indices))
+
+    def seed(self, seed: int | None = None) -> list[int | None]:
+        self._seed = seed
+        return [None if seed is None else seed + i for i in range(self._seed_count)]
+
+    def _indices(self, indices: Any) -> list[int]:
+        if indices is None:
+            return list(range(self.num_envs))
+        return [indices] if isinstance(indices, int) else list(indices)
+
+
+class SB3VecEnv(BatchedVecEnv):
     """stable-baselines3 ``VecEnv`` over a Gymnasium vector env with same-step autoreset.
 
     Args:
@@ -46,14 +88,12 @@ class SB3VecEnv(SB3BaseVecEnv):
                          venv.single_action_space)
         self._seed = seed
         self._actions: Any = None
+        self._holder, self._seed_count = venv.unwrapped, venv.num_envs
 
     def reset(self) -> Any:
         obs, _ = self.venv.reset(seed=self._seed)
         self._seed = None
         return obs
-
-    def step_async(self, actions: Any) -> None:
-        self._actions = np.asarray(actions, dtype=np.float32)
 
     def step_wait(self) -> Any:
         obs, reward, terminated, truncated, infos = self.venv.step(self._actions)
@@ -71,31 +111,8 @@ class SB3VecEnv(SB3BaseVecEnv):
     def close(self) -> None:
         self.venv.close()
 
-    def get_attr(self, attr_name: str, indices: Any = None) -> list[Any]:
-        return [getattr(self.venv.unwrapped, attr_name)] * len(self._indices(indices))
-
-    def set_attr(self, attr_name: str, value: Any, indices: Any = None) -> None:
-        setattr(self.venv.unwrapped, attr_name, value)
-
-    def env_method(self, method_name: str, *args: Any, indices: Any = None,
-                   **kwargs: Any) -> list[Any]:
-        result = getattr(self.venv.unwrapped, method_name)(*args, **kwargs)
-        return [result] * len(self._indices(indices))
-
-    def env_is_wrapped(self, wrapper_class: type, indices: Any = None) -> list[bool]:
-        return [False] * len(self._indices(indices))
-
-    def seed(self, seed: int | None = None) -> list[int | None]:
-        self._seed = seed
-        return [None if seed is None else seed + i for i in range(self.num_envs)]
-
     def get_images(self) -> list[Any]:
         return [self.venv.render()]
-
-    def _indices(self, indices: Any) -> list[int]:
-        if indices is None:
-            return list(range(self.num_envs))
-        return [indices] if isinstance(indices, int) else list(indices)
 
 
 class ResidualVecEnv(_Residual, VecEnvWrapper):

@@ -28,10 +28,10 @@ from dbb_gym.engine.shield import (
 from dbb_gym.engine.task import TaskBatch, select
 
 require("stable_baselines3", "train", "SharedParameterVecEnv")
-from stable_baselines3.common.vec_env import VecEnv  # noqa: E402
+from dbb_gym.envs.sb3 import BatchedVecEnv  # noqa: E402
 
 
-class SharedParameterVecEnv(VecEnv):
+class SharedParameterVecEnv(BatchedVecEnv):
     """B tasks x N agents as B N SB3 slots (module docstring).
 
     Args:
@@ -77,6 +77,7 @@ class SharedParameterVecEnv(VecEnv):
         self._seed = seed
         self._rngs = [np.random.default_rng() for _ in range(num_tasks)]
         self._actions: Any = None
+        self._holder, self._seed_count = self, num_tasks
 
     def _obs(self) -> Any:
         return self.task.agent_observations(self.agent_id).reshape(self.num_envs, -1)
@@ -128,23 +129,6 @@ class SharedParameterVecEnv(VecEnv):
 
     def close(self) -> None:
         pass
-
-    def get_attr(self, attr_name: str, indices: Any = None) -> list[Any]:
-        return [getattr(self, attr_name)] * len(list(self._get_indices(indices)))
-
-    def set_attr(self, attr_name: str, value: Any, indices: Any = None) -> None:
-        setattr(self, attr_name, value)
-
-    def env_method(self, method_name: str, *args: Any, indices: Any = None,
-                   **kwargs: Any) -> list[Any]:
-        return [getattr(self, method_name)(*args, **kwargs)] * len(list(self._get_indices(indices)))
-
-    def env_is_wrapped(self, wrapper_class: type, indices: Any = None) -> list[bool]:
-        return [False] * len(list(self._get_indices(indices)))
-
-    def seed(self, seed: int | None = None) -> list[int | None]:
-        self._seed = seed
-        return [None if seed is None else seed + b for b in range(self.num_tasks)]
 
     def get_images(self) -> list[Any]:
         return []
