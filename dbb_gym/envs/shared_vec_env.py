@@ -28,7 +28,7 @@ from dbb_gym.engine.shield import (
 from dbb_gym.engine.task import TaskBatch, select
 
 require("stable_baselines3", "train", "SharedParameterVecEnv")
-from dbb_gym.envs.sb3 import BatchedVecEnv  # noqa: E402
+from dbb_gym.envs.sb3_base import BatchedVecEnv  # noqa: E402
 
 
 class SharedParameterVecEnv(BatchedVecEnv):
