@@ -177,13 +177,16 @@ class ShieldConfig:
         check.one_of("shares", self.shares, SHARE_RULES)
         check.one_of("sensing", self.sensing, SENSING)
         check.non_negative("margin", self.margin)
-        given = {f.name for f in fields(self) if getattr(self, f.name) != f.default}
         only = (CENTRALISED_OPTIONS if self.shield_mode == "decentralised"
-                else DECENTRALISED_OPTIONS) & given
+                else DECENTRALISED_OPTIONS) & self.given()
         if only:
             other = "centralised" if self.shield_mode == "decentralised" else "decentralised"
             raise ValueError(f"{', '.join(sorted(only))}: an option of the {other} shield, "
                              f"not of shield_mode={self.shield_mode!r}")
+
+    def given(self) -> set[str]:
+        """The fields set away from their defaults."""
+        return {f.name for f in fields(self) if getattr(self, f.name) != f.default}
 
     @classmethod
     def of(cls, config: ShieldConfig | None = None, **options: Any) -> ShieldConfig:
@@ -221,8 +224,7 @@ def shield_option(shield: bool, **options: Any) -> ShieldConfig | None:
     """
     config = ShieldConfig.of(**options)
     if not check.boolean("shield", shield):
-        given = sorted(f.name for f in fields(config) if getattr(config, f.name) != f.default
-                       and f.name != "timing")
+        given = sorted(config.given() - {"timing"})
         if given:
             raise ValueError(f"{', '.join(given)}: the shield's option(s), which need "
                              "shield=True")
