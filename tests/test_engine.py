@@ -148,21 +148,44 @@ def test_the_parallel_shield_certifies_the_action_that_reaches_the_task():
         np.testing.assert_array_equal(a, ref)
 
 
-def test_a_stack_takes_one_shield():
+def test_a_task_takes_one_shield():
     with pytest.raises(ValueError, match="already shielded"):
         CBFSafetyFilter(ClipAction(CBFSafetyFilter(gym.make(ENV_ID))))
     with pytest.raises(ValueError, match="already shielded"):
         CBFSafetyVectorFilter(CBFSafetyVectorFilter(DeformableTransportVectorEnv(2)))
+    env = gym.make(ENV_ID)
+    CBFSafetyFilter(env)
+    with pytest.raises(ValueError, match="already shielded"):  # beside it, not around it
+        CBFSafetyFilter(env)
     with pytest.raises(ValueError, match="DeformableTransportEnv"):
         CBFSafetyFilter(gym.make("CartPole-v1"))
 
 
-def test_the_inner_env_is_unshielded_outside_the_shield():
-    shielded = CBFSafetyFilter(gym.make(ENV_ID, scenario="static"), timing=False)
-    shielded.reset(seed=0)
-    shielded.env.step(np.zeros(5, np.float32))  # bypassing the shield: nothing filters
-    assert shielded.task.armed_shield is None
-    assert shielded.shield.last_results is None
+def test_every_layer_of_a_shielded_stack_is_filtered():
+    """The shield is the task's: stepping below the wrapper is filtered the same."""
+    action = np.full(5, 1.0, np.float32)
+    outputs = []
+    for through_wrapper in (True, False):
+        shielded = CBFSafetyFilter(gym.make(ENV_ID, scenario="static"), timing=False)
+        shielded.reset(seed=0)
+        step = shielded.step if through_wrapper else shielded.env.step
+        for _ in range(3):
+            obs, *_, info = step(action)
+        outputs.append((obs, info["applied_action"]))
+        assert shielded.shield.last_results is not None
+    np.testing.assert_array_equal(outputs[0][0], outputs[1][0])
+    np.testing.assert_array_equal(outputs[0][1], outputs[1][1])
+    assert not np.allclose(outputs[0][1], 1.0)  # the shield changed the action
+
+
+def test_the_task_resets_its_shield_with_its_episodes():
+    venv = CBFSafetyVectorFilter(DeformableTransportVectorEnv(3, scenario="random"))
+    venv.reset(seed=0)
+    seen = []
+    venv.unwrapped.task.shield.reset = lambda env_indices=None: seen.append(  # type: ignore
+        np.asarray(env_indices).tolist())
+    venv.reset(seed=1, options={"reset_mask": np.array([True, False, True])})
+    assert seen == [[0, 2]]
 
 
 @pytest.mark.slow
@@ -526,3 +549,38 @@ def test_the_documented_observation_table_is_the_layout():
         documented.append((start, stop))
     want = [(part.start, part.stop) for part in BOX_FIELDS.values()]
     assert documented == want
+
+
+@pytest.mark.parametrize("mode", ["dbb", "grippers"])
+@pytest.mark.parametrize("shielded", [False, True])
+def test_a_masked_step_holds_the_masked_environments(mode, shielded):
+    """What a next-step autoreset runs: the held environments keep their state exactly
+    (noise draws included: position noise on), the others step as in an unmasked batch."""
+    from dbb_gym.engine.shield import ShieldConfig
+    from dbb_gym.scenarios import preset
+
+    scenario = preset("realistic")  # position noise and obstacles
+    tasks = [TaskBatch(scenario=scenario, action_mode=mode, num_obstacles=3, num_envs=3)
+             for _ in range(2)]
+    for task in tasks:
+        if shielded:
+            ShieldConfig().build(task)
+        task.reset(np.ones(3, bool), [np.random.default_rng(i) for i in range(3)])
+    rng = np.random.default_rng(5)
+    held = np.array([False, True, False])
+    masked, full = tasks
+    for _ in range(4):
+        actions = rng.uniform(-1, 1, (3, masked.action_dim))
+        before = masked.observation(), masked.core.time.copy(), masked._steps.copy()
+        reward, terminated, truncated = masked.step(actions, env_mask=~held)
+        reward_full, *_ = full.step(actions)
+        after = masked.observation()
+        np.testing.assert_array_equal(after[held], before[0][held])
+        np.testing.assert_array_equal(after[~held], full.observation()[~held])
+        np.testing.assert_array_equal(reward[~held], reward_full[~held])
+        assert (reward[held] == 0).all() and not (terminated | truncated)[held].any()
+        assert (masked.applied[held] == 0).all() and (masked.core.time[held] ==
+                                                        before[1][held]).all()
+        assert (masked._steps[held] == before[2][held]).all()
+        full.reset(held, [np.random.default_rng(1)] * 3)  # keep env 1 of both alike
+        masked.reset(held, [np.random.default_rng(1)] * 3)

@@ -221,3 +221,33 @@ def test_the_shield_learns_online_and_starts_each_episode_from_the_offline_model
     venv.step(np.zeros((2, 5), np.float32))
     with pytest.raises(ValueError, match="model"):
         CBFSafetyFilter(gym.make(dbb_gym.ENV_ID), model="adaptive")
+
+
+def test_the_closed_loop_estimator_learns_one_period_behind():
+    """learn() updates from the input recorded by applied() and the rates' change since;
+    before any input (and after a reset) it leaves the estimate alone."""
+    from types import SimpleNamespace
+
+    from dbb_gym.model.online import ClosedLoopEstimator
+
+    def state(rates):
+        return SimpleNamespace(dims_rate=np.asarray(rates)[:, :3],
+                               yaw_rate=np.asarray(rates)[:, 3])
+
+    loop = ClosedLoopEstimator(TRUE_J, 2, bound=1.0)
+    rls = RecursiveLeastSquares(TRUE_J, 2, min_excitation=excitation_gate(1.0), trust=0.5,
+                                rows=(0, 1, 3))
+    r0, r1 = np.zeros((2, 4)), np.array([[0.1, -0.2, 0.0, 0.05], [0.3, 0.1, 0.0, -0.1]])
+    loop.learn(state(r0), 0.05)
+    assert (loop.updates == 0).all()  # nothing applied yet
+    u = np.array([[0.4, -0.3, 0.2, 0.0, 0.0], [-0.1, 0.5, 0.3, 1.0, 1.0]])
+    loop.applied(u, state(r0))
+    models = loop.learn(state(r1), 0.05)
+    rls.update(u[:, :3], (r1 - r0) / 0.05)
+    np.testing.assert_array_equal(loop.J, rls.J)
+    np.testing.assert_array_equal(models[1].interaction_matrix, rls.J[1])
+    loop.reset([1])
+    before = loop.J.copy()
+    loop.learn(state(2 * r1), 0.05)  # env 1 was reset: no input since
+    np.testing.assert_array_equal(loop.J[1], TRUE_J)
+    assert not np.array_equal(loop.J[0], before[0])

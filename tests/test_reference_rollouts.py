@@ -42,6 +42,10 @@ History of the reference file, so that a difference is never explained away:
 8. Re-recorded when the filter maths moved to ``dbb_gym.cbf`` (issue 27: the pickled states
    name their classes' modules): every output identical to the previous file's
    (difference 0).
+9. Re-recorded when the task took its shield as an attribute (issue 27:
+   ``TaskBatch.shield``, attached once, replaced the wrappers' arming): before, the old
+   states loaded with the shield re-attached passed every check; every output of the new
+   file identical to the previous file's (difference 0).
 """
 
 from __future__ import annotations

@@ -40,16 +40,24 @@ of the box centre are sensed by all; broadcasting the detections too
 (``tests/test_decentralised.py`` checks the sums and the agreement on the model, and that
 with shared detections the team applies the centralised shield's input; the
 environments measure the rest).
+
+:func:`filter_team` is one environment's step of the whole team: the rows each gripper
+builds, the shares of its rule, and each gripper's QP (the environments' per-gripper
+shield, :class:`~dbb_gym.engine.shield.DecentralisedShield`, runs it per environment).
 """
 
 from __future__ import annotations
 
+import time
 from dataclasses import dataclass
 
 import numpy as np
 from numpy.typing import NDArray
 
 from dbb_gym.cbf.dense_qp import solve as solve_dense
+from dbb_gym.cbf.filter import CBFQPFilter, FilterResult
+from dbb_gym.model.bbox import DBBState
+from dbb_gym.model.dbb import DBBModel
 
 #: How the rows' room is shared among the grippers (module docstring).
 SHARE_RULES = ("agreed", "fixed")
@@ -157,3 +165,82 @@ def gripper_qp(rows: GripperRows, nominal: NDArray[np.float64], bound: float
         if x is not None:
             return x[:2], True
     return np.clip(nominal, -bound, bound), True  # not reached for a consistent box
+
+
+def filter_team(filt: CBFQPFilter, state: DBBState, b: int,
+                obstacles: tuple[NDArray[np.float64], NDArray[np.float64], NDArray[np.float64]],
+                sees: NDArray[np.bool_], G: NDArray[np.float64], f: NDArray[np.float64],
+                a: NDArray[np.float64], dt: float, model: DBBModel, bound: float,
+                rule: str = "agreed", margin: float = 0.0
+                ) -> tuple[NDArray[np.float64], FilterResult]:
+    """Environment b's joint gripper acceleration, each gripper's part from its own QP.
+
+    Args:
+        filt: the box's CBF-QP (its rows, limits and, with ``"agreed"``, its solve).
+        state: the box states of the batch; ``b`` the environment.
+        obstacles: ``(q, q', D)`` of environment b's obstacle slots, ``(K, 3)``, ``(K, 3)``,
+            ``(K,)``.
+        sees: ``(N, K)`` the obstacles each gripper builds rows for.
+        G, f: eq. (9) of environment b, ``(2N, 5)``, ``(2N,)``.
+        a: ``(2N,)`` the proposed joint acceleration (m/s^2).
+        dt: the control period; ``model``: environment b's J.
+        bound: each gripper's acceleration bound per axis (m/s^2).
+        rule: of :data:`SHARE_RULES`; ``margin``: as :func:`split_rows`.
+
+    Returns:
+        The safe joint acceleration ``(2N,)`` and the step's report: ``status``
+        ``"relaxed"`` when any gripper's QP (or, agreed, the box's QP it solved) had to
+        relax and ``"fallback"`` when a box's QP braked, ``slack`` the share of grippers
+        that relaxed, ``correction`` ``|a_safe - a|``, ``active`` the rows active over all
+        grippers.
+    """
+    start = time.perf_counter()
+    q, qd, D = obstacles
+    n = G.shape[0] // 2
+    box = (state.center[b], state.dims[b], state.yaw[b], state.center_rate[b],
+           state.dims_rate[b], state.yaw_rate[b])
+    w_rows, b_rows, owner, soft = [], [], [], []
+    for k in np.flatnonzero(sees.any(axis=0)):  # eq. (25) rows of every obstacle seen
+        w, rhs, _ = filt.constraint_rows(*box, q[k:k + 1], qd[k:k + 1], D[k:k + 1], model)
+        w_rows.append(w)
+        b_rows.append(rhs)
+        owner.append(np.tile(sees[:, k], (len(rhs), 1)))
+        soft.append(np.zeros(len(rhs), bool))
+    A_lim, lo, hi = filt.limit_rows(box[1], box[2], box[3], box[4], box[5], dt, model)
+    up, down = np.isfinite(hi), np.isfinite(lo)
+    w_rows += [A_lim[up], -A_lim[down]]
+    b_rows += [hi[up], -lo[down]]
+    limits = int(up.sum() + down.sum())
+    owner.append(np.ones((limits, n), bool))  # the box's own: every gripper's
+    soft.append(np.ones(limits, bool))  # the limits give way before the CBF rows
+    W, beta, own = np.vstack(w_rows), np.concatenate(b_rows), np.vstack(owner)
+    soft_rows = np.concatenate(soft)
+    relaxed, active, fallback = 0, 0, False
+    u_n = np.clip(np.linalg.pinv(G) @ (a - f), -filt.bound, filt.bound)
+    safe = np.empty_like(a)
+    # Grippers that sense the same obstacles build the same rows and compute the same box
+    # QP and shares: computed once per distinct set.
+    known: dict[bytes, tuple[list[GripperRows], NDArray[np.float64] | None, str]] = {}
+    for i in range(n):  # gripper i, from what it knows: the rows it builds
+        key = sees[i].tobytes()
+        if key not in known:
+            mine = own[:, i]
+            around, agreed = None, "optimal"
+            if rule == "agreed":  # the box's CBF-QP (eq. 31) on the obstacles i senses
+                sel = sees[i]
+                u_i, box_qp = filt.solve(box[0], box[1], float(box[2]), box[3], box[4],
+                                         float(box[5]), q[sel], qd[sel], D[sel], u_n, dt,
+                                         env_index=b, model=model)
+                around, agreed = G @ u_i + f, box_qp.status
+                fallback |= agreed == "fallback"
+            known[key] = (split_rows(W[mine], beta[mine], G, f, margin, soft_rows[mine],
+                                     around, own[mine]), around, agreed)
+        shares, around, agreed = known[key]
+        target = a[2 * i:2 * i + 2] if around is None else around[2 * i:2 * i + 2]
+        a_i, was_relaxed = gripper_qp(shares[i], target, bound)
+        safe[2 * i:2 * i + 2] = a_i
+        relaxed += was_relaxed or agreed != "optimal"
+        active += int(np.sum(shares[i].A @ a_i >= shares[i].b - 1e-9))
+    status = "fallback" if fallback else "relaxed" if relaxed else "optimal"
+    return safe, FilterResult(status, relaxed / n, float(np.linalg.norm(safe - a)), active,
+                              time.perf_counter() - start)

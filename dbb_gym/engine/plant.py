@@ -21,7 +21,7 @@ from numpy.typing import NDArray
 
 from dbb_gym.control.nominal import TargetBatch
 from dbb_gym.model import kernels as compiled
-from dbb_gym.model.bbox import BoundingBoxTracker, DBBState
+from dbb_gym.model.bbox import BoundingBoxTracker, DBBState, select_state
 from dbb_gym.model.dbb import cross_z, gripper_accelerations, rotation_2d
 from dbb_gym.scenarios import Scenario
 from dbb_gym.sim.obstacles import ObstacleBatch
@@ -242,21 +242,37 @@ class TransportCore:
         corr_bb = -k * e - 2.0 * np.sqrt(k) * e_dot
         return np.einsum("bij,bnj->bni", R, corr_bb)
 
-    def step(self, u: NDArray[np.float64]) -> DBBState:
-        """Apply u ``(B, 5)`` for one control period; returns the new measured state."""
-        return self.step_grippers(self.gripper_accelerations(u))
+    def step(self, u: NDArray[np.float64], env_mask: NDArray[np.bool_] | None = None
+             ) -> DBBState:
+        """Apply u ``(B, 5)`` for one control period; returns the new measured state.
 
-    def step_grippers(self, accelerations: NDArray[np.float64]) -> DBBState:
-        """Apply planar gripper accelerations ``(B, N, 2)`` for one control period."""
+        ``env_mask``: as :meth:`step_grippers`.
+        """
+        return self.step_grippers(self.gripper_accelerations(u), env_mask)
+
+    def step_grippers(self, accelerations: NDArray[np.float64],
+                      env_mask: NDArray[np.bool_] | None = None) -> DBBState:
+        """Apply planar gripper accelerations ``(B, N, 2)`` for one control period.
+
+        ``env_mask``: ``(B,)`` the environments to advance (default all); the others keep
+        their state, time and measurement noise draws.
+        """
         state = self.state
+        moving = np.ones(self.num_envs, bool) if env_mask is None else \
+            np.asarray(env_mask, bool)
         acc = np.asarray(accelerations, dtype=np.float64)
         if self.scenario.robot.kind == "unicycle":
+            heading = self.heading
             acc = self._unicycle(acc)
-        self.sim.step(acc)
-        everyone = np.ones(self.num_envs, bool)
-        self._grippers_measured = self._noisy(self.sim.gripper_positions, everyone)
-        raw = self.tracker.update(self.sim.nodes, self._grippers_measured, self.dt)
-        self._state = self._rates(raw, state, self._grippers_measured)
+            self.heading = np.where(moving[:, None], self.heading, heading)
+        self.sim.step(acc, None if env_mask is None else moving)
+        measured = self._noisy(self.sim.gripper_positions, moving)
+        self._grippers_measured = np.where(moving[:, None, None], measured,
+                                           self._grippers_measured)
+        raw = self.tracker.update(self.sim.nodes, self._grippers_measured, self.dt,
+                                  None if env_mask is None else moving)
+        new = self._rates(raw, state, self._grippers_measured)
+        self._state = new if env_mask is None else select_state(moving, new, state)
         return self._state
 
     def _rates(self, raw: DBBState, previous: DBBState,

@@ -6,12 +6,14 @@
 ``"grippers"`` mode, the per-episode warm starts and the ``info["cbf"]`` record. The
 Gymnasium, vector, PettingZoo and shared-parameter shields are thin wrappers over it.
 
-**It filters the action that reaches the task.** A wrapper *arms* its shield around the
-inner ``step`` call (:meth:`Shield.armed`); the task batch then filters, at the point
-where it applies it, whatever action arrives there, after every wrapper in between
-(``RescaleAction``, ``TransformAction``, ``ClipAction``, ...) has changed it. The
-certificate is therefore always computed for the input the robots execute, whatever the
-order of the wrappers.
+**It filters the action that reaches the task.** A shield is attached to its task once
+(:meth:`ShieldConfig.build`, :meth:`~dbb_gym.engine.task.TaskBatch.attach_shield`; a
+second is refused); the task batch then filters, at the point where it applies it,
+whatever action arrives there, after every wrapper in between (``RescaleAction``,
+``TransformAction``, ``ClipAction``, ...) has changed it, and resets the shield's
+environments with its own. The certificate is therefore always computed for the input the
+robots execute, whatever the order of the wrappers, and whichever layer of the stack is
+stepped.
 
 ``info["cbf"]``:
 
@@ -35,7 +37,7 @@ keeps the box model clear of every D for all time; else the backup of the last v
 is applied. On by default.
 
 With ``model="online"`` the CBF-QP keeps, in each environment, the rows of J re-estimated
-every step by recursive least squares (:class:`~dbb_gym.model.online.RecursiveLeastSquares`:
+every step by recursive least squares (:class:`~dbb_gym.model.online.ClosedLoopEstimator`:
 d_x'', d_y'', theta'' within ``TRUST_RADIUS`` of the offline J) from the input it certified
 last and the box's measured accelerations since, *and* the rows of the task's offline J
 (``also_models``): the input is safe for every J between the two, never less certified than
@@ -45,9 +47,6 @@ with the offline model alone. Each episode starts from the offline model. Off by
 
 from __future__ import annotations
 
-import time
-from collections.abc import Iterator
-from contextlib import contextmanager
 from dataclasses import dataclass, fields, replace
 from typing import TYPE_CHECKING, Any
 
@@ -56,17 +55,11 @@ from numpy.typing import NDArray
 
 from dbb_gym import _validation as check
 from dbb_gym.cbf.backup import BackupConfig, Gatekeeper
-from dbb_gym.cbf.decentralised import SHARE_RULES, GripperRows, gripper_qp, split_rows
+from dbb_gym.cbf.decentralised import SHARE_RULES, filter_team
 from dbb_gym.cbf.filter import QP_BACKENDS, CBFQPFilter, FilterConfig, FilterResult
 from dbb_gym.cbf.rows import CBF_FORMS
 from dbb_gym.control.deadlock import DeadlockConfig, DeadlockResolver
-from dbb_gym.model.online import (
-    LEARNED_ROWS,
-    TRUST_RADIUS,
-    RecursiveLeastSquares,
-    box_rates,
-    excitation_gate,
-)
+from dbb_gym.model.online import ClosedLoopEstimator
 
 if TYPE_CHECKING:
     from dbb_gym.engine.task import TaskBatch
@@ -202,12 +195,16 @@ class ShieldConfig:
         return replace(config or cls(), **options)
 
     def build(self, task: TaskBatch) -> Shield:
-        """The shield of ``task`` these options describe."""
+        """This shield for ``task``, attached to it (a task takes one shield)."""
+        shield: Shield
         if self.shield_mode == "decentralised":
-            return DecentralisedShield(task, self.margin, self.timing, self.backend,
-                                       self.shares, self.sensing)
-        return Shield(task, self.form, self.working_set, self.residual, self.timing,
-                      self.backend, self.deadlock, self.model, self.certificate)
+            shield = DecentralisedShield(task, self.margin, self.timing, self.backend,
+                                         self.shares, self.sensing)
+        else:
+            shield = Shield(task, self.form, self.working_set, self.residual, self.timing,
+                            self.backend, self.deadlock, self.model, self.certificate)
+        task.attach_shield(shield)
+        return shield
 
 
 #: The options only one mode has (``ShieldConfig`` refuses them in the other).
@@ -276,13 +273,10 @@ class Shield:
                  model: str = "offline",
                  certificate: bool | BackupConfig | None = None) -> None:
         self.task = task
-        self.online: RecursiveLeastSquares | None = None
+        self.online: ClosedLoopEstimator | None = None
         if check.one_of("model", model, MODELS) == "online":
-            self.online = RecursiveLeastSquares(self._offline_priors(), task.num_envs,
-                                                min_excitation=excitation_gate(task.scale),
-                                                trust=TRUST_RADIUS, rows=LEARNED_ROWS)
-            self._last_u = np.full((task.num_envs, 5), np.nan)
-            self._last_rates = np.zeros((task.num_envs, 4))
+            self.online = ClosedLoopEstimator(self._offline_priors(), task.num_envs,
+                                              task.scale)
         config = DeadlockConfig.of(deadlock)
         self.resolver = None if config is None else DeadlockResolver(
             task.num_envs, task.core.dt, self._shorter_sides(), config)
@@ -347,14 +341,13 @@ class Shield:
         offline = None
         if self.online is not None:  # kept safe for the online and the offline J
             offline = self._offline_models()
-            models = self._learn()
+            models = self.online.learn(core.state, core.dt)
         D = shield_distances(task)
         u, results = self.filter(core.state, pos, vel, D, u_n, core.dt, snap.sensed, models,
                                  offline)
         u, results = self._gatekeep(u, u_n, results, D, models)
         if self.online is not None:
-            self._last_u = np.array(u, dtype=np.float64)
-            self._last_rates = box_rates(core.state)
+            self.online.applied(u, core.state)
         return u, results
 
     def _gatekeep(self, u: NDArray[np.float64], u_n: NDArray[np.float64],
@@ -393,15 +386,6 @@ class Shield:
         """``(B, 4, 3)`` each environment's offline J."""
         return np.stack([m.interaction_matrix for m in self._offline_models()])
 
-    def _learn(self) -> list[Any]:
-        """One RLS update from the last certified input; the models to filter with."""
-        assert self.online is not None
-        rates = box_rates(self.task.core.state)
-        measured = (rates - self._last_rates) / self.task.core.dt  # [d'', theta'']
-        fresh = np.isfinite(self._last_u).all(axis=1)  # not the first step of an episode
-        self.online.update(np.nan_to_num(self._last_u[:, :3]), measured, mask=fresh)
-        return self.online.models()
-
     def reset(self, env_indices: Any = None) -> None:
         """Forget the warm starts (and stall histories) of some (default: all) environments."""
         self.filter.reset(env_indices)
@@ -415,7 +399,6 @@ class Shield:
             idx = slice(None) if env_indices is None else env_indices
             self.online.set_prior(self._offline_priors()[idx], idx)
             self.online.reset(idx)
-            self._last_u[idx] = np.nan
 
     def _resolve(self, u_n: NDArray[np.float64]) -> NDArray[np.float64]:
         """The proposed input after the deadlock resolution (unchanged without it)."""
@@ -453,7 +436,7 @@ class Shield:
 
     def certify(self, actions: NDArray[np.float64], dtype: Any = np.float64
                 ) -> NDArray[np.float64]:
-        """Filter the actions the task is about to apply (called by the armed task).
+        """Filter the actions the task is about to apply (called by the task).
 
         The safe action is rounded to ``dtype``, the dtype of the action it replaces (the
         action space's float32 for a policy's action), as a safe action handed through the
@@ -462,21 +445,11 @@ class Shield:
         safe, self.last_results = self.filter_actions(actions)
         return safe.astype(dtype).astype(np.float64)
 
-    @contextmanager
-    def armed(self) -> Iterator[Shield]:
-        """Filter, inside the block, every action that reaches the task (module docstring)."""
-        task = self.task
-        if task.armed_shield is not None and task.armed_shield is not self:
-            raise RuntimeError("another shield is already armed on this task: a task takes "
-                               "one shield (wrap the environment once)")
-        self.last_results = None
-        task.armed_shield = self
-        try:
-            yield self
-        finally:
-            task.armed_shield = None
-
     # ---------------------------------------------------------------- info["cbf"]
+    def clear_record(self) -> None:
+        """Forget the last step's report (a wrapper does before stepping what it wraps)."""
+        self.last_results = None
+
     def record(self, results: list[FilterResult] | None = None) -> dict[str, NDArray[Any]]:
         """The ``info["cbf"]`` record of a step as ``(B,)`` arrays (default: the last step)."""
         results = self._results(results)
@@ -509,7 +482,8 @@ class Shield:
         """The given results, else the last step's."""
         results = self.last_results if results is None else results
         if results is None:
-            raise RuntimeError("no action reached the task while the shield was armed")
+            raise RuntimeError("no action has reached the task since the shield's record "
+                               "was cleared (clear_record)")
         return results
 
 
@@ -551,71 +525,21 @@ class DecentralisedShield(Shield):
     def filter_actions(self, actions: NDArray[np.float64]
                        ) -> tuple[NDArray[np.float64], list[FilterResult]]:
         """Safe normalised joint actions ``(B, 2N)``, each gripper's part from its own QP."""
-        task, filt = self.task, self.filter
-        core, snap, st = task.core, task.snapshot, task.core.state
+        task = self.task
+        snap, state = task.snapshot, task.core.state
         G, f = snap.gripper_map
         a = actions * task.gripper_scale
         pos, vel = snap.obstacles
         D = shield_distances(task)
         sees = self.gripper_senses()
         models = self._offline_models()
-        n = task.num_grippers
         safe = np.empty_like(a)
         results = []
         for b in range(task.num_envs):
-            start = time.perf_counter()
-            w_rows, b_rows, owner, soft = [], [], [], []
-            for k in np.flatnonzero(sees[b].any(axis=0)):
-                w, rhs, _ = filt.constraint_rows(
-                    st.center[b], st.dims[b], st.yaw[b], st.center_rate[b], st.dims_rate[b],
-                    st.yaw_rate[b], pos[b, k:k + 1], vel[b, k:k + 1], D[b, k:k + 1],
-                    models[b])
-                w_rows.append(w)
-                b_rows.append(rhs)
-                owner.append(np.tile(sees[b, :, k], (len(rhs), 1)))
-                soft.append(np.zeros(len(rhs), bool))
-            A_lim, lo, hi = filt.limit_rows(st.dims[b], st.yaw[b], st.center_rate[b],
-                                            st.dims_rate[b], st.yaw_rate[b], core.dt,
-                                            models[b])
-            up, down = np.isfinite(hi), np.isfinite(lo)
-            w_rows += [A_lim[up], -A_lim[down]]
-            b_rows += [hi[up], -lo[down]]
-            limits = int(up.sum() + down.sum())
-            owner.append(np.ones((limits, n), bool))  # the box's own: every gripper's
-            soft.append(np.ones(limits, bool))  # the limits give way before the CBF rows
-            W, beta, own = np.vstack(w_rows), np.concatenate(b_rows), np.vstack(owner)
-            soft_rows = np.concatenate(soft)
-            relaxed, active, fallback = 0, 0, False
-            u_n = np.clip(np.linalg.pinv(G[b]) @ (a[b] - f[b]), -task.scale, task.scale)
-            # Grippers that sense the same obstacles build the same rows and compute the same
-            # box QP and shares: computed once per distinct set.
-            known: dict[bytes, tuple[list[GripperRows], NDArray[np.float64] | None, str]] = {}
-            for i in range(n):  # gripper i, from what it knows: the rows it builds
-                key = sees[b, i].tobytes()
-                if key not in known:
-                    mine = own[:, i]
-                    around, agreed = None, "optimal"
-                    if self.shares == "agreed":  # the box's CBF-QP on the obstacles i senses
-                        sel = sees[b, i]
-                        u_i, box_qp = filt.solve(
-                            st.center[b], st.dims[b], float(st.yaw[b]), st.center_rate[b],
-                            st.dims_rate[b], float(st.yaw_rate[b]), pos[b, sel], vel[b, sel],
-                            D[b, sel], u_n, core.dt, env_index=b, model=models[b])
-                        around, agreed = G[b] @ u_i + f[b], box_qp.status
-                        fallback |= agreed == "fallback"
-                    known[key] = (split_rows(W[mine], beta[mine], G[b], f[b], self.margin,
-                                             soft_rows[mine], around, own[mine]),
-                                  around, agreed)
-                shares, around, agreed = known[key]
-                target = a[b, 2 * i:2 * i + 2] if around is None else around[2 * i:2 * i + 2]
-                a_i, was_relaxed = gripper_qp(shares[i], target, task.gripper_scale)
-                safe[b, 2 * i:2 * i + 2] = a_i
-                relaxed += was_relaxed or agreed != "optimal"
-                active += int(np.sum(shares[i].A @ a_i >= shares[i].b - 1e-9))
-            status = "fallback" if fallback else "relaxed" if relaxed else "optimal"
-            results.append(FilterResult(
-                status, relaxed / n,
-                float(np.linalg.norm(safe[b] - a[b])), active, time.perf_counter() - start))
+            safe[b], result = filter_team(
+                self.filter, state, b, (pos[b], vel[b], D[b]), sees[b], G[b], f[b], a[b],
+                task.core.dt, models[b], task.gripper_scale, self.shares, self.margin)
+            results.append(result)
         safe = self._gatekeep_joint(safe, a, results, D)
         return np.clip(safe / task.gripper_scale, -1.0, 1.0), results
 

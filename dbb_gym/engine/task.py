@@ -3,10 +3,10 @@
 :class:`TaskBatch` is what every face is a thin adapter of: the Gymnasium env (B = 1), the
 native vector env (B = n), the PettingZoo env and the shared-parameter VecEnv. It owns one
 :class:`~dbb_gym.engine.plant.TransportCore`, draws each environment's task from that
-environment's own generator, applies normalised actions (filtered by the armed
-:class:`~dbb_gym.engine.shield.Shield`, if any), and computes observations (through the
-:class:`~dbb_gym.engine.layout.ObservationLayout`), rewards, episode ends and ``info`` (the
-tables are in the Gymnasium env's docstring) from one
+environment's own generator, applies normalised actions (filtered by its
+:class:`~dbb_gym.engine.shield.Shield`, if one is attached), and computes observations
+(written by the :class:`~dbb_gym.engine.layout.ObservationLayout`), rewards, episode ends
+and ``info`` (the tables are in the Gymnasium env's docstring) from one
 :class:`~dbb_gym.engine.snapshot.StepSnapshot` per state.
 """
 
@@ -21,27 +21,24 @@ from numpy.typing import NDArray
 from dbb_gym import _validation as check
 from dbb_gym.engine.config import ACTION_MODES, RewardWeights, TaskConfig
 from dbb_gym.engine.generator import RandomScenarioGenerator
-from dbb_gym.engine.layout import (
-    BOX_FEATURES,
-    BOX_FIELDS,
-    OBS_LIMIT,
-    OBSTACLE_FEATURES,
-    ObservationLayout,
-)
+from dbb_gym.engine.layout import ObservationLayout
 from dbb_gym.engine.plant import TransportCore
 from dbb_gym.engine.snapshot import StepSnapshot
-from dbb_gym.model import kernels as compiled
 from dbb_gym.model.dbb import DBBModel
 from dbb_gym.model.identification import identify_model
 from dbb_gym.scenarios import PRESET_NAMES, Scenario, preset, scenario_from_dict
 from dbb_gym.sim.sheet import GraspLayout, SheetConfig, grasp_reach
 
 
-class ArmedShield(Protocol):
-    """What the task needs of the shield armed on it (:class:`dbb_gym.engine.shield.Shield`)."""
+class TaskShield(Protocol):
+    """What the task needs of its shield (:class:`dbb_gym.engine.shield.Shield`)."""
 
     def certify(self, actions: NDArray[np.float64], dtype: Any) -> NDArray[np.float64]:
         """The safe actions for the proposed ``actions`` (normalised), rounded to ``dtype``."""
+        ...
+
+    def reset(self, env_indices: Any = None) -> None:
+        """Start the given environments' (default: all) episodes afresh."""
         ...
 
 SCENARIO_NAMES = (*PRESET_NAMES, "random")
@@ -49,8 +46,8 @@ SCENARIO_NAMES = (*PRESET_NAMES, "random")
 REWARD_TERMS = ("reward_progress", "reward_collision", "reward_action", "reward_success",
                 "reward_precision", "reward_correction")
 
-__all__ = ["ACTION_MODES", "BOX_FEATURES", "OBSTACLE_FEATURES", "OBS_LIMIT", "SCENARIO_NAMES",
-           "RewardWeights", "TaskBatch", "identified_model", "resolve_scenario", "select"]
+__all__ = ["ACTION_MODES", "REWARD_TERMS", "SCENARIO_NAMES", "RewardWeights", "TaskBatch",
+           "identified_model", "resolve_scenario", "select"]
 
 
 @functools.lru_cache(maxsize=64)
@@ -142,7 +139,7 @@ class TaskBatch:
             self.yaw_rate_scale, float(template.sensing_range),
             self.action_dim if config.observe_correction else 0)
         self.observation_dim = self.layout.size
-        self.armed_shield: ArmedShield | None = None  # filters what step() applies (engine.shield)
+        self.shield: TaskShield | None = None  # filters what step() applies (attach_shield)
         self._models: list[DBBModel | None] = [None] * num_envs  # identified on first use
         self._snapshot: StepSnapshot | None = None
         self._potential = np.zeros(num_envs)
@@ -158,8 +155,8 @@ class TaskBatch:
     def __getstate__(self) -> dict[str, Any]:
         state = self.__dict__.copy()
         state["_snapshot"] = None  # derived; rebuilt on demand
-        state["armed_shield"] = None
         return state
+
 
     # ---------------------------------------------------------------- model and shield
     @property
@@ -177,6 +174,17 @@ class TaskBatch:
                 models[i] = identified_model(sc.sheet, sc.grasp_layout(),
                                              sc.identification_samples)
         return models  # type: ignore[return-value]
+
+    def attach_shield(self, shield: TaskShield) -> None:
+        """Filter every action this task applies through ``shield`` from now on.
+
+        A task takes one shield: a second is refused. The task resets the shield's
+        environments with its own (:meth:`reset`).
+        """
+        if self.shield is not None and self.shield is not shield:
+            raise ValueError(f"this task is already shielded by a {type(self.shield).__name__}:"
+                             " a task takes one shield (wrap the environment once)")
+        self.shield = shield
 
     @property
     def snapshot(self) -> StepSnapshot:
@@ -252,6 +260,8 @@ class TaskBatch:
             horizon = np.minimum(horizon, self.config.max_episode_steps)
         self._horizon[chosen] = horizon
         self._duration[chosen] = [self.core.scenarios[i].duration for i in chosen]
+        if self.shield is not None:  # after the sheets and models: the new episodes'
+            self.shield.reset(chosen)
 
     # ---------------------------------------------------------------- actions
     def check_actions(self, actions: Any) -> NDArray[np.float64]:
@@ -276,26 +286,36 @@ class TaskBatch:
         return self.snapshot.gripper_map
 
     # ---------------------------------------------------------------- step
-    def step(self, actions: NDArray[np.float64], dtype: Any = np.float64
+    def step(self, actions: NDArray[np.float64], dtype: Any = np.float64,
+             env_mask: NDArray[np.bool_] | None = None
              ) -> tuple[NDArray[np.float64], NDArray[np.bool_], NDArray[np.bool_]]:
         """Apply validated normalised actions; returns reward, terminated, truncated.
 
-        With a shield armed (:meth:`dbb_gym.engine.shield.Shield.armed`) the actions are
-        filtered here, where they are applied; ``dtype`` is that of the action as the face
-        received it (the safe action is rounded to it).
+        With a shield attached (:meth:`attach_shield`) the actions are filtered here, where
+        they are applied; ``dtype`` is that of the action as the face received it (the
+        safe action is rounded to it). ``env_mask``: ``(B,)`` the environments that step
+        (default all); the others keep their state and episode (reward 0, not ended, an
+        applied action of 0), as a next-step autoreset needs.
         """
+        moving = np.ones(self.num_envs, bool) if env_mask is None else \
+            np.asarray(env_mask, bool)
         proposed = actions
-        if self.armed_shield is not None:
-            actions = self.armed_shield.certify(actions, dtype)
+        if self.shield is not None:
+            actions = self.shield.certify(actions, dtype)
+            if env_mask is not None:  # what it saw of a step that did not happen
+                self.shield.reset(np.flatnonzero(~moving))
+        if env_mask is not None:
+            actions = np.where(moving[:, None], actions, 0.0)
+            proposed = np.where(moving[:, None], proposed, 0.0)
         self.applied = actions
         self.correction = actions - proposed
         a = actions * self.action_unit
         if self.action_mode == "dbb":
-            self.core.step(a)
+            self.core.step(a, env_mask)
         else:
-            self.core.step_grippers(a.reshape(self.num_envs, self.num_grippers, 2))
+            self.core.step_grippers(a.reshape(self.num_envs, self.num_grippers, 2), env_mask)
         self._snapshot = None
-        self._steps += 1
+        self._steps += moving
         snap = self.snapshot
         clearance, margin = snap.clearances
         cost = (clearance < 0.0).astype(np.float64)
@@ -305,12 +325,13 @@ class TaskBatch:
         e_c, e_d, e_theta = snap.error_norms
         inside = (e_c < self.tolerance[0]) & (e_d < self.tolerance[1]) & \
             (np.abs(e_theta) < self.tolerance[2])
-        self._held = np.where(inside, self._held + self.core.dt, 0.0)
-        success = self._held >= self.hold_time - 1e-9
+        self._held = np.where(moving, np.where(inside, self._held + self.core.dt, 0.0),
+                              self._held)
+        success = (self._held >= self.hold_time - 1e-9) & moving
         diverged = self.core.sim.diverged.copy()
-        collided = self.terminate_on_collision & (cost > 0)
+        collided = self.terminate_on_collision & (cost > 0) & moving
         terminated = (success | collided) & ~diverged
-        truncated = ((self._steps >= self._horizon) | diverged) & ~terminated
+        truncated = ((self._steps >= self._horizon) | diverged) & ~terminated & moving
         within = np.zeros(self.num_envs)  # share of the error terms within tolerance
         if self.weights.precision != 0.0:
             within = ((e_c < self.tolerance[0]).astype(np.float64) + (e_d < self.tolerance[1])
@@ -326,6 +347,9 @@ class TaskBatch:
             "is_success": success,
             "diverged": diverged,
         }
+        if env_mask is not None:  # no reward for a step not taken
+            for key in REWARD_TERMS:
+                self.last[key] = np.where(moving, self.last[key], 0.0)
         reward = sum(self.last[k] for k in REWARD_TERMS)
         if not np.isfinite(reward).all():
             reward = np.nan_to_num(reward)
@@ -368,28 +392,7 @@ class TaskBatch:
         return select(self.infos(after_step), i)
 
     # ---------------------------------------------------------------- observation
-    def _box_features(self, out: NDArray[np.float64] | None = None) -> NDArray[np.float64]:
-        """The box part ``(B, 19)`` (fields in :data:`~dbb_gym.engine.layout.BOX_FIELDS`)."""
-        core, L, V, W = self.core, self.length, self.speed, self.yaw_rate_scale
-        st = core.state
-        R = self.snapshot.rotation
-        e_c, e_d, e_theta = self.snapshot.errors
-        f = BOX_FIELDS
-        box = np.empty((self.num_envs, BOX_FEATURES)) if out is None else out
-        box[:, f["center_error"]] = np.einsum("bji,bj->bi", R, e_c) / L  # R^T e_c
-        box[:, f["dims_error"]] = e_d / L
-        sin_cos = f["yaw_error"].start
-        box[:, sin_cos], box[:, sin_cos + 1] = np.sin(e_theta), np.cos(e_theta)
-        box[:, f["dims"]] = st.dims / L
-        sin_cos = f["yaw"].start
-        box[:, sin_cos], box[:, sin_cos + 1] = np.sin(st.yaw), np.cos(st.yaw)
-        box[:, f["center_rate"]] = np.einsum("bji,bj->bi", R, st.center_rate[:, :2]) / V
-        box[:, f["dims_rate"]] = st.dims_rate / V
-        box[:, f["yaw_rate"].start] = st.yaw_rate / W
-        box[:, f["time"].start] = self._elapsed_fraction()
-        return box
-
-    def _elapsed_fraction(self) -> NDArray[np.float64]:
+    def elapsed_fraction(self) -> NDArray[np.float64]:
         """The observation's time feature (``TaskConfig.time_feature``), ``(B,)``."""
         kind = self.config.time_feature
         if kind == "none":
@@ -397,124 +400,18 @@ class TaskBatch:
         limit = self._duration if kind == "scenario" else self._horizon * self.core.dt
         return self._steps * self.core.dt / limit
 
-    def _gripper_features(self) -> NDArray[np.float64]:
-        """``(B, N, 4)``: each gripper's position rel. to c / L, velocity / V, BB axes."""
-        core, st = self.core, self.core.state
-        R = self.snapshot.rotation
-        p_bb = np.einsum("bji,bnj->bni", R, core.grippers_measured - st.center[:, None, :2])
-        v_bb = np.einsum("bji,bnj->bni", R, core.sim.gripper_velocities)
-        return np.concatenate([p_bb / self.length, v_bb / self.speed], axis=2)
-
-    def _nearest(self, feats: NDArray[np.float64], distance: NDArray[np.float64]
-                 ) -> NDArray[np.float64]:
-        """The K slots of smallest ``distance`` (inf: not seen) along the slot axis."""
-        k, slots = self.num_obstacles, feats.shape[-2]
-        if not np.isfinite(distance).any():  # nothing seen
-            return np.zeros((*feats.shape[:-2], k, feats.shape[-1]))
-        if slots < k:  # fewer slots than observed obstacles: pad
-            pad = [(0, 0)] * distance.ndim
-            pad[-1] = (0, k - slots)
-            distance = np.pad(distance, pad, constant_values=np.inf)
-            feats = np.pad(feats, [*pad, (0, 0)])
-        order = np.argsort(distance, axis=-1)[..., :k]
-        chosen = np.take_along_axis(feats, order[..., None], axis=-2)
-        chosen[~np.isfinite(np.take_along_axis(distance, order, axis=-1))] = 0.0
-        return chosen
-
-    def _obstacle_part(self) -> NDArray[np.float64]:
-        """The K nearest sensed obstacles' features, ``(B, K, 9)``."""
-        snap, core = self.snapshot, self.core
-        pos, vel = snap.obstacles
-        st = core.state
-        if compiled.ENABLED:
-            return compiled.nearest_obstacles(
-                np.ascontiguousarray(pos), np.ascontiguousarray(vel), st.center,
-                st.center_rate, st.yaw, snap.sensed, core.radii, core.safety_distances,
-                self.num_obstacles, float(self.template.sensing_range), self.speed, self.length)
-        distance = np.where(snap.sensed, np.linalg.norm(pos - st.center[:, None, :], axis=2),
-                            np.inf)
-        return self._nearest(self.obstacle_features(pos, vel), distance)
+    def observation(self) -> NDArray[np.float32]:
+        """Flat observation ``(B, observation_dim)`` (:meth:`ObservationLayout.flat`)."""
+        return self.layout.flat(self.snapshot, self.elapsed_fraction(), self.correction)
 
     def observation_parts(self) -> dict[str, NDArray[np.float32]]:
-        """The observation's parts, scaled to O(1) (table in the environment docstring)."""
-        b = self.num_envs
-        parts = {"box": self._box_features().astype(np.float32),
-                 "grippers": self._gripper_features().reshape(b, -1).astype(np.float32),
-                 "obstacles": self._obstacle_part().reshape(b, -1).astype(np.float32)}
-        if self.layout.correction_dim:
-            parts["correction"] = self.correction.astype(np.float32)
-        return parts
-
-    def obstacle_features(self, pos: NDArray[np.float64], vel: NDArray[np.float64]
-                          ) -> NDArray[np.float64]:
-        """The 9 observation features of every obstacle slot, ``(B, K_slots, 9)``."""
-        core, L, V = self.core, self.length, self.speed
-        st, b = core.state, self.num_envs
-        R = self.snapshot.rotation
-        rel = pos - st.center[:, None, :]
-        rel_v = vel - np.concatenate([st.center_rate[:, None, :2], np.zeros((b, 1, 1))], axis=2)
-        rng = self.template.sensing_range
-        return np.concatenate([
-            np.einsum("bji,bkj->bki", R, rel[..., :2]) / rng, rel[..., 2:] / rng,
-            np.einsum("bji,bkj->bki", R, rel_v[..., :2]) / V, rel_v[..., 2:] / V,
-            core.radii[..., None] / L, core.safety_distances[..., None] / L,
-            np.ones_like(core.radii)[..., None],
-        ], axis=2)
-
-    def observation(self) -> NDArray[np.float32]:
-        """Flat observation ``(B, observation_dim)``, clipped to [-OBS_LIMIT, OBS_LIMIT]."""
-        # Written in float64 and rounded once: clipping to OBS_LIMIT (a float32 number)
-        # commutes with the rounding, so this equals the float32 parts concatenated.
-        b, layout = self.num_envs, self.layout
-        flat = np.empty((b, layout.size))
-        self._box_features(flat[:, layout.box_part])
-        flat[:, layout.grippers_part] = self._gripper_features().reshape(b, -1)
-        flat[:, layout.obstacles] = self._obstacle_part().reshape(b, -1)
-        flat[:, layout.correction] = self.correction[:, :layout.correction_dim]
-        if not np.isfinite(flat).all():
-            np.nan_to_num(flat, copy=False)
-        return np.clip(flat, -OBS_LIMIT, OBS_LIMIT, out=flat).astype(np.float32)
-
-    def _own_correction(self) -> NDArray[np.float64]:
-        """``(B, N, 2)``: each gripper's part of the last correction (``"grippers"`` mode)."""
-        b, n = self.num_envs, self.num_grippers
-        if self.action_mode != "grippers":
-            raise ValueError("agent observations with observe_correction need "
-                             "action_mode='grippers'")
-        return self.correction.reshape(b, n, 2)
+        """The observation's parts (:meth:`ObservationLayout.parts`)."""
+        return self.layout.parts(self.snapshot, self.elapsed_fraction(), self.correction)
 
     def agent_observations(self, agent_id: bool = False) -> NDArray[np.float32]:
-        """PettingZoo agent observations ``(B, N, dim)`` (:mod:`dbb_gym.envs.parallel_env`).
-
-        Each agent sees the box part, its own gripper and the K nearest obstacles within
-        its own sensing range (``|q_j - p_i| - rho_j <= R``), plus, with ``agent_id``, the
-        one-hot of its index.
-        """
-        b, n, k = self.num_envs, self.num_grippers, self.num_obstacles
-        core, snap = self.core, self.snapshot
-        pos, vel = snap.obstacles
-        grippers = np.concatenate([core.sim.gripper_positions,
-                                   np.full((b, n, 1), self.template.sheet.gripper_height)],
-                                  axis=2)
-        reach = np.linalg.norm(pos[:, None, :, :] - grippers[:, :, None, :], axis=-1) - \
-            core.radii[:, None, :]  # (B, N, K)
-        own_range = core.obstacles.valid[:, None, :] & (reach <= self.template.sensing_range)
-        feats = self.obstacle_features(pos, vel)  # (B, K_slots, 9)
-        distance = np.where(own_range, np.linalg.norm(pos - core.state.center[:, None, :],
-                                                      axis=2)[:, None, :], np.inf)
-        feats = np.broadcast_to(feats[:, None], (b, n, *feats.shape[1:]))
-        seen = self._nearest(feats, distance)
-        pieces: list[NDArray[Any]] = [
-            np.broadcast_to(self._box_features().astype(np.float32)[:, None, :],
-                            (b, n, BOX_FEATURES)),
-            self._gripper_features().astype(np.float32),
-            seen.reshape(b, n, k * OBSTACLE_FEATURES)]
-        if self.layout.correction_dim:  # the joint gripper action's own 2 components
-            pieces.append(self._own_correction().astype(np.float32))
-        if agent_id:
-            pieces.append(np.broadcast_to(np.eye(n, dtype=np.float32), (b, n, n)))
-        out = np.concatenate(pieces, axis=2)
-        return np.clip(np.nan_to_num(out), -OBS_LIMIT, OBS_LIMIT).astype(np.float32)
+        """PettingZoo agent observations ``(B, N, dim)`` (:meth:`ObservationLayout.agents`)."""
+        return self.layout.agents(self.snapshot, self.elapsed_fraction(), self.correction,
+                                  agent_id)
 
 
 def select(infos: dict[str, Any], i: int) -> dict[str, Any]:

@@ -79,6 +79,7 @@ class SharedParameterVecEnv(BatchedVecEnv):
         self._actions: Any = None
         self._holder, self._seed_count = self, num_tasks
 
+
     def _obs(self) -> Any:
         return self.task.agent_observations(self.agent_id).reshape(self.num_envs, -1)
 
@@ -87,8 +88,6 @@ class SharedParameterVecEnv(BatchedVecEnv):
             self._rngs = [np.random.default_rng(self._seed + b) for b in range(self.num_tasks)]
             self._seed = None
         self.task.reset(np.ones(self.num_tasks, bool), self._rngs)
-        if self.shield is not None:
-            self.shield.reset()
         return self._obs()
 
     def step_async(self, actions: Any) -> None:
@@ -96,13 +95,8 @@ class SharedParameterVecEnv(BatchedVecEnv):
 
     def step_wait(self) -> Any:
         joint = self.task.check_actions(self._actions)
-        cbf = None
-        if self.shield is not None:
-            with self.shield.armed():
-                reward, terminated, truncated = self.task.step(joint)
-            cbf = self.shield.last_results
-        else:
-            reward, terminated, truncated = self.task.step(joint)
+        reward, terminated, truncated = self.task.step(joint)
+        cbf = None if self.shield is None else self.shield.last_results
         infos_all = self.task.infos()
         done = terminated | truncated
         obs = self._obs()
@@ -121,8 +115,6 @@ class SharedParameterVecEnv(BatchedVecEnv):
                 infos.append(slot)
         if done.any():
             self.task.reset(done, self._rngs)
-            if self.shield is not None:
-                self.shield.reset(np.flatnonzero(done))
             obs = self._obs()
         rewards = np.repeat(reward, n).astype(np.float32)
         return obs, rewards, np.repeat(done, n), infos

@@ -15,7 +15,8 @@ certificate always covers the applied input, in either wrapper order (e.g.
 | :class:`CBFSafetyVectorFilter` | any stack over the native vector env | a dict of arrays |
 | :class:`ParallelCBFSafetyFilter` | any stack over the PettingZoo env | a dict per agent |
 
-A stack takes one shield: a second one is refused.
+A task takes one shield: a second one is refused (by the task), and the task resets its
+shield with its own episodes.
 """
 
 from __future__ import annotations
@@ -60,17 +61,17 @@ class _ShieldWrapper:
             raise ValueError(f"{name} is the {self._mode} shield; shield_mode="
                              f"{config.shield_mode!r} is "
                              f"{other}'s")
-        layer = env
-        while layer is not None:
-            if isinstance(layer, _ShieldWrapper):
-                raise ValueError(f"{name}: the environment is already shielded by "
-                                 f"{type(layer).__name__}; a stack takes one shield")
-            layer = getattr(layer, "env", None)
         task = getattr(env.unwrapped, "task", None)
         if not isinstance(task, TaskBatch):
             raise ValueError(f"{name} needs a dbb_gym {self._base} at the bottom of the "
                              f"wrapper stack, got {type(env.unwrapped).__name__}")
         self.config, self.task, self.shield = config, task, config.build(task)
+
+
+    def _step(self, step: Any, action: Any) -> tuple[Any, ...]:
+        """The inner ``step(action)``, with the shield's report of exactly that step."""
+        self.shield.clear_record()
+        return step(action)
 
 
 class CBFSafetyFilter(_ShieldWrapper, gym.Wrapper, gym.utils.RecordConstructorArgs):
@@ -100,14 +101,8 @@ class CBFSafetyFilter(_ShieldWrapper, gym.Wrapper, gym.utils.RecordConstructorAr
         gym.utils.RecordConstructorArgs.__init__(
             self, **{f.name: getattr(self.config, f.name) for f in fields(self.config)})
 
-    def reset(self, **kwargs: Any) -> tuple[Any, dict[str, Any]]:
-        out = self.env.reset(**kwargs)
-        self.shield.reset()  # after the env's: the new episode's sheet and model
-        return out
-
     def step(self, action: Any) -> tuple[Any, Any, bool, bool, dict[str, Any]]:
-        with self.shield.armed():
-            obs, reward, terminated, truncated, info = self.env.step(action)
+        obs, reward, terminated, truncated, info = self._step(self.env.step, action)
         info["cbf"] = self.shield.record_of(0)
         return obs, reward, terminated, truncated, info
 
@@ -116,8 +111,8 @@ class CBFSafetyVectorFilter(_ShieldWrapper, VectorWrapper):
     """The shield for :class:`~dbb_gym.envs.vector_env.DeformableTransportVectorEnv`.
 
     Arguments as :class:`CBFSafetyFilter`. ``infos["cbf"]`` holds one dict of arrays (one
-    entry per sub-environment); sub-environments that ended are autoreset by the env, and
-    their warm starts forgotten here.
+    entry per sub-environment); sub-environments that ended are autoreset by the env, which
+    restarts their shield's episodes too.
     """
 
     _base = "DeformableTransportVectorEnv"
@@ -127,18 +122,9 @@ class CBFSafetyVectorFilter(_ShieldWrapper, VectorWrapper):
         super().__init__(env)
         self._attach(env, config, options)
 
-    def reset(self, **kwargs: Any) -> tuple[Any, dict[str, Any]]:
-        out = self.env.reset(**kwargs)
-        self.shield.reset()  # after the env's: the new episode's sheet and model
-        return out
-
     def step(self, actions: Any) -> tuple[Any, Any, Any, Any, dict[str, Any]]:
-        with self.shield.armed():
-            obs, reward, terminated, truncated, infos = self.env.step(actions)
+        obs, reward, terminated, truncated, infos = self._step(self.env.step, actions)
         infos["cbf"] = self.shield.record()
-        # the sub-environments whose episodes start in this step: their warm starts go
-        restarted = getattr(self.env.unwrapped, "autoreset_mask", terminated | truncated)
-        self.shield.reset(np.flatnonzero(restarted))
         return obs, reward, terminated, truncated, infos
 
 
@@ -157,15 +143,8 @@ class ParallelCBFSafetyFilter(_ShieldWrapper, BaseParallelWrapper):
         BaseParallelWrapper.__init__(self, env)
         self._attach(env, config, options)
 
-    def reset(self, seed: int | None = None, options: dict[str, Any] | None = None
-              ) -> tuple[dict[str, Any], dict[str, Any]]:
-        out = self.env.reset(seed=seed, options=options)
-        self.shield.reset()  # after the env's: the new episode's sheet and model
-        return out
-
     def step(self, actions: dict[str, Any]) -> tuple[dict[str, Any], ...]:
-        with self.shield.armed():
-            obs, rewards, terms, truncs, infos = self.env.step(actions)
+        obs, rewards, terms, truncs, infos = self._step(self.env.step, actions)
         record = self.shield.record_of(0)
         for agent in infos:
             infos[agent]["cbf"] = dict(record)

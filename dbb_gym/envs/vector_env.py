@@ -128,32 +128,14 @@ class DeformableTransportVectorEnv(VectorEnv):
                         ) -> tuple[Any, Any, Any, Any, dict[str, Any]]:
         """A NEXT_STEP step in which the ``pending`` sub-environments start new episodes.
 
-        The batch steps as one: the pending ones are reset first (so that what they step
-        from is finite), step with a zero action, and are reset again from the same
-        generator states, so that their episodes start exactly as with SAME_STEP.
+        They are reset, then the batch steps with them held (a masked step: their actions
+        ignored, reward 0), so that they report their first state, exactly as with
+        SAME_STEP.
         """
-        import copy
-
-        chosen = np.flatnonzero(pending)
-        saved = {i: copy.deepcopy(self._rngs[i]) for i in chosen}
         self.task.reset(pending, self._rngs)
-        checked = checked.copy()
-        checked[pending] = 0.0
-        reward, terminated, truncated = self.task.step(checked, dtype)
-        for i in chosen:
-            self._rngs[i] = saved[i]
-        self.task.reset(pending, self._rngs)
-        reward, terminated, truncated = reward.copy(), terminated.copy(), truncated.copy()
-        reward[pending], terminated[pending], truncated[pending] = 0.0, False, False
-        infos = self.task.infos()
-        fresh = self.task.infos(after_step=False)
-        for key, value in infos.items():  # the reset ones report their first state
-            if isinstance(value, np.ndarray) and value.shape[:1] == (self.num_envs,):
-                value = value.copy()
-                value[pending] = fresh[key][pending] if key in fresh else 0
-                infos[key] = value
-        infos = with_masks(infos, np.ones(self.num_envs, bool))
-        self._pending = (terminated | truncated) & ~pending
+        reward, terminated, truncated = self.task.step(checked, dtype, env_mask=~pending)
+        infos = with_masks(self.task.infos(), np.ones(self.num_envs, bool))
+        self._pending = terminated | truncated
         self.autoreset_mask = pending.copy()
         return self.task.observation(), reward.astype(np.float64), terminated, truncated, infos
 

@@ -73,6 +73,18 @@ class DBBState(BoundingBox):
     yaw_rate: NDArray[np.float64]
 
 
+def select_state(mask: NDArray[np.bool_], a: DBBState, b: DBBState) -> DBBState:
+    """Entry by entry, ``a`` where ``mask`` ``(B,)`` holds, else ``b``."""
+    m = np.asarray(mask, bool)
+
+    def pick(x: NDArray[np.float64], y: NDArray[np.float64]) -> NDArray[np.float64]:
+        return np.where(m.reshape(-1, *([1] * (np.ndim(x) - 1))), x, y).astype(np.float64)
+
+    return DBBState(pick(a.center, b.center), pick(a.dims, b.dims), pick(a.yaw, b.yaw),
+                    pick(a.center_rate, b.center_rate), pick(a.dims_rate, b.dims_rate),
+                    pick(a.yaw_rate, b.yaw_rate))
+
+
 def box_with_yaw(points: NDArray[np.float64], yaw: NDArray[np.float64]) -> BoundingBox:
     """Bounding box of ``points`` ``(B, M, 3)`` whose horizontal axes have yaw ``(B,)``.
 
@@ -290,6 +302,7 @@ class BoundingBoxTracker:
         points: NDArray[np.float64],
         grasp_points: NDArray[np.float64] | None = None,
         dt: float = 0.05,
+        env_mask: NDArray[np.bool_] | None = None,
     ) -> DBBState:
         """New box from the current points; rates by backward differences (eqs. 6, 8).
 
@@ -297,14 +310,23 @@ class BoundingBoxTracker:
             points: ``(B, M, 3)`` measured object points (m).
             grasp_points: ``(B, N, 2|3)`` gripper positions (required by ``"grasp"``).
             dt: time since the previous call (s).
+            env_mask: ``(B,)`` the entries to update (default all); the others keep their
+                state and history.
         """
         pts = np.asarray(points, dtype=np.float64)
         dt = check.positive("dt", dt)
         prev = self.state
+        phi_prev = self._phi_prev
         box = box_with_yaw(pts, self.estimate_yaw(pts, grasp_points))
-        self._state = DBBState(
+        new = DBBState(
             box.center, box.dims, box.yaw,
             (box.center - prev.center) / dt, (box.dims - prev.dims) / dt,
             (box.yaw - prev.yaw) / dt,
         )
+        if env_mask is not None:
+            keep = ~np.asarray(env_mask, bool)
+            new = select_state(keep, prev, new)
+            if self.method == "pca":
+                self._phi_prev = np.where(keep, phi_prev, self._phi_prev)
+        self._state = new
         return self._state

@@ -234,7 +234,7 @@ def nearest_obstacles(centers: Any, velocities: Any, box_center: Any, box_rate: 
     """The observation's obstacle part ``(B, count, 9)``.
 
     The ``count`` sensed obstacles nearest the box centre, with the features of
-    ``TaskBatch.obstacle_features`` (zeros when fewer are sensed).
+    ``ObservationLayout.slot_features`` (zeros when fewer are sensed).
     """
     B, K = centers.shape[0], centers.shape[1]
     out = np.zeros((B, count, 9))

@@ -12,6 +12,10 @@ Steps whose input is too small to carry information (``|x| < min_excitation``) l
 estimate alone, and P's trace is capped (by default at its starting value: never less
 certain than the prior), so that the covariance cannot wind up while the inputs rest
 (the usual failure of forgetting RLS under poor excitation).
+
+:class:`ClosedLoopEstimator` is that estimate fed by a control loop, one period behind: it
+keeps the input the loop applied last and the box's rates then, and at the next state
+updates from them (what the environments' ``model="online"`` shield runs).
 """
 
 from __future__ import annotations
@@ -145,6 +149,47 @@ class RecursiveLeastSquares:
     def models(self) -> list[DBBModel]:
         """The current estimates as models, one per environment."""
         return [DBBModel(self.J[b]) for b in range(self.num_envs)]
+
+
+class ClosedLoopEstimator(RecursiveLeastSquares):
+    """The RLS of a control loop (module docstring), with the environments' settings.
+
+    Each row of J in :data:`LEARNED_ROWS`, kept within :data:`TRUST_RADIUS` of the prior,
+    updates gated by :func:`excitation_gate` of the input bound.
+
+    Args:
+        prior: the starting J (as :class:`RecursiveLeastSquares`), per environment.
+        num_envs: B.
+        bound: the loop's input bound (sets the excitation gate).
+    """
+
+    def __init__(self, prior: Any, num_envs: int, bound: float) -> None:
+        self._last_input = np.full((num_envs, 3), np.nan)
+        self._last_rates = np.zeros((num_envs, 4))
+        super().__init__(prior, num_envs, min_excitation=excitation_gate(bound),
+                         trust=TRUST_RADIUS, rows=LEARNED_ROWS)
+
+    def reset(self, env_indices: Any = None) -> None:
+        """Back to the prior, with no input applied yet, for some (default: all) environments."""
+        super().reset(env_indices)
+        self._last_input[slice(None) if env_indices is None else env_indices] = np.nan
+
+    def learn(self, state: Any, dt: float) -> list[DBBModel]:
+        """One update from the last applied input and the rates since; the current models.
+
+        ``state``: the box state now (a :class:`~dbb_gym.model.bbox.DBBState` batch);
+        ``dt``: the control period. Environments with no input applied since their reset
+        keep their estimate.
+        """
+        measured = (box_rates(state) - self._last_rates) / dt  # [d'', theta''], eq. (4)
+        fresh = np.isfinite(self._last_input).all(axis=1)
+        self.update(np.nan_to_num(self._last_input), measured, mask=fresh)
+        return self.models()
+
+    def applied(self, u: NDArray[np.float64], state: Any) -> None:
+        """Record the input ``u`` ``(B, 5)`` applied at ``state`` (for the next :meth:`learn`)."""
+        self._last_input = np.array(np.asarray(u, dtype=np.float64)[:, :3])
+        self._last_rates = box_rates(state)
 
 
 def _matrix(prior: Any) -> NDArray[np.float64]:

@@ -516,11 +516,14 @@ class SheetSim:
         self.time[mask] = 0.0
         self.diverged[mask] = False
 
-    def step(self, gripper_accelerations: NDArray[np.float64]) -> NDArray[np.bool_]:
+    def step(self, gripper_accelerations: NDArray[np.float64],
+             env_mask: NDArray[np.bool_] | None = None) -> NDArray[np.bool_]:
         """Advance one control period with constant planar gripper accelerations.
 
         Args:
             gripper_accelerations: ``(B, N, 2)`` accelerations (m/s^2), finite.
+            env_mask: ``(B,)`` the environments to advance (default all); the others keep
+                their state and time.
 
         Returns:
             ``(B,)`` boolean mask of environments that diverged (now or earlier, since
@@ -529,35 +532,41 @@ class SheetSim:
         b, g = self.num_envs, self.num_grippers
         acc = np.ascontiguousarray(
             check.finite_array("gripper_accelerations", gripper_accelerations, (b, g, 2)))
+        substeps = self.env_substeps
+        moving = np.ones(b, bool)
+        if env_mask is not None:
+            moving = np.asarray(env_mask, bool)
+            substeps = np.where(moving, substeps, 0)
         with np.errstate(invalid="ignore", over="ignore", divide="ignore"):
             if self.backend == "numba":
-                bad = self._advance_compiled(acc)
+                bad = self._advance_compiled(acc, substeps)
             else:
-                self._advance_numpy(acc)
+                self._advance_numpy(acc, substeps)
                 speed2 = np.einsum("bnk,bnk->bn", self._v, self._v)
                 bad = ~np.all(np.isfinite(speed2), axis=1) | (np.max(speed2, axis=1)
                                                                > self.max_speed**2)
-        self.diverged |= bad
-        self.time += self.control_dt
+        self.diverged |= bad & moving
+        self.time += np.where(moving, self.control_dt, 0.0)
         return self.diverged.copy()
 
-    def _advance_compiled(self, acc: NDArray[np.float64]) -> NDArray[np.bool_]:
-        """All substeps of one period, compiled (bit-identical); returns the diverged envs."""
+    def _advance_compiled(self, acc: NDArray[np.float64], substeps: NDArray[np.int64]
+                          ) -> NDArray[np.bool_]:
+        """All ``substeps`` of one period, compiled (bit-identical); the diverged envs."""
         top, cfg, inc = self.topology, self.config, self.topology.incidence
         bad = np.empty(self.num_envs, dtype=bool)
         kernels.advance(self._x, self._v, self._gp, self._gv, self._grasp_force, acc,
                         top.first, top.second, top.rest_length, self._stiffness,
                         self._damping, inc.indptr, inc.indices, inc.data, self._grasp_nodes,
-                        self._h, self.env_substeps, self._mass, cfg.gravity, cfg.air_drag,
+                        self._h, substeps, self._mass, cfg.gravity, cfg.air_drag,
                         cfg.gripper_height, cfg.floor, self.max_speed, bad)
         return bad
 
-    def _advance_numpy(self, acc: NDArray[np.float64]) -> None:
-        """All substeps of one control period, the environments of each substep count at once."""
-        counts = np.unique(self.env_substeps)
-        for count in counts:
+    def _advance_numpy(self, acc: NDArray[np.float64], substeps: NDArray[np.int64]) -> None:
+        """All ``substeps`` of one control period, the environments of each count at once."""
+        counts = np.unique(substeps)
+        for count in counts[counts > 0]:
             whole = counts.size == 1
-            envs = slice(None) if whole else np.flatnonzero(self.env_substeps == count)
+            envs = slice(None) if whole else np.flatnonzero(substeps == count)
             # A view of the whole batch, else copies written back below.
             x, v, gp, gv = self._x[envs], self._v[envs], self._gp[envs], self._gv[envs]
             grasp_force = self._grasp_force[envs]
