@@ -1,4 +1,4 @@
-# Shortcuts for the README's commands.
+# Shortcuts for the commands of the README and the docs site.
 VENV ?= .venv
 PIPFLAGS ?=
 PY := $(VENV)/bin/python
@@ -7,7 +7,7 @@ RLLIB_VENV ?= .venv-rllib
 RLLIB_PY := $(RLLIB_VENV)/bin/python
 
 .PHONY: setup main learned identify test test-slow test-numerics spread spread-run lint typecheck \
-	bench figures traps rllib-setup test-rllib rllib-speed
+	bench figures traps rllib-setup test-rllib rllib-speed docs docs-serve
 
 setup:
 	python3 -m venv $(VENV)
@@ -18,7 +18,7 @@ setup:
 main: setup
 	$(PY) agents/evaluate.py --out results --jobs 2
 
-# The README's learning runs (3 seeds x centralised residual, decentralised residual, plain
+# The learning runs of docs/learning.md (3 seeds x centralised residual, decentralised residual, plain
 # PPO and two ablations: 15 runs, about 1.5 h on one core each) and their held-out
 # evaluation and validation.
 LEARN := --total-timesteps 1000000 --out runs/learned --no-progress
@@ -65,7 +65,7 @@ SECOND_TARGET = NUMBA_CPU_NAME=generic NUMBA_CACHE_DIR=.numba-generic \
 test-numerics:
 	$(SECOND_TARGET) $(PY) -m pytest $(NUMERICS_TESTS)
 
-# README, "The same figures on another machine": each preset's spread over 8 starts 1 um
+# docs/reproduction.md, "The same figures on another machine": each preset's spread over 8 starts 1 um
 # apart (and static without formation keeping), on this CPU's target and on the second.
 spread:
 	$(MAKE) spread-run SPREAD_OUT=out/spread/native
@@ -83,6 +83,14 @@ lint:
 
 typecheck:
 	$(VENV)/bin/mypy
+
+# The documentation site (mkdocs.yml): every page and the API reference from the
+# docstrings; strict, so a warning (a broken link, a parameter the signature lacks) fails.
+docs:
+	NO_MKDOCS_2_WARNING=1 $(VENV)/bin/mkdocs build --strict
+
+docs-serve:
+	NO_MKDOCS_2_WARNING=1 $(VENV)/bin/mkdocs serve
 
 bench:
 	$(VENV)/bin/dbb-gym bench
@@ -140,7 +148,7 @@ rllib-setup:
 test-rllib:
 	$(RLLIB_PY) -m pytest -q tests/test_rllib.py
 
-# The README's throughput table (Scaling out with Ray): env steps/s in each summary.json.
+# The throughput table of docs/ray.md: env steps/s in each summary.json.
 rllib-speed:
 	for r in 1 2; do \
 		$(RLLIB_PY) agents/train_rllib.py --shield --iterations 3 --env-runners $$r \

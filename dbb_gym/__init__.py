@@ -12,6 +12,7 @@ from gymnasium.envs.registration import register, registry
 
 __version__ = "0.1.0"
 
+#: The Gymnasium id of the transport task (``gym.make(ENV_ID, scenario=...)``).
 ENV_ID = "dbb_gym/DeformableTransport-v0"
 
 if ENV_ID not in registry:

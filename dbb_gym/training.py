@@ -22,7 +22,7 @@ T = TypeVar("T")
 #: The shipped learned policies' recipe (``agents/train.py`` and ``agents/train_marl.py``
 #: arguments besides the budget and seed; ``--recipe residual``): PPO correcting the fast
 #: nominal controller under the shield, its correction faded out within 1 m of the
-#: target, on the scenario's whole duration (README, "Learning under the shield").
+#: target, on the scenario's whole duration (docs/learning.md, "Learning under the shield").
 RESIDUAL_RECIPE = ("--shield", "--residual", "fast", "--residual-scale", "0.5",
                    "--residual-fade", "1.0", "--log-std-init", "-0.5", "--gamma", "0.995",
                    "--vec-normalize", "--learning-rate", "1e-4")

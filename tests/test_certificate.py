@@ -140,7 +140,7 @@ def test_falsify_refuses_bad_options_by_name(kwargs, match):
 def test_a_short_search_finds_no_leak(policy, action_mode, tmp_path):
     """CI's falsification: 4 generations x 32 trap tasks x 40 s, cross-entropy search.
 
-    The README's long searches (2,048 episodes each, ``make traps``) found none either.
+    The shield page's long searches (2,048 episodes each, ``make traps``) found none either.
     """
     report = falsify(policy, action_mode, generations=4, population=32,
                      episode_seconds=40.0, seed=2027, out=tmp_path, progress=False)

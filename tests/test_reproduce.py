@@ -129,7 +129,7 @@ def test_static_without_shield_collides():
 
 
 def test_realistic_is_collision_free_and_converging():
-    """V-D from three starts: every run safe; at least 2 of 3 converge within the README's
+    """V-D from three starts: every run safe; at least 2 of 3 converge within the docs'
     tolerances at 500 s (measured: all 3, e_c 0.036 m against 0.1, e_d 0.005 m against
     0.02, e_theta 0.011 rad against 0.035, no stall, e_c falling quarter by quarter)."""
     converged = []

@@ -49,7 +49,7 @@ def test_damping_removes_energy():
 
 @pytest.mark.parametrize(
     ("bending", "stiffness", "expected_sag"),
-    # Settled sag (m) of the paper's 2 x 3 m sheet at 1.7 m, corners held (README table).
+    # Settled sag (m) of the paper's 2 x 3 m sheet at 1.7 m, corners held (docs table).
     [(False, 20.0, 0.954), (True, 20.0, 0.769), (False, 200.0, 0.412)],
 )
 def test_settled_sag(bending, stiffness, expected_sag):

@@ -1,4 +1,4 @@
-"""The studies behind the README's figures and tables (``dbb-gym`` subcommands)."""
+"""The studies behind the documentation's figures and tables (``dbb-gym`` subcommands)."""
 
 from __future__ import annotations
 

@@ -142,8 +142,10 @@ def falsify(policy: str = "seeking", action_mode: str = "dbb", generations: int 
     """The cross-entropy search of the module docstring.
 
     Args:
-        policy: one of :data:`FALSIFY_POLICIES`. action_mode: ``"dbb"`` or ``"grippers"``.
-        generations, population: the search's size (episodes = their product).
+        policy: one of :data:`FALSIFY_POLICIES`.
+        action_mode: ``"dbb"`` or ``"grippers"``.
+        generations: the search's generations (episodes = generations x population).
+        population: the candidates of each generation.
         elite: the share of each generation that refits the search distribution.
         seed: seeds the search and every episode.
         episode_seconds: each episode's length (s).

@@ -22,7 +22,7 @@ Two rules (``SHARE_RULES``):
   eq. 9), no proposals needed. It ignores that the grippers' terms cancel (a pure
   translation pushes the grippers on either side of the centre in opposite senses along
   the yaw row), so a joint input far inside a row can still break one gripper's share:
-  measured, it holds the box back on every task (README, *Beyond the paper*).
+  measured, it holds the box back on every task (docs/beyond.md).
 
 **The assumption under which the joint input is safe** (with respect to the model, as
 the centralised certificate): every gripper builds the same rows — it knows the
@@ -177,15 +177,19 @@ def filter_team(filt: CBFQPFilter, state: DBBState, b: int,
 
     Args:
         filt: the box's CBF-QP (its rows, limits and, with ``"agreed"``, its solve).
-        state: the box states of the batch; ``b`` the environment.
+        state: the box states of the batch.
+        b: the environment.
         obstacles: ``(q, q', D)`` of environment b's obstacle slots, ``(K, 3)``, ``(K, 3)``,
             ``(K,)``.
         sees: ``(N, K)`` the obstacles each gripper builds rows for.
-        G, f: eq. (9) of environment b, ``(2N, 5)``, ``(2N,)``.
+        G: ``(2N, 5)`` eq. (9) of environment b, ``a = G u + f``.
+        f: ``(2N,)`` its drift.
         a: ``(2N,)`` the proposed joint acceleration (m/s^2).
-        dt: the control period; ``model``: environment b's J.
+        dt: the control period (s).
+        model: environment b's J.
         bound: each gripper's acceleration bound per axis (m/s^2).
-        rule: of :data:`SHARE_RULES`; ``margin``: as :func:`split_rows`.
+        rule: one of :data:`SHARE_RULES`.
+        margin: as :func:`split_rows`.
 
     Returns:
         The safe joint acceleration ``(2N,)`` and the step's report: ``status``

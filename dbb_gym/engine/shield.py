@@ -503,7 +503,8 @@ class DecentralisedShield(Shield):
     Args:
         task: a ``"grippers"``-mode task batch.
         margin: each joint row kept with ``margin |W_r|`` to spare (>= 0, m/s^2).
-        timing, backend: as :class:`Shield`.
+        timing: as :class:`Shield`.
+        backend: as :class:`Shield`.
         shares: the rule of :data:`~dbb_gym.cbf.decentralised.SHARE_RULES`.
         sensing: ``"own"`` (each gripper builds the rows of the obstacles in its own range)
             or ``"shared"`` (the grippers also broadcast what they sense: every gripper

@@ -77,10 +77,12 @@ class FlatInfo(gym.Wrapper[Any, Any, Any, Any], gym.utils.RecordConstructorArgs)
                                        _shielded(env))
 
     def reset(self, **kwargs: Any) -> tuple[Any, dict[str, Any]]:
+        """Reset the env; its ``info`` flattened (the same keys as after a step)."""
         obs, info = self.env.reset(**kwargs)
         return obs, flatten_info(info, self._defaults)
 
     def step(self, action: Any) -> tuple[Any, Any, bool, bool, dict[str, Any]]:
+        """Step the env; its ``info`` flattened to numbers (``"cbf/status"`` as 0/1/2)."""
         obs, reward, terminated, truncated, info = self.env.step(action)
         return obs, reward, terminated, truncated, flatten_info(info, self._defaults)
 
@@ -94,10 +96,12 @@ class ParallelFlatInfo(BaseParallelWrapper):
 
     def reset(self, seed: int | None = None, options: dict[str, Any] | None = None
               ) -> tuple[dict[str, Any], dict[str, Any]]:
+        """Reset the env; each agent's ``info`` flattened (the same keys as after a step)."""
         obs, infos = self.env.reset(seed=seed, options=options)
         return obs, {a: flatten_info(i, self._defaults) for a, i in infos.items()}
 
     def step(self, actions: dict[str, Any]) -> tuple[dict[str, Any], ...]:
+        """Step the env; each agent's ``info`` flattened to numbers."""
         obs, rewards, terms, truncs, infos = self.env.step(actions)
         return obs, rewards, terms, truncs, {a: flatten_info(i, self._defaults)
                                              for a, i in infos.items()}

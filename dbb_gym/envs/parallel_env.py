@@ -100,9 +100,11 @@ class DeformableTransportParallelEnv(RenderingMixin, ParallelEnv):
         self._renderer: Any = None
 
     def observation_space(self, agent: str) -> spaces.Box:
+        """The agent's observation space (the same for every agent)."""
         return self._observation_spaces[agent]
 
     def action_space(self, agent: str) -> spaces.Box:
+        """The agent's planar acceleration, ``Box(-1, 1, (2,))``."""
         return self._action_spaces[agent]
 
     def state(self) -> NDArray[np.float32]:
@@ -111,6 +113,7 @@ class DeformableTransportParallelEnv(RenderingMixin, ParallelEnv):
 
     def reset(self, seed: int | None = None, options: dict[str, Any] | None = None
               ) -> tuple[dict[str, Any], dict[str, Any]]:
+        """Draw a new task (seeded by ``seed``); every gripper is an agent again."""
         if seed is not None:
             import gymnasium as gym
 
@@ -149,6 +152,7 @@ class DeformableTransportParallelEnv(RenderingMixin, ParallelEnv):
         return np.concatenate(parts)
 
     def step(self, actions: dict[str, Any]) -> tuple[dict[str, Any], ...]:
+        """Apply every agent's acceleration as one joint gripper action (all agents act)."""
         if not self.agents:
             raise RuntimeError("step() called after the episode ended; call reset()")
         checked = self.task.check_actions(self.joint_action(actions)[None])

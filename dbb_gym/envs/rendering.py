@@ -171,6 +171,7 @@ class RenderingMixin:
     _renderer: Renderer | None
 
     def render(self) -> NDArray[np.uint8] | None:
+        """The current frame (``"rgb_array"``: an ``(H, W, 3)`` uint8 array) or ``None``."""
         if self.render_mode is None:
             import gymnasium as gym
 
@@ -185,6 +186,7 @@ class RenderingMixin:
         return frame
 
     def close(self) -> None:
+        """Close the renderer's window or figure."""
         if self._renderer is not None:
             self._renderer.close()
             self._renderer = None

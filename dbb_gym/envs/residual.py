@@ -130,7 +130,8 @@ class ResidualPolicy(_Residual):
     Args:
         model: anything with SB3's ``predict``.
         nominal: the nominal policy (``predict`` on the same observations).
-        scale, fade: as for :class:`ResidualAction`.
+        scale: as for :class:`ResidualAction`.
+        fade: as for :class:`ResidualAction`.
     """
 
     def __init__(self, model: Any, nominal: Any, scale: float = 0.3, fade: float = 0.0

@@ -49,11 +49,13 @@ class SB3VecEnv(BatchedVecEnv):
         self._holder, self._seed_count = venv.unwrapped, venv.num_envs
 
     def reset(self) -> Any:
+        """Reset every environment (seeded by the last ``seed`` call); the observations."""
         obs, _ = self.venv.reset(seed=self._seed)
         self._seed = None
         return obs
 
     def step_wait(self) -> Any:
+        """Step the batch; ended environments are reset in the step (SB3's convention)."""
         obs, reward, terminated, truncated, infos = self.venv.step(self._actions)
         dones = terminated | truncated
         out = []
@@ -67,9 +69,11 @@ class SB3VecEnv(BatchedVecEnv):
         return obs, reward.astype(np.float32), dones, out
 
     def close(self) -> None:
+        """Nothing to release: the batch lives in this process."""
         self.venv.close()
 
     def get_images(self) -> list[Any]:
+        """No frames (render the Gymnasium env instead)."""
         return [self.venv.render()]
 
 
@@ -84,7 +88,9 @@ class ResidualVecEnv(_Residual, VecEnvWrapper):
 
     Args:
         venv: the SB3 VecEnv of a transport task.
-        gains, scale, fade: as for :class:`~dbb_gym.envs.residual.ResidualAction`.
+        gains: as for :class:`~dbb_gym.envs.residual.ResidualAction`.
+        scale: as for :class:`~dbb_gym.envs.residual.ResidualAction`.
+        fade: as for :class:`~dbb_gym.envs.residual.ResidualAction`.
     """
 
     def __init__(self, venv: Any, gains: NominalGains | str = "fast", scale: float = 0.3,
@@ -100,13 +106,16 @@ class ResidualVecEnv(_Residual, VecEnvWrapper):
                     fade, nominal)
 
     def reset(self) -> Any:
+        """Reset the wrapped VecEnv and the nominal controller's inputs."""
         self._obs = self.venv.reset()
         return self._obs
 
     def step_async(self, actions: Any) -> None:
+        """Remember the policy's corrections; the nominal action is added at ``step_wait``."""
         self.venv.step_async(self._applied(np.asarray(actions, dtype=np.float64)))
 
     def step_wait(self) -> Any:
+        """Step with the nominal action plus the scaled correction (``applied_action`` mapped)."""
         self._obs, rewards, dones, infos = self.venv.step_wait()
         for i, info in enumerate(infos):
             if "applied_action" in info:

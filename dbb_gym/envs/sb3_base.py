@@ -33,23 +33,29 @@ class BatchedVecEnv(SB3BaseVecEnv):
     _seed: int | None
 
     def step_async(self, actions: Any) -> None:
+        """Remember the actions; :meth:`step_wait` applies them."""
         self._actions = np.asarray(actions, dtype=np.float32)
 
     def get_attr(self, attr_name: str, indices: Any = None) -> list[Any]:
+        """The attribute of this VecEnv, once per selected slot (one process holds them all)."""
         return [getattr(self._holder, attr_name)] * len(self._indices(indices))
 
     def set_attr(self, attr_name: str, value: Any, indices: Any = None) -> None:
+        """Set an attribute of this VecEnv (shared by every slot)."""
         setattr(self._holder, attr_name, value)
 
     def env_method(self, method_name: str, *args: Any, indices: Any = None,
                    **kwargs: Any) -> list[Any]:
+        """Call a method of this VecEnv, once per selected slot."""
         result = getattr(self._holder, method_name)(*args, **kwargs)
         return [result] * len(self._indices(indices))
 
     def env_is_wrapped(self, wrapper_class: type, indices: Any = None) -> list[bool]:
+        """False for every slot: the slots are not Gymnasium envs."""
         return [False] * len(self._indices(indices))
 
     def seed(self, seed: int | None = None) -> list[int | None]:
+        """Seed the next reset: slot i from ``seed + i``."""
         self._seed = seed
         return [None if seed is None else seed + i for i in range(self._seed_count)]
 

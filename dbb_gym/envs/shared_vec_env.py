@@ -45,8 +45,8 @@ class SharedParameterVecEnv(BatchedVecEnv):
             default off).
         shield_mode: ``"centralised"`` (one CBF-QP per task) or ``"decentralised"`` (one QP
             per gripper, :class:`~dbb_gym.engine.shield.DecentralisedShield`).
-        shares, sensing: the decentralised shield's share rule (``"agreed"`` or
-            ``"fixed"``) and sensing (``"own"`` or ``"shared"``).
+        shares: the decentralised shield's share rule (``"agreed"`` or ``"fixed"``).
+        sensing: the decentralised shield's sensing (``"own"`` or ``"shared"``).
         **task_args: the task arguments (:class:`~dbb_gym.engine.config.TaskConfig`:
             ``scenario``, ``control_dt``, ``reward_weights``, ``max_episode_steps``, ...);
             the action mode is ``"grippers"``.
@@ -84,6 +84,7 @@ class SharedParameterVecEnv(BatchedVecEnv):
         return self.task.agent_observations(self.agent_id).reshape(self.num_envs, -1)
 
     def reset(self) -> Any:
+        """Reset every task (seeded by the last ``seed`` call); the agents' observations."""
         if self._seed is not None:
             self._rngs = [np.random.default_rng(self._seed + b) for b in range(self.num_tasks)]
             self._seed = None
@@ -91,9 +92,11 @@ class SharedParameterVecEnv(BatchedVecEnv):
         return self._obs()
 
     def step_async(self, actions: Any) -> None:
+        """Remember the agents' actions, ``(B N, 2)`` in slot order."""
         self._actions = np.asarray(actions, dtype=np.float64).reshape(self.num_tasks, -1)
 
     def step_wait(self) -> Any:
+        """Step every task with its agents' joint action; ended tasks reset in the step."""
         joint = self.task.check_actions(self._actions)
         reward, terminated, truncated = self.task.step(joint)
         cbf = None if self.shield is None else self.shield.last_results
@@ -120,7 +123,9 @@ class SharedParameterVecEnv(BatchedVecEnv):
         return obs, rewards, np.repeat(done, n), infos
 
     def close(self) -> None:
+        """Nothing to release: the batch lives in this process."""
         pass
 
     def get_images(self) -> list[Any]:
+        """No frames (render the PettingZoo env instead)."""
         return []

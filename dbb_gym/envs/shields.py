@@ -102,6 +102,7 @@ class CBFSafetyFilter(_ShieldWrapper, gym.Wrapper, gym.utils.RecordConstructorAr
             self, **{f.name: getattr(self.config, f.name) for f in fields(self.config)})
 
     def step(self, action: Any) -> tuple[Any, Any, bool, bool, dict[str, Any]]:
+        """Step with the shield: the action that reaches the task is certified; ``info["cbf"]``."""
         obs, reward, terminated, truncated, info = self._step(self.env.step, action)
         info["cbf"] = self.shield.record_of(0)
         return obs, reward, terminated, truncated, info
@@ -123,6 +124,7 @@ class CBFSafetyVectorFilter(_ShieldWrapper, VectorWrapper):
         self._attach(env, config, options)
 
     def step(self, actions: Any) -> tuple[Any, Any, Any, Any, dict[str, Any]]:
+        """Step with the shield: every sub-environment's action certified; ``infos["cbf"]``."""
         obs, reward, terminated, truncated, infos = self._step(self.env.step, actions)
         infos["cbf"] = self.shield.record()
         return obs, reward, terminated, truncated, infos
@@ -144,6 +146,7 @@ class ParallelCBFSafetyFilter(_ShieldWrapper, BaseParallelWrapper):
         self._attach(env, config, options)
 
     def step(self, actions: dict[str, Any]) -> tuple[dict[str, Any], ...]:
+        """Step with the shield on the joint action; each agent's ``infos[agent]["cbf"]``."""
         obs, rewards, terms, truncs, infos = self._step(self.env.step, actions)
         record = self.shield.record_of(0)
         for agent in infos:
@@ -151,6 +154,7 @@ class ParallelCBFSafetyFilter(_ShieldWrapper, BaseParallelWrapper):
         return obs, rewards, terms, truncs, infos
 
     def state(self) -> NDArray[np.float32]:
+        """The env's global state (its flat observation), as the wrapped env's."""
         return self.env.unwrapped.state()
 
 
@@ -167,13 +171,14 @@ class DecentralisedCBFSafetyFilter(ParallelCBFSafetyFilter):
 
     Args:
         env: a ``DeformableTransportParallelEnv`` under any wrappers.
-        config, options: as :class:`CBFSafetyFilter`'s, of the per-gripper shield
-            (:class:`~dbb_gym.engine.shield.ShieldConfig`, ``shield_mode="decentralised"``):
-            ``margin`` (each joint row kept with ``margin |W_r|`` to spare, >= 0),
-            ``timing``, ``backend``, ``shares`` (``"agreed"``: each gripper solves the
-            box's CBF-QP from the broadcast proposals and keeps its share around the
-            answer; ``"fixed"``: by each gripper's contribution through eq. 9, nothing
-            more broadcast, which holds the box back;
+        config: as :class:`CBFSafetyFilter`'s, of the per-gripper shield
+            (:class:`~dbb_gym.engine.shield.ShieldConfig`, ``shield_mode="decentralised"``).
+        **options: its fields by name: ``margin`` (each joint row kept with
+            ``margin |W_r|`` to spare, >= 0), ``timing``, ``backend``, ``shares``
+            (``"agreed"``: each gripper solves the box's CBF-QP from the broadcast
+            proposals and keeps its share around the answer; ``"fixed"``: by each
+            gripper's contribution through eq. 9, nothing more broadcast, which holds the
+            box back;
             :data:`dbb_gym.cbf.decentralised.SHARE_RULES`), ``sensing`` (``"own"``: each
             gripper's rows from the obstacles in its own range; ``"shared"``: the grippers
             broadcast their detections too).

@@ -164,6 +164,7 @@ class DeformableTransportEnv(RenderingMixin, gym.Env):
 
     def reset(self, *, seed: int | None = None, options: dict[str, Any] | None = None
               ) -> tuple[Any, dict[str, Any]]:
+        """Draw a new task (``options["scenario"]``: run that one instead); obs and info."""
         super().reset(seed=seed)
         self.task.reset(np.ones(1, bool), [self.np_random])
         if self.render_mode == "human":
@@ -171,6 +172,7 @@ class DeformableTransportEnv(RenderingMixin, gym.Env):
         return self._observation(), self.task.info(0, after_step=False)
 
     def step(self, action: Any) -> tuple[Any, float, bool, bool, dict[str, Any]]:
+        """Apply one normalised action for a control period (the env docstring's tables)."""
         actions = self.task.check_actions(action)
         reward, terminated, truncated = self.task.step(actions, np.asarray(action).dtype)
         if self.render_mode == "human":

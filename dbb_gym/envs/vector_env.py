@@ -140,6 +140,7 @@ class DeformableTransportVectorEnv(VectorEnv):
         return self.task.observation(), reward.astype(np.float64), terminated, truncated, infos
 
     def render(self) -> Any:
+        """Sub-environment 0's frame with ``render_mode="rgb_array"``, else ``None``."""
         if self.render_mode != "rgb_array":
             return None
         from dbb_gym.envs.rendering import Renderer

@@ -1,11 +1,15 @@
 """The shields of every env API, and the CBF-QP they run.
 
-``CBFSafetyFilter`` (Gymnasium), ``CBFSafetyVectorFilter`` (the native vector env),
-``ParallelCBFSafetyFilter`` and ``DecentralisedCBFSafetyFilter`` (PettingZoo) shield an
+:class:`~dbb_gym.envs.shields.CBFSafetyFilter` (Gymnasium),
+:class:`~dbb_gym.envs.shields.CBFSafetyVectorFilter` (the native vector env),
+:class:`~dbb_gym.envs.shields.ParallelCBFSafetyFilter` and
+:class:`~dbb_gym.envs.shields.DecentralisedCBFSafetyFilter` (PettingZoo) shield an
 environment's actions (:mod:`dbb_gym.envs.shields`, over
-:class:`dbb_gym.engine.shield.Shield`); ``CBFQPFilter`` is the filter alone, which needs no
-environment (:mod:`dbb_gym.cbf`); ``ShieldConfig`` holds a shield's options. This package
-only hands those names on.
+:class:`dbb_gym.engine.shield.Shield`); :class:`~dbb_gym.cbf.filter.CBFQPFilter` is the
+filter alone, which needs no environment (with :class:`~dbb_gym.cbf.filter.FilterConfig`,
+:class:`~dbb_gym.cbf.filter.FilterResult` and :class:`~dbb_gym.cbf.filter.SafetyLimits`);
+:class:`~dbb_gym.engine.shield.ShieldConfig` holds a shield's options. This package only
+hands those names on: import them from here.
 """
 
 from dbb_gym.cbf.filter import CBFQPFilter, FilterConfig, FilterResult, SafetyLimits
