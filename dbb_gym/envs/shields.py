@@ -3,9 +3,9 @@
 Each wrapper is a thin face of one :class:`~dbb_gym.engine.shield.Shield` (the filter in
 the task's action units, the residual policy of ``"grippers"`` mode, the warm starts and
 the ``info["cbf"]`` record, documented there). The shield filters the action that
-*reaches the task*: the wrapper arms it around the inner ``step``, and the task filters
-whatever action arrives after the wrappers in between have changed it, so the
-certificate always covers the applied input, in either wrapper order (e.g.
+*reaches the task*: the wrapper attaches it to the task at the bottom of the stack, and
+the task filters whatever action arrives after the wrappers in between have changed it, so
+the certificate always covers the applied input, in either wrapper order (e.g.
 ``CBFSafetyFilter(RescaleAction(env, 0, 1))`` and ``RescaleAction(CBFSafetyFilter(env),
 0, 1)`` are both safe). The safe action keeps the dtype of the action it replaces.
 
