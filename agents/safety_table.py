@@ -25,6 +25,7 @@ from pathlib import Path
 
 from tqdm import tqdm
 
+import dbb_gym
 from dbb_gym.analysis.stress import soak
 from dbb_gym.training import command_line, parse_args
 
@@ -101,7 +102,8 @@ def main(argv: list[str] | None = None) -> dict:
              args.episode_seconds, args.traps)
             for p, m, d, shield in product(args.policies, ("dbb", "grippers"),
                                            args.difficulties, (True, False))]
-    with ProcessPoolExecutor(args.jobs) as pool:
+    with ProcessPoolExecutor(args.jobs, initializer=dbb_gym.set_num_threads,
+                             initargs=(1,)) as pool:  # the workers fill the cores
         soaks = list(tqdm(pool.map(_soak, jobs), total=len(jobs), desc="soaks",
                           disable=not args.progress))
     record = {"command": command_line("agents/safety_table.py", argv),

@@ -32,3 +32,21 @@ def parallel_env(**kwargs: Any) -> Any:
     from dbb_gym.marl import parallel_env as make
 
     return make(**kwargs)
+
+
+def set_num_threads(count: int | None = None) -> int:
+    """Threads for the batched compiled kernels (physics, filter, gatekeeper); the count set.
+
+    ``None``: ``DBB_GYM_NUM_THREADS`` if set, else the cores this process may run on
+    (:func:`dbb_gym.sim.kernels.set_num_threads`). Results do not depend on it.
+    """
+    from dbb_gym.sim.kernels import set_num_threads as set_threads
+
+    return set_threads(count)
+
+
+def get_num_threads() -> int:
+    """The threads the batched compiled kernels run on now."""
+    from dbb_gym.sim.kernels import get_num_threads as get_threads
+
+    return get_threads()

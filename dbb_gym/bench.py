@@ -340,6 +340,138 @@ def env_step_rates(steps: int = 300, repeats: int = 3) -> list[dict[str, Any]]:
     return rows
 
 
+def core_scaling(batch_sizes: tuple[int, ...] = (256, 1024), steps: int = 300,
+                 repeats: int = 3) -> list[dict[str, Any]]:
+    """Physics and the vector env, raw and shielded, on 1 thread and on every core.
+
+    The same batches with the compiled kernels' thread count (:func:`dbb_gym.set_num_threads`)
+    at 1 and at :func:`~dbb_gym.sim.kernels.available_cores`; each row names its count, and
+    the rows on every core give their speed-up over one.
+    """
+    import gymnasium as gym
+
+    import dbb_gym
+    from dbb_gym.safety import CBFSafetyVectorFilter
+    from dbb_gym.sim import kernels
+    from dbb_gym.sim.sheet import SheetSim
+
+    if not kernels.AVAILABLE:
+        return []
+    counts = sorted({1, kernels.available_cores()})
+    before = kernels.get_num_threads()
+    sheet, grasp = paper_configuration(1)
+    rows: list[dict[str, Any]] = []
+    try:
+        for b in batch_sizes:
+            sim = SheetSim(sheet, grasp, num_envs=b, backend="numba")
+            acc = np.random.default_rng(0).uniform(-0.05, 0.05, (b, grasp.num_grippers, 2))
+            n = max(5, min(steps, 20_000 // b))
+            acts = np.random.default_rng(0).uniform(-1, 1, (n, b, 5)).astype(np.float32)
+            one: dict[str, float] = {}
+            for threads in counts:
+                kernels.set_num_threads(threads)
+                sim.reset()
+                sim.step(acc)  # compiled before timing
+
+                def physics(sim: SheetSim = sim, acc: np.ndarray = acc, n: int = n) -> None:
+                    for _ in range(n):
+                        sim.step(acc)
+
+                cases: list[tuple[str, Callable[[], None]]] = [("physics", physics)]
+                for shield in (False, True):  # the same episodes on each thread count
+                    venv = gym.make_vec(dbb_gym.ENV_ID, num_envs=b,
+                                        vectorization_mode="vector_entry_point",
+                                        scenario="random")
+                    venv = CBFSafetyVectorFilter(venv) if shield else venv
+                    venv.reset(seed=0)
+
+                    def run(venv: Any = venv, acts: np.ndarray = acts) -> None:
+                        for a in acts:
+                            venv.step(a)
+
+                    cases.append(("vector env + shield" if shield else "vector env", run))
+                for label, run_case in cases:
+                    rate = _median_rate(run_case, n * b, repeats)
+                    row = {"benchmark": f"{label}, {threads} thread(s)", "batch": b,
+                           "threads": threads, "env_steps_per_s": rate}
+                    if threads == 1:
+                        one[label] = rate
+                    else:
+                        row["speed_up"] = rate / one[label]
+                    rows.append(row)
+    finally:
+        kernels.set_num_threads(before)
+    return rows
+
+
+#: The VMAS scenario the anchors run: 4 agents pushing a rigid package (VMAS's own task
+#: nearest ours), and its package's mass (VMAS's default).
+ANCHOR_SCENARIO = "transport"
+
+
+def anchor_rates(batch_sizes: tuple[int, ...] = (256, 1024), steps: int = 100,
+                 repeats: int = 3) -> list[dict[str, Any]]:
+    """VMAS's ``transport`` beside our vector env, same B, same process, one thread each.
+
+    VMAS (the ``anchors`` extra) steps on torch's CPU backend with one thread
+    (``torch.set_num_threads(1)``), random actions in its action range; ours runs on one
+    thread, raw and shielded, then raw on every core. Each of our rows gives its ratio
+    to VMAS's rate at that B.
+    """
+    require("vmas", "anchors", "dbb-gym bench --anchors")
+    import gymnasium as gym
+    import torch
+    import vmas
+
+    import dbb_gym
+    from dbb_gym.safety import CBFSafetyVectorFilter
+    from dbb_gym.sim import kernels
+
+    torch_threads, before = torch.get_num_threads(), kernels.get_num_threads()
+    rows: list[dict[str, Any]] = []
+    try:
+        torch.set_num_threads(1)
+        for b in batch_sizes:
+            n = max(5, min(steps, 20_000 // b))
+            env = vmas.make_env(ANCHOR_SCENARIO, num_envs=b, device="cpu",
+                                continuous_actions=True, seed=0)
+            env.reset()
+            generator = torch.Generator().manual_seed(0)
+            actions = [[2 * torch.rand(b, 2, generator=generator) - 1 for _ in env.agents]
+                       for _ in range(n)]
+
+            def run_vmas(env: Any = env, actions: list[Any] = actions) -> None:
+                for joint in actions:
+                    env.step(joint)
+
+            anchor = _median_rate(run_vmas, n * b, repeats)
+            rows.append({"benchmark": f"VMAS {ANCHOR_SCENARIO} (torch, 1 thread)", "batch": b,
+                         "threads": 1, "env_steps_per_s": anchor})
+            acts = np.random.default_rng(0).uniform(-1, 1, (n, b, 5)).astype(np.float32)
+            for label, shield, threads in (("vector env", False, 1),
+                                           ("vector env + shield", True, 1),
+                                           ("vector env", False, kernels.available_cores())):
+                kernels.set_num_threads(threads)
+                venv = gym.make_vec(dbb_gym.ENV_ID, num_envs=b,
+                                    vectorization_mode="vector_entry_point", scenario="random")
+                venv = CBFSafetyVectorFilter(venv) if shield else venv
+                venv.reset(seed=0)
+                venv.step(acts[0])  # compiled before timing
+
+                def run(venv: Any = venv, acts: np.ndarray = acts) -> None:
+                    for a in acts:
+                        venv.step(a)
+
+                rate = _median_rate(run, n * b, repeats)
+                rows.append({"benchmark": f"{label}, {threads} thread(s)", "batch": b,
+                             "threads": threads, "env_steps_per_s": rate,
+                             "vs_vmas": rate / anchor})
+    finally:
+        torch.set_num_threads(torch_threads)
+        kernels.set_num_threads(before)
+    return rows
+
+
 def random_sheet_reset_time(draws: int = 10) -> dict[str, Any]:
     """Seconds of a reset that draws a new random material and grasp (median over draws).
 
@@ -456,22 +588,29 @@ def shield_option_rates(steps: int = 400, repeats: int = 3) -> list[dict[str, An
 
 
 #: ``dbb-gym bench --only``: the groups of rows, in the order the full bench runs them.
-BENCH_GROUPS = ("compile", "physics", "memory", "qp", "filter", "env-steps", "render",
-                "shield-options")
+BENCH_GROUPS = ("compile", "physics", "memory", "qp", "filter", "env-steps", "cores",
+                "render", "shield-options")
 
 
-def run_benchmarks(repeats: int = 5, only: tuple[str, ...] = BENCH_GROUPS
-                   ) -> list[dict[str, Any]]:
-    """The benchmarks of the ``only`` groups (default: all), as rows of a table."""
+def run_benchmarks(repeats: int = 5, only: tuple[str, ...] = BENCH_GROUPS,
+                   anchors: bool = False) -> list[dict[str, Any]]:
+    """The benchmarks of the ``only`` groups (default: all), as rows of a table.
+
+    ``anchors``: also VMAS's ``transport`` beside ours (:func:`anchor_rates`; the
+    ``anchors`` extra).
+    """
     for group in only:
         check.one_of("only", group, BENCH_GROUPS)
+    if anchors:
+        require("vmas", "anchors", "dbb-gym bench --anchors")  # before any long work
     groups: dict[str, Any] = {
         "compile": compile_times,
         "physics": lambda: physics_step_rates(repeats=repeats) + physics_node_scaling(),
         "memory": memory_per_env, "qp": qp_times, "filter": filter_times,
-        "env-steps": env_step_rates, "render": render_rate,
+        "env-steps": env_step_rates, "cores": core_scaling, "render": render_rate,
         "shield-options": shield_option_rates}
-    return [row for group in BENCH_GROUPS if group in only for row in groups[group]()]
+    rows = [row for group in BENCH_GROUPS if group in only for row in groups[group]()]
+    return rows + (anchor_rates(repeats=min(repeats, 3)) if anchors else [])
 
 
 def _cell(value: Any) -> str:

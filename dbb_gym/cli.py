@@ -284,7 +284,7 @@ def _falsify(args: argparse.Namespace) -> int:
 def _bench(args: argparse.Namespace) -> int:
     from dbb_gym.bench import format_rows, plot_throughput, run_benchmarks
 
-    rows = run_benchmarks(repeats=args.repeats, only=tuple(args.only))
+    rows = run_benchmarks(repeats=args.repeats, only=tuple(args.only), anchors=args.anchors)
     print(format_rows(rows))
     if args.json:
         Path(args.json).write_text(json.dumps(rows, indent=2))
@@ -451,6 +451,9 @@ def build_parser() -> argparse.ArgumentParser:
                    help="also write the rows as JSON")
     p.add_argument("--plot", metavar="FILE", type=_output_file,
                    help="also plot throughput against B (PNG)")
+    p.add_argument("--anchors", action="store_true",
+                   help="also run VMAS's transport beside ours and print the ratios (the "
+                        "anchors extra: pip install -e '.[anchors]')")
     p.set_defaults(func=_bench)
     return parser
 

@@ -339,6 +339,10 @@ def run_episode(spec: PolicySpec, scenario: Scenario, seed: int,
 
 
 def _single_thread() -> None:
+    """A worker of ``jobs`` processes: one thread for torch and the compiled kernels."""
+    from dbb_gym.sim.kernels import set_num_threads
+
+    set_num_threads(1)  # the workers already fill the cores
     require("torch", "train", "loading trained models")
     import torch
 

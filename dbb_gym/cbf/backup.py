@@ -50,7 +50,7 @@ from numpy.typing import NDArray
 
 from dbb_gym import _validation as check
 from dbb_gym.model.bbox import DBBState
-from dbb_gym.sim.kernels import njit
+from dbb_gym.sim.kernels import njit, prange
 
 _SETTLED = 1e-6  # |v - v_m|, |d'|, |theta'| (m/s, rad/s) counted as reached at T
 _RESOLUTION = 1e-4  # m: the check's resolution, the most a valid plan may go deeper per step
@@ -337,18 +337,20 @@ def plan_margin(x0: Any, first: Any, use_first: bool, target_x: float, target_y:
     return margin, settled
 
 
-@njit(cache=True)
+@njit(cache=True, parallel=True)
 def gatekeep(center: Any, center_rate: Any, dims: Any, dims_rate: Any, yaw: Any,
              yaw_rate: Any, q: Any, qv: Any, D: Any, sensed: Any, u: Any, J: Any,
              bound: Any, velocities: Any, dt: float, steps: int, input_depth: float,
              backup_depth: float, dims_cap: Any,
              committed: Any, out: Any, certified: Any, backup: Any, margin: Any) -> None:
-    """The gatekeeper for B boxes (module docstring); ``committed`` is updated in place."""
+    """The gatekeeper for B boxes (module docstring); ``committed`` is updated in place.
+
+    The boxes run in parallel (:mod:`dbb_gym.sim.kernels`, *Every core*).
+    """
     B, M = u.shape[0], velocities.shape[0]
-    x0 = np.empty(10)
-    brake = np.empty((3, 3))
-    rows = np.empty((3, 3))
-    for b in range(B):
+    for b in prange(B):  # independent boxes: any thread count, same result
+        x0 = np.empty(10)
+        rows = np.empty((3, 3))
         for m in range(5):
             out[b, m] = u[b, m]
         certified[b], backup[b], margin[b] = True, False, np.inf
@@ -361,7 +363,7 @@ def gatekeep(center: Any, center_rate: Any, dims: Any, dims_rate: Any, yaw: Any,
         for i, r in enumerate((0, 1, 3)):  # J's rows d_x, d_y, theta
             for m in range(3):
                 rows[i, m] = J[b, r, m]
-        brake[:, :] = np.linalg.pinv(rows)
+        brake = np.linalg.pinv(rows)
         best, best_m, best_first = -np.inf, 0, False
         found = False
         for use_first in (True, False):  # u then the backup; else the backup from now

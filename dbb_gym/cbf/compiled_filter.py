@@ -18,7 +18,7 @@ import numpy as np
 
 from dbb_gym.cbf.compiled_rows import constraint_rows
 from dbb_gym.cbf.dense_qp import SOLVED, solve_dense
-from dbb_gym.sim.kernels import njit
+from dbb_gym.sim.kernels import njit, prange
 
 OPTIMAL, RELAXED, FALLBACK = 0, 1, 2
 _HARD, _LIMITS, _ALL = 0, 1, 2
@@ -274,7 +274,7 @@ def braking_input(yaw: float, center_rate: Any, dims_rate: Any, yaw_rate: float,
     return u
 
 
-@njit(cache=True)
+@njit(cache=True, parallel=True)
 def filter_batch(center: Any, dims: Any, yaw: Any, center_rate: Any, dims_rate: Any,
                  yaw_rate: Any, q: Any, qd: Any, D: Any, sensed: Any, u_n: Any, points: Any,
                  J: Any, limit_matrix: Any, J2: Any, limit_matrix2: Any, paired: bool,
@@ -290,14 +290,15 @@ def filter_batch(center: Any, dims: Any, yaw: Any, center_rate: Any, dims_rate: 
     with ``paired``, the input is also kept safe for a second model (J2, limit_matrix2):
     its CBF rows and its limit rows ``paired_rows`` (those that depend on J) are added.
     Returns ``u (B, 5)`` and per environment the status code, slack, CBF slack and the
-    number of active rows.
+    number of active rows. The environments run in parallel (:mod:`dbb_gym.sim.kernels`,
+    *Every core*).
     """
     B = center.shape[0]
     u_out = np.empty((B, 5))
     status = np.empty(B, np.int64)
     slack, cbf_slack = np.empty(B), np.empty(B)
     active = np.empty(B, np.int64)
-    for e in range(B):
+    for e in prange(B):  # independent environments: any thread count, same result
         sel = np.flatnonzero(sensed[e])
         qe, qde, De = q[e][sel], qd[e][sel], D[e][sel]
         if sel.shape[0] > 0:

@@ -10,6 +10,16 @@ product does, so both paths give bit-identical states (``tests/test_sheet.py``).
 numba is optional at run time: without it (or with ``DBB_GYM_PHYSICS=numpy``) the sheet
 uses the numpy path. Compiled code is cached on disk (``cache=True``): a process pays the
 compilation (a few seconds, reported by ``dbb-gym bench``) once per installation.
+
+**Every core.** The batched kernels (this one, the filter's and the gatekeeper's) run their
+environments in parallel (numba ``parallel=True``, ``prange`` over B): the environments
+are independent and each writes only its own rows, so the result does not depend on the
+thread count (``tests/test_threads.py``). :func:`set_num_threads` sets the count (default:
+the cores this process may run on, or ``DBB_GYM_NUM_THREADS``); a process pool of
+environments (SB3's ``SubprocVecEnv``, ``--jobs``) should give each worker one. The
+threading layer is a fork-safe one (``NUMBA_THREADING_LAYER=forksafe`` unless set: TBB if
+installed, else numba's workqueue, which must not be entered from two Python threads at
+once).
 """
 
 from __future__ import annotations
@@ -32,12 +42,76 @@ def _not_compiled(*args: Any, **kwargs: Any) -> Any:
 
 
 if AVAILABLE:
-    from numba import njit
+    from numba import config as _numba_config
+    from numba import njit, prange
+
+    if "NUMBA_THREADING_LAYER" not in os.environ:
+        # A fork-safe layer (TBB, else numba's workqueue): process pools fork after the
+        # parent stepped environments, and GNU OpenMP aborts a forked child.
+        _numba_config.THREADING_LAYER = "forksafe"
 else:
     njit = _not_compiled
+    prange = range
+
+#: Environment variable with the default thread count of the compiled kernels.
+THREADS_VARIABLE = "DBB_GYM_NUM_THREADS"
 
 
-@njit(cache=True)
+def available_cores() -> int:
+    """The cores this process may run on (its CPU affinity), at least 1."""
+    try:
+        return max(1, len(os.sched_getaffinity(0)))
+    except AttributeError:  # not on Linux
+        return max(1, os.cpu_count() or 1)
+
+
+def _thread_limit() -> int:
+    """The most threads numba was started with (``NUMBA_NUM_THREADS``)."""
+    return int(_numba_config.NUMBA_NUM_THREADS)
+
+
+def set_num_threads(count: int | None = None) -> int:
+    """Threads for the batched compiled kernels; returns the count set.
+
+    ``None``: ``DBB_GYM_NUM_THREADS`` if set, else :func:`available_cores`. The count is
+    capped at numba's own limit (``NUMBA_NUM_THREADS``, fixed when numba starts). Without
+    numba there is one thread.
+    """
+    if not AVAILABLE:
+        return 1
+    if count is None:
+        given = os.environ.get(THREADS_VARIABLE)
+        if given is None:
+            count = available_cores()
+        else:
+            try:
+                count = int(given)
+            except ValueError:
+                raise ValueError(f"{THREADS_VARIABLE} must be a whole number >= 1, got "
+                                 f"{given!r}") from None
+    if isinstance(count, bool) or not isinstance(count, (int, np.integer)) or count < 1:
+        raise ValueError(f"count must be a whole number >= 1 (threads), got {count!r}")
+    import numba
+
+    count = min(int(count), _thread_limit())
+    numba.set_num_threads(count)
+    return count
+
+
+if AVAILABLE and (THREADS_VARIABLE in os.environ or available_cores() < _thread_limit()):
+    set_num_threads()  # numba's own default is every CPU of the machine, not the process's
+
+
+def get_num_threads() -> int:
+    """The threads the batched compiled kernels run on now (1 without numba)."""
+    if not AVAILABLE:
+        return 1
+    import numba
+
+    return int(numba.get_num_threads())
+
+
+@njit(cache=True, parallel=True)
 def advance(x, v, gp, gv, grasp_force, acc, first, second, rest_length, stiffness,
             damping, indptr, indices, signs, grasp, h, num_substeps, mass, gravity,
             air_drag, gripper_height, floor, max_speed, bad):
@@ -53,9 +127,9 @@ def advance(x, v, gp, gv, grasp_force, acc, first, second, rest_length, stiffnes
     """
     num_envs, n = x.shape[0], x.shape[1]
     s_count = first.shape[0]
-    pull = np.empty((s_count, 3))
-    force = np.empty((n, 3))
-    for b in range(num_envs):
+    for b in prange(num_envs):  # independent environments: any thread count, same result
+        pull = np.empty((s_count, 3))
+        force = np.empty((n, 3))
         xb, vb, kb, cb, hb = x[b], v[b], stiffness[b], damping[b], h[b]
         step_gp = 0.5 * hb * hb
         inv_mass = hb / mass[b]
