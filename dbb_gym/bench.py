@@ -638,8 +638,8 @@ def plot_throughput(rows: list[dict[str, Any]], path: Path) -> Path:
     import matplotlib.pyplot as plt
 
     series: dict[str, list[tuple[int, float]]] = {}
-    for row in rows:
-        if "env_steps_per_s" in row:
+    for row in rows:  # the default thread count's rows, and VMAS's (the cores rows: a table)
+        if "env_steps_per_s" in row and ("threads" not in row or "VMAS" in row["benchmark"]):
             series.setdefault(row["benchmark"], []).append((row["batch"], row["env_steps_per_s"]))
     fig, ax = plt.subplots(figsize=(7, 4.5))
     for label, points in series.items():

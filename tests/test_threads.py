@@ -20,13 +20,15 @@ def threads():
 
 
 def shielded_rollout(mode: str, steps: int = 25) -> list[np.ndarray]:
-    """A shielded vector rollout of 6 random tasks (traps among them), seeded."""
+    """A shielded vector rollout of 16 random tasks (traps among them), seeded: enough
+    for the parallel builds (``PARALLEL_MIN_ENVS``)."""
     from dbb_gym.engine.generator import RandomScenarioGenerator
     from dbb_gym.envs.vector_env import DeformableTransportVectorEnv
     from dbb_gym.safety import CBFSafetyVectorFilter
 
+    assert 16 >= kernels.PARALLEL_MIN_ENVS
     venv = CBFSafetyVectorFilter(DeformableTransportVectorEnv(
-        6, scenario=RandomScenarioGenerator(difficulty=1.0, traps=0.5), action_mode=mode,
+        16, scenario=RandomScenarioGenerator(difficulty=1.0, traps=0.5), action_mode=mode,
         max_episode_steps=12), timing=False)
     obs, _ = venv.reset(seed=4)
     rng = np.random.default_rng(4)
@@ -51,6 +53,24 @@ def test_one_thread_and_two_give_the_same_rollout(threads, mode):
         np.testing.assert_array_equal(a, b)
 
 
+def test_the_serial_build_runs_small_batches_and_the_parallel_one_large(threads, monkeypatch):
+    calls = []
+    kernel = kernels.advance
+    monkeypatch.setattr(kernel, "serial", lambda *a: calls.append("serial"))
+    monkeypatch.setattr(kernel, "parallel", lambda *a: calls.append("parallel"))
+    small, large = np.zeros((kernels.PARALLEL_MIN_ENVS - 1, 1)), \
+        np.zeros((kernels.PARALLEL_MIN_ENVS, 1))
+    threads(1)
+    kernel(large)
+    if kernels._thread_limit() >= 2:
+        threads(2)
+        kernel(small)
+        kernel(large)
+        assert calls == ["serial", "serial", "parallel"]
+    else:
+        assert calls == ["serial"]
+
+
 def test_the_thread_count_is_validated_and_capped(threads, monkeypatch):
     for bad in (0, -1, 1.5, "2", True):
         with pytest.raises(ValueError, match="count"):
@@ -63,3 +83,22 @@ def test_the_thread_count_is_validated_and_capped(threads, monkeypatch):
         threads()
     monkeypatch.delenv(kernels.THREADS_VARIABLE)
     assert threads() == min(kernels.available_cores(), kernels._thread_limit())
+
+
+def test_the_bench_measures_every_core_and_needs_vmas_for_its_anchors():
+    import importlib.util
+
+    from dbb_gym.bench import anchor_rates, core_scaling, run_benchmarks
+
+    rows = core_scaling(batch_sizes=(kernels.PARALLEL_MIN_ENVS,), steps=3, repeats=1)
+    counts = sorted({1, kernels.available_cores()})
+    assert [r["threads"] for r in rows] == [t for t in counts for _ in range(3)]
+    assert all(r["env_steps_per_s"] > 0 for r in rows)
+    assert all("speed_up" in r for r in rows if r["threads"] > 1)
+    if importlib.util.find_spec("vmas") is None:
+        for call in (lambda: anchor_rates(), lambda: run_benchmarks(only=(), anchors=True)):
+            with pytest.raises(ImportError, match=r"dbb-gym\[anchors\]"):
+                call()
+    else:
+        rows = anchor_rates(batch_sizes=(kernels.PARALLEL_MIN_ENVS,), steps=3, repeats=1)
+        assert "VMAS" in rows[0]["benchmark"] and all("vs_vmas" in r for r in rows[1:])

@@ -50,7 +50,7 @@ from numpy.typing import NDArray
 
 from dbb_gym import _validation as check
 from dbb_gym.model.bbox import DBBState
-from dbb_gym.sim.kernels import njit, prange
+from dbb_gym.sim.kernels import batched, njit, prange
 
 _SETTLED = 1e-6  # |v - v_m|, |d'|, |theta'| (m/s, rad/s) counted as reached at T
 _RESOLUTION = 1e-4  # m: the check's resolution, the most a valid plan may go deeper per step
@@ -337,7 +337,7 @@ def plan_margin(x0: Any, first: Any, use_first: bool, target_x: float, target_y:
     return margin, settled
 
 
-@njit(cache=True, parallel=True)
+@batched
 def gatekeep(center: Any, center_rate: Any, dims: Any, dims_rate: Any, yaw: Any,
              yaw_rate: Any, q: Any, qv: Any, D: Any, sensed: Any, u: Any, J: Any,
              bound: Any, velocities: Any, dt: float, steps: int, input_depth: float,

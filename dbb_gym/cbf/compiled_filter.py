@@ -18,7 +18,7 @@ import numpy as np
 
 from dbb_gym.cbf.compiled_rows import constraint_rows
 from dbb_gym.cbf.dense_qp import SOLVED, solve_dense
-from dbb_gym.sim.kernels import njit, prange
+from dbb_gym.sim.kernels import batched, njit, prange
 
 OPTIMAL, RELAXED, FALLBACK = 0, 1, 2
 _HARD, _LIMITS, _ALL = 0, 1, 2
@@ -274,7 +274,7 @@ def braking_input(yaw: float, center_rate: Any, dims_rate: Any, yaw_rate: float,
     return u
 
 
-@njit(cache=True, parallel=True)
+@batched
 def filter_batch(center: Any, dims: Any, yaw: Any, center_rate: Any, dims_rate: Any,
                  yaw_rate: Any, q: Any, qd: Any, D: Any, sensed: Any, u_n: Any, points: Any,
                  J: Any, limit_matrix: Any, J2: Any, limit_matrix2: Any, paired: bool,

@@ -212,6 +212,32 @@ class ObservationLayout:
                             np.inf)
         return self.nearest(self.slot_features(snap), distance)
 
+    def agent_obstacles(self, snap: StepSnapshot) -> NDArray[np.float64]:
+        """``(B, N, K, 9)``: each agent's K obstacle slots (its own sensing range).
+
+        The K obstacles nearest the box centre among those within the agent's own range,
+        ``|q_j - p_i| - rho_j <= R``.
+        """
+        b, n = len(snap.core.state.yaw), self.num_grippers
+        core = snap.core
+        pos, vel = snap.obstacles
+        own = core.obstacles.sensed_by_gripper(pos, core.sim.gripper_positions,
+                                               core.scenario.sheet.gripper_height)
+        st = core.state
+        if compiled.ENABLED:  # the flat observation's kernel on B N (box, agent) rows
+            rows = lambda x: np.ascontiguousarray(np.repeat(x, n, axis=0))  # noqa: E731
+            seen = compiled.nearest_obstacles(
+                rows(pos), rows(vel), rows(st.center), rows(st.center_rate), rows(st.yaw),
+                np.ascontiguousarray(own.reshape(b * n, -1)), rows(core.radii),
+                rows(core.safety_distances), self.num_obstacles, self.sensing_range,
+                self.speed, self.length)
+            return seen.reshape(b, n, self.num_obstacles, OBSTACLE_FEATURES)
+        feats = self.slot_features(snap)  # (B, K_slots, 9)
+        distance = np.where(own, np.linalg.norm(pos - st.center[:, None, :],
+                                                axis=2)[:, None, :], np.inf)
+        return self.nearest(np.broadcast_to(feats[:, None], (b, n, *feats.shape[1:])),
+                            distance)
+
     def parts(self, snap: StepSnapshot, elapsed: NDArray[np.float64],
               correction: NDArray[np.float64]) -> dict[str, NDArray[np.float32]]:
         """The flat observation's parts, float32, unclipped (the env docstring's table).
@@ -252,19 +278,7 @@ class ObservationLayout:
         one-hot of its index.
         """
         b, n, k = len(elapsed), self.num_grippers, self.num_obstacles
-        core = snap.core
-        pos, _ = snap.obstacles
-        grippers = np.concatenate(
-            [core.sim.gripper_positions,
-             np.full((b, n, 1), core.scenario.sheet.gripper_height)], axis=2)
-        reach = np.linalg.norm(pos[:, None, :, :] - grippers[:, :, None, :], axis=-1) - \
-            core.radii[:, None, :]  # (B, N, K)
-        own_range = core.obstacles.valid[:, None, :] & (reach <= self.sensing_range)
-        feats = self.slot_features(snap)  # (B, K_slots, 9)
-        distance = np.where(own_range, np.linalg.norm(pos - core.state.center[:, None, :],
-                                                      axis=2)[:, None, :], np.inf)
-        seen = self.nearest(np.broadcast_to(feats[:, None], (b, n, *feats.shape[1:])),
-                            distance)
+        seen = self.agent_obstacles(snap)
         pieces: list[NDArray[Any]] = [
             np.broadcast_to(self.write_box(snap, elapsed).astype(np.float32)[:, None, :],
                             (b, n, BOX_FEATURES)),

@@ -24,8 +24,11 @@ once).
 
 from __future__ import annotations
 
+import functools
 import importlib.util
 import os
+import types
+from collections.abc import Callable
 from typing import Any
 
 import numpy as np
@@ -48,10 +51,10 @@ if AVAILABLE:
     if "NUMBA_THREADING_LAYER" not in os.environ:
         # A fork-safe layer (TBB, else numba's workqueue): process pools fork after the
         # parent stepped environments, and GNU OpenMP aborts a forked child.
-        _numba_config.THREADING_LAYER = "forksafe"
+        setattr(_numba_config, "THREADING_LAYER", "forksafe")  # noqa: B010 (untyped module)
 else:
     njit = _not_compiled
-    prange = range
+    prange = range  # type: ignore[misc]
 
 #: Environment variable with the default thread count of the compiled kernels.
 THREADS_VARIABLE = "DBB_GYM_NUM_THREADS"
@@ -67,7 +70,7 @@ def available_cores() -> int:
 
 def _thread_limit() -> int:
     """The most threads numba was started with (``NUMBA_NUM_THREADS``)."""
-    return int(_numba_config.NUMBA_NUM_THREADS)
+    return int(getattr(_numba_config, "NUMBA_NUM_THREADS"))  # noqa: B009 (untyped module)
 
 
 def set_num_threads(count: int | None = None) -> int:
@@ -111,7 +114,43 @@ def get_num_threads() -> int:
     return int(numba.get_num_threads())
 
 
-@njit(cache=True, parallel=True)
+#: Least batch a :func:`batched` kernel runs in parallel: below it starting the threads
+#: costs more than they save (measured by ``dbb-gym bench``, rows "cores").
+PARALLEL_MIN_ENVS = 16
+
+
+class BatchedKernel:
+    """A kernel over B independent environments, compiled serial and parallel.
+
+    Called, it runs the parallel build on at least :data:`PARALLEL_MIN_ENVS` environments
+    (B: the first argument's first axis) when more than one thread is set, else the serial
+    one: both are the same function (``prange`` is ``range`` in the serial build), so they
+    give the same results. Each compiles on its first use.
+    """
+
+    def __init__(self, func: Callable[..., Any]) -> None:
+        self.serial = njit(cache=True)(func)
+        # A twin of another name: numba's on-disk cache keys by the function's name and
+        # bytecode, not by its compile options, so the two builds need two names.
+        twin = types.FunctionType(func.__code__, func.__globals__, func.__name__ + "_parallel",
+                                  func.__defaults__, func.__closure__)
+        twin.__qualname__ = func.__qualname__ + "_parallel"
+        twin.__module__ = func.__module__
+        self.parallel = njit(cache=True, parallel=True)(twin) if AVAILABLE else func
+        functools.update_wrapper(self, func)
+
+    def __call__(self, *args: Any) -> Any:
+        if args[0].shape[0] >= PARALLEL_MIN_ENVS and get_num_threads() > 1:
+            return self.parallel(*args)
+        return self.serial(*args)
+
+
+def batched(func: Callable[..., Any]) -> BatchedKernel:
+    """Compile ``func`` (whose loop over environments is a ``prange``) serial and parallel."""
+    return BatchedKernel(func)
+
+
+@batched
 def advance(x, v, gp, gv, grasp_force, acc, first, second, rest_length, stiffness,
             damping, indptr, indices, signs, grasp, h, num_substeps, mass, gravity,
             air_drag, gripper_height, floor, max_speed, bad):
