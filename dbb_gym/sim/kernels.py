@@ -140,6 +140,7 @@ class BatchedKernel:
         functools.update_wrapper(self, func)
 
     def __call__(self, *args: Any) -> Any:
+        """Run the serial or the parallel build on ``args`` (the class docstring)."""
         if args[0].shape[0] >= PARALLEL_MIN_ENVS and get_num_threads() > 1:
             return self.parallel(*args)
         return self.serial(*args)
