@@ -41,6 +41,7 @@ class TaskShield(Protocol):
         """Start the given environments' (default: all) episodes afresh."""
         ...
 
+
 SCENARIO_NAMES = (*PRESET_NAMES, "random")
 #: The reward's terms, each in ``info`` as ``reward_<term>`` (the env docstring).
 REWARD_TERMS = ("reward_progress", "reward_collision", "reward_action", "reward_success",
@@ -156,7 +157,6 @@ class TaskBatch:
         state = self.__dict__.copy()
         state["_snapshot"] = None  # derived; rebuilt on demand
         return state
-
 
     # ---------------------------------------------------------------- model and shield
     @property
