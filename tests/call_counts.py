@@ -22,7 +22,7 @@ from dbb_gym.safety import CBFSafetyFilter
 #: ``dbb.py`` are watched too, so that neither path can hide a second evaluation.
 WATCHED = {
     ("obstacles.py", "states"): "obstacle states",
-    ("obstacles.py", "sensed"): "sensing test",
+    ("obstacles.py", "sensed_by_gripper"): "sensing test",
     ("nominal.py", "errors"): "target errors",
     ("dbb.py", "gripper_accelerations"): "eq. (9)",
     ("dbb.py", "gripper_map"): "eq. (9)",

@@ -331,7 +331,7 @@ PER_STEP = {
     "gymnasium grippers": {"obstacle states": 1, "sensing test": 1, "target errors": 1},
     "gymnasium grippers + shield": {"obstacle states": 1, "sensing test": 1,
                                     "target errors": 1, "eq. (9)": 1},
-    "pettingzoo": {"obstacle states": 1, "target errors": 1},
+    "pettingzoo": {"obstacle states": 1, "sensing test": 1, "target errors": 1},
     "pettingzoo + shield": {"obstacle states": 1, "sensing test": 1, "target errors": 1,
                             "eq. (9)": 1},
 }

@@ -221,8 +221,7 @@ class ObservationLayout:
         b, n = len(snap.core.state.yaw), self.num_grippers
         core = snap.core
         pos, vel = snap.obstacles
-        own = core.obstacles.sensed_by_gripper(pos, core.sim.gripper_positions,
-                                               core.scenario.sheet.gripper_height)
+        own = snap.sensed_by_gripper
         st = core.state
         if compiled.ENABLED:  # the flat observation's kernel on B N (box, agent) rows
             rows = lambda x: np.ascontiguousarray(np.repeat(x, n, axis=0))  # noqa: E731

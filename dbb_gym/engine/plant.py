@@ -267,8 +267,8 @@ class TransportCore:
             self.heading = np.where(moving[:, None], self.heading, heading)
         self.sim.step(acc, None if env_mask is None else moving)
         measured = self._noisy(self.sim.gripper_positions, moving)
-        self._grippers_measured = np.where(moving[:, None, None], measured,
-                                           self._grippers_measured)
+        self._grippers_measured = measured if env_mask is None else \
+            np.where(moving[:, None, None], measured, self._grippers_measured)
         raw = self.tracker.update(self.sim.nodes, self._grippers_measured, self.dt,
                                   None if env_mask is None else moving)
         new = self._rates(raw, state, self._grippers_measured)

@@ -569,10 +569,7 @@ class DecentralisedShield(Shield):
 
     def gripper_senses(self) -> NDArray[np.bool_]:
         """``(B, N, K)`` the obstacles each gripper builds rows for (``sensing``)."""
-        core = self.task.core
-        own = core.obstacles.sensed_by_gripper(self.task.snapshot.obstacles[0],
-                                               core.sim.gripper_positions,
-                                               self.task.template.sheet.gripper_height)
+        own = self.task.snapshot.sensed_by_gripper
         if self.sensing == "own":
             return own
         return np.broadcast_to(own.any(axis=1, keepdims=True), own.shape).copy()

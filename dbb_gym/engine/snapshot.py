@@ -43,11 +43,16 @@ class StepSnapshot:
         return self.core.obstacles.states(self.core.time)
 
     @cached_property
+    def sensed_by_gripper(self) -> NDArray[np.bool_]:
+        """``(B, N, K)`` obstacles within each gripper's own sensing range."""
+        core = self.core
+        return core.obstacles.sensed_by_gripper(self.obstacles[0], core.sim.gripper_positions,
+                                                core.scenario.sheet.gripper_height)
+
+    @cached_property
     def sensed(self) -> NDArray[np.bool_]:
         """``(B, K)`` obstacles within the sensing range of some gripper."""
-        core = self.core
-        return core.obstacles.sensed(self.obstacles[0], core.sim.gripper_positions,
-                                     core.scenario.sheet.gripper_height)
+        return np.asarray(self.sensed_by_gripper.any(axis=1))
 
     @cached_property
     def errors(self) -> tuple[NDArray[np.float64], NDArray[np.float64], NDArray[np.float64]]:

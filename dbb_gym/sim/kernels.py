@@ -45,6 +45,7 @@ def _not_compiled(*args: Any, **kwargs: Any) -> Any:
 
 
 if AVAILABLE:
+    import numba
     from numba import config as _numba_config
     from numba import njit, prange
 
@@ -94,8 +95,6 @@ def set_num_threads(count: int | None = None) -> int:
                                  f"{given!r}") from None
     if isinstance(count, bool) or not isinstance(count, (int, np.integer)) or count < 1:
         raise ValueError(f"count must be a whole number >= 1 (threads), got {count!r}")
-    import numba
-
     count = min(int(count), _thread_limit())
     numba.set_num_threads(count)
     return count
@@ -109,8 +108,6 @@ def get_num_threads() -> int:
     """The threads the batched compiled kernels run on now (1 without numba)."""
     if not AVAILABLE:
         return 1
-    import numba
-
     return int(numba.get_num_threads())
 
 
@@ -136,7 +133,7 @@ class BatchedKernel:
                                   func.__defaults__, func.__closure__)
         twin.__qualname__ = func.__qualname__ + "_parallel"
         twin.__module__ = func.__module__
-        self.parallel = njit(cache=True, parallel=True)(twin) if AVAILABLE else func
+        self.parallel = njit(cache=True, parallel=True)(twin)
         functools.update_wrapper(self, func)
 
     def __call__(self, *args: Any) -> Any:
