@@ -404,8 +404,8 @@ def core_scaling(batch_sizes: tuple[int, ...] = (256, 1024), steps: int = 300,
     return rows
 
 
-#: The VMAS scenario the anchors run: 4 agents pushing a rigid package (VMAS's own task
-#: nearest ours), and its package's mass (VMAS's default).
+#: The VMAS scenario the anchors run, with its defaults: 4 agents pushing a rigid package
+#: (VMAS's own task nearest ours).
 ANCHOR_SCENARIO = "transport"
 
 
