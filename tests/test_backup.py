@@ -100,9 +100,9 @@ def test_shrinking_sides_are_left_to_shrink_and_growing_ones_braked():
     """The backup brakes d' > 0 through J and leaves d' < 0: shrinking needs no input."""
     brake = np.linalg.pinv(J[[0, 1, 3]])
     out = np.empty(5)
-    backup_input(0.0, 0.0, -0.5, -0.2, 0.0, 0.0, 0.0, 0.0, brake, BOUND, DT, out)
+    backup_input(0.0, 0.0, -0.5, -0.2, 0.0, 1.0, 0.0, 0.0, 0.0, brake, BOUND, DT, out)
     np.testing.assert_array_equal(out, 0.0)
-    backup_input(0.0, 0.0, 0.3, -0.2, 0.0, 0.0, 0.0, 0.0, brake, BOUND, DT, out)
+    backup_input(0.0, 0.0, 0.3, -0.2, 0.0, 1.0, 0.0, 0.0, 0.0, brake, BOUND, DT, out)
     acc = J @ out[:3]
     assert acc[0] < 0 and acc[1] == pytest.approx(0.0, abs=1e-12)  # only d_x braked
 

@@ -185,6 +185,38 @@ def test_compiled_physics_is_bit_identical_to_the_numpy_reference(config, layout
     assert sims[1].backend == "numba" and sims[0].backend == "numpy"
 
 
+@pytest.mark.skipif(not kernels.AVAILABLE, reason="numba is not installed")
+def test_the_simd_groups_of_a_large_batch_are_bit_identical_to_the_numpy_reference():
+    """B = 37: two full groups of 16 environments and a short one, every environment with
+    its own material (substep counts from 5 to 19 in one group: the masks) and grasp; a
+    masked step holds some of them mid-group."""
+    rng = np.random.default_rng(11)
+    b = 2 * kernels.LANE_WIDTH + 5
+    sims = [SheetSim(PAPER_SHEET, GraspLayout.corners(PAPER_SHEET), num_envs=b, backend=k)
+            for k in ("numpy", "numba")]
+    shifted = GraspLayout.from_nodes((1, PAPER_SHEET.node_index(6, 1),
+                                      PAPER_SHEET.node_index(5, 10), PAPER_SHEET.node_index(0, 9)))
+    for i in range(b):
+        config = replace(PAPER_SHEET, stiffness=float(rng.uniform(5.0, 120.0)),
+                         nodal_mass=float(rng.uniform(0.01, 0.05)),
+                         damping=float(rng.uniform(0.1, 1.0)))
+        for sim in sims:
+            sim.assign(i, config, shifted if i % 3 else GraspLayout.corners(PAPER_SHEET))
+    assert np.ptp(sims[1].env_substeps) >= 8
+    positions, yaws = rng.uniform(-2, 2, (b, 2)), rng.uniform(-1, 1, b)
+    for sim in sims:
+        sim.reset(positions, yaws)
+    for step in range(12):
+        acc = rng.uniform(-3.0, 3.0, (b, 4, 2))
+        mask = rng.random(b) < 0.7 if step % 4 == 3 else None
+        for sim in sims:
+            sim.step(acc, env_mask=mask)
+    ref, fast = (sim.get_state() for sim in sims)
+    for key in ref:
+        np.testing.assert_array_equal(fast[key], ref[key], err_msg=key)
+    np.testing.assert_array_equal(sims[1].grasp_forces, sims[0].grasp_forces)
+
+
 BACKENDS = ["numpy", pytest.param("numba", marks=pytest.mark.skipif(
     not kernels.AVAILABLE, reason="numba is not installed"))]
 

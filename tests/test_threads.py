@@ -6,6 +6,7 @@ import numpy as np
 import pytest
 
 import dbb_gym
+from dbb_gym.cbf import compiled_filter
 from dbb_gym.sim import kernels
 
 pytestmark = pytest.mark.skipif(not kernels.AVAILABLE, reason="needs numba")
@@ -60,7 +61,14 @@ def test_the_serial_build_runs_small_batches_and_the_parallel_one_large(threads,
     monkeypatch.setattr(kernel, "parallel", lambda *a: calls.append("parallel"))
     small, large = np.zeros((kernels.PARALLEL_MIN_ENVS - 1, 1)), \
         np.zeros((kernels.PARALLEL_MIN_ENVS, 1))
-    threads(1)
+    threads(1)  # on one thread too: the parallel build of the physics is the SIMD one
+    kernel(small)
+    kernel(large)
+    assert calls == ["serial", "parallel"]
+    calls.clear()
+    kernel = compiled_filter.filter_batch  # no lanes: serial on one thread
+    monkeypatch.setattr(kernel, "serial", lambda *a: calls.append("serial"))
+    monkeypatch.setattr(kernel, "parallel", lambda *a: calls.append("parallel"))
     kernel(large)
     if kernels._thread_limit() >= 2:
         threads(2)
@@ -69,6 +77,19 @@ def test_the_serial_build_runs_small_batches_and_the_parallel_one_large(threads,
         assert calls == ["serial", "serial", "parallel"]
     else:
         assert calls == ["serial"]
+
+
+def test_a_lane_kernel_sees_its_lane_count_in_each_build():
+    def width(out):
+        for i in kernels.prange(out.shape[0]):
+            out[i] = LANES  # noqa: F821 (bound by each build)
+
+    kernel = kernels.batched(lanes=5)(width)
+    small, large = np.zeros(kernels.PARALLEL_MIN_ENVS - 1), np.zeros(kernels.PARALLEL_MIN_ENVS)
+    kernel(small)
+    kernel(large)
+    assert set(small) == {1.0} and set(large) == {5.0}
+    assert kernels.advance.lanes == kernels.LANE_WIDTH
 
 
 def test_the_thread_count_is_validated_and_capped(threads, monkeypatch):

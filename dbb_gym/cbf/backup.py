@@ -178,7 +178,7 @@ class Gatekeeper:
         return Certificate(out, certified, backup, margin)
 
 
-@njit(cache=True)
+@njit(cache=True, error_model="numpy")
 def footprint_distance(cx: float, cy: float, dx: float, dy: float, cos_t: float,
                        sin_t: float, qx: float, qy: float) -> tuple[float, float, float]:
     """Distance from (qx, qy) to the rectangle (centre, d_x, d_y, yaw); its direction.
@@ -196,18 +196,18 @@ def footprint_distance(cx: float, cy: float, dx: float, dy: float, cos_t: float,
     return dist, np.copysign(ex, lx) / dist, np.copysign(ey, ly) / dist
 
 
-@njit(cache=True)
-def backup_input(vx: float, vy: float, ddx: float, ddy: float, w: float, yaw: float,
-                 target_x: float, target_y: float, brake: Any, bound: Any,
+@njit(cache=True, error_model="numpy")
+def backup_input(vx: float, vy: float, ddx: float, ddy: float, w: float, cos_t: float,
+                 sin_t: float, target_x: float, target_y: float, brake: Any, bound: Any,
                  h: float, out: Any) -> None:
     """The backup's u (eq. 18) for one step h: deadbeat towards v_m, theta' = 0, d'_+ = 0.
 
     Only a side's growth ``ddx``, ``ddy`` > 0 is braked; a shrinking side is left to shrink.
     ``brake`` ``(3, 3)`` maps the wanted ``[d_x'', d_y'', theta'']`` to ``[G_x'', G_y'',
-    phi'']`` (the inverse of J's rows d_x, d_y, theta). Each part is scaled down as one
-    vector to the input bound, so its direction is kept.
+    phi'']`` (the inverse of J's rows d_x, d_y, theta); ``cos_t, sin_t`` of the yaw. Each
+    part is scaled down as one vector to the input bound, so its direction is kept.
     """
-    c, s = np.cos(yaw), np.sin(yaw)
+    c, s = cos_t, sin_t
     ax, ay = (target_x - vx) / h, (target_y - vy) / h
     u4, u5 = c * ax + s * ay, -s * ax + c * ay  # R^T c''
     k = 1.0
@@ -227,7 +227,7 @@ def backup_input(vx: float, vy: float, ddx: float, ddy: float, w: float, yaw: fl
         out[i] *= k
 
 
-@njit(cache=True)
+@njit(cache=True, error_model="numpy")
 def plan_margin(x0: Any, first: Any, use_first: bool, target_x: float, target_y: float,
                 J: Any, brake: Any, bound: Any, q: Any, qv: Any, D: Any, sensed: Any,
                 dt: float, steps: int, depth: float = 0.0, cap_x: float = np.inf,
@@ -269,7 +269,7 @@ def plan_margin(x0: Any, first: Any, use_first: bool, target_x: float, target_y:
                 u[m] = first[m]
         else:  # a side at its cap has stopped growing: no input spent on it
             backup_input(vx, vy, ddx if dx < cap_x else 0.0, ddy if dy < cap_y else 0.0, w,
-                         th, target_x, target_y, brake, bound, dt, u)
+                         c, s, target_x, target_y, brake, bound, dt, u)
         # The box model (eqs. 4, 18): c''_xy = R [u4, u5], [d'', theta''] = J u[:3].
         ax, ay = c * u[3] - s * u[4], s * u[3] + c * u[4]
         adx = J[0, 0] * u[0] + J[0, 1] * u[1] + J[0, 2] * u[2]
@@ -389,6 +389,7 @@ def gatekeep(center: Any, center_rate: Any, dims: Any, dims_rate: Any, yaw: Any,
         if not best_first:
             backup[b] = True
             backup_input(x0[2], x0[3], x0[6] if x0[4] < dims_cap[0] else 0.0,
-                         x0[7] if x0[5] < dims_cap[1] else 0.0, x0[9], x0[8],
+                         x0[7] if x0[5] < dims_cap[1] else 0.0, x0[9], np.cos(x0[8]),
+                         np.sin(x0[8]),
                          velocities[best_m, 0], velocities[best_m, 1], brake, bound, dt,
                          out[b])

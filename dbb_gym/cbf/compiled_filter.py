@@ -1,10 +1,11 @@
 """The CBF-QP filter of B environments in one compiled call (numba).
 
-:func:`filter_rows` is :meth:`~dbb_gym.cbf.filter.CBFQPFilter.solve` after the rows are
-built: normalise and prune the CBF rows, accept u_n when it is feasible, else solve the
-screened hard QP, then (staged) the limit-relaxed and the fully relaxed QPs, else brake —
-with the dense active-set solver (:mod:`dbb_gym.cbf.dense_qp`) and the same
-tolerances, so that its answers are those of the numpy path with ``backend="active-set"``.
+:func:`solve_rows` is :meth:`~dbb_gym.cbf.filter.CBFQPFilter.solve` after the rows are
+built, normalised and pruned (:func:`~dbb_gym.cbf.compiled_rows.screened_rows`): accept
+u_n when it is feasible, else solve the screened hard QP, then (staged) the limit-relaxed
+and the fully relaxed QPs, else brake — with the dense active-set solver
+(:mod:`dbb_gym.cbf.dense_qp`) and the same tolerances, so that its answers are those of
+the numpy path with ``backend="active-set"``.
 :func:`limit_rows` and :func:`braking_input` are the filter's methods of the same names;
 :func:`filter_batch` runs rows, limits and QP logic for every environment
 (``tests/test_filter_backends.py``).
@@ -16,7 +17,7 @@ from typing import Any
 
 import numpy as np
 
-from dbb_gym.cbf.compiled_rows import constraint_rows
+from dbb_gym.cbf.compiled_rows import screened_rows
 from dbb_gym.cbf.dense_qp import SOLVED, solve_dense
 from dbb_gym.sim.kernels import batched, njit, prange
 
@@ -150,32 +151,15 @@ def _screened(a: Any, b: Any, norm: Any, A_lim: Any, lo: Any, hi: Any, u_n: Any,
 
 
 @njit(cache=True)
-def filter_rows(a_raw: Any, b_raw: Any, A_lim: Any, lo: Any, hi: Any, u_n: Any,
-                bound: Any, w: Any, slack_penalty: float, K: int, staged: bool,
-                braking: Any, feas_tol: float, active_tol: float
-                ) -> tuple[Any, int, float, float, int]:
-    """``(u, status, slack, cbf_slack, active)`` for one environment's rows."""
-    # Normalise, and prune the rows no input in the box can make active, in one pass.
-    rows = a_raw.shape[0]
-    a, b, norm = np.empty((rows, 5)), np.empty(rows), np.empty(rows)
-    stuck = 0.0
-    count = 0
-    for i in range(rows):
-        length = np.sqrt(a_raw[i, 0] * a_raw[i, 0] + a_raw[i, 1] * a_raw[i, 1]
-                         + a_raw[i, 2] * a_raw[i, 2] + a_raw[i, 3] * a_raw[i, 3]
-                         + a_raw[i, 4] * a_raw[i, 4])
-        if length < 1e-9:
-            stuck = max(stuck, -b_raw[i])
-            continue
-        row_reach = 0.0
-        for j in range(5):
-            row_reach += abs(a_raw[i, j] / length) * bound[j]
-        if row_reach > b_raw[i] / length:
-            for j in range(5):
-                a[count, j] = a_raw[i, j] / length
-            b[count], norm[count] = b_raw[i] / length, length
-            count += 1
-    a, b, norm = a[:count], b[:count], norm[:count]
+def solve_rows(a: Any, b: Any, norm: Any, stuck: float, A_lim: Any, lo: Any, hi: Any,
+               u_n: Any, bound: Any, w: Any, slack_penalty: float, K: int, staged: bool,
+               braking: Any, feas_tol: float, active_tol: float
+               ) -> tuple[Any, int, float, float, int]:
+    """``(u, status, slack, cbf_slack, active)`` for one environment's normalised rows.
+
+    ``a, b, norm, stuck`` as :func:`~dbb_gym.cbf.compiled_rows.screened_rows` gives them:
+    u_n if it is feasible, else the screened QPs.
+    """
     u = u_n.copy()
     solved = False
     if staged or stuck <= feas_tol:
@@ -301,28 +285,25 @@ def filter_batch(center: Any, dims: Any, yaw: Any, center_rate: Any, dims_rate: 
     for e in prange(B):  # independent environments: any thread count, same result
         sel = np.flatnonzero(sensed[e])
         qe, qde, De = q[e][sel], qd[e][sel], D[e][sel]
-        if sel.shape[0] > 0:
-            a, b, _ = constraint_rows(center[e], dims[e], yaw[e], center_rate[e], dims_rate[e],
-                                      yaw_rate[e], points, J[e], qe, qde, De, alpha, exact,
-                                      cubic, gain, recovery_rate)
-        else:
-            a, b = np.zeros((0, 5)), np.zeros(0)
+        a, b, norm, stuck = screened_rows(
+            center[e], dims[e], yaw[e], center_rate[e], dims_rate[e], yaw_rate[e], points,
+            J[e], qe, qde, De, alpha, exact, cubic, gain, recovery_rate, bound)
         A_lim, lo, hi = limit_rows(limit_matrix[e], dims[e], yaw[e], center_rate[e],
                                    dims_rate[e], yaw_rate[e], h, dims_min, dims_max,
                                    yaw_rate_max, center_speed_max, dims_rate_max,
                                    dims_barrier_rate)
         if paired:
-            if sel.shape[0] > 0:
-                a2, b2, _ = constraint_rows(center[e], dims[e], yaw[e], center_rate[e],
-                                            dims_rate[e], yaw_rate[e], points, J2[e], qe, qde,
-                                            De, alpha, exact, cubic, gain, recovery_rate)
-                a, b = np.vstack((a, a2)), np.concatenate((b, b2))
+            a2, b2, norm2, stuck2 = screened_rows(
+                center[e], dims[e], yaw[e], center_rate[e], dims_rate[e], yaw_rate[e], points,
+                J2[e], qe, qde, De, alpha, exact, cubic, gain, recovery_rate, bound)
+            a, b, norm = np.vstack((a, a2)), np.concatenate((b, b2)), np.concatenate((norm, norm2))
+            stuck = max(stuck, stuck2)
             A_lim = np.vstack((A_lim, limit_matrix2[e][paired_rows]))
             lo, hi = np.concatenate((lo, lo[paired_rows])), np.concatenate((hi, hi[paired_rows]))
         braking = braking_input(yaw[e], center_rate[e], dims_rate[e], yaw_rate[e], h,
                                 J[e, 3, 2], bound)
-        u, status[e], slack[e], cbf_slack[e], active[e] = filter_rows(
-            a, b, A_lim, lo, hi, u_n[e], bound, w, slack_penalty, K, staged, braking,
-            feas_tol, active_tol)
+        u, status[e], slack[e], cbf_slack[e], active[e] = solve_rows(
+            a, b, norm, stuck, A_lim, lo, hi, u_n[e], bound, w, slack_penalty, K, staged,
+            braking, feas_tol, active_tol)
         u_out[e] = u
     return u_out, status, slack, cbf_slack, active

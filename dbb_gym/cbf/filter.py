@@ -666,26 +666,25 @@ class CBFQPFilter:
         """:meth:`solve` with the rows and the QP logic compiled (``backend="active-set"``)."""
         cfg = self.config
         f64 = lambda x: np.ascontiguousarray(x, dtype=np.float64)  # noqa: E731
-        K = q.shape[0]
-        a, b = np.zeros((0, 5)), np.zeros(0)
+        a, b, norm = np.zeros((0, 5)), np.zeros(0), np.zeros(0)
+        stuck = 0.0
         for J in [m.interaction_matrix for m in (model, also_model) if m is not None]:
-            if not K:
-                break
-            a_m, b_m, _ = compiled_rows.constraint_rows(
+            a_m, b_m, norm_m, stuck_m = compiled_rows.screened_rows(
                 f64(center), f64(dims), float(yaw), f64(center_rate), f64(dims_rate),
                 float(yaw_rate), self.points, J, f64(q), f64(qd),
                 f64(D).reshape(-1), float(cfg.braking or cfg.alpha), cfg.form == "exact",
                 cfg.class_k.kind == "cubic", float(cfg.class_k.gain),
-                float(cfg.recovery_rate or 0.0))
-            a, b = np.vstack([a, a_m]), np.r_[b, b_m]
+                float(cfg.recovery_rate or 0.0), self._bound)
+            a, b, norm = np.vstack([a, a_m]), np.r_[b, b_m], np.r_[norm, norm_m]
+            stuck = max(stuck, stuck_m)
         A_lim, lo, hi = self.limit_rows(dims, yaw, center_rate, dims_rate, yaw_rate, dt, model)
         if also_model is not None:
             A_lim, lo, hi = self._paired_limits(A_lim, lo, hi, also_model)
         braking = self.braking_input(yaw, center_rate, dims_rate, yaw_rate, dt, model)
-        u, code, slack, cbf_slack, active = compiled_filter.filter_rows(
-            a, b, A_lim, lo, hi, f64(u_nominal), self._bound, 2.0 * np.asarray(cfg.weights),
-            float(cfg.slack_penalty), cfg.working_set, cfg.staged_relaxation, braking,
-            _FEASIBILITY_TOL, _ACTIVE_TOL)
+        u, code, slack, cbf_slack, active = compiled_filter.solve_rows(
+            a, b, norm, stuck, A_lim, lo, hi, f64(u_nominal), self._bound,
+            2.0 * np.asarray(cfg.weights), float(cfg.slack_penalty), cfg.working_set,
+            cfg.staged_relaxation, braking, _FEASIBILITY_TOL, _ACTIVE_TOL)
         result = FilterResult(STATUSES[code], float(slack), float(np.linalg.norm(u - u_nominal)),
                               int(active), time.perf_counter() - start, float(cbf_slack),
                               _reason(code))

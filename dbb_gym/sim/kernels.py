@@ -111,121 +111,201 @@ def get_num_threads() -> int:
     return int(numba.get_num_threads())
 
 
-#: Least batch a :func:`batched` kernel runs in parallel: below it starting the threads
-#: costs more than they save (measured by ``dbb-gym bench``, rows "cores").
+#: Least batch a :func:`batched` kernel runs its parallel build on: below it starting the
+#: threads costs more than they save (measured by ``dbb-gym bench``, rows "cores").
 PARALLEL_MIN_ENVS = 16
+
+#: Environments per SIMD group in the parallel build of :func:`advance`: its inner loops run
+#: over this many environments at once, which the compiler vectorises (at 8 it did not).
+LANE_WIDTH = 16
 
 
 class BatchedKernel:
     """A kernel over B independent environments, compiled serial and parallel.
 
     Called, it runs the parallel build on at least :data:`PARALLEL_MIN_ENVS` environments
-    (B: the first argument's first axis) when more than one thread is set, else the serial
-    one: both are the same function (``prange`` is ``range`` in the serial build), so they
+    (B: the first argument's first axis) when more than one thread is set or the kernel
+    has SIMD lanes (``lanes > 1``: that build is also the vectorised one), else the
+    serial one. Both
+    are the same function (``prange`` is ``range`` in the serial build; a kernel that reads
+    the global ``LANES`` sees 1 in the serial build and ``lanes`` in the parallel one) and
     give the same results. Each compiles on its first use.
     """
 
-    def __init__(self, func: Callable[..., Any]) -> None:
-        self.serial = njit(cache=True)(func)
-        # A twin of another name: numba's on-disk cache keys by the function's name and
-        # bytecode, not by its compile options, so the two builds need two names.
-        twin = types.FunctionType(func.__code__, func.__globals__, func.__name__ + "_parallel",
-                                  func.__defaults__, func.__closure__)
-        twin.__qualname__ = func.__qualname__ + "_parallel"
-        twin.__module__ = func.__module__
-        self.parallel = njit(cache=True, parallel=True)(twin)
+    def __init__(self, func: Callable[..., Any], lanes: int = 1) -> None:
+        self.lanes = lanes
+        self._func = func
         functools.update_wrapper(self, func)
+
+    def _build(self, suffix: str, lanes: int, **options: Any) -> Any:
+        func = self._func
+        # Compile-time constants for the build (numba freezes globals); read when first
+        # called, once the kernel's module has defined every helper the kernel uses.
+        scope = {**func.__globals__, "LANES": lanes}
+        # Each build has its own name: numba's on-disk cache keys by the function's name
+        # and bytecode, not by its compile options or globals.
+        twin = types.FunctionType(func.__code__, scope, func.__name__ + suffix,
+                                  func.__defaults__, func.__closure__)
+        twin.__qualname__ = func.__qualname__ + suffix
+        twin.__module__ = func.__module__
+        return njit(cache=True, error_model="numpy", **options)(twin)
+
+    @functools.cached_property
+    def serial(self) -> Any:
+        """The build that runs one environment after another on the calling thread."""
+        return self._build("", 1)
+
+    @functools.cached_property
+    def parallel(self) -> Any:
+        """The build that runs the environments on every thread (``prange``)."""
+        return self._build("_parallel", self.lanes, parallel=True)
 
     def __call__(self, *args: Any) -> Any:
         """Run the serial or the parallel build on ``args`` (the class docstring)."""
-        if args[0].shape[0] >= PARALLEL_MIN_ENVS and get_num_threads() > 1:
+        if args[0].shape[0] >= PARALLEL_MIN_ENVS and (self.lanes > 1 or get_num_threads() > 1):
             return self.parallel(*args)
         return self.serial(*args)
 
 
-def batched(func: Callable[..., Any]) -> BatchedKernel:
-    """Compile ``func`` (whose loop over environments is a ``prange``) serial and parallel."""
-    return BatchedKernel(func)
+def batched(func: Callable[..., Any] | None = None, *, lanes: int = 1) -> Any:
+    """Compile ``func`` (whose loop over environments is a ``prange``) serial and parallel.
+
+    ``@batched`` or ``@batched(lanes=k)`` (the parallel build sees ``LANES = k``).
+    """
+    if func is None:
+        return functools.partial(BatchedKernel, lanes=lanes)
+    return BatchedKernel(func, lanes)
 
 
-@batched
+LANES = 1  # what a lane kernel reads outside its builds (its own builds bind their own)
+
+
+@batched(lanes=LANE_WIDTH)
 def advance(x, v, gp, gv, grasp_force, acc, first, second, rest_length, stiffness,
             damping, indptr, indices, signs, grasp, h, num_substeps, mass, gravity,
-            air_drag, gripper_height, floor, max_speed, bad):
+            air_drag, gripper_height, floor, max_speed, bad, order):
     """Advance B sheets by their ``num_substeps`` semi-implicit Euler substeps, in place.
 
     ``bad (B,)`` is set where, at the end, a node is faster than ``max_speed`` or not
     finite (the numpy path's divergence test).
 
+    The environments go in groups of ``LANES`` (1 in the serial build, :data:`LANE_WIDTH`
+    in the parallel one), taken in ``order`` (the environments sorted by substep count,
+    so that a group's counts are close): a group's state is copied into arrays whose last
+    axis is the environment, every inner loop runs over it (SIMD), and an environment
+    whose count is reached is held by masks while the others of its group go on. Each
+    environment still gets exactly the operations of the numpy path, in the same order.
+
     Shapes: x, v ``(B, n, 3)``; gp, gv, acc ``(B, N, 2)``; grasp_force ``(B, N, 3)``;
     first, second, rest_length ``(S,)``; stiffness, damping ``(B, S)``; indptr, indices,
     signs: the ``(n, S)`` incidence matrix in CSR form; grasp ``(B, N)`` grasped node
-    indices; h, mass ``(B,)`` substep (s) and nodal mass (kg); num_substeps ``(B,)``.
+    indices; h, mass ``(B,)`` substep (s) and nodal mass (kg); num_substeps, order ``(B,)``.
     """
+    lanes = LANES
     num_envs, n = x.shape[0], x.shape[1]
-    s_count = first.shape[0]
-    for b in prange(num_envs):  # independent environments: any thread count, same result
-        pull = np.empty((s_count, 3))
-        force = np.empty((n, 3))
-        xb, vb, kb, cb, hb = x[b], v[b], stiffness[b], damping[b], h[b]
-        step_gp = 0.5 * hb * hb
-        inv_mass = hb / mass[b]
-        weight = mass[b] * gravity
-        for _ in range(num_substeps[b]):
-            for s in range(s_count):
-                i, j = first[s], second[s]
-                dx = xb[j, 0] - xb[i, 0]
-                dy = xb[j, 1] - xb[i, 1]
-                dz = xb[j, 2] - xb[i, 2]
-                length = np.sqrt(dx * dx + dy * dy + dz * dz)
-                scale = max(length, 1e-12)
-                ux, uy, uz = dx / scale, dy / scale, dz / scale
-                rel = ((vb[j, 0] - vb[i, 0]) * ux + (vb[j, 1] - vb[i, 1]) * uy
-                       + (vb[j, 2] - vb[i, 2]) * uz)
-                tension = kb[s] * (length - rest_length[s])
-                tension = tension + cb[s] * rel
-                pull[s, 0] = tension * ux
-                pull[s, 1] = tension * uy
-                pull[s, 2] = tension * uz
-            for node in range(n):  # the incidence product, row by row as scipy does it
-                fx = fy = fz = 0.0
-                for k in range(indptr[node], indptr[node + 1]):
-                    sign, s = signs[k], indices[k]
-                    fx += sign * pull[s, 0]
-                    fy += sign * pull[s, 1]
-                    fz += sign * pull[s, 2]
-                force[node, 0] = fx
-                force[node, 1] = fy
-                force[node, 2] = fz - weight
-                if air_drag > 0.0:
-                    for c in range(3):
-                        force[node, c] -= air_drag * vb[node, c]
-            for g in range(grasp.shape[1]):
-                for c in range(3):
-                    grasp_force[b, g, c] = -force[grasp[b, g], c]
+    s_count, g_count = first.shape[0], grasp.shape[1]
+    for group in prange((num_envs + lanes - 1) // lanes):  # independent groups
+        used = min(lanes, num_envs - group * lanes)
+        env = np.empty(lanes, np.int64)  # a short last group repeats its last environment
+        count = np.zeros(lanes, np.int64)  # ... with no substeps
+        xg, vg = np.empty((n, 3, lanes)), np.empty((n, 3, lanes))
+        kg, cg = np.empty((s_count, lanes)), np.empty((s_count, lanes))
+        hg, inv_mass, weight = np.empty(lanes), np.empty(lanes), np.empty(lanes)
+        pos, vel, accel = (np.empty((g_count, 2, lanes)), np.empty((g_count, 2, lanes)),
+                           np.empty((g_count, 2, lanes)))
+        held_force, node_of = np.empty((g_count, 3, lanes)), np.empty((g_count, lanes), np.int64)
+        pull, force = np.empty((s_count, 3, lanes)), np.empty((n, 3, lanes))
+        most = 0
+        for w in range(lanes):
+            e = order[group * lanes + min(w, used - 1)]
+            env[w] = e
+            if w < used:
+                count[w] = num_substeps[e]
+                most = max(most, count[w])
+            hg[w], inv_mass[w], weight[w] = h[e], h[e] / mass[e], mass[e] * gravity
             for node in range(n):
                 for c in range(3):
-                    vb[node, c] += inv_mass * force[node, c]
-                    xb[node, c] += hb * vb[node, c]
-            for g in range(grasp.shape[1]):
-                node = grasp[b, g]
+                    xg[node, c, w], vg[node, c, w] = x[e, node, c], v[e, node, c]
+            for s in range(s_count):
+                kg[s, w], cg[s, w] = stiffness[e, s], damping[e, s]
+            for g in range(g_count):
+                node_of[g, w] = grasp[e, g]
                 for c in range(2):
-                    gp[b, g, c] += hb * gv[b, g, c] + step_gp * acc[b, g, c]
-                    gv[b, g, c] += hb * acc[b, g, c]
-                    xb[node, c] = gp[b, g, c]
-                    vb[node, c] = gv[b, g, c]
-                xb[node, 2] = gripper_height
-                vb[node, 2] = 0.0
+                    pos[g, c, w], vel[g, c, w], accel[g, c, w] = gp[e, g, c], gv[e, g, c], \
+                        acc[e, g, c]
+                for c in range(3):
+                    held_force[g, c, w] = grasp_force[e, g, c]
+        for k in range(most):
+            for s in range(s_count):
+                i, j, rest = first[s], second[s], rest_length[s]
+                for w in range(lanes):
+                    dx = xg[j, 0, w] - xg[i, 0, w]
+                    dy = xg[j, 1, w] - xg[i, 1, w]
+                    dz = xg[j, 2, w] - xg[i, 2, w]
+                    length = np.sqrt(dx * dx + dy * dy + dz * dz)
+                    scale = length if length > 1e-12 else 1e-12
+                    ux, uy, uz = dx / scale, dy / scale, dz / scale
+                    rel = ((vg[j, 0, w] - vg[i, 0, w]) * ux + (vg[j, 1, w] - vg[i, 1, w]) * uy
+                           + (vg[j, 2, w] - vg[i, 2, w]) * uz)
+                    tension = kg[s, w] * (length - rest)
+                    tension = tension + cg[s, w] * rel
+                    pull[s, 0, w] = tension * ux
+                    pull[s, 1, w] = tension * uy
+                    pull[s, 2, w] = tension * uz
+            for node in range(n):  # the incidence product, row by row as scipy does it
+                for c in range(3):
+                    for w in range(lanes):
+                        force[node, c, w] = 0.0
+                for q in range(indptr[node], indptr[node + 1]):
+                    sign, s = signs[q], indices[q]
+                    for c in range(3):
+                        for w in range(lanes):
+                            force[node, c, w] += sign * pull[s, c, w]
+                for w in range(lanes):
+                    force[node, 2, w] = force[node, 2, w] - weight[w]
+                if air_drag > 0.0:
+                    for c in range(3):
+                        for w in range(lanes):
+                            force[node, c, w] -= air_drag * vg[node, c, w]
+            for node in range(n):
+                for c in range(3):
+                    for w in range(lanes):
+                        if k < count[w]:
+                            vg[node, c, w] += inv_mass[w] * force[node, c, w]
+                            xg[node, c, w] += hg[w] * vg[node, c, w]
+            for w in range(lanes):
+                if k < count[w]:
+                    for g in range(g_count):
+                        node = node_of[g, w]
+                        for c in range(3):
+                            held_force[g, c, w] = -force[node, c, w]
+                        for c in range(2):
+                            pos[g, c, w] += hg[w] * vel[g, c, w] \
+                                + 0.5 * hg[w] * hg[w] * accel[g, c, w]
+                            vel[g, c, w] += hg[w] * accel[g, c, w]
+                            xg[node, c, w], vg[node, c, w] = pos[g, c, w], vel[g, c, w]
+                        xg[node, 2, w], vg[node, 2, w] = gripper_height, 0.0
             if floor:
                 for node in range(n):
-                    if xb[node, 2] < 0.0:
-                        xb[node, 2] = 0.0
-                        if vb[node, 2] < 0.0:
-                            vb[node, 2] = 0.0
+                    for w in range(lanes):
+                        if xg[node, 2, w] < 0.0 and k < count[w]:
+                            xg[node, 2, w] = 0.0
+                            if vg[node, 2, w] < 0.0:
+                                vg[node, 2, w] = 0.0
         limit = max_speed * max_speed
-        bad[b] = False
-        for node in range(n):
-            speed2 = vb[node, 0] * vb[node, 0] + vb[node, 1] * vb[node, 1] \
-                + vb[node, 2] * vb[node, 2]
-            if not speed2 <= limit:  # faster, inf or NaN
-                bad[b] = True
+        for w in range(used):
+            e = env[w]
+            for node in range(n):
+                for c in range(3):
+                    x[e, node, c], v[e, node, c] = xg[node, c, w], vg[node, c, w]
+            for g in range(g_count):
+                for c in range(2):
+                    gp[e, g, c], gv[e, g, c] = pos[g, c, w], vel[g, c, w]
+                for c in range(3):
+                    grasp_force[e, g, c] = held_force[g, c, w]
+            bad[e] = False
+            for node in range(n):
+                speed2 = vg[node, 0, w] * vg[node, 0, w] + vg[node, 1, w] * vg[node, 1, w] \
+                    + vg[node, 2, w] * vg[node, 2, w]
+                if not speed2 <= limit:  # faster, inf or NaN
+                    bad[e] = True

@@ -554,11 +554,12 @@ class SheetSim:
         """All ``substeps`` of one period, compiled (bit-identical); the diverged envs."""
         top, cfg, inc = self.topology, self.config, self.topology.incidence
         bad = np.empty(self.num_envs, dtype=bool)
+        order = np.argsort(substeps, kind="stable")  # SIMD groups of close counts
         kernels.advance(self._x, self._v, self._gp, self._gv, self._grasp_force, acc,
                         top.first, top.second, top.rest_length, self._stiffness,
                         self._damping, inc.indptr, inc.indices, inc.data, self._grasp_nodes,
                         self._h, substeps, self._mass, cfg.gravity, cfg.air_drag,
-                        cfg.gripper_height, cfg.floor, self.max_speed, bad)
+                        cfg.gripper_height, cfg.floor, self.max_speed, bad, order)
         return bad
 
     def _advance_numpy(self, acc: NDArray[np.float64], substeps: NDArray[np.int64]) -> None:
