@@ -287,6 +287,34 @@ def cvxpy_times(shield: Any, cases: list[Any], reference_ms: float) -> list[dict
              "batch": 1, "median_ms": ms, "ratio": ms / reference_ms}]
 
 
+def _vector_env_rate(b: int, shield: bool, steps: int, repeats: int,
+                     scenario: Any = "random", certificate: bool | None = None) -> float:
+    """Env-steps/s of the native vector env of B tasks, raw or shielded, random actions.
+
+    Seeded (``reset(seed=0)``, actions from ``default_rng(0)``): the same episodes each call;
+    ``max(5, min(steps, 20000 // B))`` timed steps per repeat, after one step that compiles.
+    """
+    import gymnasium as gym
+
+    import dbb_gym
+    from dbb_gym.safety import CBFSafetyVectorFilter
+
+    venv = gym.make_vec(dbb_gym.ENV_ID, num_envs=b, vectorization_mode="vector_entry_point",
+                        scenario=scenario)
+    if shield:
+        venv = CBFSafetyVectorFilter(venv, certificate=certificate)
+    venv.reset(seed=0)
+    n = max(5, min(steps, 20_000 // b))
+    acts = np.random.default_rng(0).uniform(-1, 1, (n + 1, b, 5)).astype(np.float32)
+    venv.step(acts[n])  # compiled before timing
+
+    def run() -> None:
+        for a in acts[:n]:
+            venv.step(a)
+
+    return _median_rate(run, n * b, repeats)
+
+
 def env_step_rates(steps: int = 300, repeats: int = 3) -> list[dict[str, Any]]:
     """Env-steps/s of ``dbb_gym/DeformableTransport-v0``, random scenario and actions.
 
@@ -297,7 +325,7 @@ def env_step_rates(steps: int = 300, repeats: int = 3) -> list[dict[str, Any]]:
 
     import dbb_gym
     from dbb_gym.engine.generator import RandomScenarioGenerator
-    from dbb_gym.safety import CBFSafetyFilter, CBFSafetyVectorFilter
+    from dbb_gym.safety import CBFSafetyFilter
 
     rows = []
     for label, shield in (("env", False), ("env + shield", True)):
@@ -321,21 +349,9 @@ def env_step_rates(steps: int = 300, repeats: int = 3) -> list[dict[str, Any]]:
     cases.append((64, "vector env + shield, random material and grasp", True, randomised))
     cases.append((256, "vector env + shield, CBF-QP alone (no certificate)", True, "random"))
     for b, label, shield, scenario in cases:
-        venv = gym.make_vec(dbb_gym.ENV_ID, num_envs=b, vectorization_mode="vector_entry_point",
-                            scenario=scenario)
-        if shield:
-            venv = CBFSafetyVectorFilter(venv, certificate=False if "no certificate" in label
-                                         else None)
-        venv.reset(seed=0)
-        n = max(5, min(steps, 20_000 // b))
-        acts = np.random.default_rng(0).uniform(-1, 1, (n, b, 5)).astype(np.float32)
-
-        def run_vec(venv: Any = venv, acts: np.ndarray = acts) -> None:
-            for a in acts:
-                venv.step(a)
-
-        rows.append({"benchmark": label, "batch": b,
-                     "env_steps_per_s": _median_rate(run_vec, n * b, repeats)})
+        rate = _vector_env_rate(b, shield, steps, repeats, scenario,
+                                certificate=False if "no certificate" in label else None)
+        rows.append({"benchmark": label, "batch": b, "env_steps_per_s": rate})
     rows.append(random_sheet_reset_time())
     return rows
 
@@ -348,10 +364,6 @@ def core_scaling(batch_sizes: tuple[int, ...] = (256, 1024), steps: int = 300,
     at 1 and at :func:`~dbb_gym.sim.kernels.available_cores`; each row names its count, and
     the rows on every core give their speed-up over one.
     """
-    import gymnasium as gym
-
-    import dbb_gym
-    from dbb_gym.safety import CBFSafetyVectorFilter
     from dbb_gym.sim import kernels
     from dbb_gym.sim.sheet import SheetSim
 
@@ -366,7 +378,6 @@ def core_scaling(batch_sizes: tuple[int, ...] = (256, 1024), steps: int = 300,
             sim = SheetSim(sheet, grasp, num_envs=b, backend="numba")
             acc = np.random.default_rng(0).uniform(-0.05, 0.05, (b, grasp.num_grippers, 2))
             n = max(5, min(steps, 20_000 // b))
-            acts = np.random.default_rng(0).uniform(-1, 1, (n, b, 5)).astype(np.float32)
             one: dict[str, float] = {}
             for threads in counts:
                 kernels.set_num_threads(threads)
@@ -377,21 +388,11 @@ def core_scaling(batch_sizes: tuple[int, ...] = (256, 1024), steps: int = 300,
                     for _ in range(n):
                         sim.step(acc)
 
-                cases: list[tuple[str, Callable[[], None]]] = [("physics", physics)]
+                rates = {"physics": _median_rate(physics, n * b, repeats)}
                 for shield in (False, True):  # the same episodes on each thread count
-                    venv = gym.make_vec(dbb_gym.ENV_ID, num_envs=b,
-                                        vectorization_mode="vector_entry_point",
-                                        scenario="random")
-                    venv = CBFSafetyVectorFilter(venv) if shield else venv
-                    venv.reset(seed=0)
-
-                    def run(venv: Any = venv, acts: np.ndarray = acts) -> None:
-                        for a in acts:
-                            venv.step(a)
-
-                    cases.append(("vector env + shield" if shield else "vector env", run))
-                for label, run_case in cases:
-                    rate = _median_rate(run_case, n * b, repeats)
+                    rates["vector env + shield" if shield else "vector env"] = \
+                        _vector_env_rate(b, shield, steps, repeats)
+                for label, rate in rates.items():
                     row = {"benchmark": f"{label}, {threads} thread(s)", "batch": b,
                            "threads": threads, "env_steps_per_s": rate}
                     if threads == 1:
@@ -414,17 +415,14 @@ def anchor_rates(batch_sizes: tuple[int, ...] = (256, 1024), steps: int = 100,
     """VMAS's ``transport`` beside our vector env, same B, same process, one thread each.
 
     VMAS (the ``anchors`` extra) steps on torch's CPU backend with one thread
-    (``torch.set_num_threads(1)``), random actions in its action range; ours runs on one
-    thread, raw and shielded, then raw on every core. Each of our rows gives its ratio
-    to VMAS's rate at that B.
+    (``torch.set_num_threads(1)``), random actions in its action range; ours runs raw and
+    shielded on one thread, then on every core. Each of our rows gives its ratio to VMAS's
+    rate at that B.
     """
     require("vmas", "anchors", "dbb-gym bench --anchors")
-    import gymnasium as gym
     import torch
     import vmas
 
-    import dbb_gym
-    from dbb_gym.safety import CBFSafetyVectorFilter
     from dbb_gym.sim import kernels
 
     torch_threads, before = torch.get_num_threads(), kernels.get_num_threads()
@@ -447,22 +445,13 @@ def anchor_rates(batch_sizes: tuple[int, ...] = (256, 1024), steps: int = 100,
             anchor = _median_rate(run_vmas, n * b, repeats)
             rows.append({"benchmark": f"VMAS {ANCHOR_SCENARIO} (torch, 1 thread)", "batch": b,
                          "threads": 1, "env_steps_per_s": anchor})
-            acts = np.random.default_rng(0).uniform(-1, 1, (n, b, 5)).astype(np.float32)
+            cores = kernels.available_cores()
             for label, shield, threads in (("vector env", False, 1),
                                            ("vector env + shield", True, 1),
-                                           ("vector env", False, kernels.available_cores())):
+                                           ("vector env", False, cores),
+                                           ("vector env + shield", True, cores)):
                 kernels.set_num_threads(threads)
-                venv = gym.make_vec(dbb_gym.ENV_ID, num_envs=b,
-                                    vectorization_mode="vector_entry_point", scenario="random")
-                venv = CBFSafetyVectorFilter(venv) if shield else venv
-                venv.reset(seed=0)
-                venv.step(acts[0])  # compiled before timing
-
-                def run(venv: Any = venv, acts: np.ndarray = acts) -> None:
-                    for a in acts:
-                        venv.step(a)
-
-                rate = _median_rate(run, n * b, repeats)
+                rate = _vector_env_rate(b, shield, steps, repeats)
                 rows.append({"benchmark": f"{label}, {threads} thread(s)", "batch": b,
                              "threads": threads, "env_steps_per_s": rate,
                              "vs_vmas": rate / anchor})

@@ -128,7 +128,7 @@ def test_compiled_path_equals_numpy_logic_on_hard_instances(monkeypatch):
 
 @pytest.mark.skipif(not kernels.AVAILABLE, reason="numba is not installed")
 def test_working_set_selection_is_the_stable_argsort_prefix():
-    from dbb_gym.cbf.compiled_filter import smallest
+    from dbb_gym.model.kernels import smallest
 
     rng = np.random.default_rng(4)
     for n, k in [(0, 3), (5, 32), (100, 32), (2000, 32), (50, 1)]:

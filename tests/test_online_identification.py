@@ -155,15 +155,15 @@ def test_a_prior_breaking_the_structure_is_refused():
         RecursiveLeastSquares(bad)
 
 
-def test_online_identification_in_the_closed_loop_predicts_better_than_offline():
-    """dbb-gym reproduce --online: the online J fits the run's own box accelerations, from
-    three starts: the median ratio of its RMS error to the offline J's is below 0.9 for
-    d_x'' and d_y'' (measured: 0.10 and 0.64; per start 0.06-0.12 and 0.46-0.80)."""
+def online_ratios(starts: tuple[float, ...]) -> np.ndarray:
+    """``(starts, 2)``: per start of dbb-gym reproduce --online (the static preset moved
+    by dx), the online J's RMS error of d_x'' and d_y'' over the run's second half over
+    the offline J's, on the run's own box accelerations."""
     from dbb_gym.analysis.reproduce import metrics, run_scenario
     from dbb_gym.scenarios import preset
 
     ratios = []
-    for dx in (0.0, 0.05, -0.05):
+    for dx in starts:
         sc = preset("static")
         x, y = sc.start_position
         m = metrics(run_scenario(sc.replace(duration=60.0, start_position=(x + dx, y)),
@@ -171,9 +171,27 @@ def test_online_identification_in_the_closed_loop_predicts_better_than_offline()
         record = m["online"]
         online = np.asarray(record["rms_error_online_second_half"])
         offline = np.asarray(record["rms_error_offline_second_half"])
-        ratios.append(online[:2] / offline[:2])  # d_x'', d_y''
+        ratios.append(online[:2] / offline[:2])
         assert np.asarray(record["J_final"]).shape == (4, 3)
         assert not m["collided"]
+    return np.array(ratios)
+
+
+def test_online_identification_in_the_closed_loop_predicts_d_x_better_than_offline():
+    """The online J's d_x'' error is a fraction of the offline J's from every start
+    (ratio 0.03-0.21 over 16 runs of 8 starts, before and after issue 28's round-off
+    changes); d_y'' is the slow test's (a 60 s closed loop is chaotic: its ratio spreads
+    over 0.2-1.3 from start to start)."""
+    assert np.all(online_ratios((0.0, -0.05))[:, 0] < 0.5)
+
+
+@pytest.mark.slow
+def test_online_identification_in_the_closed_loop_predicts_better_than_offline():
+    """Over eight starts the median ratio is below 0.9 for d_x'' and d_y'' (measured: 0.11
+    and 0.72 on the code before issue 28's round-off changes, 0.10 and 0.72 after; per
+    start d_y'' 0.21-1.10 and 0.21-1.32)."""
+    ratios = online_ratios((0.0, 0.05, -0.05, 0.02, -0.02, 0.08, -0.08, 0.1))
+    assert np.all(ratios[:, 0] < 0.5)
     assert np.all(np.median(ratios, axis=0) < 0.9), ratios
 
 

@@ -127,6 +127,9 @@ class Gatekeeper:
             grow (the CBF-QP's deformation rows keep the sheet within it; default: no cap).
     """
 
+    #: The last J ``(B, 4, 3)`` seen and its :func:`brake_matrices` (computed when J changes).
+    _brakes: tuple[NDArray[np.float64], NDArray[np.float64]] | None = None
+
     def __init__(self, num_envs: int, config: BackupConfig, input_bound: Any,
                  speed_max: float, dims_max: Any = (np.inf, np.inf)) -> None:
         self.config = config
@@ -161,6 +164,9 @@ class Gatekeeper:
         certified = np.empty(b, np.bool_)
         backup = np.empty(b, np.bool_)
         margin = np.empty(b)
+        J = np.ascontiguousarray(interaction_matrices, dtype=np.float64)
+        if self._brakes is None or not np.array_equal(J, self._brakes[0]):
+            self._brakes = (J.copy(), brake_matrices(J))
         gatekeep(np.ascontiguousarray(state.center), np.ascontiguousarray(state.center_rate),
                  np.ascontiguousarray(state.dims), np.ascontiguousarray(state.dims_rate),
                  np.ascontiguousarray(state.yaw, dtype=np.float64),
@@ -169,13 +175,21 @@ class Gatekeeper:
                  np.ascontiguousarray(obstacle_velocities, dtype=np.float64),
                  np.ascontiguousarray(safety_distances, dtype=np.float64),
                  np.ascontiguousarray(sensed, dtype=np.bool_),
-                 np.ascontiguousarray(u, dtype=np.float64),
-                 np.ascontiguousarray(interaction_matrices, dtype=np.float64),
+                 np.ascontiguousarray(u, dtype=np.float64), J, self._brakes[1],
                  self.bound, self.velocities, float(dt), steps,
                  float(self.config.input_depth), float(self.config.backup_depth),
                  self.dims_cap, self.committed, out, certified, backup,
                  margin)
         return Certificate(out, certified, backup, margin)
+
+
+def brake_matrices(J: NDArray[np.float64]) -> NDArray[np.float64]:
+    """``(B, 3, 3)``: the (pseudo-)inverses of the rows d_x, d_y, theta of each J ``(B, 4, 3)``.
+
+    Each maps a wanted ``[d_x'', d_y'', theta'']`` to the input's first three components
+    (:func:`backup_input`).
+    """
+    return np.asarray(np.linalg.pinv(J[:, [0, 1, 3], :]), dtype=np.float64)
 
 
 @njit(cache=True, error_model="numpy")
@@ -340,17 +354,18 @@ def plan_margin(x0: Any, first: Any, use_first: bool, target_x: float, target_y:
 @batched
 def gatekeep(center: Any, center_rate: Any, dims: Any, dims_rate: Any, yaw: Any,
              yaw_rate: Any, q: Any, qv: Any, D: Any, sensed: Any, u: Any, J: Any,
-             bound: Any, velocities: Any, dt: float, steps: int, input_depth: float,
+             brakes: Any, bound: Any, velocities: Any, dt: float, steps: int, input_depth: float,
              backup_depth: float, dims_cap: Any,
              committed: Any, out: Any, certified: Any, backup: Any, margin: Any) -> None:
     """The gatekeeper for B boxes (module docstring); ``committed`` is updated in place.
+
+    ``brakes`` ``(B, 3, 3)``: each box's :func:`brake_matrices`.
 
     The boxes run in parallel (:mod:`dbb_gym.sim.kernels`, *Every core*).
     """
     B, M = u.shape[0], velocities.shape[0]
     for b in prange(B):  # independent boxes: any thread count, same result
         x0 = np.empty(10)
-        rows = np.empty((3, 3))
         for m in range(5):
             out[b, m] = u[b, m]
         certified[b], backup[b], margin[b] = True, False, np.inf
@@ -360,10 +375,7 @@ def gatekeep(center: Any, center_rate: Any, dims: Any, dims_rate: Any, yaw: Any,
             center_rate[b, 1]
         x0[4], x0[5], x0[6], x0[7] = dims[b, 0], dims[b, 1], dims_rate[b, 0], dims_rate[b, 1]
         x0[8], x0[9] = yaw[b], yaw_rate[b]
-        for i, r in enumerate((0, 1, 3)):  # J's rows d_x, d_y, theta
-            for m in range(3):
-                rows[i, m] = J[b, r, m]
-        brake = np.linalg.pinv(rows)
+        brake = brakes[b]
         best, best_m, best_first = -np.inf, 0, False
         found = False
         for use_first in (True, False):  # u then the backup; else the backup from now

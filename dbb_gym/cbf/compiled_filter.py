@@ -19,10 +19,27 @@ import numpy as np
 
 from dbb_gym.cbf.compiled_rows import screened_rows
 from dbb_gym.cbf.dense_qp import SOLVED, solve_dense
+from dbb_gym.model.kernels import smallest
 from dbb_gym.sim.kernels import batched, njit, prange
 
 OPTIMAL, RELAXED, FALLBACK = 0, 1, 2
-_HARD, _LIMITS, _ALL = 0, 1, 2
+_HARD, _LIMITS, _ALL = 0, 1, 2  # the QP's stages, passed as np.int64: one compilation
+
+
+@njit(cache=True, error_model="numpy")
+def matvec(A: Any, x: Any) -> Any:
+    """``A @ x`` in plain loops.
+
+    For the filter's short rows a BLAS call (and its shape checks, compiled with their
+    messages) costs more than the product.
+    """
+    out = np.empty(A.shape[0])
+    for i in range(A.shape[0]):
+        total = 0.0
+        for j in range(A.shape[1]):
+            total += A[i, j] * x[j]
+        out[i] = total
+    return out
 
 
 @njit(cache=True)
@@ -37,18 +54,23 @@ def _assemble(a: Any, b: Any, norm: Any, working: Any, count: int, A_lim: Any, l
     low, high = np.full(m, -np.inf), np.full(m, np.inf)
     for i in range(count):
         k = working[i]
-        A[i, :5] = a[k]
+        for j in range(5):  # (element by element: no broadcasting code to compile)
+            A[i, j] = a[k, j]
         high[i] = b[k]
         if relax:
             A[i, 5] = -1.0 / norm[k]
     if relax:
         for i in range(M):
-            A[K + i, :5], A[K + i, 6], low[K + i] = A_lim[i], 1.0, lo[i]
-            A[K + M + i, :5], A[K + M + i, 6], high[K + M + i] = A_lim[i], -1.0, hi[i]
+            for j in range(5):
+                A[K + i, j] = A[K + M + i, j] = A_lim[i, j]
+            A[K + i, 6], low[K + i] = 1.0, lo[i]
+            A[K + M + i, 6], high[K + M + i] = -1.0, hi[i]
         row = K + 2 * M
     else:
         for i in range(M):
-            A[K + i, :5], low[K + i], high[K + i] = A_lim[i], lo[i], hi[i]
+            for j in range(5):
+                A[K + i, j] = A_lim[i, j]
+            low[K + i], high[K + i] = lo[i], hi[i]
         row = K + M
     for i in range(5):
         A[row + i, i] = 1.0
@@ -62,48 +84,21 @@ def _assemble(a: Any, b: Any, norm: Any, working: Any, count: int, A_lim: Any, l
 
 
 @njit(cache=True)
-def smallest(values: Any, count: int) -> Any:
-    """Indices of the ``count`` smallest values, ascending, ties by index.
-
-    The first ``count`` entries of ``np.argsort(values, kind="stable")``, by insertion into
-    a sorted list of ``count`` (one pass; most values are rejected at one comparison).
-    """
-    n = values.shape[0]
-    count = min(count, n)
-    best = np.empty(count, np.int64)
-    size = 0
-    for i in range(n):
-        v = values[i]
-        if size == count:
-            if not v < values[best[size - 1]]:
-                continue
-            size -= 1  # the largest kept value leaves
-        pos = size
-        while pos > 0 and values[best[pos - 1]] > v:
-            best[pos] = best[pos - 1]
-            pos -= 1
-        best[pos] = i
-        size += 1
-    return best
-
-
-@njit(cache=True)
 def _screened(a: Any, b: Any, norm: Any, A_lim: Any, lo: Any, hi: Any, u_n: Any, bound: Any,
-              w: Any, slack_penalty: float, K: int, stage: int, feas_tol: float,
+              w: Any, slack_penalty: float, K: int, stage: int | np.int64, feas_tol: float,
               active_tol: float) -> tuple[Any, bool]:
     """The QP over all rows with a working set of K CBF rows (``CBFQPFilter._screened``)."""
     n = 5 if stage == _HARD else 7
-    p = np.empty(n)
-    p[:5] = w
-    if n == 7:
-        p[5] = p[6] = slack_penalty
-    q = np.zeros(n)
-    q[:5] = -w * u_n
+    p, q = np.full(n, slack_penalty), np.zeros(n)
+    for i in range(5):
+        p[i], q[i] = w[i], -w[i] * u_n[i]
     r = a.shape[0]
-    margin = b - a @ u_n if r > 0 else np.empty(0)
+    margin = b - matvec(a, u_n) if r > 0 else np.empty(0)
     count = min(K, r)
     working = np.empty(K, np.int64)
-    working[:count] = smallest(margin, count)
+    first = smallest(margin, count)
+    for i in range(count):
+        working[i] = first[i]
     for _ in range(8):
         A, low, high = _assemble(a, b, norm, working, count, A_lim, lo, hi, n, K, bound,
                                  stage == _LIMITS)
@@ -115,13 +110,13 @@ def _screened(a: Any, b: Any, norm: Any, A_lim: Any, lo: Any, hi: Any, u_n: Any,
             if abs(u[i]) > bound[i] + feas_tol:
                 return x, False
         if stage == _HARD:
-            lim_val = A_lim @ u
+            lim_val = matvec(A_lim, u)
             for i in range(lim_val.shape[0]):
                 if lim_val[i] < lo[i] - feas_tol or lim_val[i] > hi[i] + feas_tol:
                     return x, False
         if r == 0:
             return x, True
-        violation = a @ u - b
+        violation = matvec(a, u) - b
         if stage == _ALL:
             violation = violation - x[5] / norm
         worst = -np.inf
@@ -166,18 +161,18 @@ def solve_rows(a: Any, b: Any, norm: Any, stuck: float, A_lim: Any, lo: Any, hi:
         feasible = True
         for j in range(5):
             feasible &= abs(u_n[j]) <= bound[j]
-        lim_val = A_lim @ u_n
+        lim_val = matvec(A_lim, u_n)
         for i in range(lim_val.shape[0]):
             feasible &= lo[i] <= lim_val[i] <= hi[i]
         if a.shape[0] > 0:
-            values = a @ u_n
+            values = matvec(a, u_n)
             for i in range(values.shape[0]):
                 feasible &= values[i] <= b[i]
         if feasible:
             solved = True
         else:
             x, solved = _screened(a, b, norm, A_lim, lo, hi, u_n, bound, w, slack_penalty, K,
-                                  _HARD, feas_tol, active_tol)
+                                  np.int64(_HARD), feas_tol, active_tol)
             if solved:
                 u = x[:5].copy()
     status = OPTIMAL
@@ -189,11 +184,11 @@ def solve_rows(a: Any, b: Any, norm: Any, stuck: float, A_lim: Any, lo: Any, hi:
         x = np.zeros(7)
         if staged:
             x, ok = _screened(a, b, norm, A_lim, lo, hi, u_n, bound, w, slack_penalty, K,
-                              _LIMITS, feas_tol, active_tol)
+                              np.int64(_LIMITS), feas_tol, active_tol)
             stage = _LIMITS if ok else _ALL
         if not ok:
             x, ok = _screened(a, b, norm, A_lim, lo, hi, u_n, bound, w, slack_penalty, K,
-                              _ALL, feas_tol, active_tol)
+                              np.int64(_ALL), feas_tol, active_tol)
         if not ok:
             status = FALLBACK
             u = braking.copy()
@@ -205,8 +200,8 @@ def solve_rows(a: Any, b: Any, norm: Any, stuck: float, A_lim: Any, lo: Any, hi:
         status, cbf_slack = RELAXED, stuck
     active = 0
     if a.shape[0] > 0:
-        active += int(np.sum(a @ u >= b - active_tol))
-    lim_val = A_lim @ u
+        active += int(np.sum(matvec(a, u) >= b - active_tol))
+    lim_val = matvec(A_lim, u)
     for i in range(lim_val.shape[0]):
         if lim_val[i] <= lo[i] + active_tol or lim_val[i] >= hi[i] - active_tol:
             active += 1
@@ -258,6 +253,23 @@ def braking_input(yaw: float, center_rate: Any, dims_rate: Any, yaw_rate: float,
     return u
 
 
+@njit(cache=True, error_model="numpy")
+def _sensed(q: Any, qd: Any, D: Any, sensed: Any) -> tuple[Any, Any, Any]:
+    """The sensed obstacles' rows of ``q, qd (K, 3)`` and ``D (K,)``, in order (copies)."""
+    count = 0
+    for k in range(sensed.shape[0]):
+        count += sensed[k]
+    q_s, qd_s, D_s = np.empty((count, 3)), np.empty((count, 3)), np.empty(count)
+    i = 0
+    for k in range(sensed.shape[0]):
+        if sensed[k]:
+            for c in range(3):
+                q_s[i, c], qd_s[i, c] = q[k, c], qd[k, c]
+            D_s[i] = D[k]
+            i += 1
+    return q_s, qd_s, D_s
+
+
 @batched
 def filter_batch(center: Any, dims: Any, yaw: Any, center_rate: Any, dims_rate: Any,
                  yaw_rate: Any, q: Any, qd: Any, D: Any, sensed: Any, u_n: Any, points: Any,
@@ -283,8 +295,7 @@ def filter_batch(center: Any, dims: Any, yaw: Any, center_rate: Any, dims_rate: 
     slack, cbf_slack = np.empty(B), np.empty(B)
     active = np.empty(B, np.int64)
     for e in prange(B):  # independent environments: any thread count, same result
-        sel = np.flatnonzero(sensed[e])
-        qe, qde, De = q[e][sel], qd[e][sel], D[e][sel]
+        qe, qde, De = _sensed(q[e], qd[e], D[e], sensed[e])
         a, b, norm, stuck = screened_rows(
             center[e], dims[e], yaw[e], center_rate[e], dims_rate[e], yaw_rate[e], points,
             J[e], qe, qde, De, alpha, exact, cubic, gain, recovery_rate, bound)
@@ -305,5 +316,6 @@ def filter_batch(center: Any, dims: Any, yaw: Any, center_rate: Any, dims_rate: 
         u, status[e], slack[e], cbf_slack[e], active[e] = solve_rows(
             a, b, norm, stuck, A_lim, lo, hi, u_n[e], bound, w, slack_penalty, K, staged,
             braking, feas_tol, active_tol)
-        u_out[e] = u
+        for i in range(5):
+            u_out[e, i] = u[i]
     return u_out, status, slack, cbf_slack, active

@@ -38,7 +38,7 @@ def _givens(a: float, b: float) -> tuple[float, float, float]:
 
 
 @njit(cache=True)
-def _add(J: Any, R: Any, d: Any, iq: int) -> None:
+def _add(J: Any, R: Any, d: Any, iq: int | np.int64) -> None:
     """Append the active row whose ``J' c`` is d: rotate d[iq:] onto d[iq], new R column."""
     n = d.shape[0]
     for j in range(n - 1, iq, -1):
@@ -53,7 +53,7 @@ def _add(J: Any, R: Any, d: Any, iq: int) -> None:
 
 
 @njit(cache=True)
-def _drop(J: Any, R: Any, iq: int, leaving: int) -> None:
+def _drop(J: Any, R: Any, iq: int | np.int64, leaving: int | np.int64) -> None:
     """Remove active row ``leaving`` (of iq): shift R's columns, restore triangularity."""
     n = J.shape[0]
     for col in range(leaving, iq - 1):
@@ -83,8 +83,8 @@ def _dot(a: Any, b: Any) -> float:
 
 
 @njit(cache=True)
-def _solve_one_sided(C: Any, b: Any, num_eq: int, y: Any, max_iter: int,
-                     tol: float) -> int:
+def _solve_one_sided(C: Any, b: Any, num_eq: int | np.int64, y: Any,
+                     max_iter: int | np.int64, tol: float) -> int:
     """GI on ``C y >= b`` (rows < num_eq are equalities) from the unconstrained optimum y."""
     m, n = C.shape
     J = np.eye(n)
@@ -93,7 +93,8 @@ def _solve_one_sided(C: Any, b: Any, num_eq: int, y: Any, max_iter: int,
     u = np.zeros(n)
     d, z, r = np.empty(n), np.empty(n), np.empty(n)
     in_active = np.zeros(m, np.bool_)
-    iq, next_eq, it = 0, 0, 0
+    # np.int64: a literal 0 would make numba compile the callees once more for it
+    iq, next_eq, it = np.int64(0), 0, 0
     while it < max_iter:
         it += 1
         if next_eq < num_eq:  # equalities first, in order, approached from either side
@@ -129,7 +130,8 @@ def _solve_one_sided(C: Any, b: Any, num_eq: int, y: Any, max_iter: int,
                 for k in range(j + 1, iq):
                     acc -= R[j, k] * r[k]
                 r[j] = acc / R[j, j]
-            t1, drop = np.inf, -1
+            drop: int | np.int64
+            t1, drop = np.inf, np.int64(-1)
             for j in range(iq):
                 if active[j] >= num_eq and r[j] > 0.0 and u[j] / r[j] < t1:
                     t1, drop = u[j] / r[j], j
@@ -183,7 +185,7 @@ def solve_dense(p_diag: Any, q: Any, A: Any, lo: Any, hi: Any, tol: float = 1e-1
     """
     m, n = A.shape
     scale = np.sqrt(p_diag)
-    num_eq, num_rows = 0, 0
+    num_eq, num_rows = np.int64(0), 0  # np.int64: not a literal (one compilation)
     for i in range(m):
         if lo[i] == hi[i]:
             num_eq += 1
@@ -192,20 +194,25 @@ def solve_dense(p_diag: Any, q: Any, A: Any, lo: Any, hi: Any, tol: float = 1e-1
     C = np.empty((num_eq + num_rows, n))
     b = np.empty(num_eq + num_rows)
     e, k = 0, num_eq
-    for i in range(m):
-        row = A[i] / scale
+    for i in range(m):  # (element by element: no broadcasting code to compile)
         if lo[i] == hi[i]:
-            C[e], b[e] = row, lo[i]
+            for j in range(n):
+                C[e, j] = A[i, j] / scale[j]
+            b[e] = lo[i]
             e += 1
             continue
         if lo[i] > -np.inf:
-            C[k], b[k] = row, lo[i]
+            for j in range(n):
+                C[k, j] = A[i, j] / scale[j]
+            b[k] = lo[i]
             k += 1
         if hi[i] < np.inf:
-            C[k], b[k] = -row, -hi[i]
+            for j in range(n):
+                C[k, j] = -(A[i, j] / scale[j])
+            b[k] = -hi[i]
             k += 1
     y = -q / scale
-    status = _solve_one_sided(C, b, num_eq, y, max_iter, tol)
+    status = _solve_one_sided(C, b, num_eq, y, np.int64(max_iter), tol)
     return y / scale, status
 
 

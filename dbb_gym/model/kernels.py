@@ -228,6 +228,32 @@ def clearances(nodes: Any, centers: Any, valid: Any, radii: Any,
 
 
 @njit(cache=True)
+def smallest(values: Any, count: int) -> Any:
+    """Indices of the ``count`` smallest values, ascending, ties by index.
+
+    The first ``count`` entries of ``np.argsort(values, kind="stable")``, by insertion into
+    a sorted list of ``count`` (one pass; most values are rejected at one comparison).
+    """
+    n = values.shape[0]
+    count = min(count, n)
+    best = np.empty(count, np.int64)
+    size = 0
+    for i in range(n):
+        v = values[i]
+        if size == count:
+            if not v < values[best[size - 1]]:
+                continue
+            size -= 1  # the largest kept value leaves
+        pos = size
+        while pos > 0 and values[best[pos - 1]] > v:
+            best[pos] = best[pos - 1]
+            pos -= 1
+        best[pos] = i
+        size += 1
+    return best
+
+
+@njit(cache=True)
 def nearest_obstacles(centers: Any, velocities: Any, box_center: Any, box_rate: Any,
                       yaw: Any, sensed: Any, radii: Any, safety_distances: Any, count: int,
                       sensing_range: float, speed: float, length: float) -> Any:
@@ -245,7 +271,7 @@ def nearest_obstacles(centers: Any, velocities: Any, box_center: Any, box_rate: 
             dy = centers[b, k, 1] - box_center[b, 1]
             dz = centers[b, k, 2] - box_center[b, 2]
             distance[k] = np.sqrt(dx * dx + dy * dy + dz * dz) if sensed[b, k] else np.inf
-        order = np.argsort(distance)
+        order = smallest(distance, count)  # (not np.argsort: its quicksort compiles long)
         c, s = np.cos(yaw[b]), np.sin(yaw[b])
         for slot in range(min(count, K)):
             k = order[slot]
