@@ -407,10 +407,28 @@ class CBFQPFilter:
         if D.shape != (b, k):
             D = np.broadcast_to(D, (b, k))
         mask = np.ones((b, k), bool) if sensed is None else np.asarray(sensed, bool)
+        if mask.shape != (b, k):
+            raise ValueError(f"sensed must have shape ({b}, {k}), got {mask.shape}")
         dt = check.positive("dt", dt)
         for name, given in (("models", models), ("also_models", also_models)):
             if given is not None and len(given) != b:
                 raise ValueError(f"{name}: need one per environment ({b}), got {len(given)}")
+        return self.filter_checked(state, q, qd, D, mask, u_n, dt, models, also_models)
+
+    def filter_checked(
+        self, state: DBBState, q: NDArray[np.float64], qd: NDArray[np.float64],
+        D: NDArray[np.float64], mask: NDArray[np.bool_], u_n: NDArray[np.float64], dt: float,
+        models: Sequence[DBBModel] | None = None,
+        also_models: Sequence[DBBModel] | None = None,
+    ) -> tuple[NDArray[np.float64], list[FilterResult]]:
+        """:meth:`__call__` on inputs already checked, without checking them again.
+
+        Float64 arrays of the shapes ``__call__`` names, finite, ``D`` and ``mask`` (the
+        sensed obstacles) ``(B, K)``, ``dt > 0``. The shield's path (its arrays are the
+        engine's own, checked where they are made); what leaves is still guarded (no input
+        non-finite or outside the box).
+        """
+        b = u_n.shape[0]
         if self.backend == "active-set" and kernels.AVAILABLE:
             u_out, results = self._filter_batch(state, q, qd, D, mask, u_n, dt, models,
                                                 also_models)

@@ -343,8 +343,8 @@ class Shield:
             offline = self._offline_models()
             models = self.online.learn(core.state, core.dt)
         D = shield_distances(task)
-        u, results = self.filter(core.state, pos, vel, D, u_n, core.dt, snap.sensed, models,
-                                 offline)
+        u, results = self.filter.filter_checked(core.state, pos, vel, D, snap.sensed, u_n,
+                                                core.dt, models, offline)
         u, results = self._gatekeep(u, u_n, results, D, models)
         if self.online is not None:
             self.online.applied(u, core.state)
