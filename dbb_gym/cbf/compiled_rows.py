@@ -98,11 +98,9 @@ def constraint_rows(center: Any, dims: Any, yaw: float, center_rate: Any, dims_r
     o = all_pairs(center, dims, yaw, center_rate, dims_rate, yaw_rate, points, J, q, qd, D,
                   alpha, exact, cubic, gain, recovery_rate, np.zeros(5))
     recovering = recovery_rate > 0.0
-    rows = 0
-    for l in range(L):  # noqa: E741 - the paper's index
-        for j in range(K):
-            rows += 2 if not recovering else (1 + (o[j, H0, l] >= 0.0))
-    rows = rows // 2 if not recovering else rows
+    rows = L * K  # every pair's eq. (25) row, or (recovering) every pair's recovery row
+    if recovering:  # ... and the eq. (25) rows of the pairs outside D
+        rows += int(np.sum(o[:, H0, :] >= 0.0))
     a, b, h = np.empty((rows, 5)), np.empty(rows), np.empty(rows)
     r = 0
     for l in range(L):  # noqa: E741

@@ -2,7 +2,8 @@
 
 :func:`advance` runs every substep of :meth:`dbb_gym.sim.sheet.SheetSim.step` for B
 environments whose state is stored contiguously per environment, with no Python loop and
-no temporaries larger than one sheet. It performs the same floating-point operations in
+no temporaries larger than a group of :data:`LANE_WIDTH` sheets (its inner loops run over
+the group's environments: SIMD). It performs the same floating-point operations in
 the same order as the numpy reference path (``SheetSim(backend="numpy")``): the spring
 forces are gathered through the incidence matrix's CSR rows exactly as scipy's sparse
 product does, so both paths give bit-identical states (``tests/test_sheet.py``).
@@ -125,11 +126,10 @@ class BatchedKernel:
 
     Called, it runs the parallel build on at least :data:`PARALLEL_MIN_ENVS` environments
     (B: the first argument's first axis) when more than one thread is set or the kernel
-    has SIMD lanes (``lanes > 1``: that build is also the vectorised one), else the
-    serial one. Both
-    are the same function (``prange`` is ``range`` in the serial build; a kernel that reads
-    the global ``LANES`` sees 1 in the serial build and ``lanes`` in the parallel one) and
-    give the same results. Each compiles on its first use.
+    has SIMD lanes (``lanes > 1``: that build is also the vectorised one), else the serial
+    one. Both are the same function (``prange`` is ``range`` in the serial build; a kernel
+    that reads the global ``LANES`` sees 1 in the serial build and ``lanes`` in the
+    parallel one) and give the same results. Each compiles on its first use.
     """
 
     def __init__(self, func: Callable[..., Any], lanes: int = 1) -> None:
