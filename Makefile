@@ -7,7 +7,7 @@ RLLIB_VENV ?= .venv-rllib
 RLLIB_PY := $(RLLIB_VENV)/bin/python
 
 .PHONY: setup main learned identify test test-slow test-numerics spread spread-run lint typecheck \
-	bench figures traps rllib-setup test-rllib rllib-speed docs docs-serve
+	bench figures traps rllib-setup test-rllib rllib-speed docs docs-serve clean-numba-cache
 
 setup:
 	python3 -m venv $(VENV)
@@ -94,6 +94,11 @@ docs-serve:
 
 bench:
 	$(VENV)/bin/dbb-gym bench
+
+# numba's on-disk cache keys a kernel by its own file: after editing a module whose
+# functions another module's kernel calls, that kernel still runs the old code until this.
+clean-numba-cache:
+	find dbb_gym -name '*.nbi' -delete -o -name '*.nbc' -delete
 
 figures:
 	$(VENV)/bin/dbb-gym observability --out docs/observability
