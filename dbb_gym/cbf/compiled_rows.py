@@ -14,11 +14,9 @@ import numpy as np
 
 from dbb_gym.sim.kernels import njit
 
-#: The fields of :func:`all_pairs`'s rows, each ``(K, L)``: the recovery row ``row``
-#: (5 fields), its right-hand side and h0, the eq. (25) row's scale, right-hand side and h,
-#: and the recovery row's norm and reach ``sum_i |row_i| bound_i``.
-ROW, REC_B, H0, SCALE, B, H, LENGTH, REACH = 0, 5, 6, 7, 8, 9, 10, 11
-FIELDS = 12
+# all_pairs' fields (its docstring), the second axis of its output.
+_ROW, _REC_B, _H0, _SCALE, _B, _H, _LENGTH, _REACH = 0, 5, 6, 7, 8, 9, 10, 11
+_FIELDS = 12
 
 
 @njit(cache=True, error_model="numpy")
@@ -26,16 +24,17 @@ def all_pairs(center: Any, dims: Any, yaw: float, center_rate: Any, dims_rate: A
               yaw_rate: float, points: Any, J: Any, q: Any, qd: Any, D: Any, alpha: float,
               exact: bool, cubic: bool, gain: float, recovery_rate: float, bound: Any
               ) -> Any:
-    """The rows of every pair (obstacle j, virtual point l): ``out (K, FIELDS, L)``.
+    """The rows of every pair (obstacle j, virtual point l): ``out (K, 12, L)``.
 
-    The recovery row of a pair is ``out[j, ROW:ROW + 5, l] u <= out[j, REC_B, l]``
-    (``row = -(g, u_x, u_y)``, h0 ``= dist - D``); its eq. (25) row is ``scale`` times
-    the same row, ``<= out[j, B, l]`` (``scale = -2 v_perp``). The loop over the points
-    has no branch (the compiler vectorises it).
+    Along the second axis: the pair's recovery row ``row = -(g, u_x, u_y)`` (5 fields),
+    its right-hand side and h0 ``= dist - D``; the eq. (25) row's scale ``-2 v_perp`` (that
+    row is ``scale * row``), right-hand side and h; the recovery row's norm and its reach
+    ``sum_i |row_i| bound_i``. The loop over the points has no branch (the compiler
+    vectorises it).
     """
     L, K = points.shape[0], q.shape[0]
     sx, sy, sz = points[:, 0].copy(), points[:, 1].copy(), points[:, 2].copy()
-    out = np.empty((K, FIELDS, L))
+    out = np.empty((K, _FIELDS, L))
     c, s = np.cos(yaw), np.sin(yaw)
     vc0 = c * center_rate[0] + s * center_rate[1]  # R^T c'
     vc1 = -s * center_rate[0] + c * center_rate[1]
@@ -72,14 +71,14 @@ def all_pairs(center: Any, dims: Any, yaw: float, center_rate: Any, dims_rate: A
             g1 = -(c0 * J01 + c1 * J11 + c2 * J21 + c3 * J31)
             g2 = -(c0 * J02 + c1 * J12 + c2 * J22 + c3 * J32)
             o[0, l], o[1, l], o[2, l], o[3, l], o[4, l] = g0, g1, g2, -ux, -uy
-            o[REC_B, l] = radial_drift + tangential + 2.0 * recovery_rate * v_perp \
+            o[_REC_B, l] = radial_drift + tangential + 2.0 * recovery_rate * v_perp \
                 + recovery_rate * recovery_rate * (dist - Dj)
-            o[H0, l] = dist - Dj
-            o[SCALE, l] = -2.0 * v_perp
-            o[B, l] = lf + (gain * hk * hk * hk if cubic else gain * hk)
-            o[H, l] = hk
-            o[LENGTH, l] = np.sqrt(g0 * g0 + g1 * g1 + g2 * g2 + ux * ux + uy * uy)
-            o[REACH, l] = abs(g0) * b0 + abs(g1) * b1 + abs(g2) * b2 + abs(ux) * b3 \
+            o[_H0, l] = dist - Dj
+            o[_SCALE, l] = -2.0 * v_perp
+            o[_B, l] = lf + (gain * hk * hk * hk if cubic else gain * hk)
+            o[_H, l] = hk
+            o[_LENGTH, l] = np.sqrt(g0 * g0 + g1 * g1 + g2 * g2 + ux * ux + uy * uy)
+            o[_REACH, l] = abs(g0) * b0 + abs(g1) * b1 + abs(g2) * b2 + abs(ux) * b3 \
                 + abs(uy) * b4
     return out
 
@@ -100,22 +99,22 @@ def constraint_rows(center: Any, dims: Any, yaw: float, center_rate: Any, dims_r
     recovering = recovery_rate > 0.0
     rows = L * K  # every pair's eq. (25) row, or (recovering) every pair's recovery row
     if recovering:  # ... and the eq. (25) rows of the pairs outside D
-        rows += int(np.sum(o[:, H0, :] >= 0.0))
+        rows += int(np.sum(o[:, _H0, :] >= 0.0))
     a, b, h = np.empty((rows, 5)), np.empty(rows), np.empty(rows)
     r = 0
     for l in range(L):  # noqa: E741
         for j in range(K):
-            if not recovering or o[j, H0, l] >= 0.0:
+            if not recovering or o[j, _H0, l] >= 0.0:
                 for i in range(5):
-                    a[r, i] = o[j, SCALE, l] * o[j, ROW + i, l]
-                b[r], h[r] = o[j, B, l], o[j, H, l]
+                    a[r, i] = o[j, _SCALE, l] * o[j, _ROW + i, l]
+                b[r], h[r] = o[j, _B, l], o[j, _H, l]
                 r += 1
     if recovering:
         for l in range(L):  # noqa: E741
             for j in range(K):
                 for i in range(5):
-                    a[r, i] = o[j, ROW + i, l]
-                b[r], h[r] = o[j, REC_B, l], o[j, H0, l]
+                    a[r, i] = o[j, _ROW + i, l]
+                b[r], h[r] = o[j, _REC_B, l], o[j, _H0, l]
                 r += 1
     return a, b, h
 
@@ -168,18 +167,18 @@ def screened_rows(center: Any, dims: Any, yaw: float, center_rate: Any, dims_rat
     for family in range(2 if recovering else 1):  # the eq. (25) rows, then the recovery rows
         for l in range(L):  # noqa: E741 - the paper's index
             for j in range(K):
-                if family == 0 and recovering and not o[j, H0, l] >= 0.0:
+                if family == 0 and recovering and not o[j, _H0, l] >= 0.0:
                     continue
-                k = abs(o[j, SCALE, l]) if family == 0 else 1.0
-                rhs = o[j, B, l] if family == 0 else o[j, REC_B, l]
-                size = k * o[j, LENGTH, l]
+                k = abs(o[j, _SCALE, l]) if family == 0 else 1.0
+                rhs = o[j, _B, l] if family == 0 else o[j, _REC_B, l]
+                size = k * o[j, _LENGTH, l]
                 if size < 1e-9:
                     stuck = max(stuck, -rhs)  # a violation no input changes
-                elif k * o[j, REACH, l] > rhs:  # an input in the box can make it active
-                    sign = -1.0 if family == 0 and o[j, SCALE, l] < 0.0 else 1.0
-                    inv = sign / o[j, LENGTH, l]
+                elif k * o[j, _REACH, l] > rhs:  # an input in the box can make it active
+                    sign = -1.0 if family == 0 and o[j, _SCALE, l] < 0.0 else 1.0
+                    inv = sign / o[j, _LENGTH, l]
                     for i in range(5):
-                        a[count, i] = o[j, ROW + i, l] * inv
+                        a[count, i] = o[j, _ROW + i, l] * inv
                     b[count], norm[count] = rhs / size, size
                     count += 1
     return a[:count], b[:count], norm[:count], stuck
