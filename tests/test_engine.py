@@ -417,13 +417,13 @@ def test_shield_follows_a_new_sheet(monkeypatch):
     from dbb_gym.cbf.filter import CBFQPFilter
 
     given = []
-    original = CBFQPFilter.__call__
+    original = CBFQPFilter.filter_checked  # the shield's call
 
     def spy(self, *args, **kwargs):
         given.append(args[7] if len(args) > 7 else kwargs.get("models"))
         return original(self, *args, **kwargs)
 
-    monkeypatch.setattr(CBFQPFilter, "__call__", spy)
+    monkeypatch.setattr(CBFQPFilter, "filter_checked", spy)
     generator = RandomScenarioGenerator(random_material=True)
     env = CBFSafetyFilter(gym.make(ENV_ID, scenario=generator), timing=False)
     models = set()

@@ -129,13 +129,13 @@ def test_the_online_shield_keeps_the_offline_models_rows_too(monkeypatch):
     from dbb_gym.safety import CBFQPFilter, CBFSafetyFilter
 
     seen = []
-    real = CBFQPFilter.__call__
+    real = CBFQPFilter.filter_checked  # the shield's call
 
     def spy(self, *args, **kwargs):
         seen.append((args[7], kwargs.get("also_models", args[8] if len(args) > 8 else None)))
         return real(self, *args, **kwargs)
 
-    monkeypatch.setattr(CBFQPFilter, "__call__", spy)
+    monkeypatch.setattr(CBFQPFilter, "filter_checked", spy)
     env = CBFSafetyFilter(gym.make(dbb_gym.ENV_ID, scenario="static"), model="online")
     env.reset(seed=0)
     offline = env.unwrapped.task.model
