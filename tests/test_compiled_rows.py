@@ -3,7 +3,7 @@
 import numpy as np
 import pytest
 
-from dbb_gym.cbf.compiled_rows import constraint_rows, normalise_rows, screened_rows
+from dbb_gym.cbf.compiled_rows import constraint_rows, screened_rows
 from dbb_gym.cbf.filter import CBFQPFilter, FilterConfig
 from dbb_gym.cbf.rows import ClassK
 from dbb_gym.model.dbb import DBBModel
@@ -42,12 +42,14 @@ def test_compiled_rows_equal_the_numpy_rows(form, recovery, kind):
 @pytest.mark.parametrize("kind", ["linear", "cubic"])
 def test_the_screened_rows_are_the_normalised_rows_a_box_input_can_make_active(recovery,
                                                                               kind):
-    """screened_rows = normalise_rows(constraint_rows): the same rows in the same order
-    (to rounding), and each dropped row holds for every input in the box."""
+    """screened_rows = constraint_rows normalised and pruned as the numpy filter does it
+    (CBFQPFilter.solve): the same rows in the same order (to rounding), and each row the
+    rule drops holds at every corner of the input box (its worst inputs)."""
     config = FilterConfig(num_points=152, recovery_rate=recovery,
                           class_k=ClassK(kind, 0.5 if kind == "linear" else 50.0))
     shield = CBFQPFilter(DBBModel(J), config)
     bound = np.array([0.6, 0.6, 0.5, 1.0, 1.0])
+    corners = np.array(np.meshgrid(*[[-x, x] for x in bound])).reshape(5, -1)
     rng = np.random.default_rng(1)
     kept_some = dropped_some = 0
     for _ in range(30):
@@ -60,18 +62,17 @@ def test_the_screened_rows_are_the_normalised_rows_a_box_input_can_make_active(r
         args = (center, dims, yaw, center_rate, dims_rate, rng.normal() * 0.3, shield.points,
                 J, q, qd, D, 1.0, True, kind == "cubic", config.class_k.gain, recovery or 0.0)
         a_raw, b_raw, _ = constraint_rows(*args)
-        want = normalise_rows(a_raw, b_raw, bound)
-        got = screened_rows(*args, bound)
-        assert got[0].shape == want[0].shape
-        for g, w in zip(got, want, strict=True):
-            np.testing.assert_allclose(g, w, rtol=1e-12, atol=1e-12)
-        # The dropped rows hold at every corner of the box (their worst input).
-        corners = np.array(np.meshgrid(*[[-x, x] for x in bound])).reshape(5, -1)
         norm = np.linalg.norm(a_raw, axis=1)
-        live = norm >= 1e-9
-        worst = np.max(a_raw[live] @ corners, axis=1) / norm[live]
-        dropped = ~(worst > b_raw[live] / norm[live])
-        assert np.all(worst[dropped] <= b_raw[live][dropped] / norm[live][dropped] + 1e-12)
-        kept_some += got[0].shape[0] > 0
-        dropped_some += dropped.any()
+        flat = norm < 1e-9
+        stuck = float(np.max(-b_raw[flat], initial=0.0))
+        a, b, norm = a_raw[~flat] / norm[~flat, None], b_raw[~flat] / norm[~flat], norm[~flat]
+        kept = np.abs(a) @ bound > b
+        got = screened_rows(*args, bound)
+        assert got[0].shape == a[kept].shape
+        for g, w in zip(got, (a[kept], b[kept], norm[kept], stuck), strict=True):
+            np.testing.assert_allclose(g, w, rtol=1e-12, atol=1e-12)
+        worst = np.max(a[~kept] @ corners, axis=1)
+        assert np.all(worst <= b[~kept] + 1e-12)
+        kept_some += kept.any()
+        dropped_some += (~kept).any()
     assert kept_some and dropped_some  # both branches met

@@ -120,29 +120,6 @@ def constraint_rows(center: Any, dims: Any, yaw: float, center_rate: Any, dims_r
 
 
 @njit(cache=True, error_model="numpy")
-def normalise_rows(a_raw: Any, b_raw: Any, bound: Any) -> tuple[Any, Any, Any, float]:
-    """``(a, b, norm, stuck)``: the rows ``a_raw u <= b_raw`` normalised and pruned.
-
-    The rows divided by their norms, and only those an input within ``bound`` (the box
-    ``|u_i| <= bound_i``) can make active:
-    ``sum_i |a_i| bound_i > b`` (the others hold for every admissible input); ``stuck``:
-    the largest ``-b`` of the rows of (near) zero norm, which no input changes.
-    """
-    rows = a_raw.shape[0]
-    a, b, norm = np.empty((rows, 5)), np.empty(rows), np.empty(rows)
-    count, stuck = 0, 0.0
-    for r in range(rows):
-        length = np.sqrt(np.sum(a_raw[r] * a_raw[r]))
-        if length < 1e-9:
-            stuck = max(stuck, -b_raw[r])
-        elif np.sum(np.abs(a_raw[r]) * bound) > b_raw[r]:
-            a[count] = a_raw[r] / length
-            b[count], norm[count] = b_raw[r] / length, length
-            count += 1
-    return a[:count], b[:count], norm[:count], stuck
-
-
-@njit(cache=True, error_model="numpy")
 def screened_rows(center: Any, dims: Any, yaw: float, center_rate: Any, dims_rate: Any,
                   yaw_rate: float, points: Any, J: Any, q: Any, qd: Any, D: Any,
                   alpha: float, exact: bool, cubic: bool, gain: float, recovery_rate: float,
@@ -153,9 +130,9 @@ def screened_rows(center: Any, dims: Any, yaw: float, center_rate: Any, dims_rat
     those an input within ``bound`` (the box ``|u_i| <= bound_i``) can make active:
     ``sum_i |a_i| bound_i > b`` (the others hold for every admissible input). ``stuck``
     is the largest ``-b`` of the rows of (near) zero norm, which no input changes.
-    Equal to :func:`normalise_rows` of :func:`constraint_rows` to rounding
-    (``tests/test_compiled_rows.py``), in one pass over the pairs that the compiler
-    vectorises and with no array of all rows.
+    Equal to rounding to :func:`constraint_rows` normalised and pruned as the numpy path
+    does it (:meth:`~dbb_gym.cbf.filter.CBFQPFilter.solve`; ``tests/test_compiled_rows.py``),
+    in one pass over the pairs that the compiler vectorises and with no array of all rows.
     """
     L, K = points.shape[0], q.shape[0]
     o = all_pairs(center, dims, yaw, center_rate, dims_rate, yaw_rate, points, J, q, qd, D,
