@@ -14,6 +14,7 @@ setup:
 	$(PY) -m pip install $(PIPFLAGS) --upgrade pip
 	$(PY) -m pip install $(PIPFLAGS) torch==2.13.0
 	$(PY) -m pip install $(PIPFLAGS) -e ".[all]"
+	$(VENV)/bin/dbb-gym warmup
 
 main: setup
 	$(PY) agents/evaluate.py --out results --jobs 2

@@ -71,6 +71,9 @@ class Args:
     beyond: bool = field(default=False, metadata={
         "help": "also the options beyond the paper: the per-gripper shield (+dshield) and "
                 "the online J (+online) for the nominal controllers and shipped models"})
+    policies: list[str] = field(default_factory=list, metadata={
+        "help": "run only the policies of these names (as the table names them, e.g. "
+                "nominal+shield); default: all"})
     from_results: str = field(default="", metadata={
         "help": "write the tables and figures of an earlier run's results.json instead of "
                 "running episodes"})
@@ -114,6 +117,13 @@ def main(argv: list[str] | None = None) -> list[dict]:
                                             shield_mode="decentralised"))
                 else:
                     specs.append(PolicySpec("model", True, str(path), model="online"))
+    if args.policies:
+        names = [s.name for s in specs]
+        unknown = sorted(set(args.policies) - set(names))
+        if unknown:
+            raise SystemExit(f"--policies: unknown {unknown}; this run's policies are "
+                             f"{names}")
+        specs = [s for s in specs if s.name in args.policies]
     if args.from_results:
         rows = json.loads(Path(args.from_results).read_text())
     else:

@@ -61,27 +61,44 @@ def finite_array(
     ``None`` entries in ``shape`` accept any length along that axis. Strings (``"abc"``,
     or ``"1.5"``), booleans and other non-numbers are refused with the field's name.
     """
+    array = float_array(name, value, shape)
+    all_finite({name: array})
+    return array
+
+
+def float_array(
+    name: str, value: Any, shape: tuple[int | None, ...] | None = None
+) -> NDArray[np.float64]:
+    """:func:`finite_array` without the finiteness test (for :func:`all_finite` after)."""
     try:
         raw = np.asarray(value)
         if raw.dtype.kind not in "iuf":
             raise TypeError(raw.dtype)
-        array = raw.astype(np.float64)
+        array = raw.astype(np.float64)  # a copy: the caller's array may change later
     except (TypeError, ValueError):
         expected = ("numbers" if shape is None else "a number" if shape == () else
                     f"numbers of shape {tuple('*' if s is None else s for s in shape)}")
         raise ValueError(f"{name} must be {expected}, got {value!r}") from None
     if shape is not None:
-        ok = array.ndim == len(shape)
-        if ok:
-            for want, got in zip(shape, array.shape, strict=True):
-                if want is not None and want != got:
-                    ok = False
+        ok = array.ndim == len(shape) and all(
+            want is None or want == got for want, got in zip(shape, array.shape, strict=True))
         if not ok:
             shown = tuple("*" if s is None else s for s in shape)
             raise ValueError(f"{name} must have shape {shown}, got {array.shape}")
-    if not np.isfinite(array).all():
-        raise ValueError(f"{name} must be finite (no NaN or inf)")
     return array
+
+
+def all_finite(arrays: dict[str, NDArray[np.float64]]) -> None:
+    """Raise naming the first of ``arrays`` (name: float64 array) with a NaN or an inf.
+
+    One test over all of them (a call per array costs more than the test, for the small
+    arrays of one step).
+    """
+    if np.isfinite(np.concatenate([a.ravel() for a in arrays.values()])).all():
+        return
+    for name, array in arrays.items():
+        if not np.isfinite(array).all():
+            raise ValueError(f"{name} must be finite (no NaN or inf)")
 
 
 def boolean(name: str, value: Any) -> bool:

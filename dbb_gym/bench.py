@@ -147,22 +147,36 @@ def compile_times() -> list[dict[str, Any]]:
 
     In subprocesses: with an empty numba cache (the plain step compiles the physics and
     measurement kernels, the shielded one then the filter's), and with the cache those
-    runs left (what every later process pays).
+    runs left (what every later process pays); then in another empty cache, ``dbb-gym
+    warmup`` (every face, on the cores available) and the first shielded step after it
+    (what a user who installed with ``make setup`` pays).
     """
     import os
     import subprocess
     import sys
     import tempfile
 
+    def first_step(kind: str, env: dict[str, str]) -> float:
+        out = subprocess.run([sys.executable, "-c", _FIRST_STEP, kind], env=env, check=True,
+                             capture_output=True, text=True)
+        return float(out.stdout.strip().splitlines()[-1])
+
     rows = []
     with tempfile.TemporaryDirectory() as cache:
         env = {**os.environ, "NUMBA_CACHE_DIR": cache}
         for label in ("cold numba cache (compiles)", "warm numba cache"):
             for kind, face in (("plain", "env"), ("shield", "shielded env")):
-                out = subprocess.run([sys.executable, "-c", _FIRST_STEP, kind], env=env,
-                                     check=True, capture_output=True, text=True)
                 rows.append({"benchmark": f"import + first {face} step, {label}", "batch": 1,
-                             "seconds": float(out.stdout.strip().splitlines()[-1])})
+                             "seconds": first_step(kind, env)})
+    with tempfile.TemporaryDirectory() as cache:
+        env = {**os.environ, "NUMBA_CACHE_DIR": cache}
+        start = time.perf_counter()
+        subprocess.run([sys.executable, "-m", "dbb_gym.cli", "warmup"], env=env, check=True,
+                       capture_output=True)
+        rows.append({"benchmark": "dbb-gym warmup, empty numba cache (every face)",
+                     "batch": 1, "seconds": time.perf_counter() - start})
+        rows.append({"benchmark": "import + first shielded env step after dbb-gym warmup",
+                     "batch": 1, "seconds": first_step("shield", env)})
     return rows
 
 

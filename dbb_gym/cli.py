@@ -12,6 +12,7 @@ Subcommands:
 ``gif``            a GIF of one episode of the paper's method through ``gym.make``
 ``falsify``        search trap tasks for a leak of the shield (report + violating cases)
 ``bench``          speed of the hot paths (medians)
+``warmup``         compile the kernels into numba's cache (``make setup`` runs it)
 """
 
 from __future__ import annotations
@@ -19,6 +20,7 @@ from __future__ import annotations
 import argparse
 import json
 import sys
+import time
 from pathlib import Path
 from typing import Any
 
@@ -293,6 +295,17 @@ def _bench(args: argparse.Namespace) -> int:
     return 0
 
 
+def _warmup(args: argparse.Namespace) -> int:
+    from dbb_gym.warmup import warmup
+
+    start = time.perf_counter()
+    print(f"compiling dbb_gym's kernels into numba's cache ({', '.join(args.faces)}; "
+          "about a minute on 2 cores, once per install and machine)", flush=True)
+    warmup(tuple(args.faces), args.jobs, report=lambda line: print(line, flush=True))
+    print(f"done in {time.perf_counter() - start:.1f} s")
+    return 0
+
+
 def build_parser() -> argparse.ArgumentParser:
     """The argument parser of ``dbb-gym``."""
     parser = argparse.ArgumentParser(prog="dbb-gym", description=__doc__,
@@ -455,6 +468,15 @@ def build_parser() -> argparse.ArgumentParser:
                    help="also run VMAS's transport beside ours and print the ratios (the "
                         "anchors extra: pip install -e '.[anchors]')")
     p.set_defaults(func=_bench)
+
+    from dbb_gym.warmup import FACES
+
+    p = command("warmup", "compile the kernels into numba's cache before the first run")
+    p.add_argument("--faces", nargs="+", choices=tuple(FACES), default=list(FACES),
+                   help="the faces to step once (each in its own process)")
+    p.add_argument("--jobs", type=_int_at_least(1), default=None,
+                   help="processes at once (None: the cores available)")
+    p.set_defaults(func=_warmup)
     return parser
 
 

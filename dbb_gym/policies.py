@@ -16,6 +16,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from dbb_gym.control.nominal import GAIN_PRESETS, NominalGains, pd_law
+from dbb_gym.engine.layout import BoxReading
 from dbb_gym.engine.task import TaskBatch
 from dbb_gym.model.dbb import gripper_accelerations, rotation_2d
 
@@ -31,15 +32,16 @@ def task_of(env: Any) -> TaskBatch:
 
 
 def eq9_from_observation(layout: Any, obs: NDArray[np.float64], u: NDArray[np.float64],
-                         agent: bool = False) -> NDArray[np.float64]:
+                         agent: bool = False, box: BoxReading | None = None
+                         ) -> NDArray[np.float64]:
     """Eq. (9) (:func:`~dbb_gym.model.dbb.gripper_accelerations`) from observations.
 
     The observation holds the grippers relative to c in BB axes; rotated back by the
     observed yaw they are the world-frame quantities relative to c that eq. (9) needs.
     Returns the world accelerations ``(M, 2n)`` of the n observed grippers (n = 1 for an
-    agent observation).
+    agent observation). ``box``: ``layout.box(obs)`` if the caller has read it.
     """
-    box = layout.box(obs)
+    box = layout.box(obs) if box is None else box
     p_bb, v_bb = layout.grippers(obs, agent)
     R = rotation_2d(box.yaw)
     p = np.einsum("bij,bnj->bni", R, p_bb)
@@ -212,7 +214,7 @@ class DecentralisedNominalPolicy:
         box = self.layout.box(obs)
         u = pd_law(self.gains, box.center_error, box.dims_error, box.yaw_error,
                    box.center_rate, box.dims_rate, box.yaw_rate)
-        a = eq9_from_observation(self.layout, obs, u, agent=True)
+        a = eq9_from_observation(self.layout, obs, u, agent=True, box=box)
         return np.clip(a / self.unit, -1.0, 1.0).astype(np.float32)
 
     def predict(self, observation: Any, state: Any = None, episode_start: Any = None,

@@ -152,14 +152,26 @@ def test_parallel_evaluation_gives_the_same_rows():
         assert a == b
 
 
+def test_evaluate_refuses_an_unknown_policy_name(tmp_path):
+    out = subprocess.run([sys.executable, str(ROOT / "agents" / "evaluate.py"), "--out",
+                          str(tmp_path), "--no-shipped", "--policies", "nominal+shield",
+                          "nominal+sheild"], capture_output=True, text=True, cwd=ROOT,
+                         timeout=300)
+    assert out.returncode != 0
+    assert "--policies: unknown ['nominal+sheild']" in out.stderr
+    assert "'nominal+shield'" in out.stderr  # the names it knows
+
+
 @pytest.mark.slow
 def test_default_evaluation_is_collision_free_for_the_shielded_baselines(tmp_path):
+    checked = ("nominal+shield", "random+shield")
     run("evaluate.py", "--out", str(tmp_path), "--no-progress", "--no-shipped", "--jobs", "2",
-        timeout=1800)
+        "--policies", *checked, timeout=1800)
     rows = json.loads((tmp_path / "results.json").read_text())
+    assert {row["policy"] for row in rows} == set(checked)
+    assert len(rows) == 2 * 35  # every scenario of the default set
     for row in rows:
-        if row["policy"] in ("nominal+shield", "random+shield"):
-            assert row["collision_rate"] == 0.0, row
+        assert row["collision_rate"] == 0.0, row
 
 
 @pytest.mark.slow

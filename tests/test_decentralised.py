@@ -188,6 +188,50 @@ def test_the_gripper_qp_projects_and_relaxes():
     assert relaxed and np.all(np.abs(a) <= 1.0 + 1e-9) and a[0] == pytest.approx(-1.0)
 
 
+def _gripper_qp_oracle(rows, nominal, bound):
+    """The gripper QP as numpy calls of the dense solver (its first, Python form)."""
+    from dbb_gym.cbf.decentralised import SLACK_WEIGHT
+    from dbb_gym.cbf.dense_qp import solve
+    A = np.vstack([rows.A, np.eye(2)])
+    lo = np.r_[np.full(rows.A.shape[0], -np.inf), -bound, -bound]
+    hi = np.r_[rows.b, bound, bound]
+    a = solve(np.ones(2), -nominal, A, lo, hi)
+    if a is not None:
+        return a, False
+    stages = [np.ones(rows.A.shape[0], bool)]
+    if rows.soft is not None and rows.soft.any() and not rows.soft.all():
+        stages.insert(0, rows.soft)
+    for relax in stages:
+        k = rows.A.shape[0]
+        A_s = np.zeros((k + 3, 3))
+        A_s[:k, :2], A_s[:k, 2] = rows.A, -relax.astype(np.float64)
+        A_s[k:k + 2, :2] = np.eye(2)
+        A_s[k + 2, 2] = 1.0
+        x = solve(np.array([1.0, 1.0, SLACK_WEIGHT]), np.r_[-nominal, 0.0], A_s,
+                  np.r_[np.full(k, -np.inf), -bound, -bound, 0.0],
+                  np.r_[rows.b, bound, bound, np.inf])
+        if x is not None:
+            return x[:2], True
+    return np.clip(nominal, -bound, bound), True
+
+
+@given(seed=st.integers(0, 10_000), rows=st.integers(0, 10), soft=st.sampled_from(
+    ["none", "some", "all"]), tight=st.floats(-3.0, 1.0))
+@settings(max_examples=200, deadline=None)
+def test_the_compiled_gripper_qp_equals_its_numpy_form(seed, rows, soft, tight):
+    """Same solver calls, same answers, bit for bit: feasible, soft-relaxed, all-relaxed."""
+    rng = np.random.default_rng(seed)
+    A = rng.normal(size=(rows, 2))
+    b = rng.normal(size=rows) + tight  # tight < 0: often infeasible within the bound
+    mask = {"none": None, "some": rng.random(rows) < 0.5, "all": np.ones(rows, bool)}[soft]
+    share = GripperRows(A, b, mask)
+    nominal = rng.normal(scale=2.0, size=2)
+    a, relaxed = gripper_qp(share, nominal, 1.5)
+    a_ref, relaxed_ref = _gripper_qp_oracle(share, nominal, 1.5)
+    assert relaxed == relaxed_ref
+    np.testing.assert_array_equal(a, a_ref)
+
+
 @pytest.mark.parametrize("grasp", ["three", "corners", "five"])
 def test_the_decentralised_shield_steps_the_pettingzoo_env(grasp):
     from dbb_gym.scenarios import preset

@@ -93,14 +93,12 @@ def test_random_joint_actions_under_the_parallel_shield_never_collide_on_presets
 
 @pytest.mark.slow
 def test_random_joint_actions_under_the_parallel_shield_never_collide_on_20_random():
-    shielded, raw = [], []
-    for k in range(20):
-        shielded.append(random_episode_clearance(
-            marl.parallel_env(scenario="random", shield=True), seed=200 + k, action_seed=k))
-        raw.append(random_episode_clearance(marl.parallel_env(scenario="random"),
-                                            seed=200 + k, action_seed=k))
+    shielded = [random_episode_clearance(marl.parallel_env(scenario="random", shield=True),
+                                         seed=200 + k, action_seed=k) for k in range(20)]
     assert min(shielded) >= 0.0, shielded
-    assert min(raw) < 0.0
+    # The same tasks and actions collide without the shield (one collision shows it).
+    assert any(random_episode_clearance(marl.parallel_env(scenario="random"), seed=200 + k,
+                                        action_seed=k) < 0.0 for k in range(20))
 
 
 def test_decentralised_nominal_reproduces_the_centralised_result_on_static():

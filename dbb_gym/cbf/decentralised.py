@@ -50,14 +50,16 @@ from __future__ import annotations
 
 import time
 from dataclasses import dataclass
+from typing import Any
 
 import numpy as np
 from numpy.typing import NDArray
 
-from dbb_gym.cbf.dense_qp import solve as solve_dense
+from dbb_gym.cbf.dense_qp import SOLVED, solve_dense
 from dbb_gym.cbf.filter import CBFQPFilter, FilterResult
 from dbb_gym.model.bbox import DBBState
 from dbb_gym.model.dbb import DBBModel
+from dbb_gym.sim.kernels import njit
 
 #: How the rows' room is shared among the grippers (module docstring).
 SHARE_RULES = ("agreed", "fixed")
@@ -79,13 +81,15 @@ class GripperRows:
 
 
 def joint_rows(w: NDArray[np.float64], b: NDArray[np.float64], G: NDArray[np.float64],
-               f: NDArray[np.float64], margin: float = 0.0
+               f: NDArray[np.float64], margin: float = 0.0,
+               G_pinv: NDArray[np.float64] | None = None
                ) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
     """The rows ``w u <= b`` on the joint acceleration: ``(W (R, 2N), room (R,))``.
 
-    ``W = w G^+``, ``room = b + W f - margin |W|`` (eq. 9: ``u = G^+ (a - f)``).
+    ``W = w G^+``, ``room = b + W f - margin |W|`` (eq. 9: ``u = G^+ (a - f)``);
+    ``G_pinv``: G^+ if the caller has it.
     """
-    W = w @ np.linalg.pinv(G)
+    W = w @ (np.linalg.pinv(G) if G_pinv is None else G_pinv)
     return W, b + W @ f - margin * np.linalg.norm(W, axis=1)
 
 
@@ -93,7 +97,8 @@ def split_rows(w: NDArray[np.float64], b: NDArray[np.float64], G: NDArray[np.flo
                f: NDArray[np.float64], margin: float = 0.0,
                soft: NDArray[np.bool_] | None = None,
                around: NDArray[np.float64] | None = None,
-               owners: NDArray[np.bool_] | None = None) -> list[GripperRows]:
+               owners: NDArray[np.bool_] | None = None,
+               G_pinv: NDArray[np.float64] | None = None) -> list[GripperRows]:
     """Each gripper's share of the rows ``w u <= b`` (module docstring).
 
     Args:
@@ -105,6 +110,7 @@ def split_rows(w: NDArray[np.float64], b: NDArray[np.float64], G: NDArray[np.flo
             one): the ``"agreed"`` rule; ``None``: the ``"fixed"`` rule.
         owners: ``(R, N)`` the grippers that keep each row (default: all); the
             ``"agreed"`` rule gives a row's room to its owners only.
+        G_pinv: as :func:`joint_rows`.
 
     Returns:
         N :class:`GripperRows`; over the grippers their bounds sum to
@@ -112,7 +118,7 @@ def split_rows(w: NDArray[np.float64], b: NDArray[np.float64], G: NDArray[np.flo
         to ``W around`` for a row ``around`` breaks).
     """
     n = G.shape[0] // 2
-    W, room = joint_rows(w, b, G, f, margin)
+    W, room = joint_rows(w, b, G, f, margin, G_pinv)
     blocks = W.reshape(W.shape[0], n, 2)
     if around is None:
         size = np.linalg.norm(blocks, axis=2)  # (R, N)
@@ -142,36 +148,61 @@ def gripper_qp(rows: GripperRows, nominal: NDArray[np.float64], bound: float
     (the others stay hard), then every row (weighted by :data:`SLACK_WEIGHT`); ``relaxed``
     is True then.
     """
-    nominal = np.asarray(nominal, dtype=np.float64)
-    A = np.vstack([rows.A, np.eye(2)])
-    lo = np.r_[np.full(rows.A.shape[0], -np.inf), -bound, -bound]
-    hi = np.r_[rows.b, bound, bound]
-    a = solve_dense(np.ones(2), -nominal, A, lo, hi)
-    if a is not None:
+    k = rows.A.shape[0]
+    soft = np.zeros(k, bool) if rows.soft is None else np.asarray(rows.soft, bool)
+    a, relaxed = _gripper_qp(np.ascontiguousarray(rows.A, dtype=np.float64),
+                             np.ascontiguousarray(rows.b, dtype=np.float64), soft,
+                             np.ascontiguousarray(nominal, dtype=np.float64), float(bound),
+                             SLACK_WEIGHT)
+    return a, bool(relaxed)
+
+
+@njit(cache=True)
+def _gripper_qp(A: Any, b: Any, soft: Any, nominal: Any, bound: float,
+                slack_weight: float) -> tuple[Any, bool]:
+    """:func:`gripper_qp` on arrays (element loops: one small compiled call per gripper)."""
+    k = A.shape[0]
+    M, lo, hi = np.empty((k + 2, 2)), np.empty(k + 2), np.empty(k + 2)
+    for r in range(k):
+        M[r, 0], M[r, 1], lo[r], hi[r] = A[r, 0], A[r, 1], -np.inf, b[r]
+    M[k, 0], M[k, 1], M[k + 1, 0], M[k + 1, 1] = 1.0, 0.0, 0.0, 1.0
+    lo[k], lo[k + 1], hi[k], hi[k + 1] = -bound, -bound, bound, bound
+    a, status = solve_dense(np.ones(2), -nominal, M, lo, hi)
+    if status == SOLVED and np.isfinite(a[0]) and np.isfinite(a[1]):
         return a, False
-    stages = [np.ones(rows.A.shape[0], bool)]
-    if rows.soft is not None and rows.soft.any() and not rows.soft.all():
-        stages.insert(0, rows.soft)
-    for relax in stages:  # one slack s >= 0 on the relaxed rows: A a - s <= b
-        k = rows.A.shape[0]
-        A_s = np.zeros((k + 3, 3))
-        A_s[:k, :2], A_s[:k, 2] = rows.A, -relax.astype(np.float64)
-        A_s[k:k + 2, :2] = np.eye(2)
-        A_s[k + 2, 2] = 1.0
-        lo_s = np.r_[np.full(k, -np.inf), -bound, -bound, 0.0]
-        hi_s = np.r_[rows.b, bound, bound, np.inf]
-        x = solve_dense(np.array([1.0, 1.0, SLACK_WEIGHT]), np.r_[-nominal, 0.0], A_s, lo_s,
-                        hi_s)
-        if x is not None:
-            return x[:2], True
-    return np.clip(nominal, -bound, bound), True  # not reached for a consistent box
+    num_soft = 0
+    for r in range(k):
+        num_soft += soft[r]
+    # One slack s >= 0 on the relaxed rows (A a - s <= b): the soft rows first when some
+    # but not all rows are soft, then every row.
+    for stage in range(2):
+        if stage == 0 and (num_soft == 0 or num_soft == k):
+            continue
+        M_s, lo_s, hi_s = np.zeros((k + 3, 3)), np.empty(k + 3), np.empty(k + 3)
+        for r in range(k):
+            M_s[r, 0], M_s[r, 1] = A[r, 0], A[r, 1]
+            M_s[r, 2] = -1.0 if (stage == 1 or soft[r]) else -0.0  # as -relax
+            lo_s[r], hi_s[r] = -np.inf, b[r]
+        M_s[k, 0], M_s[k + 1, 1], M_s[k + 2, 2] = 1.0, 1.0, 1.0
+        lo_s[k], lo_s[k + 1], lo_s[k + 2] = -bound, -bound, 0.0
+        hi_s[k], hi_s[k + 1], hi_s[k + 2] = bound, bound, np.inf
+        p = np.array([1.0, 1.0, slack_weight])
+        q = np.array([-nominal[0], -nominal[1], 0.0])
+        x, status = solve_dense(p, q, M_s, lo_s, hi_s)
+        if status == SOLVED and np.isfinite(x[0]) and np.isfinite(x[1]) and np.isfinite(x[2]):
+            return x[:2].copy(), True
+    out = np.empty(2)  # not reached for a consistent box
+    for i in range(2):
+        out[i] = min(max(nominal[i], -bound), bound)
+    return out, True
 
 
 def filter_team(filt: CBFQPFilter, state: DBBState, b: int,
                 obstacles: tuple[NDArray[np.float64], NDArray[np.float64], NDArray[np.float64]],
                 sees: NDArray[np.bool_], G: NDArray[np.float64], f: NDArray[np.float64],
                 a: NDArray[np.float64], dt: float, model: DBBModel, bound: float,
-                rule: str = "agreed", margin: float = 0.0
+                rule: str = "agreed", margin: float = 0.0,
+                G_pinv: NDArray[np.float64] | None = None
                 ) -> tuple[NDArray[np.float64], FilterResult]:
     """Environment b's joint gripper acceleration, each gripper's part from its own QP.
 
@@ -190,6 +221,7 @@ def filter_team(filt: CBFQPFilter, state: DBBState, b: int,
         bound: each gripper's acceleration bound per axis (m/s^2).
         rule: one of :data:`SHARE_RULES`.
         margin: as :func:`split_rows`.
+        G_pinv: G^+ ``(5, 2N)`` if the caller has it (computed otherwise).
 
     Returns:
         The safe joint acceleration ``(2N,)`` and the step's report: ``status``
@@ -220,7 +252,8 @@ def filter_team(filt: CBFQPFilter, state: DBBState, b: int,
     W, beta, own = np.vstack(w_rows), np.concatenate(b_rows), np.vstack(owner)
     soft_rows = np.concatenate(soft)
     relaxed, active, fallback = 0, 0, False
-    u_n = np.clip(np.linalg.pinv(G) @ (a - f), -filt.bound, filt.bound)
+    inverse = np.asarray(np.linalg.pinv(G), dtype=np.float64) if G_pinv is None else G_pinv
+    u_n = np.clip(inverse @ (a - f), -filt.bound, filt.bound)
     safe = np.empty_like(a)
     # Grippers that sense the same obstacles build the same rows and compute the same box
     # QP and shares: computed once per distinct set.
@@ -238,7 +271,7 @@ def filter_team(filt: CBFQPFilter, state: DBBState, b: int,
                 around, agreed = G @ u_i + f, box_qp.status
                 fallback |= agreed == "fallback"
             known[key] = (split_rows(W[mine], beta[mine], G, f, margin, soft_rows[mine],
-                                     around, own[mine]), around, agreed)
+                                     around, own[mine], inverse), around, agreed)
         shares, around, agreed = known[key]
         target = a[2 * i:2 * i + 2] if around is None else around[2 * i:2 * i + 2]
         a_i, was_relaxed = gripper_qp(shares[i], target, bound)

@@ -397,13 +397,16 @@ class CBFQPFilter:
             ``(u_safe (B, 5), results)`` with one :class:`FilterResult` per environment.
         """
         b = state.yaw.shape[0]
-        for part in ("center", "dims", "yaw", "center_rate", "dims_rate", "yaw_rate"):
-            check.finite_array(f"state.{part}", getattr(state, part))
-        u_n = check.finite_array("u_nominal", u_nominal, (b, 5))
-        q = check.finite_array("obstacle_positions", obstacle_positions, (b, None, 3))
+        arrays = {f"state.{part}": check.float_array(f"state.{part}", getattr(state, part))
+                 for part in ("center", "dims", "yaw", "center_rate", "dims_rate", "yaw_rate")}
+        u_n = arrays["u_nominal"] = check.float_array("u_nominal", u_nominal, (b, 5))
+        q = arrays["obstacle_positions"] = check.float_array(
+            "obstacle_positions", obstacle_positions, (b, None, 3))
         k = q.shape[1]
-        qd = check.finite_array("obstacle_velocities", obstacle_velocities, (b, k, 3))
-        D = check.finite_array("safety_distances", safety_distances)
+        qd = arrays["obstacle_velocities"] = check.float_array(
+            "obstacle_velocities", obstacle_velocities, (b, k, 3))
+        D = arrays["safety_distances"] = check.float_array("safety_distances", safety_distances)
+        check.all_finite(arrays)
         if D.shape != (b, k):
             D = np.broadcast_to(D, (b, k))
         mask = np.ones((b, k), bool) if sensed is None else np.asarray(sensed, bool)
@@ -460,9 +463,11 @@ class CBFQPFilter:
         Such an entry becomes the braking fallback (zero if even that is not finite), its
         reason reported.
         """
-        bad = ~np.isfinite(u).all(axis=1) | np.any(np.abs(u) > self._bound * (1 + 1e-9) + 1e-9,
-                                                   axis=1)
-        for e in np.flatnonzero(bad).tolist():
+        # NaN compares False: one test catches non-finite entries and entries out of the box.
+        inside = np.abs(u) <= self._bound * (1 + 1e-9) + 1e-9
+        if inside.all():
+            return u, results
+        for e in np.flatnonzero(~inside.all(axis=1)).tolist():
             brake = self.braking_input(float(state.yaw[e]), state.center_rate[e],
                                        state.dims_rate[e], float(state.yaw_rate[e]), dt,
                                        None if models is None else models[e])

@@ -425,7 +425,7 @@ class Shield:
             return np.clip(u / task.scale, -1.0, 1.0), results
         G, f = task.snapshot.gripper_map
         a = actions * task.gripper_scale
-        u_n = np.einsum("bij,bj->bi", np.linalg.pinv(G), a - f)
+        u_n = np.einsum("bij,bj->bi", task.snapshot.gripper_map_inverse, a - f)
         u_n = np.clip(u_n, -task.scale, task.scale)
         u, results = self._filter_batch(self._resolve(u_n))
         if self.residual == "drop":
@@ -529,6 +529,7 @@ class DecentralisedShield(Shield):
         task = self.task
         snap, state = task.snapshot, task.core.state
         G, f = snap.gripper_map
+        G_pinv = snap.gripper_map_inverse
         a = actions * task.gripper_scale
         pos, vel = snap.obstacles
         D = shield_distances(task)
@@ -539,7 +540,8 @@ class DecentralisedShield(Shield):
         for b in range(task.num_envs):
             safe[b], result = filter_team(
                 self.filter, state, b, (pos[b], vel[b], D[b]), sees[b], G[b], f[b], a[b],
-                task.core.dt, models[b], task.gripper_scale, self.shares, self.margin)
+                task.core.dt, models[b], task.gripper_scale, self.shares, self.margin,
+                G_pinv[b])
             results.append(result)
         safe = self._gatekeep_joint(safe, a, results, D)
         return np.clip(safe / task.gripper_scale, -1.0, 1.0), results
@@ -556,7 +558,7 @@ class DecentralisedShield(Shield):
         """
         task = self.task
         G, f = task.snapshot.gripper_map
-        u = np.clip(np.einsum("bij,bj->bi", np.linalg.pinv(G), safe - f),
+        u = np.clip(np.einsum("bij,bj->bi", task.snapshot.gripper_map_inverse, safe - f),
                     -task.scale, task.scale)
         out, _ = self._gatekeep(u, u, results, D)
         if self.gatekeeper is None:

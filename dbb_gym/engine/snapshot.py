@@ -87,3 +87,12 @@ class StepSnapshot:
         if core.formation_gain > 0.0:
             f = f + core.formation_correction().reshape(f.shape)
         return G, f
+
+    @cached_property
+    def gripper_map_inverse(self) -> NDArray[np.float64]:
+        """``G^+ (B, 5, 2N)``, the pseudo-inverse of eq. (9)'s map.
+
+        The box input a joint gripper acceleration commands, ``u = G^+ (a - f)`` (least
+        squares).
+        """
+        return np.asarray(np.linalg.pinv(self.gripper_map[0]), dtype=np.float64)
