@@ -94,7 +94,7 @@ def all_finite(arrays: dict[str, NDArray[np.float64]]) -> None:
     One test over all of them (a call per array costs more than the test, for the small
     arrays of one step).
     """
-    if np.isfinite(np.concatenate([a.ravel() for a in arrays.values()])).all():
+    if not arrays or np.isfinite(np.concatenate([a.ravel() for a in arrays.values()])).all():
         return
     for name, array in arrays.items():
         if not np.isfinite(array).all():

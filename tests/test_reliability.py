@@ -87,6 +87,44 @@ def test_the_standalone_filter_refuses_a_non_finite_state():
                  np.zeros((1, 5)), 0.05)
 
 
+@pytest.mark.parametrize("field", ["obstacle_positions", "obstacle_velocities",
+                                   "safety_distances", "u_nominal"])
+@pytest.mark.parametrize("bad_value", [np.nan, np.inf, -np.inf])
+def test_the_standalone_filter_names_the_input_that_is_not_finite(field, bad_value):
+    """One finiteness test covers the call's arrays; the error still names the one."""
+    env = gym.make(ENV_ID, scenario="static")
+    filt = CBFQPFilter(env.unwrapped.task.model)
+    given = {"obstacle_positions": np.full((1, 2, 3), 5.0),
+             "obstacle_velocities": np.zeros((1, 2, 3)), "safety_distances": np.ones(2),
+             "u_nominal": np.zeros((1, 5))}
+    filt(env.unwrapped.task.core.state, *given.values(), 0.05)  # as given: accepted
+    given[field] = given[field].copy()
+    given[field].flat[-1] = bad_value
+    with pytest.raises(ValueError, match=f"^{field} must be finite"):
+        filt(env.unwrapped.task.core.state, *given.values(), 0.05)
+
+
+def test_a_compiled_answer_outside_the_box_becomes_the_braking_input(monkeypatch):
+    venv = CBFSafetyVectorFilter(gym.make_vec(ENV_ID, num_envs=3,
+                                              vectorization_mode="vector_entry_point"))
+    if venv.shield.filter.backend != "active-set":
+        pytest.skip("numba not installed: the compiled batch is not used")
+    real = compiled_filter.filter_batch
+
+    def outside(*args):
+        u, *rest = real(*args)
+        u[2, 3] = 1e3  # far outside the acceleration box; the others untouched
+        return (u, *rest)
+
+    monkeypatch.setattr(compiled_filter, "filter_batch", outside)
+    venv.reset(seed=0)
+    _, _, _, _, infos = venv.step(np.ones((3, 5), np.float32))
+    assert infos["cbf"]["status"][2] == "fallback"
+    assert "outside the box" in infos["cbf"]["reason"][2]
+    assert "fallback" not in list(infos["cbf"]["status"][:2])
+    assert np.abs(infos["applied_action"]).max() <= 1.0
+
+
 @pytest.mark.parametrize("material", [{"stiffness": 1e9}, {"nodal_mass": 1e-9},
                                       {"damping": 1e7}])
 def test_materials_needing_too_many_substeps_are_refused_at_construction(material):
