@@ -5,16 +5,18 @@
     python agents/evaluate.py --rllib-models runs/*rllib*/checkpoint   # the rllib extra
 
 The set: the three presets and ``--num-random`` (32) held-out random tasks
-(``dbb_gym.evaluation.evaluation_scenarios``). Default policies: random + shield,
-nominal, nominal + shield (the paper's method), fast nominal + shield (the fast
-translation gains), decentralised nominal + shield, each ``--models`` /
+(``dbb_gym.evaluation.evaluation_scenarios``). Default policies: random + shield, nominal,
+nominal + shield (the paper's method), fast nominal + shield (the fast translation gains),
+decentralised nominal + shield, the nominal and the fast controller with the shield and
+the deadlock resolver (``+deadlock``, the best scripted baselines), each ``--models`` /
 ``--marl-models`` / ``--rllib-models`` path with and (unless ``--no-unshielded``) without
 the shield (a residual model with the nominal controller it corrects, a VecNormalize model
-with its saved statistics), and the models shipped in ``agents/models/`` with the shield
-(``--no-shipped`` leaves them out). Writes ``results.json`` (one row per policy and
-scenario), ``results.csv``, ``results.md``, ``results.png``, the per-policy
-``summary.json`` / ``summary.md`` (also printed; rows of one name, e.g. the seeds of one
-recipe, pooled) and, with ``--runs``, ``learning_curves.png`` from the TensorBoard logs.
+with its saved statistics), and the models shipped in ``agents/models/`` with the shield,
+with and without the resolver (``--no-shipped`` leaves them out). Writes ``results.json``
+(one row per policy and scenario), ``results.csv``, ``results.md``, ``results.png``, the
+per-policy ``summary.json`` / ``summary.md`` (also printed; rows of one name, e.g. the
+seeds of one recipe, pooled) and, with ``--runs``, ``learning_curves.png`` from the
+TensorBoard logs.
 """
 
 from __future__ import annotations
@@ -71,6 +73,11 @@ class Args:
     beyond: bool = field(default=False, metadata={
         "help": "also the options beyond the paper: the per-gripper shield (+dshield) and "
                 "the online J (+online) for the nominal controllers and shipped models"})
+    team_sizes: list[int] = field(default_factory=list, metadata={
+        "choices": [3, 4, 5],
+        "help": "the random tasks once per team size (e.g. 3 4 5), each in its layout "
+                "(dbb_gym.engine.generator.TEAM_GRASPS); the summary gives success per size; "
+                "trained models act for their own team only; default: the four corners"})
     policies: list[str] = field(default_factory=list, metadata={
         "help": "run only the policies of these names (as the table names them, e.g. "
                 "nominal+shield); default: all"})
@@ -84,7 +91,10 @@ def main(argv: list[str] | None = None) -> list[dict]:
     torch.set_num_threads(1)
     specs = [PolicySpec("random", shield=True), PolicySpec("nominal"),
              PolicySpec("nominal", shield=True), PolicySpec("fast-nominal", shield=True),
-             PolicySpec("decentralised-nominal", shield=True)]
+             PolicySpec("decentralised-nominal", shield=True),
+             # the best scripted baselines: the controllers with the deadlock resolver
+             PolicySpec("nominal", shield=True, deadlock=True),
+             PolicySpec("fast-nominal", shield=True, deadlock=True)]
     models = list(args.models)
     marl_models = list(args.marl_models)
     shields = (False, True) if args.unshielded else (True,)
@@ -105,7 +115,8 @@ def main(argv: list[str] | None = None) -> list[dict]:
     if args.shipped and SHIPPED.exists():  # shielded only: keeps the main job to minutes
         for path in sorted(SHIPPED.glob("*/model.zip")):
             kind = "marl-model" if "parallel" in path.parent.name else "model"
-            specs.append(PolicySpec(kind, True, str(path)))
+            specs += [PolicySpec(kind, True, str(path)),
+                      PolicySpec(kind, True, str(path), deadlock=True)]
     if args.beyond:
         specs += [PolicySpec("decentralised-nominal", True, shield_mode="decentralised"),
                   PolicySpec("nominal", True, model="online"),
@@ -128,7 +139,8 @@ def main(argv: list[str] | None = None) -> list[dict]:
         rows = json.loads(Path(args.from_results).read_text())
     else:
         scenarios = evaluation_scenarios(args.num_random, args.scenario_seed,
-                                         presets=args.presets)
+                                         presets=args.presets,
+                                         team_sizes=tuple(args.team_sizes) or None)
         rows = evaluate(specs, scenarios, args.episodes, args.seed, args.max_seconds or None,
                         progress=args.progress, jobs=args.jobs, horizon=args.horizon or None)
     print(to_markdown(rows))

@@ -14,6 +14,7 @@ from __future__ import annotations
 import csv
 import json
 import math
+import re
 import time
 from collections import Counter
 from dataclasses import dataclass
@@ -126,6 +127,17 @@ class PolicySpec:
         return (base + (shield if self.shield else "") + ("+deadlock" if self.deadlock else "")
                 + ("+online" if self.model == "online" else ""))
 
+    def acts_for(self, num_grippers: int) -> bool:
+        """Whether the policy can act for a team of ``num_grippers``.
+
+        The controllers act for any team; a trained model for the team it was trained
+        with (its observation holds one block per gripper): four unless its training
+        summary records ``num_grippers``.
+        """
+        if self.path is None:
+            return True
+        return int(self.training_args().get("num_grippers", 4)) == num_grippers
+
     def training_args(self) -> dict[str, Any]:
         """The ``args`` of the model's training summary (empty if none)."""
         if self.path is None:
@@ -178,19 +190,31 @@ HELD_OUT_KEY = 0xE7A1
 
 
 def evaluation_scenarios(num_random: int = 32, seed: int = 1234,
-                         difficulty: float = 0.5, presets: bool = True
+                         difficulty: float = 0.5, presets: bool = True,
+                         team_sizes: tuple[int, ...] | None = None
                          ) -> list[tuple[str, Scenario]]:
     """The presets (unless ``presets=False``) plus ``num_random`` held-out random tasks.
 
     The random tasks come from ``SeedSequence(seed, spawn_key=(HELD_OUT_KEY,))``, a stream
     disjoint from every integer-seeded environment's (:data:`HELD_OUT_KEY`); the
     evaluation's is ``seed=1234``, and another seed gives a validation set.
+    ``team_sizes`` (e.g. ``(3, 4, 5)``): the same random tasks once per team size, each
+    held in that team's layout (:data:`~dbb_gym.engine.generator.TEAM_GRASPS`), named
+    ``random-<k>-<N>g``; the presets keep their own grasp.
     """
     num_random = check.integer_at_least("num_random", num_random, 0)
-    rng = np.random.default_rng(np.random.SeedSequence(seed, spawn_key=(HELD_OUT_KEY,)))
-    generator = RandomScenarioGenerator(difficulty=difficulty)
+    sizes = (None,) if team_sizes is None else tuple(team_sizes)
+    if not sizes:
+        raise ValueError("team_sizes must be None or a non-empty tuple of team sizes, got ()")
     tasks = [(name, preset(name)) for name in PRESET_NAMES] if presets else []
-    tasks += [(f"random-{k}", generator(rng)) for k in range(num_random)]
+    for size in sizes:
+        # One stream per size: with one size the generator draws no team, so every size
+        # gets the same starts, targets and obstacles.
+        rng = np.random.default_rng(np.random.SeedSequence(seed, spawn_key=(HELD_OUT_KEY,)))
+        generator = RandomScenarioGenerator(difficulty=difficulty,
+                                            team_sizes=None if size is None else (size,))
+        suffix = "" if size is None else f"-{size}g"
+        tasks += [(f"random-{k}{suffix}", generator(rng)) for k in range(num_random)]
     return tasks
 
 
@@ -366,7 +390,8 @@ def evaluate(specs: list[PolicySpec], scenarios: list[tuple[str, Scenario]],
 
     from tqdm.auto import tqdm
 
-    pairs = [(spec, name, scenario) for spec in specs for name, scenario in scenarios]
+    pairs = [(spec, name, scenario) for spec in specs for name, scenario in scenarios
+             if spec.acts_for(scenario.grasp_layout().num_grippers)]
     tasks = [(spec, scenario, seed + e, max_seconds)
              for spec, _, scenario in pairs for e in range(episodes)]
     with tqdm(total=len(tasks), desc="evaluating", disable=not progress) as bar:
@@ -383,8 +408,9 @@ def evaluate(specs: list[PolicySpec], scenarios: list[tuple[str, Scenario]],
                 bar.update()
     rows = [_row(spec.name, name, done[k * episodes:(k + 1) * episodes], horizon)
             for k, (spec, name, _) in enumerate(pairs)]
-    for row, (spec, _, _) in zip(rows, pairs, strict=True):
+    for row, (spec, _, scenario) in zip(rows, pairs, strict=True):
         row["model"] = spec.path  # which seed of a pooled row (None for the baselines)
+        row["grippers"] = scenario.grasp_layout().num_grippers
     return rows
 
 
@@ -472,6 +498,8 @@ SUMMARY_COLUMNS = [("policy", "policy"), ("scenarios", "scenarios"),
 #: The summary's column of success within the horizon (``evaluate(horizon=...)``).
 HORIZON_COLUMNS = [("success_at_horizon", "success ≤ horizon"),
                    ("success_at_horizon_ci", "95 % CI")]
+#: A summary key of the random tasks' success with one team size (``success_3g``).
+TEAM_KEY = re.compile(r"success_(\d+)g")
 #: The summary's columns of success on the random tasks alone (when there are presets too).
 RANDOM_COLUMNS = [("success_random", "success, random tasks"),
                   ("success_random_ci", "95 % CI")]
@@ -484,6 +512,9 @@ def summary_columns(summary: list[dict[str, Any]]) -> list[tuple[str, str]]:
                                      for r in summary) else []),
              *(HORIZON_COLUMNS if any(r.get("success_at_horizon") is not None
                                       for r in summary) else [])]
+    teams = sorted({int(m.group(1)) for r in summary for k in r
+                    if (m := TEAM_KEY.fullmatch(k))})
+    extra += [(f"success_{n}g", f"success, {n} grippers") for n in teams]
     return SUMMARY_COLUMNS[:4] + extra + SUMMARY_COLUMNS[4:]
 
 
@@ -493,9 +524,13 @@ def summarise(rows: list[dict[str, Any]]) -> list[dict[str, Any]]:
     Rows of the same policy name pool (e.g. one model per training seed). Success comes
     with its 95 % Wilson interval over the episodes, over all scenarios and over the
     random tasks alone (``success_random``); the mean centre error with the half-width of
-    its 95 % normal interval over the scenarios (None below two).
+    its 95 % normal interval over the scenarios (None below two). When the random tasks
+    come with several team sizes, ``success_<N>g`` is the random tasks' success with N
+    grippers (None for a policy that cannot act for N).
     """
     out = []
+    teams = sorted({r["grippers"] for r in rows
+                    if r.get("grippers") is not None and r["scenario"].startswith("random")})
     for policy in dict.fromkeys(r["policy"] for r in rows):
         sel = [r for r in rows if r["policy"] == policy]
         clear = [r["worst_clearance"] for r in sel if r["worst_clearance"] is not None]
@@ -523,6 +558,10 @@ def summarise(rows: list[dict[str, Any]]) -> list[dict[str, Any]]:
         if all(r.get("success_at_horizon") is not None for r in sel):
             rate, ci = _pooled(sel, "success_at_horizon")
             summary.update(success_at_horizon=rate, success_at_horizon_ci=ci)
+        if len(teams) > 1:  # the random tasks' success per team size
+            for n in teams:
+                team = [r for r in random if r.get("grippers") == n]
+                summary[f"success_{n}g"] = _pooled(team, "success_rate")[0] if team else None
         out.append(summary)
     return out
 

@@ -40,7 +40,7 @@ from dbb_gym.model.bbox import YAW_METHODS
 from dbb_gym.sim.obstacles import Obstacle
 from dbb_gym.sim.sheet import GraspLayout, SheetConfig
 
-GRASP_LAYOUTS = ("corners", "three", "five")
+GRASP_LAYOUTS = ("corners", "three", "five", "three-short")
 #: Control periods (s) the DBB model and the CBF-QP serve. Both hold one input for one
 #: period and certify the next state only; from 0.4 s the closed loop of the ``dynamic``
 #: preset diverges within 60 s, while 0.2 and 0.3 s stay safe on every preset under random
@@ -94,7 +94,8 @@ class Scenario:
     Attributes:
         name: label.
         sheet: material and geometry of the simulated sheet.
-        grasp: ``"corners"``, ``"three"``, ``"five"`` or a tuple of node indices.
+        grasp: ``"corners"``, ``"three"`` (the paper's), ``"five"``, ``"three-short"``
+            (:meth:`~dbb_gym.sim.sheet.GraspLayout.three_short`) or a tuple of node indices.
         start_position: ``(2,)`` planar position of the sheet's grid centre at t = 0 (m).
         start_yaw: yaw of the sheet's x side at t = 0 (rad).
         target: target configuration (eqs. 1-3).
@@ -197,7 +198,8 @@ class Scenario:
         """The grasp layout on this scenario's sheet."""
         if isinstance(self.grasp, str):
             factory = {"corners": GraspLayout.corners, "three": GraspLayout.paper_three,
-                       "five": GraspLayout.paper_five}[self.grasp]
+                       "five": GraspLayout.paper_five,
+                       "three-short": GraspLayout.three_short}[self.grasp]
             return factory(self.sheet)
         return GraspLayout.from_nodes(self.grasp)
 

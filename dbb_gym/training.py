@@ -157,6 +157,9 @@ def parse_args(cls: type[T], argv: list[str] | None = None, description: str = "
                                 help=help_text)
         elif f.type in ("list[str]", list):
             parser.add_argument(name, nargs="*", default=default, help=help_text)
+        elif f.type == "list[int]":
+            parser.add_argument(name, nargs="*", type=int, default=default, help=help_text,
+                                choices=f.metadata.get("choices"))
         else:
             kind = {"int": int, "float": float, "str": str}.get(str(f.type), str)
             parser.add_argument(name, type=kind, default=default, help=help_text,

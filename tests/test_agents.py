@@ -68,7 +68,8 @@ def test_evaluate_writes_the_documented_results(trained, tmp_path):
     rows = json.loads((tmp_path / "results.json").read_text())
     names = {r["policy"] for r in rows}
     assert {"random+shield", "nominal", "nominal+shield", "fast-nominal+shield",
-            "decentralised-nominal+shield"} <= names
+            "decentralised-nominal+shield", "nominal+shield+deadlock",
+            "fast-nominal+shield+deadlock"} <= names
     assert "ppo-dbb(shield-trained 256)+shield" in names  # algorithm, mode, shield, budget
     assert any(n.startswith("ppo-shared") for n in names)
     for row in rows:

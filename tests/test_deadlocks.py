@@ -303,7 +303,7 @@ def test_every_shield_form_takes_the_option_and_pickles():
         SharedParameterVecEnv(2, deadlock=True, scenario="random")
 
 
-@pytest.mark.parametrize("grasp", ["three", "five"])
+@pytest.mark.parametrize("grasp", ["three-short", "five"])
 def test_other_grasp_layouts_report_their_shape_and_run_resolved(grasp):
     from dbb_gym.analysis.reproduce import metrics
 

@@ -232,7 +232,7 @@ def test_the_compiled_gripper_qp_equals_its_numpy_form(seed, rows, soft, tight):
     np.testing.assert_array_equal(a, a_ref)
 
 
-@pytest.mark.parametrize("grasp", ["three", "corners", "five"])
+@pytest.mark.parametrize("grasp", ["three-short", "corners", "five"])
 def test_the_decentralised_shield_steps_the_pettingzoo_env(grasp):
     from dbb_gym.scenarios import preset
 
@@ -290,8 +290,9 @@ def test_the_study_command_writes_its_table(tmp_path, monkeypatch):
     monkeypatch.setattr(study, "GRASPS", {"corners": 4})
     short = study.evaluation_scenarios
 
-    def tasks(n, seed, presets):
-        return [(name, sc.replace(duration=3.0)) for name, sc in short(n, seed, presets=presets)]
+    def tasks(n, seed, presets, team_sizes):
+        return [(name, sc.replace(duration=3.0))
+                for name, sc in short(n, seed, presets=presets, team_sizes=team_sizes)]
 
     monkeypatch.setattr(study, "evaluation_scenarios", tasks)
     main(["decentralised", "--out", str(tmp_path), "--num-random", "1", "--quiet"])

@@ -46,6 +46,10 @@ History of the reference file, so that a difference is never explained away:
    ``TaskBatch.shield``, attached once, replaced the wrappers' arming): before, the old
    states loaded with the shield re-attached passed every check; every output of the new
    file identical to the previous file's (difference 0).
+10. Re-recorded when ``info`` gained ``costs`` (issue 29; ``TaskBatch.dims_limits``, a new
+    attribute the pickled states lacked), on an Intel Xeon (the previous files: an AMD
+    EPYC): over all 40 steps of every rollout, every array the previous file held came out
+    within 1.8e-14 of it (scaled as above); the new keys are the ``costs`` terms only.
 """
 
 from __future__ import annotations

@@ -1,14 +1,15 @@
 """``dbb-gym decentralised``: the per-gripper shield against the centralised one.
 
 Held-out random tasks (:func:`~dbb_gym.evaluation.evaluation_scenarios`) with 3, 4 and 5
-grippers (the paper's layouts), each run by a random policy and by the decentralised
-nominal controller (and, with ``--models``, shared-parameter models) through the
-PettingZoo env, shielded by one CBF-QP for the box (``+shield``) or by one QP per gripper
-(``+dshield``, :class:`~dbb_gym.safety.DecentralisedCBFSafetyFilter`, shares following
-the CBF-QP every gripper solves from the broadcast proposals, its own detections); the
-nominal controller also under fixed shares (``+dshield(fixed)``, nothing broadcast but
-the state) and with the detections broadcast too (``+dshield(shared)``). The table:
-collisions (episodes and steps), worst clearance, interventions per step, successes.
+grippers (the random tasks' teams, :data:`~dbb_gym.engine.generator.TEAM_GRASPS`), each
+run by a random policy and by the decentralised nominal controller (and, with
+``--models``, shared-parameter models) through the PettingZoo env, shielded by one CBF-QP
+for the box (``+shield``) or by one QP per gripper (``+dshield``,
+:class:`~dbb_gym.safety.DecentralisedCBFSafetyFilter`, shares following the CBF-QP every
+gripper solves from the broadcast proposals, its own detections); the nominal controller
+also under fixed shares (``+dshield(fixed)``, nothing broadcast but the state) and with
+the detections broadcast too (``+dshield(shared)``). The table: collisions (episodes and
+steps), worst clearance, interventions per step, successes.
 """
 
 from __future__ import annotations
@@ -17,21 +18,24 @@ from pathlib import Path
 from typing import Any
 
 from dbb_gym.analysis import write_table_study
+from dbb_gym.engine.generator import TEAM_GRASPS
 from dbb_gym.engine.shield import SHIELD_MODES
 from dbb_gym.evaluation import PolicySpec, evaluate, evaluation_scenarios
 
-#: Grasp layouts compared (the paper's configurations: 4 corners, 3 and 5 grippers).
-GRASPS = {"three": 3, "corners": 4, "five": 5}
+#: Grasp layouts compared: the random tasks' teams of 3, 4 and 5
+#: (:data:`~dbb_gym.engine.generator.TEAM_GRASPS`; the paper's three hangs the sheet
+#: beyond the shield's d_z^max, so the shield refuses it).
+GRASPS = {grasp: n for n, grasp in TEAM_GRASPS.items()}
 
 
 def decentralised_study(num_random: int = 16, scenario_seed: int = 1234,
                         models: tuple[str, ...] = (), jobs: int = 1,
                         progress: bool = True) -> dict[str, Any]:
     """Run the study; returns ``{"table": [...], "rows": [...], ...}``."""
-    tasks = evaluation_scenarios(num_random, scenario_seed, presets=False)
     table, all_rows = [], []
-    for grasp, n in GRASPS.items():
-        scenarios = [(name, sc.replace(grasp=grasp)) for name, sc in tasks]
+    for n in GRASPS.values():
+        scenarios = evaluation_scenarios(num_random, scenario_seed, presets=False,
+                                         team_sizes=(n,))
         kinds: list[tuple[str, str | None]] = [("decentralised-random", None),
                                                ("decentralised-nominal", None)]
         if n == 4:  # the shipped / given models act for four grippers
@@ -56,10 +60,8 @@ def decentralised_study(num_random: int = 16, scenario_seed: int = 1234,
                 "successes": int(round(sum(r["success_rate"] for r in mine))),
                 "relaxed_steps": sum(r["qp_status_counts"].get("relaxed", 0) for r in mine),
             })
-        for r in rows:
-            r["grippers"] = n
         all_rows += rows
-    return {"tasks": len(tasks), "scenario_seed": scenario_seed, "table": table,
+    return {"tasks": num_random, "scenario_seed": scenario_seed, "table": table,
             "rows": all_rows}
 
 

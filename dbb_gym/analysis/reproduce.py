@@ -198,6 +198,10 @@ def metrics(log: RunLog) -> dict[str, Any]:
     overshoot = {
         "dims_above_max": float(np.max(dims - np.asarray(lim.dims_max), initial=-np.inf)),
         "dims_below_min": float(np.max(np.asarray(lim.dims_min) - dims, initial=-np.inf)),
+        # Steps with some d outside [d^min, d^max] by more than 2 cm.
+        "dims_steps_outside": int(np.sum(np.any((dims > np.asarray(lim.dims_max) + 0.02)
+                                                | (dims < np.asarray(lim.dims_min) - 0.02),
+                                                axis=1))),
         "yaw_rate_above_max": float(np.max(np.abs(rates["yaw"])) - lim.yaw_rate_max),
         "center_speed_above_max": float(np.max(np.abs(rates["center"])) - lim.center_speed_max),
         # The same bound on the mesh box's own finite-difference speed (includes swing).

@@ -1,7 +1,8 @@
 """The ``random`` scenario: a seeded generator of transport tasks for learning.
 
 Each draw keeps the paper's sheet (or, optionally, a random material) held at its four
-corners and places a start pose, a target and obstacles at random:
+corners (or, with ``team_sizes``, by a team of 3, 4 or 5 drawn per task, each in its
+:data:`TEAM_GRASPS` layout) and places a start pose, a target and obstacles at random:
 
 * travel distance ``6 + 6 d`` m in a random direction (d = ``difficulty`` in [0, 1]);
 * target dimensions within ``+-20 d`` % of the rest sheet, target yaw within ``+-(pi/2) d``
@@ -53,6 +54,12 @@ TRAP_KINDS = ("closing_gap", "chaser", "crossing")
 TRAP_SPEED_MAX = 0.15
 #: The default share of traps at difficulty 1 (:func:`default_trap_share`).
 TRAP_SHARE_AT_HARDEST = 0.25
+#: The grasp of a random task's team of N grippers (``RandomScenarioGenerator.team_sizes``).
+#: Three hold two corners of a short side and the middle of the other: the paper's three
+#: (``"three"``) let the 2 x 3 m sheet hang beyond the shield's d_z^max at every stretch
+#: the deformation envelope allows, so no shielded task with it can succeed (the shield
+#: refuses such a task; docs/beyond.md, "Teams of 3, 4 and 5").
+TEAM_GRASPS = {3: "three-short", 4: "corners", 5: "five"}
 
 
 def default_trap_share(difficulty: float) -> float:
@@ -84,6 +91,11 @@ class RandomScenarioGenerator:
             (default): :func:`default_trap_share` of the difficulty, none up to 0.75 and a
             quarter at 1, so that training at high difficulty meets them.
         trap_kinds: the trap layouts drawn (a non-empty subset of :data:`TRAP_KINDS`).
+        team_sizes: the team sizes drawn, uniformly, one per task (a non-empty tuple of
+            :data:`TEAM_GRASPS`' keys), each held in its layout; ``None`` (default): the
+            base preset's grasp, no draw. An environment's spaces fix its team, so an
+            environment takes one size (``(3,)``); several are for evaluation sets
+            (:func:`dbb_gym.evaluation.evaluation_scenarios`).
     """
 
     difficulty: float = 0.5
@@ -92,6 +104,7 @@ class RandomScenarioGenerator:
     random_grasp: bool = False
     traps: float | None = None
     trap_kinds: tuple[str, ...] = TRAP_KINDS
+    team_sizes: tuple[int, ...] | None = None
 
     def __post_init__(self) -> None:
         check.in_range("difficulty", self.difficulty, 0.0, 1.0)
@@ -102,11 +115,26 @@ class RandomScenarioGenerator:
             raise ValueError(f"trap_kinds must be a non-empty tuple of {TRAP_KINDS}, got "
                              f"{kinds!r}")
         object.__setattr__(self, "trap_kinds", tuple(kinds))
+        sizes = self.team_sizes
+        if sizes is not None:
+            if isinstance(sizes, (str, int)) or not sizes or any(
+                    isinstance(n, bool) or n not in TEAM_GRASPS for n in sizes):
+                raise ValueError(f"team_sizes must be a non-empty tuple of {list(TEAM_GRASPS)}, "
+                                 f"got {sizes!r}")
+            sizes = tuple(int(n) for n in sizes)
+            if self.random_grasp and sizes != (4,):
+                raise ValueError("random_grasp moves the four corner grippers: it needs "
+                                 f"team_sizes None or (4,), got {sizes!r}")
+            object.__setattr__(self, "team_sizes", sizes)
 
     def __call__(self, rng: np.random.Generator) -> Scenario:
         """One random task."""
         d = self.difficulty
         base = preset(self.base)
+        sizes = self.team_sizes
+        if sizes is not None:  # a draw only when there is a choice: the stream stays
+            size = sizes[int(rng.integers(len(sizes)))] if len(sizes) > 1 else sizes[0]
+            base = base.replace(grasp=TEAM_GRASPS[size])
         sheet = base.sheet
         if self.random_material:
             sheet = replace(sheet, stiffness=float(rng.uniform(15.0, 200.0)),

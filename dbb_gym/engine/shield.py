@@ -60,9 +60,11 @@ from dbb_gym.cbf.filter import QP_BACKENDS, CBFQPFilter, FilterConfig, FilterRes
 from dbb_gym.cbf.rows import CBF_FORMS
 from dbb_gym.control.deadlock import DeadlockConfig, DeadlockResolver
 from dbb_gym.model.online import ClosedLoopEstimator
+from dbb_gym.sim.sheet import held_dims
 
 if TYPE_CHECKING:
     from dbb_gym.engine.task import TaskBatch
+    from dbb_gym.scenarios import Scenario
 
 RESIDUAL_MODES = ("drop", "keep")
 #: The boolean keys the shield adds to the filter's report in ``info["cbf"]``.
@@ -84,6 +86,21 @@ DEFORMATION_ENVELOPE = (0.75, 1.3)
 #: for the 3 m sheet; 0.052 on an earlier build) under the obstacle-seeking adversary
 #: (docs/safety.md).
 MODEL_ERROR_MARGIN = 0.07
+
+
+def deformation_limits(scenario: Scenario) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
+    """``d^min``, ``d^max`` ``(3,)`` (m) the environments keep the box within (eq. 34).
+
+    The scenario's filter limits, with d_x, d_y also within :data:`DEFORMATION_ENVELOPE`
+    of the rest sheet: what the environments' shield enforces and what
+    ``info["costs"]`` counts as overstretched or folded.
+    """
+    limits, rest = scenario.filter.limits, np.asarray(scenario.sheet.size)
+    low, high = DEFORMATION_ENVELOPE
+    dims_min, dims_max = np.array(limits.dims_min), np.array(limits.dims_max)
+    dims_min[:2] = np.maximum(dims_min[:2], low * rest)
+    dims_max[:2] = np.minimum(dims_max[:2], high * rest)
+    return dims_min, dims_max
 
 
 def filter_config(task: TaskBatch, **overrides: Any) -> FilterConfig:
@@ -108,11 +125,7 @@ def filter_config(task: TaskBatch, **overrides: Any) -> FilterConfig:
     # Rotation no faster than what moves the farthest gripper at the speed limit.
     limits = replace(limits, yaw_rate_max=min(limits.yaw_rate_max,
                                               limits.center_speed_max / task.reach))
-    rest = np.asarray(task.template.sheet.size)
-    low, high = DEFORMATION_ENVELOPE
-    dims_min, dims_max = np.array(limits.dims_min), np.array(limits.dims_max)
-    dims_min[:2] = np.maximum(dims_min[:2], low * rest)
-    dims_max[:2] = np.minimum(dims_max[:2], high * rest)
+    dims_min, dims_max = deformation_limits(task.template)
     limits = replace(limits, dims_min=tuple(dims_min), dims_max=tuple(dims_max))
     recovery = cfg.recovery_rate if cfg.recovery_rate is not None else RECOVERY_RATE
     dims_rate = cfg.dims_barrier_rate if cfg.dims_barrier_rate is not None \
@@ -308,13 +321,15 @@ class Shield:
             self._refuse_unreachable_target()
 
     def _refuse_unreachable_target(self) -> None:
-        """Refuse a fixed scenario whose target d_x, d_y the shield's limits exclude.
+        """Refuse a fixed scenario whose target the shield's limits exclude.
 
-        It could not succeed under the shield (the limits include the deformation
-        envelope).
+        It could not succeed under the shield: its target d_x, d_y lie outside the limits
+        (which include the deformation envelope), or the sheet held at them by its grasp
+        hangs deeper than d_z^max (:func:`~dbb_gym.sim.sheet.held_dims`), so the box
+        cannot be at the target dims and within the limits at once.
         """
-        limits = self._filter.config.limits
-        dims = np.asarray(self.task.template.target.dims)[:2]
+        limits, template = self._filter.config.limits, self.task.template
+        dims = np.asarray(template.target.dims)[:2]
         low, high = np.asarray(limits.dims_min)[:2], np.asarray(limits.dims_max)[:2]
         if np.any(dims < low) or np.any(dims > high):
             raise ValueError(
@@ -323,6 +338,16 @@ class Shield:
                 f"[{low[1]:.3g}, {high[1]:.3g}] m (the filter's limits within "
                 f"DEFORMATION_ENVELOPE {DEFORMATION_ENVELOPE} of the rest sheet): the task "
                 "could not succeed shielded")
+        dx, dy = dims - np.asarray(template.sheet.size)
+        sag = float(held_dims(template.sheet, self.task.core.grasp, (float(dx), float(dy)))[2])
+        if sag > limits.dims_max[2]:
+            raise ValueError(
+                f"scenario: held by its grasp ({template.grasp!r}, "
+                f"{self.task.num_grippers} grippers) at the target d_x, d_y "
+                f"{dims.round(3).tolist()} m, the sheet hangs d_z = {sag:.3f} m, deeper than "
+                f"the shield's d_z^max {limits.dims_max[2]:.3g} m (which keeps it off the "
+                "floor): the task could not succeed shielded; another grasp (e.g. "
+                "'three-short' for three grippers) or a stiffer sheet can")
 
     def _build(self) -> CBFQPFilter:
         return CBFQPFilter(self.task.model, filter_config(self.task, **self.overrides))

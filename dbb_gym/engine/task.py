@@ -23,6 +23,7 @@ from dbb_gym.engine.config import ACTION_MODES, RewardWeights, TaskConfig
 from dbb_gym.engine.generator import RandomScenarioGenerator
 from dbb_gym.engine.layout import ObservationLayout
 from dbb_gym.engine.plant import TransportCore
+from dbb_gym.engine.shield import deformation_limits
 from dbb_gym.engine.snapshot import StepSnapshot
 from dbb_gym.model.dbb import DBBModel
 from dbb_gym.model.identification import identify_model
@@ -43,12 +44,14 @@ class TaskShield(Protocol):
 
 
 SCENARIO_NAMES = (*PRESET_NAMES, "random")
+#: The cost terms of ``info["costs"]`` (each 0 or 1 per step; the env docstring).
+COST_TERMS = ("collision", "inside_d", "overstretch", "fold")
 #: The reward's terms, each in ``info`` as ``reward_<term>`` (the env docstring).
 REWARD_TERMS = ("reward_progress", "reward_collision", "reward_action", "reward_success",
                 "reward_precision", "reward_correction")
 
-__all__ = ["ACTION_MODES", "REWARD_TERMS", "SCENARIO_NAMES", "RewardWeights", "TaskBatch",
-           "identified_model", "resolve_scenario", "select"]
+__all__ = ["ACTION_MODES", "COST_TERMS", "REWARD_TERMS", "SCENARIO_NAMES", "RewardWeights",
+           "TaskBatch", "identified_model", "resolve_scenario", "select"]
 
 
 @functools.lru_cache(maxsize=64)
@@ -101,6 +104,13 @@ class TaskBatch:
         num_envs = check.integer_at_least("num_envs", num_envs, 1)
         self.config = config
         template, self.generator = resolve_scenario(config.scenario)
+        sizes = None if self.generator is None else self.generator.team_sizes
+        if sizes is not None and len(sizes) > 1:
+            raise ValueError(
+                f"scenario: the generator draws teams of {list(sizes)} grippers, but an "
+                "environment's spaces fix its team: give each environment one size (e.g. "
+                "RandomScenarioGenerator(team_sizes=(3,))); evaluation sets of several sizes "
+                "come from dbb_gym.evaluation.evaluation_scenarios(team_sizes=...)")
         if config.control_dt is not None:
             template = template.replace(control_dt=config.control_dt)
         # Random material or grasp: each reset may give an environment a new sheet.
@@ -140,6 +150,7 @@ class TaskBatch:
             self.yaw_rate_scale, float(template.sensing_range),
             self.action_dim if config.observe_correction else 0)
         self.observation_dim = self.layout.size
+        self.dims_limits = deformation_limits(template)  # d^min, d^max of info["costs"]
         self.shield: TaskShield | None = None  # filters what step() applies (attach_shield)
         self._models: list[DBBModel | None] = [None] * num_envs  # identified on first use
         self._snapshot: StepSnapshot | None = None
@@ -344,6 +355,7 @@ class TaskBatch:
             "reward_precision": self.weights.precision * within,
             "reward_correction": -self.weights.correction * np.mean(self.correction**2, axis=1),
             "cost": cost,
+            "costs": self._costs(),
             "is_success": success,
             "diverged": diverged,
         }
@@ -354,6 +366,22 @@ class TaskBatch:
         if not np.isfinite(reward).all():
             reward = np.nan_to_num(reward)
         return reward, terminated, truncated
+
+    def _costs(self) -> dict[str, NDArray[np.float64]]:
+        """``info["costs"]``: each :data:`COST_TERMS` term, 1.0 where it holds, ``(B,)``.
+
+        ``collision``: a mesh node inside an obstacle (``cost``); ``inside_d``: a mesh node
+        inside some safety distance D_j (``min_safety_margin < 0``); ``overstretch`` /
+        ``fold``: the box's d_x or d_y above / below :attr:`dims_limits` (the shield's
+        eq. 34 limits within the deformation envelope).
+        """
+        clearance, margin = self.snapshot.clearances
+        dims = self.core.state.dims[:, :2]
+        low, high = self.dims_limits
+        return {"collision": (clearance < 0.0).astype(np.float64),
+                "inside_d": (margin < 0.0).astype(np.float64),
+                "overstretch": np.any(dims > high[:2], axis=1).astype(np.float64),
+                "fold": np.any(dims < low[:2], axis=1).astype(np.float64)}
 
     def errors(self) -> tuple[NDArray[np.float64], NDArray[np.float64], NDArray[np.float64]]:
         """``|e_c|`` (m), ``max |e_d|`` over x, y (m) and e_theta (rad), each ``(B,)``."""
@@ -377,13 +405,13 @@ class TaskBatch:
         }
         if after_step:
             last = self.last
-            out.update({k: last[k] for k in (*REWARD_TERMS, "cost")})
+            out.update({k: last[k] for k in (*REWARD_TERMS, "cost", "costs")})
             out["applied_action"] = self.applied
             out["is_success"] = last["is_success"]
             out["sim_diverged"] = last["diverged"]
         else:
             b = self.num_envs
-            out.update({"cost": (clearance < 0.0).astype(np.float64),
+            out.update({"cost": (clearance < 0.0).astype(np.float64), "costs": self._costs(),
                         "is_success": np.zeros(b, bool), "sim_diverged": np.zeros(b, bool)})
         return out
 

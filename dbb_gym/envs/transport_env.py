@@ -108,7 +108,11 @@ class DeformableTransportEnv(RenderingMixin, gym.Env):
     ``errors = {"center", "dims", "yaw"}``, ``reward_<term>``, ``sim_diverged``, ``time``
     (s), ``applied_action`` (the normalised action the task applied: the shield's safe
     action when shielded; ``ResidualAction`` maps it back to its own action space);
-    ``cbf`` when shielded.
+    ``cbf`` when shielded. ``costs``: the separate cost terms a constrained-RL (CMDP) user
+    sums or bounds, each 0.0 or 1.0 per step: ``collision`` (= ``cost``), ``inside_d``
+    (a node inside some D_j), ``overstretch`` and ``fold`` (the box's d_x or d_y above or
+    below the limits the shield keeps: the scenario's d^max, d^min within the
+    deformation envelope, ``TaskBatch.dims_limits``).
 
     ## Arguments
 

@@ -171,6 +171,19 @@ class GraspLayout:
         return cls((idx(0, 0), idx(nx - 1, (ny - 1) // 2), idx(0, ny - 1)), "three")
 
     @classmethod
+    def three_short(cls, config: SheetConfig) -> GraspLayout:
+        """Three grippers: the corners of one short side, the middle of the other.
+
+        The random tasks' team of three. On the paper's 2 x 3 m sheet it hangs 1.19 m at
+        rest; the paper's three (:meth:`paper_three`) hangs 1.56 m, beyond the shield's
+        d_z^max of 1.5 m, at any stretch the deformation envelope allows
+        (docs/beyond.md, "Teams of 3, 4 and 5").
+        """
+        nx, ny = config.grid
+        idx = config.node_index
+        return cls((idx(0, 0), idx(nx - 1, 0), idx((nx - 1) // 2, ny - 1)), "three-short")
+
+    @classmethod
     def paper_five(cls, config: SheetConfig) -> GraspLayout:
         """Paper configuration 3: the four corners plus the middle node of one long side."""
         nx, ny = config.grid
@@ -625,7 +638,6 @@ class SheetSim:
                 vz[below] = np.maximum(vz[below], 0.0)
 
 
-@functools.lru_cache(maxsize=32)
 def settled_rest_state(config: SheetConfig, grasp: GraspLayout) -> NDArray[np.float64]:
     """Equilibrium node positions ``(n, 3)`` of the sheet hanging from its grippers.
 
@@ -633,8 +645,28 @@ def settled_rest_state(config: SheetConfig, grasp: GraspLayout) -> NDArray[np.fl
     critically-damped settle that does not change the equilibrium) until every node is
     slower than 1e-5 m/s, or 60 s of simulated time. Cached per (config, grasp).
     """
+    return settled_state(config, grasp)
+
+
+@functools.lru_cache(maxsize=256)
+def settled_state(config: SheetConfig, grasp: GraspLayout,
+                  stretch: tuple[float, float] = (0.0, 0.0)) -> NDArray[np.float64]:
+    """Equilibrium node positions ``(n, 3)`` with the grasp stretched by ``(Δd_x, Δd_y)``.
+
+    Each gripper is moved from its rest position by ``sgn(p_i) Δd / 2`` along the sheet's
+    axes (``p_i`` its rest position from the grid centre), as the box's d_x'' and d_y''
+    move it (eq. 9), and the sheet settles from its flat state stretched the same way
+    (as :func:`settled_rest_state`, which is the stretch 0). Cached per argument.
+    """
+    delta = check.finite_array("stretch", stretch, (2,))
+    rest = config.rest_positions()
+    size = np.array([*config.size, 1.0])  # z unscaled: the grippers' height
+    start = rest * (1.0 + np.r_[delta, 0.0] / size)
+    held = rest[list(grasp.nodes), :2]
+    held = held + np.sign(np.round(held, 9)) * delta / 2.0
     settle_cfg = replace(config, air_drag=max(config.air_drag, 20.0 * config.nodal_mass))
     sim = SheetSim(settle_cfg, grasp, num_envs=1, initial_state="flat")
+    sim.set_state({**sim.get_state(), "nodes": start[None], "gripper_positions": held[None]})
     zero = np.zeros((1, grasp.num_grippers, 2))
     for _ in range(int(60.0 / sim.control_dt)):
         sim.step(zero)
@@ -645,3 +677,14 @@ def settled_rest_state(config: SheetConfig, grasp: GraspLayout) -> NDArray[np.fl
     state = sim.nodes[0].copy()
     state.flags.writeable = False
     return state
+
+
+def held_dims(config: SheetConfig, grasp: GraspLayout,
+              stretch: tuple[float, float] = (0.0, 0.0)) -> NDArray[np.float64]:
+    """``(d_x, d_y, d_z)`` (m) of the sheet hanging still from the stretched grasp.
+
+    The extents of :func:`settled_state` along the sheet's axes: d_z is how far the sheet
+    hangs below the grippers, which the shield's d_z^max bounds (eq. 34; it keeps the
+    sheet off the floor).
+    """
+    return np.ptp(settled_state(config, grasp, tuple(float(x) for x in stretch)), axis=0)
