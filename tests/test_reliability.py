@@ -53,21 +53,29 @@ def test_a_solved_status_with_nan_entries_is_not_applied(monkeypatch):
     assert all(np.isfinite(i["applied_action"]).all() for i in infos)
 
 
-def test_a_non_finite_compiled_answer_becomes_the_braking_input(monkeypatch):
-    venv = CBFSafetyVectorFilter(gym.make_vec(ENV_ID, num_envs=2,
+def _step_with_a_corrupted_answer(monkeypatch, num_envs, corrupt):
+    """One shielded vector step whose compiled filter answer ``corrupt(u)`` changes."""
+    venv = CBFSafetyVectorFilter(gym.make_vec(ENV_ID, num_envs=num_envs,
                                               vectorization_mode="vector_entry_point"))
     if venv.shield.filter.backend != "active-set":
         pytest.skip("numba not installed: the compiled batch is not used")
     real = compiled_filter.filter_batch
 
-    def corrupt(*args):
+    def corrupted(*args):
         u, *rest = real(*args)
-        u[1] = np.nan
+        corrupt(u)
         return (u, *rest)
 
-    monkeypatch.setattr(compiled_filter, "filter_batch", corrupt)
+    monkeypatch.setattr(compiled_filter, "filter_batch", corrupted)
     venv.reset(seed=0)
-    _, _, _, _, infos = venv.step(np.ones((2, 5), np.float32))
+    return venv.step(np.ones((num_envs, 5), np.float32))[-1]
+
+
+def test_a_non_finite_compiled_answer_becomes_the_braking_input(monkeypatch):
+    def nan(u):
+        u[1] = np.nan
+
+    infos = _step_with_a_corrupted_answer(monkeypatch, 2, nan)
     assert list(infos["cbf"]["status"][1:]) == ["fallback"]
     assert "not finite" in infos["cbf"]["reason"][1]
     assert np.isfinite(infos["applied_action"]).all()
@@ -105,20 +113,10 @@ def test_the_standalone_filter_names_the_input_that_is_not_finite(field, bad_val
 
 
 def test_a_compiled_answer_outside_the_box_becomes_the_braking_input(monkeypatch):
-    venv = CBFSafetyVectorFilter(gym.make_vec(ENV_ID, num_envs=3,
-                                              vectorization_mode="vector_entry_point"))
-    if venv.shield.filter.backend != "active-set":
-        pytest.skip("numba not installed: the compiled batch is not used")
-    real = compiled_filter.filter_batch
-
-    def outside(*args):
-        u, *rest = real(*args)
+    def outside(u):
         u[2, 3] = 1e3  # far outside the acceleration box; the others untouched
-        return (u, *rest)
 
-    monkeypatch.setattr(compiled_filter, "filter_batch", outside)
-    venv.reset(seed=0)
-    _, _, _, _, infos = venv.step(np.ones((3, 5), np.float32))
+    infos = _step_with_a_corrupted_answer(monkeypatch, 3, outside)
     assert infos["cbf"]["status"][2] == "fallback"
     assert "outside the box" in infos["cbf"]["reason"][2]
     assert "fallback" not in list(infos["cbf"]["status"][:2])
