@@ -328,8 +328,8 @@ class TaskBatch:
         self._snapshot = None
         self._steps += moving
         snap = self.snapshot
-        clearance, margin = snap.clearances
-        cost = (clearance < 0.0).astype(np.float64)
+        costs = self._costs()
+        cost = costs["collision"]
         potential = self._potentials()
         progress = self.weights.progress * (self._potential - potential)
         self._potential = potential
@@ -355,7 +355,7 @@ class TaskBatch:
             "reward_precision": self.weights.precision * within,
             "reward_correction": -self.weights.correction * np.mean(self.correction**2, axis=1),
             "cost": cost,
-            "costs": self._costs(),
+            "costs": costs,
             "is_success": success,
             "diverged": diverged,
         }
@@ -411,7 +411,8 @@ class TaskBatch:
             out["sim_diverged"] = last["diverged"]
         else:
             b = self.num_envs
-            out.update({"cost": (clearance < 0.0).astype(np.float64), "costs": self._costs(),
+            costs = self._costs()
+            out.update({"cost": costs["collision"], "costs": costs,
                         "is_success": np.zeros(b, bool), "sim_diverged": np.zeros(b, bool)})
         return out
 
