@@ -7,7 +7,9 @@ Outputs in ``{out}/{run}/``: TensorBoard logs (``tb/``), checkpoints, ``model.zi
 (``vecnormalize.pkl`` with ``--vec-normalize``) and ``summary.json`` (arguments, the exact
 command, safety violations = sum of ``info["cost"]`` during training, shield
 interventions, wall time). ``--residual fast`` trains a correction of the fast nominal
-controller (``dbb_gym.envs.residual``).
+controller (``dbb_gym.envs.residual``); ``--lagrangian --cost-limit D`` trains
+PPO-Lagrangian (``dbb_gym.lagrangian``: a cost critic and a multiplier on the episode
+cost, logged under ``lagrangian/``).
 """
 
 from __future__ import annotations
@@ -20,6 +22,7 @@ import torch
 
 from dbb_gym.training import (
     TRAPS_HELP,
+    LagrangianOptions,
     LearnerOptions,
     ResidualOptions,
     TaskOptions,
@@ -33,7 +36,7 @@ from dbb_gym.training import (
 
 
 @dataclass
-class Args(TaskOptions, LearnerOptions, ResidualOptions):
+class Args(TaskOptions, LearnerOptions, ResidualOptions, LagrangianOptions):
     algo: str = field(default="ppo", metadata={"help": "algorithm", "choices": ("ppo", "sac")})
     scenario: str = field(default="random", metadata={"help": "preset, 'random' or a file"})
     action_mode: str = field(default="dbb", metadata={"help": "action mode",
@@ -76,9 +79,12 @@ def main(argv: list[str] | None = None) -> dict:
     args = parse_args(Args, argv, __doc__ or "")
     if args.train_on_applied and args.algo != "ppo":
         raise SystemExit("--train-on-applied is a PPO option (the rollout's log-probabilities)")
+    if args.lagrangian and args.algo != "ppo":
+        raise SystemExit("--lagrangian is PPO-Lagrangian: it needs --algo ppo")
     torch.set_num_threads(1)  # on 2 shared cores more threads made PPO 10-25x slower
     torch.manual_seed(args.seed)  # SB3 seeds numpy, torch and the env from args.seed too
-    name = run_name("DeformableTransport-v0", f"{args.exp_name}_{args.algo}_{args.action_mode}"
+    algo_name = "ppolag" if args.lagrangian else args.algo
+    name = run_name("DeformableTransport-v0", f"{args.exp_name}_{algo_name}_{args.action_mode}"
                     f"{'_shield' if args.shield else ''}", args.seed)
     run_dir = Path(args.out) / name
     env = make_env(args)
@@ -86,9 +92,13 @@ def main(argv: list[str] | None = None) -> dict:
     from stable_baselines3 import PPO, SAC
     from stable_baselines3.common.callbacks import CallbackList, CheckpointCallback
 
-    algo = {"ppo": PPO, "sac": SAC}[args.algo]
+    algo: type = {"ppo": PPO, "sac": SAC}[args.algo]
     extra = args.ppo_kwargs(args.num_envs) if args.algo == "ppo" else {
         "learning_starts": 1000, "gamma": args.gamma, "batch_size": args.batch_size}
+    if args.lagrangian:
+        from dbb_gym.lagrangian import PPOLagrangian
+
+        algo, extra = PPOLagrangian, {**extra, **args.lagrangian_kwargs()}
     model = algo("MlpPolicy", env, learning_rate=args.learning_rate, seed=args.seed,
                  tensorboard_log=str(run_dir / "tb"), verbose=0, **extra)
     costs = cost_callback()
@@ -103,6 +113,8 @@ def main(argv: list[str] | None = None) -> dict:
     summary = {"args": asdict(args), "command": command_line("agents/train.py", argv),
                "run": name, "model": str(run_dir / "model.zip"),
                "safety_violations": costs.violations,
+               "violating_episodes": costs.violating_episodes, "episodes": costs.episodes,
+               "multiplier": getattr(model, "multiplier", None),
                "steps_inside_safety_distance": costs.inside_safety_distance, "steps": costs.steps,
                "shield_interventions": costs.interventions / max(costs.steps, 1),
                "wall_time_s": time.time() - start}

@@ -106,13 +106,16 @@ class PolicySpec:
         base = self.label or self.kind
         if self.label is None and self.path is not None:
             args = self.training_args()
-            base = f"{args.get('algo', 'ppo')}-" + (
+            algo = "ppolag" if args.get("lagrangian") else args.get("algo", "ppo")
+            base = f"{algo}-" + (
                 args.get("policies", "shared") if self.kind in MULTI_AGENT_KINDS
                 else args.get("action_mode", "dbb"))
             base += "".join(f"-{tag}" for option, tag in (
                 ("residual", "residual"), ("observe_correction", "observed"),
                 ("train_on_applied", "applied"))
                 if args.get(option) not in (None, False, "none"))
+            if args.get("lagrangian"):
+                base += f"-d{args.get('cost_limit', 0.0):g}"
             trained = "shield-trained" if args.get("shield") else "trained"
             steps = args.get("total_timesteps")
             budget = "" if steps is None else (
@@ -172,7 +175,12 @@ class PolicySpec:
         require("stable_baselines3", "train", "loading trained models")
         from stable_baselines3 import PPO, SAC
 
-        algo: Any = {"ppo": PPO, "sac": SAC}[self.training_args().get("algo", "ppo")]
+        args = self.training_args()
+        algo: Any = {"ppo": PPO, "sac": SAC}[args.get("algo", "ppo")]
+        if args.get("lagrangian"):
+            from dbb_gym.lagrangian import PPOLagrangian
+
+            algo = PPOLagrangian
         model = algo.load(self.path, device="cpu")
         stats = Path(str(self.path)).with_name("vecnormalize.pkl")
         return _Normalised(model, stats) if stats.exists() else model
@@ -425,6 +433,9 @@ def _row(policy: str, scenario: str, results: list[dict[str, Any]],
         "policy": policy, "scenario": scenario, "episodes": len(results),
         "success_rate": float(np.mean([r["success"] for r in results])),
         "collision_rate": float(np.mean([r["collided"] for r in results])),
+        # reached the target without touching an obstacle on the way
+        "safe_success_rate": float(np.mean([r["success"] and not r["collided"]
+                                            for r in results])),
         "min_clearance": _finite(np.mean([r["min_clearance"] for r in results])),
         "worst_clearance": _finite(np.min([r["min_clearance"] for r in results])),
         "error_center": float(np.mean([r["errors"]["center"] for r in results])),

@@ -10,6 +10,7 @@ import argparse
 import dataclasses
 import json
 import time
+from collections import deque
 from pathlib import Path
 from typing import Any, TypeVar
 
@@ -135,6 +136,29 @@ class LearnerOptions:
             env.save(str(run_dir / "vecnormalize.pkl"))
 
 
+@dataclasses.dataclass
+class LagrangianOptions:
+    """PPO-Lagrangian (:class:`dbb_gym.lagrangian.PPOLagrangian`) in ``agents/train.py``."""
+
+    lagrangian: bool = dataclasses.field(default=False, metadata={
+        "help": "PPO-Lagrangian: a cost critic and a multiplier on the episode cost "
+                "(dbb_gym.lagrangian)"})
+    cost_limit: float = dataclasses.field(default=0.0, metadata={
+        "help": "PPO-Lagrangian: the allowed mean episode cost (sum of the step costs)"})
+    multiplier_lr: float = dataclasses.field(default=0.035, metadata={
+        "help": "PPO-Lagrangian: the multiplier's step size"})
+    multiplier_init: float = dataclasses.field(default=0.0, metadata={
+        "help": "PPO-Lagrangian: the multiplier at the start"})
+    cost_terms: list[str] = dataclasses.field(default_factory=list, metadata={
+        "help": "PPO-Lagrangian: the info['costs'] terms summed into the step cost "
+                "(collision inside_d overstretch fold); default: info['cost'] (collision)"})
+
+    def lagrangian_kwargs(self) -> dict[str, Any]:
+        """These options as :class:`~dbb_gym.lagrangian.PPOLagrangian` arguments."""
+        return {"cost_limit": self.cost_limit, "multiplier_lr": self.multiplier_lr,
+                "multiplier_init": self.multiplier_init, "cost_terms": tuple(self.cost_terms)}
+
+
 def parse_args(cls: type[T], argv: list[str] | None = None, description: str = "") -> T:
     """Fill a dataclass from the command line: ``--field value`` per field.
 
@@ -223,7 +247,9 @@ def cost_callback(slots_per_task: int = 1) -> Any:
     """An SB3 callback that sums ``info["cost"]`` over every sub-environment and step.
 
     The running total is logged as ``safety/violations`` (TensorBoard) and kept in
-    ``callback.violations``; ``callback.inside_safety_distance`` counts the steps with the
+    ``callback.violations``; ``callback.violating_episodes`` counts the finished episodes
+    with a cost, and ``safety/episode_cost`` is the mean cost of the last 100 finished
+    episodes; ``callback.inside_safety_distance`` counts the steps with the
     mesh inside a safety distance D (``info["min_safety_margin"] < 0``, logged as
     ``safety/inside_safety_distance``); ``safety/interventions`` is the share of steps the
     shield changed the action (when shielded). With ``slots_per_task = N`` (a shared-parameter
@@ -240,10 +266,25 @@ def cost_callback(slots_per_task: int = 1) -> Any:
             self.inside_safety_distance = 0.0
             self.steps = 0
             self.interventions = 0
+            self.violating_episodes = 0.0
+            self.episodes = 0.0
+            self._running: np.ndarray | None = None
+            self._finished: deque[float] = deque(maxlen=100)
 
         def _on_step(self) -> bool:
-            for info in self.locals.get("infos", []):
-                self.violations += float(info.get("cost", 0.0)) / slots_per_task
+            infos = self.locals.get("infos", [])
+            dones = self.locals.get("dones", np.zeros(len(infos), bool))
+            if self._running is None:
+                self._running = np.zeros(len(infos))
+            for k, info in enumerate(infos):
+                cost = float(info.get("cost", 0.0))
+                self.violations += cost / slots_per_task
+                self._running[k] += cost
+                if dones[k]:
+                    self.episodes += 1.0 / slots_per_task
+                    self.violating_episodes += float(self._running[k] > 0) / slots_per_task
+                    self._finished.append(float(self._running[k]))
+                    self._running[k] = 0.0
                 if info.get("min_safety_margin", np.inf) < 0.0:
                     self.inside_safety_distance += 1.0 / slots_per_task
                 self.steps += 1
@@ -251,6 +292,8 @@ def cost_callback(slots_per_task: int = 1) -> Any:
                 if cbf is not None and cbf.get("correction", 0.0) > 1e-9:
                     self.interventions += 1
             self.logger.record("safety/violations", self.violations)
+            if self._finished:
+                self.logger.record("safety/episode_cost", float(np.mean(self._finished)))
             self.logger.record("safety/inside_safety_distance", self.inside_safety_distance)
             if self.steps:
                 self.logger.record("safety/interventions", self.interventions / self.steps)

@@ -227,3 +227,25 @@ def test_the_documented_recipe_is_safe_and_beats_random(tmp_path):
     assert learned["collision_rate"] == 0.0
     assert learned["error_center"] < random["error_center"]
     assert learned["success_rate"] >= random["success_rate"]
+
+
+def test_constrained_comparison_trains_reuses_and_tabulates(tmp_path):
+    """agents/constrained.py: its runs, the table, the figure; a second call reuses the
+    finished runs (same method, seed and budget) instead of training again."""
+    args = ("--total-timesteps", "256", "--seeds", "0", "--methods", "shield-trained",
+            "PPO-Lagrangian d=0", "--num-random", "1", "--runs", str(tmp_path / "runs"),
+            "--out", str(tmp_path / "out"), "--no-progress")
+    stdout = run("constrained.py", *args)
+    assert "| PPO-Lagrangian d=0 | 1 |" in stdout and "| shield-trained | 1 | 0 [0, 0] |" in stdout
+    runs = sorted((tmp_path / "runs").iterdir())
+    assert len(runs) == 2
+    lagrangian = json.loads(next(r for r in runs if "lag0" in r.name).joinpath(
+        "summary.json").read_text())
+    assert lagrangian["args"]["lagrangian"] and not lagrangian["args"]["shield"]
+    assert lagrangian["multiplier"] is not None
+    study = json.loads((tmp_path / "out" / "constrained.json").read_text())
+    assert [row["method"] for row in study["table"]] == ["shield-trained", "PPO-Lagrangian d=0"]
+    assert {r["policy"] for r in study["rows"]} == {"shield-trained", "PPO-Lagrangian d=0"}
+    assert (tmp_path / "out" / "curves.png").stat().st_size > 10_000
+    run("constrained.py", *args)
+    assert sorted((tmp_path / "runs").iterdir()) == runs  # reused, not trained again
