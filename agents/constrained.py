@@ -7,7 +7,8 @@ PPO-Lagrangian with cost limits 0 and 25, PPO-Lagrangian + shield, unconstrained
 correcting the fast nominal controller) for each ``--seeds`` with ``agents/train.py``
 into ``--runs`` (a finished run of the same method, seed and budget there is reused),
 evaluates each model as it was trained on ``--num-random`` held-out random tasks, and
-writes into ``--out``: ``constrained.md`` (the table), ``constrained.json`` (table,
+writes into ``--out`` (``--from-study`` an earlier run's JSON: its table and figure
+again, nothing trained or run): ``constrained.md`` (the table), ``constrained.json`` (table,
 evaluation rows, the runs and the command) and ``curves.png`` (success, episode cost and
 multiplier against steps; the same scalars are in each run's TensorBoard log).
 """
@@ -44,6 +45,9 @@ class Args:
     out: str = field(default="out/constrained", metadata={"help": "output folder"})
     jobs: int = field(default=1, metadata={"help": "training runs / evaluation processes"})
     progress: bool = field(default=True, metadata={"help": "show a progress bar"})
+    from_study: str = field(default="", metadata={
+        "help": "write the table and figure of an earlier run's constrained.json (its runs "
+                "and evaluation rows) instead of training and evaluating"})
 
 
 def finished_run(runs: Path, exp: str, seed: int, steps: int) -> Path | None:
@@ -80,6 +84,11 @@ def main(argv: list[str] | None = None) -> list[dict]:
     if unknown:
         raise SystemExit(f"--methods: unknown {unknown}; the methods are {list(METHODS)}")
     methods = {m: METHODS[m] for m in (args.methods or METHODS)}
+    if args.from_study:
+        earlier = json.loads(Path(args.from_study).read_text())
+        runs = {m: [Path(d) for d in dirs] for m, dirs in earlier["runs"].items()}
+        meta = {k: earlier[k] for k in ("command", "total_timesteps", "seeds")}
+        return write(Path(args.out), runs, earlier["rows"], meta)
     jobs = [(m, seed) for m in methods for seed in args.seeds]
     with ThreadPoolExecutor(max(args.jobs, 1)) as pool:  # each run its own process
         done = list(pool.map(lambda job: train(args, methods[job[0]][0], methods[job[0]][1],
@@ -94,12 +103,16 @@ def main(argv: list[str] | None = None) -> list[dict]:
     method = {spec.name: spec.label for spec in specs}  # the shielded ones say +shield
     for row in rows:
         row["policy"] = method[row["policy"]]
+    meta = {"command": command_line("agents/constrained.py", argv),
+            "total_timesteps": args.total_timesteps, "seeds": args.seeds}
+    return write(Path(args.out), runs, rows, meta)
+
+
+def write(out: Path, runs: dict[str, list[Path]], rows: list[dict], meta: dict) -> list[dict]:
+    """The table, the study's JSON (``meta``, runs, table, rows) and the curves into ``out``."""
     table = comparison(runs, rows)
     markdown = to_markdown(table)
-    out = Path(args.out)
-    study = {"command": command_line("agents/constrained.py", argv),
-             "total_timesteps": args.total_timesteps, "seeds": args.seeds,
-             "runs": {m: [str(d) for d in dirs] for m, dirs in runs.items()},
+    study = {**meta, "runs": {m: [str(d) for d in dirs] for m, dirs in runs.items()},
              "table": table, "rows": rows}
     paths = write_table_study(study, out, "constrained", markdown)
     paths.append(plot_curves(runs, out / "curves.png"))

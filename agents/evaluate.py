@@ -78,6 +78,9 @@ class Args:
         "help": "the random tasks once per team size (e.g. 3 4 5), each in its layout "
                 "(dbb_gym.engine.generator.TEAM_GRASPS); the summary gives success per size; "
                 "trained models act for their own team only; default: the four corners"})
+    held_targets: bool = field(default=False, metadata={
+        "help": "the random tasks' targets the grasp can hold (RandomScenarioGenerator."
+                "held_targets); the same tasks otherwise"})
     policies: list[str] = field(default_factory=list, metadata={
         "help": "run only the policies of these names (as the table names them, e.g. "
                 "nominal+shield); default: all"})
@@ -140,7 +143,8 @@ def main(argv: list[str] | None = None) -> list[dict]:
     else:
         scenarios = evaluation_scenarios(args.num_random, args.scenario_seed,
                                          presets=args.presets,
-                                         team_sizes=tuple(args.team_sizes) or None)
+                                         team_sizes=tuple(args.team_sizes) or None,
+                                         held_targets=args.held_targets)
         rows = evaluate(specs, scenarios, args.episodes, args.seed, args.max_seconds or None,
                         progress=args.progress, jobs=args.jobs, horizon=args.horizon or None)
     print(to_markdown(rows))

@@ -42,8 +42,12 @@ class Args(TaskOptions, LearnerOptions, ResidualOptions, LagrangianOptions):
     action_mode: str = field(default="dbb", metadata={"help": "action mode",
                                                       "choices": ("dbb", "grippers")})
     shield: bool = field(default=False, metadata={"help": "filter actions with the CBF-QP"})
+    deadlock: bool = field(default=False, metadata={
+        "help": "with --shield, the shield's deadlock resolver (dbb_gym.control.deadlock)"})
     difficulty: float = field(default=0.5, metadata={"help": "random scenario difficulty"})
     traps: str = field(default="default", metadata={"help": TRAPS_HELP})
+    held_targets: bool = field(default=False, metadata={
+        "help": "random targets the grasp can hold (RandomScenarioGenerator.held_targets)"})
     num_envs: int = field(default=16, metadata={"help": "parallel environments (one batch)"})
     total_timesteps: int = field(default=200_000, metadata={"help": "environment steps"})
     learning_rate: float = field(default=3e-4, metadata={"help": "optimiser step size"})
@@ -62,13 +66,16 @@ def make_env(args: Args):  # noqa: ANN201 - returns an SB3 VecEnv
     from dbb_gym.safety import CBFSafetyVectorFilter
 
     scenario = (RandomScenarioGenerator(difficulty=args.difficulty,
-                                        traps=trap_share(args.traps))
+                                        traps=trap_share(args.traps),
+                                        held_targets=args.held_targets)
                 if args.scenario == "random" else args.scenario)
     venv = DeformableTransportVectorEnv(
         args.num_envs, scenario=scenario, action_mode=args.action_mode,
         **args.task_kwargs())
+    if args.deadlock and not args.shield:
+        raise SystemExit("--deadlock is the shield's resolver: it needs --shield")
     if args.shield:
-        venv = CBFSafetyVectorFilter(venv)
+        venv = CBFSafetyVectorFilter(venv, deadlock=args.deadlock)
     from stable_baselines3.common.vec_env import VecMonitor
 
     # VecMonitor: episode returns for the logs

@@ -199,8 +199,8 @@ HELD_OUT_KEY = 0xE7A1
 
 def evaluation_scenarios(num_random: int = 32, seed: int = 1234,
                          difficulty: float = 0.5, presets: bool = True,
-                         team_sizes: tuple[int, ...] | None = None
-                         ) -> list[tuple[str, Scenario]]:
+                         team_sizes: tuple[int, ...] | None = None,
+                         held_targets: bool = False) -> list[tuple[str, Scenario]]:
     """The presets (unless ``presets=False``) plus ``num_random`` held-out random tasks.
 
     The random tasks come from ``SeedSequence(seed, spawn_key=(HELD_OUT_KEY,))``, a stream
@@ -208,7 +208,9 @@ def evaluation_scenarios(num_random: int = 32, seed: int = 1234,
     evaluation's is ``seed=1234``, and another seed gives a validation set.
     ``team_sizes`` (e.g. ``(3, 4, 5)``): the same random tasks once per team size, each
     held in that team's layout (:data:`~dbb_gym.engine.generator.TEAM_GRASPS`), named
-    ``random-<k>-<N>g``; the presets keep their own grasp.
+    ``random-<k>-<N>g``; the presets keep their own grasp. ``held_targets``: the same
+    tasks with targets the grasp can hold
+    (:attr:`~dbb_gym.engine.generator.RandomScenarioGenerator.held_targets`).
     """
     num_random = check.integer_at_least("num_random", num_random, 0)
     sizes = (None,) if team_sizes is None else tuple(team_sizes)
@@ -220,7 +222,8 @@ def evaluation_scenarios(num_random: int = 32, seed: int = 1234,
         # gets the same starts, targets and obstacles.
         rng = np.random.default_rng(np.random.SeedSequence(seed, spawn_key=(HELD_OUT_KEY,)))
         generator = RandomScenarioGenerator(difficulty=difficulty,
-                                            team_sizes=None if size is None else (size,))
+                                            team_sizes=None if size is None else (size,),
+                                            held_targets=held_targets)
         suffix = "" if size is None else f"-{size}g"
         tasks += [(f"random-{k}{suffix}", generator(rng)) for k in range(num_random)]
     return tasks

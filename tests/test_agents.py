@@ -249,3 +249,15 @@ def test_constrained_comparison_trains_reuses_and_tabulates(tmp_path):
     assert (tmp_path / "out" / "curves.png").stat().st_size > 10_000
     run("constrained.py", *args)
     assert sorted((tmp_path / "runs").iterdir()) == runs  # reused, not trained again
+
+
+def test_train_with_the_deadlock_resolver_and_its_refusal_without_the_shield(tmp_path):
+    run("train.py", "--recipe", "residual", "--deadlock", "--held-targets",
+        "--total-timesteps", "128", "--num-envs", "2", "--out", str(tmp_path), "--no-progress")
+    (run_dir,) = tmp_path.iterdir()
+    summary = json.loads((run_dir / "summary.json").read_text())
+    assert summary["args"]["deadlock"] and summary["args"]["held_targets"]
+    assert summary["safety_violations"] == 0
+    out = subprocess.run([sys.executable, str(ROOT / "agents" / "train.py"), "--deadlock",
+                          "--total-timesteps", "64"], capture_output=True, text=True, cwd=ROOT)
+    assert out.returncode != 0 and "--deadlock" in out.stderr and "--shield" in out.stderr

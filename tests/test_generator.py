@@ -129,3 +129,44 @@ def test_environments_take_a_trap_generator_and_pickle():
     env.step(env.action_space.sample())
     clone = pickle.loads(pickle.dumps(env))
     assert clone.unwrapped.task.generator == generator
+
+
+@pytest.mark.parametrize("kwargs", [{}, {"team_sizes": (3,)}, {"random_material": True},
+                                    {"difficulty": 1.0, "team_sizes": (5,)}])
+def test_held_targets_are_the_box_of_a_held_formation(kwargs):
+    """The same draws as the plain targets (start, route, obstacles, yaw), with d_x, d_y
+    the held sheet's box at the drawn stretch: a box the grasp can hold."""
+    from dbb_gym.sim.sheet import held_dims
+
+    plain = RandomScenarioGenerator(**kwargs)
+    held = RandomScenarioGenerator(held_targets=True, **kwargs)
+    for seed in range(4):
+        a = plain(np.random.default_rng(seed))
+        b = held(np.random.default_rng(seed))
+        assert b.obstacles == a.obstacles and b.start_yaw == a.start_yaw
+        assert b.target.position == a.target.position and b.target.yaw == a.target.yaw
+        assert b.target.dims[2] == a.target.dims[2]
+        stretch = np.array(a.target.dims[:2]) - np.array(a.sheet.size)  # the drawn scale
+        expected = held_dims(b.sheet, b.grasp_layout(), tuple(stretch))[:2]
+        np.testing.assert_allclose(b.target.dims[:2], expected, atol=1e-9)
+        # a held box is at least as long as its formation: slack bulges, it never shrinks
+        assert np.all(np.array(b.target.dims[:2]) >= np.array(a.target.dims[:2]) - 1e-3)
+
+
+def test_held_targets_reach_a_shrunk_target_the_plain_draw_cannot():
+    """Held-out random-8 (0.935 x 0.903 of the sheet): no formation holds the plain target
+    (docs/learning.md); its held target is the box of the formation the scale asks for."""
+    from dbb_gym.evaluation import HELD_OUT_KEY, evaluation_scenarios
+
+    plain = dict(evaluation_scenarios(32, presets=False))["random-8"]
+    assert np.all(np.array(plain.target.dims[:2]) < 0.95 * np.array(plain.sheet.size))
+    held = RandomScenarioGenerator(held_targets=True)
+    rng = np.random.default_rng(np.random.SeedSequence(1234, spawn_key=(HELD_OUT_KEY,)))
+    draws = [held(rng) for _ in range(9)]
+    assert draws[8].obstacles == plain.obstacles
+    assert draws[8].target.dims[0] - plain.target.dims[0] > 0.05  # beyond the tolerance
+
+
+def test_held_targets_must_be_a_bool():
+    with pytest.raises(ValueError, match="held_targets"):
+        RandomScenarioGenerator(held_targets="yes")

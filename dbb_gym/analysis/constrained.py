@@ -166,9 +166,12 @@ def plot_curves(runs: dict[str, list[Path]], path: Path) -> Path:
             ax.plot(grid, values.mean(axis=0), color=colour, lw=1.5)
             ax.fill_between(grid, values.min(axis=0), values.max(axis=0), color=colour,
                             alpha=0.2, lw=0)
+    from matplotlib.ticker import FuncFormatter
+
     for ax, title in zip(axes, CURVES.values(), strict=True):
         ax.set_title(title, fontsize=10)
         ax.set_xlabel("environment steps")
+        ax.xaxis.set_major_formatter(FuncFormatter(lambda x, _: f"{x / 1e3:g}k"))
         ax.grid(alpha=0.3)
     axes[1].set_yscale("symlog", linthresh=1.0)
     from matplotlib.lines import Line2D

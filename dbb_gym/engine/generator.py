@@ -6,7 +6,11 @@ corners (or, with ``team_sizes``, by a team of 3, 4 or 5 drawn per task, each in
 
 * travel distance ``6 + 6 d`` m in a random direction (d = ``difficulty`` in [0, 1]);
 * target dimensions within ``+-20 d`` % of the rest sheet, target yaw within ``+-(pi/2) d``
-  of the start yaw, start yaw uniform;
+  of the start yaw, start yaw uniform; with ``held_targets``, the target's d_x, d_y are
+  instead the box of the sheet hanging still from its grasp stretched by that much
+  (:func:`~dbb_gym.sim.sheet.held_dims`), a box the team can hold: a sheet shrunk in
+  both dimensions bulges past its grippers, so that some of the plain draws (e.g. 0.93 x
+  0.90 of the sheet) are boxes no formation holds;
 * ``round(1 + 3 d)`` obstacles near the straight route (lateral offset below the sheet's
   half diagonal, so the route collides), each moving with probability ``d`` at a
   constant velocity up to ``0.05 + 0.1 d`` m/s; radii 0.2-0.6 m, safety margin 0.25-0.35 m;
@@ -46,7 +50,13 @@ from dbb_gym import _validation as check
 from dbb_gym.control.nominal import Target
 from dbb_gym.scenarios import Scenario, preset
 from dbb_gym.sim.obstacles import Obstacle
-from dbb_gym.sim.sheet import GraspLayout, SheetConfig, grasp_reach, settled_rest_state
+from dbb_gym.sim.sheet import (
+    GraspLayout,
+    SheetConfig,
+    grasp_reach,
+    held_dims,
+    settled_rest_state,
+)
 
 #: The trap layouts of :class:`RandomScenarioGenerator` (module docstring).
 TRAP_KINDS = ("closing_gap", "chaser", "crossing")
@@ -96,6 +106,10 @@ class RandomScenarioGenerator:
             base preset's grasp, no draw. An environment's spaces fix its team, so an
             environment takes one size (``(3,)``); several are for evaluation sets
             (:func:`dbb_gym.evaluation.evaluation_scenarios`).
+        held_targets: the target's d_x, d_y are the held box of the drawn stretch
+            (module docstring), each reachable by construction; the same draws as
+            without, so starts, routes and obstacles stay. Costs a settle of the sheet
+            per task (about 40 ms).
     """
 
     difficulty: float = 0.5
@@ -105,9 +119,11 @@ class RandomScenarioGenerator:
     traps: float | None = None
     trap_kinds: tuple[str, ...] = TRAP_KINDS
     team_sizes: tuple[int, ...] | None = None
+    held_targets: bool = False
 
     def __post_init__(self) -> None:
         check.in_range("difficulty", self.difficulty, 0.0, 1.0)
+        check.boolean("held_targets", self.held_targets)
         if self.traps is not None:
             check.in_range("traps", self.traps, 0.0, 1.0)
         kinds = self.trap_kinds
@@ -151,8 +167,12 @@ class RandomScenarioGenerator:
         start = np.zeros(2)
         goal = start + distance * np.array([np.cos(heading), np.sin(heading)])
         scale = 1.0 + rng.uniform(-0.2, 0.2, size=2) * d
-        target = Target(position=tuple(goal), dims=(rest_dims[0] * scale[0],
-                                                    rest_dims[1] * scale[1], rest_dims[2]),
+        dims = rest_dims[:2] * scale
+        if self.held_targets:
+            layout = replace(base, sheet=sheet, grasp=grasp).grasp_layout()
+            dims = held_dims(sheet, layout, tuple(rest_dims[:2] * (scale - 1.0)))[:2]
+        target = Target(position=tuple(goal), dims=(float(dims[0]), float(dims[1]),
+                                                    rest_dims[2]),
                         yaw=float(start_yaw + rng.uniform(-np.pi / 2, np.pi / 2) * d))
         duration = float(min(60.0 + 15.0 * distance, 240.0))
         half_diag = 0.5 * float(np.hypot(*sheet.size))
