@@ -65,6 +65,9 @@ class Args:
     rllib_models: list[str] = field(default_factory=list, metadata={
         "help": "RLlib checkpoint folders of agents/train_rllib.py (needs the rllib extra)"})
     runs: list[str] = field(default_factory=list, metadata={"help": "run dirs for curves"})
+    resolver: bool = field(default=False, metadata={
+        "help": "also each --models / --marl-models path with the shield and the deadlock "
+                "resolver (+deadlock)"})
     shipped: bool = field(default=True, metadata={"help": "include agents/models/*"})
     unshielded: bool = field(default=True, metadata={
         "help": "also evaluate each --models / --marl-models path without the shield"})
@@ -101,17 +104,19 @@ def main(argv: list[str] | None = None) -> list[dict]:
     models = list(args.models)
     marl_models = list(args.marl_models)
     shields = (False, True) if args.unshielded else (True,)
-    def spec(kind: str, shield: bool, path: str) -> PolicySpec:
+    def spec(kind: str, shield: bool, path: str, deadlock: bool = False) -> PolicySpec:
         if args.pool_seeds:
-            return PolicySpec(kind, shield, path)
+            return PolicySpec(kind, shield, path, deadlock=deadlock)
         run = run_parts(Path(path).parent.name)
         seed = f"s{run[1]}" if run else Path(path).parent.name
-        return PolicySpec(kind, shield, path, label=f"{PolicySpec(kind, False, path).name} {seed}")
+        return PolicySpec(kind, shield, path, deadlock=deadlock,
+                          label=f"{PolicySpec(kind, False, path).name} {seed}")
 
-    for path in models:
-        specs += [spec("model", shield, path) for shield in shields]
-    for path in marl_models:
-        specs += [spec("marl-model", shield, path) for shield in shields]
+    for kind, paths in (("model", models), ("marl-model", marl_models)):
+        for path in paths:
+            specs += [spec(kind, shield, path) for shield in shields]
+            if args.resolver:
+                specs.append(spec(kind, True, path, deadlock=True))
     for path in args.rllib_models:
         multi = PolicySpec("rllib", False, path).training_args().get("multi_agent", False)
         specs += [spec("rllib-marl" if multi else "rllib", shield, path) for shield in shields]

@@ -139,6 +139,7 @@ class PPOLagrangian(PPO):
 
     def collect_rollouts(self, env: Any, callback: Any, rollout_buffer: Any,
                          n_rollout_steps: int) -> bool:
+        """SB3's rollout, then the cost advantages and returns of what it collected."""
         self._cost_step = 0
         if not super().collect_rollouts(env, callback, rollout_buffer, n_rollout_steps):
             return False

@@ -261,3 +261,13 @@ def test_train_with_the_deadlock_resolver_and_its_refusal_without_the_shield(tmp
     out = subprocess.run([sys.executable, str(ROOT / "agents" / "train.py"), "--deadlock",
                           "--total-timesteps", "64"], capture_output=True, text=True, cwd=ROOT)
     assert out.returncode != 0 and "--deadlock" in out.stderr and "--shield" in out.stderr
+
+
+def test_evaluate_runs_models_with_the_resolver_too(trained, tmp_path):
+    single = next(p for p in trained.iterdir() if "parallel" not in p.name)
+    run("evaluate.py", "--num-random", "1", "--no-presets", "--max-seconds", "3", "--out",
+        str(tmp_path), "--no-progress", "--no-shipped", "--no-unshielded", "--resolver",
+        "--models", str(single / "model.zip"), "--held-targets")
+    names = {r["policy"] for r in json.loads((tmp_path / "results.json").read_text())}
+    assert {"ppo-dbb(shield-trained 256)+shield",
+            "ppo-dbb(shield-trained 256)+shield+deadlock"} <= names

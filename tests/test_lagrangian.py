@@ -261,3 +261,25 @@ def test_the_learning_curves_figure_is_written(tmp_path):
     assert len(scalars(runs["ppo"][0], "lagrangian/multiplier")[0]) == 0
     path = plot_curves(runs, tmp_path / "curves.png")
     assert path.stat().st_size > 10_000
+
+
+def test_the_cost_callback_counts_violating_episodes_and_their_mean_cost():
+    from stable_baselines3.common.logger import Logger
+
+    from dbb_gym.training import cost_callback
+
+    class Model:
+        logger = Logger(folder=None, output_formats=[])
+        num_timesteps = 0
+
+    callback = cost_callback()
+    callback.init_callback(Model())
+    # two slots: slot 0 has costs 1, 1 in an episode that ends, slot 1 none and ends later
+    for costs, dones in (((1.0, 0.0), (False, False)), ((1.0, 0.0), (True, False)),
+                         ((0.0, 0.0), (False, True))):
+        callback.update_locals({"infos": [{"cost": c} for c in costs],
+                                "dones": np.array(dones)})
+        callback.on_step()
+    assert callback.violations == 2.0 and callback.steps == 6
+    assert callback.episodes == 2.0 and callback.violating_episodes == 1.0
+    assert Model.logger.name_to_value["safety/episode_cost"] == 1.0  # (2 + 0) / 2
