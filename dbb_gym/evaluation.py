@@ -23,6 +23,7 @@ from typing import Any
 
 import gymnasium as gym
 import numpy as np
+from numpy.typing import NDArray
 
 import dbb_gym
 from dbb_gym import _validation as check
@@ -553,7 +554,7 @@ def summarise(rows: list[dict[str, Any]]) -> list[dict[str, Any]]:
         summary: dict[str, Any] = {
             "policy": policy, "scenarios": len(sel), "episodes": episodes,
             "success_rate": float(np.mean([r["success_rate"] for r in sel])),
-            "success_ci": _pooled(sel, "success_rate")[1],
+            "success_ci": pooled_rate(sel, "success_rate")[1],
             "collision_rate": float(np.mean([r["collision_rate"] for r in sel])),
             "worst_clearance": float(min(clear)) if clear else None,
             "error_center": float(centre.mean()),
@@ -566,22 +567,22 @@ def summarise(rows: list[dict[str, Any]]) -> list[dict[str, Any]]:
         }
         random = [r for r in sel if r["scenario"].startswith("random")]
         if random:
-            rate, ci = _pooled(random, "success_rate")
+            rate, ci = pooled_rate(random, "success_rate")
             summary.update(success_random=rate, success_random_ci=ci,
                            success_random_episodes=sum(r["episodes"] for r in random))
         if all(r.get("success_at_horizon") is not None for r in sel):
-            rate, ci = _pooled(sel, "success_at_horizon")
+            rate, ci = pooled_rate(sel, "success_at_horizon")
             summary.update(success_at_horizon=rate, success_at_horizon_ci=ci)
         if len(teams) > 1:  # the random tasks' success per team size
             for n in teams:
                 team = [r for r in random if r.get("grippers") == n]
-                summary[f"success_{n}g"] = _pooled(team, "success_rate")[0] if team else None
+                summary[f"success_{n}g"] = pooled_rate(team, "success_rate")[0] if team else None
         out.append(summary)
     return out
 
 
-def _pooled(rows: list[dict[str, Any]], key: str) -> tuple[float, list[float]]:
-    """A success rate pooled over the rows' episodes, with its 95 % Wilson interval."""
+def pooled_rate(rows: list[dict[str, Any]], key: str) -> tuple[float, list[float]]:
+    """A rate ``key`` of the rows pooled over their episodes, with its 95 % Wilson interval."""
     episodes = sum(r["episodes"] for r in rows)
     successes = sum(r[key] * r["episodes"] for r in rows)
     return successes / episodes, list(wilson_interval(successes, episodes))
@@ -648,7 +649,6 @@ def plot_learning_curves(run_dirs: list[Path], path: Path) -> Path | None:
     """
     require("matplotlib", "viz", "the figures")
     import matplotlib
-    from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
@@ -668,15 +668,12 @@ def plot_learning_curves(run_dirs: list[Path], path: Path) -> Path | None:
         colour = colours.setdefault(recipe, f"C{len(colours) % 10}")
         style = styles[int(seed) % len(styles)] if seed.isdigit() else "-"
         for events in sorted(Path(run).glob("tb/*")):
-            acc = EventAccumulator(str(events))
-            acc.Reload()
-            tags = acc.Tags().get("scalars", [])
+            logged = tensorboard_scalars(events, panels)
             for ax, tag in zip(axes, panels, strict=True):
-                if tag in tags:
-                    values = acc.Scalars(tag)
-                    ax.plot([v.step for v in values], [v.value for v in values], label=label,
-                            color=colour, ls=style, lw=1.2)
-                    lowest = min([lowest, *(v.value for v in values)])
+                if tag in logged:
+                    steps, values = logged[tag]
+                    ax.plot(steps, values, label=label, color=colour, ls=style, lw=1.2)
+                    lowest = min(lowest, float(values.min()))
                     found = True
     if not found:
         plt.close(fig)
@@ -693,3 +690,16 @@ def plot_learning_curves(run_dirs: list[Path], path: Path) -> Path | None:
     fig.savefig(path, dpi=100)
     plt.close(fig)
     return path
+
+
+def tensorboard_scalars(events: Path, tags: Any) -> dict[str, tuple[NDArray[np.float64],
+                                                                    NDArray[np.float64]]]:
+    """Steps and values of those of ``tags`` that one TensorBoard log folder holds."""
+    from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
+
+    acc = EventAccumulator(str(events))
+    acc.Reload()
+    logged = set(acc.Tags().get("scalars", []))
+    return {tag: (np.array([v.step for v in acc.Scalars(tag)], float),
+                  np.array([v.value for v in acc.Scalars(tag)], float))
+            for tag in tags if tag in logged}

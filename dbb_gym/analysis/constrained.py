@@ -20,7 +20,7 @@ from typing import Any
 import numpy as np
 
 from dbb_gym._extras import require
-from dbb_gym.evaluation import summarise, wilson_interval
+from dbb_gym.evaluation import pooled_rate, summarise, tensorboard_scalars
 from dbb_gym.training import run_parts
 
 #: The methods compared: name -> (experiment name, ``agents/train.py`` arguments besides
@@ -73,8 +73,7 @@ def comparison(runs: dict[str, list[Path]], rows: list[dict[str, Any]]) -> list[
         violating = sum(s.get("violating_episodes", math.nan) for s in summaries)
         held = by_policy.get(method)
         mine = [r for r in rows if r["policy"] == method]
-        episodes_held = sum(r["episodes"] for r in mine)
-        safe = sum(r["safe_success_rate"] * r["episodes"] for r in mine)
+        safe = pooled_rate(mine, "safe_success_rate") if mine else None
         table.append({
             "method": method, "seeds": len(dirs),
             "violation_steps": [float(steps.mean()), float(steps.min()), float(steps.max())],
@@ -82,8 +81,7 @@ def comparison(runs: dict[str, list[Path]], rows: list[dict[str, Any]]) -> list[
             "success": None if held is None else [held["success_rate"], *held["success_ci"]],
             "success_60s": None if held is None or held["success_at_horizon"] is None else
             [held["success_at_horizon"], *held["success_at_horizon_ci"]],
-            "safe_success": [safe / episodes_held, *wilson_interval(safe, episodes_held)]
-            if episodes_held else None,
+            "safe_success": None if safe is None else [safe[0], *safe[1]],
             "collisions": None if held is None else held["collision_rate"],
             "error_center": None if held is None else
             [held["error_center"], held["error_center_ci"]],
@@ -125,20 +123,19 @@ CURVES = {"rollout/success_rate": "success of the training episodes",
           "lagrangian/multiplier": "Lagrange multiplier"}
 
 
+def run_scalars(run_dir: Path, tags: Any) -> dict[str, tuple[np.ndarray, np.ndarray]]:
+    """Steps and values of each of ``tags`` a run logged, over its TensorBoard folders."""
+    out: dict[str, tuple[np.ndarray, np.ndarray]] = {}
+    for events in sorted(Path(run_dir).glob("tb/*")):
+        for tag, (steps, values) in tensorboard_scalars(events, tags).items():
+            old_steps, old_values = out.get(tag, (np.empty(0), np.empty(0)))
+            out[tag] = (np.r_[old_steps, steps], np.r_[old_values, values])
+    return out
+
+
 def scalars(run_dir: Path, tag: str) -> tuple[np.ndarray, np.ndarray]:
     """Steps and values of one TensorBoard scalar of a run (empty arrays if absent)."""
-    from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
-
-    steps: list[int] = []
-    values: list[float] = []
-    for events in sorted(Path(run_dir).glob("tb/*")):
-        acc = EventAccumulator(str(events))
-        acc.Reload()
-        if tag in acc.Tags().get("scalars", []):
-            for v in acc.Scalars(tag):
-                steps.append(v.step)
-                values.append(v.value)
-    return np.array(steps, float), np.array(values, float)
+    return run_scalars(run_dir, (tag,)).get(tag, (np.empty(0), np.empty(0)))
 
 
 def plot_curves(runs: dict[str, list[Path]], path: Path) -> Path:
@@ -156,8 +153,9 @@ def plot_curves(runs: dict[str, list[Path]], path: Path) -> Path:
     fig, axes = plt.subplots(1, len(CURVES), figsize=(15, 4.2))
     for k, dirs in enumerate(runs.values()):
         colour = f"C{k % 10}"
+        logged = [run_scalars(d, CURVES) for d in dirs]  # each run's log read once
         for ax, tag in zip(axes, CURVES, strict=True):
-            curves = [c for c in (scalars(d, tag) for d in dirs) if len(c[0])]
+            curves = [run[tag] for run in logged if tag in run]
             if not curves:
                 continue
             end = min(c[0][-1] for c in curves)
