@@ -15,6 +15,7 @@ from typing import Any
 import numpy as np
 from numpy.typing import NDArray
 
+from dbb_gym import _validation as check
 from dbb_gym.control.nominal import GAIN_PRESETS, NominalGains, pd_law
 from dbb_gym.engine.layout import BoxReading
 from dbb_gym.engine.task import TaskBatch
@@ -188,6 +189,53 @@ class ObstacleSeekingPolicy(NominalPolicy):
         u = self.rng.uniform(-1.0, 1.0, size=(obs.shape[0], 5))
         u[:, 3:5] = heading
         return u * self.scale
+
+
+class PumpingPolicy(ObstacleSeekingPolicy):
+    """An adversary of the shield: swing the box by the nearest obstacle, sides squeezed.
+
+    The box is pushed at the full action scale towards the nearest sensed obstacle's side
+    and swung across it at a frequency drawn per row from ``frequencies`` (Hz), while both
+    sides are driven to shrink: the sheet sags and its sag is pumped, towards the floor.
+    This is the motion of the leak met in training (docs/safety.md, *The sheet on the
+    floor*): the states it reaches lie outside the DBB model, where d_z is held only by
+    the CBF-QP's limit rows. Each row's swing runs on from its first call.
+
+    Args:
+        env: the environment (as :class:`NominalPolicy`).
+        seed: seed of the frequencies, phases and yaw inputs, or one seed per row.
+        frequencies: ``(low, high)`` range of the swing's frequency (Hz).
+    """
+
+    def __init__(self, env: Any, seed: int | Sequence[int] | None = None,
+                 frequencies: tuple[float, float] = (0.4, 1.2)) -> None:
+        super().__init__(env, seed)
+        low, high = (check.positive("frequencies", f) for f in frequencies)
+        if low > high:
+            raise ValueError(f"frequencies must be (low, high) with low <= high, got "
+                             f"{frequencies!r}")
+        self.frequencies = (low, high)
+        self.dt = task_of(env).core.dt
+        self._phase: NDArray[np.float64] | None = None
+        self._rate: NDArray[np.float64] | None = None
+
+    def _u(self, obs: NDArray[np.float64]) -> NDArray[np.float64]:
+        u = super()._u(obs)  # heading (full scale) and random deformation inputs
+        b = obs.shape[0]
+        if self._phase is None or self._phase.shape[0] != b:
+            draws = self.rng.uniform(0.0, 1.0, size=(b, 2))
+            low, high = self.frequencies
+            self._rate = 2 * np.pi * (low + (high - low) * draws[:, 0]) * self.dt
+            self._phase = 2 * np.pi * draws[:, 1]
+        assert self._rate is not None
+        self._phase = self._phase + self._rate
+        heading = u[:, 3:5] / self.scale
+        across = np.stack([-heading[:, 1], heading[:, 0]], axis=1) * np.sin(self._phase)[:, None]
+        push = 0.4 * heading + across
+        push /= np.maximum(np.linalg.norm(push, axis=1, keepdims=True), 1e-9)
+        u[:, 3:5] = push * self.scale
+        u[:, 0:2] = -self.scale  # both sides squeezed: the sheet sags
+        return u
 
 
 class DecentralisedNominalPolicy:

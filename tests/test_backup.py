@@ -246,3 +246,27 @@ def test_without_sensed_obstacles_the_input_passes_unchanged():
 def test_bad_config_is_refused_by_name(field, value):
     with pytest.raises(ValueError, match=field):
         BackupConfig(**{field: value})
+
+
+def test_an_inadmissible_candidate_is_replaced_by_the_backup():
+    """A candidate marked inadmissible (the shield's relaxed QP answers) is never applied
+    while an obstacle is sensed: the backup of a valid plan is, certified; with none
+    sensed it passes (there is nothing to certify against)."""
+    x = state_vector(v=(0.3, 0.0))
+    q = np.array([[[6.0, 0.0, 0.0]]])
+    u = np.array([[0.2, -0.1, 0.0, 0.5, 0.2]])
+    for sensed in (True, False):
+        out = {}
+        for admissible in (True, False):
+            keeper = Gatekeeper(1, BackupConfig(), BOUND, 0.5)
+            out[admissible] = keeper(as_state(x), q, np.zeros_like(q), np.ones((1, 1)),
+                                     np.full((1, 1), sensed), u, DT, J[None],
+                                     np.array([admissible]))
+        assert out[True].certified[0] and not out[True].backup[0]
+        np.testing.assert_array_equal(out[True].u, u)
+        if sensed:
+            assert out[False].certified[0] and out[False].backup[0]
+            assert not np.allclose(out[False].u, u)
+        else:
+            np.testing.assert_array_equal(out[False].u, u)
+            assert not out[False].backup[0]

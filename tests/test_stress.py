@@ -17,7 +17,7 @@ from dbb_gym.engine.generator import RandomScenarioGenerator
 from dbb_gym.engine.shield import DEFORMATION_ENVELOPE, MODEL_ERROR_MARGIN, shield_distances
 from dbb_gym.envs.vector_env import DeformableTransportVectorEnv
 from dbb_gym.model.dbb import rotation_2d
-from dbb_gym.policies import ObstacleSeekingPolicy
+from dbb_gym.policies import ObstacleSeekingPolicy, PumpingPolicy
 from dbb_gym.safety import CBFSafetyFilter, CBFSafetyVectorFilter
 
 ENV_ID = dbb_gym.ENV_ID
@@ -115,3 +115,39 @@ def test_thin_margins_are_covered_by_the_least_margin():
         for o in base.obstacles))
     venv = CBFSafetyVectorFilter(DeformableTransportVectorEnv(8, scenario=thin), timing=False)
     assert seeking_clearance(venv, seed=5, steps=600) >= 0.0
+
+
+def test_the_pumping_adversary_squeezes_and_swings_per_row():
+    env = CBFSafetyVectorFilter(DeformableTransportVectorEnv(
+        3, scenario=RandomScenarioGenerator(difficulty=1.0)), timing=False)
+    obs, _ = env.reset(seed=5)
+    pumping = PumpingPolicy(env, seed=[7, 8, 9])
+    actions = [pumping.predict(obs)[0] for _ in range(2)]
+    again = PumpingPolicy(env, seed=[7, 8, 9])
+    np.testing.assert_array_equal(again.predict(obs)[0], actions[0])
+    assert np.all(actions[0][:, 0:2] == -1.0)  # both sides squeezed, full scale
+    assert not np.allclose(actions[0][:, 3:5], actions[1][:, 3:5])  # the swing moves on
+    with pytest.raises(ValueError, match="frequencies"):
+        PumpingPolicy(env, frequencies=(1.0, 0.5))
+    with pytest.raises(ValueError, match="frequencies"):
+        PumpingPolicy(env, frequencies=(0.0, 0.5))
+
+
+@pytest.mark.parametrize("mode", ["dbb", "grippers"])
+def test_a_relaxed_answer_is_never_applied_by_a_sensed_obstacle(mode):
+    """The pumping adversary relaxes the CBF-QP on about half its steps; each such step
+    with an obstacle sensed must apply the backup (docs/design.md section 15)."""
+    env = CBFSafetyVectorFilter(DeformableTransportVectorEnv(
+        8, scenario=RandomScenarioGenerator(difficulty=1.0), action_mode=mode), timing=False)
+    policy = PumpingPolicy(env, seed=list(range(8)))
+    obs, _ = env.reset(seed=3)
+    task = env.unwrapped.task
+    relaxed_near = 0
+    for _ in range(300):
+        sensed = task.snapshot.sensed.any(axis=1)
+        obs, _, _, _, info = env.step(policy.predict(obs)[0])
+        near = (info["cbf"]["status"] != "optimal") & sensed
+        relaxed_near += int(near.sum())
+        assert np.all(info["cbf"]["backup"][near])
+        assert np.all(info["min_clearance"] > 0.0)
+    assert relaxed_near > 0  # the property was exercised

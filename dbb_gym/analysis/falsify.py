@@ -21,7 +21,8 @@ clearance, bit for bit on the machine that found it (each candidate's policy dra
 its own generator, so a sub-environment's episode does not depend on the others).
 
 Policies (:data:`FALSIFY_POLICIES`): ``"seeking"`` (:class:`~dbb_gym.policies.
-ObstacleSeekingPolicy`), ``"random"`` (uniform actions), ``"fast-nominal"`` (the nominal
+ObstacleSeekingPolicy`), ``"pumping"`` (:class:`~dbb_gym.policies.PumpingPolicy`: the
+sheet's sag pumped by an obstacle), ``"random"`` (uniform actions), ``"fast-nominal"`` (the nominal
 controller with the fast translation gains) and ``"model"`` (an SB3 model's ``.zip``,
 ``model_path``; the batch's forward pass makes its replay equal within rounding, not bit
 for bit).
@@ -41,7 +42,7 @@ from dbb_gym import _validation as check
 from dbb_gym.engine.generator import TASK_PARAMETERS, TRAP_KINDS, trap_scenario
 from dbb_gym.scenarios import load_scenario
 
-FALSIFY_POLICIES = ("seeking", "random", "fast-nominal", "model")
+FALSIFY_POLICIES = ("seeking", "pumping", "random", "fast-nominal", "model")
 #: ``"cem"``: the cross-entropy search; ``"uniform"``: every candidate drawn as the
 #: generator draws traps at difficulty 1 (parameters uniform, the kinds in turn), a census.
 SEARCH_METHODS = ("cem", "uniform")
@@ -55,12 +56,15 @@ def _episode_seed(seed: int, generation: int, index: int) -> int:
 
 
 def _policy(policy: str, env: Any, seeds: list[int], model_path: str | None) -> Any:
-    from dbb_gym.policies import NominalPolicy, ObstacleSeekingPolicy, RandomPolicy
+    from dbb_gym.policies import NominalPolicy, ObstacleSeekingPolicy, PumpingPolicy, RandomPolicy
 
     rows = [s + 1 for s in seeds]  # each candidate's own draws, whatever shares its batch
     if policy == "seeking":
         seeker = ObstacleSeekingPolicy(env, seed=rows)
         return lambda obs: seeker.predict(obs)[0]
+    if policy == "pumping":
+        pumper = PumpingPolicy(env, seed=rows)
+        return lambda obs: pumper.predict(obs)[0]
     if policy == "random":
         uniform = RandomPolicy(env, seed=rows)
         return lambda obs: uniform.predict(obs)[0]

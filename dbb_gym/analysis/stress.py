@@ -15,7 +15,8 @@ counts what the shield promises and what it does not:
 
 Policies (``STRESS_POLICIES``): ``"random"`` (uniform actions each step), ``"sticky"``
 (uniform actions held for 2 s, which swings the sheet harder) and ``"seeking"``
-(:class:`~dbb_gym.policies.ObstacleSeekingPolicy`, pushes into the nearest obstacle).
+(:class:`~dbb_gym.policies.ObstacleSeekingPolicy`, pushes into the nearest obstacle) and
+``"pumping"`` (:class:`~dbb_gym.policies.PumpingPolicy`, swings the squeezed sheet by it).
 """
 
 from __future__ import annotations
@@ -27,10 +28,10 @@ import numpy as np
 from dbb_gym import _validation as check
 from dbb_gym.engine.generator import RandomScenarioGenerator
 from dbb_gym.envs.vector_env import DeformableTransportVectorEnv
-from dbb_gym.policies import ObstacleSeekingPolicy
+from dbb_gym.policies import ObstacleSeekingPolicy, PumpingPolicy
 from dbb_gym.safety import CBFSafetyVectorFilter
 
-STRESS_POLICIES = ("random", "sticky", "seeking")
+STRESS_POLICIES = ("random", "sticky", "seeking", "pumping")
 _STICKY_SECONDS = 2.0
 
 
@@ -64,7 +65,7 @@ def soak(
     if shield:
         env = CBFSafetyVectorFilter(env, timing=False)
     rng = np.random.default_rng(seed)
-    seeker = ObstacleSeekingPolicy(env, seed=seed)
+    seeker = (PumpingPolicy if policy == "pumping" else ObstacleSeekingPolicy)(env, seed=seed)
     hold_steps = max(int(round(_STICKY_SECONDS / control_dt)), 1)
     obs, _ = env.reset(seed=seed)
     shape = env.action_space.shape
@@ -73,7 +74,7 @@ def soak(
               "relaxed": 0, "fallback": 0, "backup": 0, "uncertified": 0}
     worst_clearance = worst_margin = np.inf
     for k in range(steps):
-        if policy == "seeking":
+        if policy in ("seeking", "pumping"):
             action = seeker.predict(obs)[0]
         elif policy == "sticky":
             if k % hold_steps == 0:

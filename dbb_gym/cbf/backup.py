@@ -35,6 +35,12 @@ reasons and the guarantee; in short, each control period and each environment:
    beyond the margin) is the step *uncertified*; then the backup whose plan keeps the
    most clearance is applied.
 
+*Inadmissible candidates.* A candidate may be marked inadmissible (``admissible``): the
+shield marks the CBF-QP's relaxed answers, which broke some of its rows, the limits on
+d_z among them. The plan's model has no d_z and no floor, so such a state is outside what
+a valid plan proves; while an obstacle is sensed the backup is applied instead (step 3
+without its first branch).
+
 Everything runs compiled (numba) for a whole batch in one call; a candidate that passes
 ends the search, the last valid candidate is tried first, and an environment with no
 sensed obstacle costs nothing.
@@ -149,7 +155,8 @@ class Gatekeeper:
                  obstacle_velocities: NDArray[np.float64],
                  safety_distances: NDArray[np.float64], sensed: NDArray[np.bool_],
                  u: NDArray[np.float64], dt: float,
-                 interaction_matrices: NDArray[np.float64]) -> Certificate:
+                 interaction_matrices: NDArray[np.float64],
+                 admissible: NDArray[np.bool_] | None = None) -> Certificate:
         """Certify the candidate inputs ``u`` ``(B, 5)`` or replace them by the backup.
 
         Args:
@@ -157,8 +164,13 @@ class Gatekeeper:
             safety_distances: ``(B, K)`` D_j (m). sensed: ``(B, K)``.
             u: ``(B, 5)`` candidate inputs (eq. 18). dt: control period (s).
             interaction_matrices: ``(B, 4, 3)`` each box's J.
+            admissible: ``(B,)`` which candidates may be applied at all (default: every
+                one); where False and an obstacle is sensed, the backup is applied
+                (step 3 of the module docstring, *Inadmissible candidates*).
         """
         b = u.shape[0]
+        if admissible is None:
+            admissible = np.ones(b, np.bool_)
         steps = max(1, int(np.ceil(self.config.horizon / dt)))
         out = np.empty((b, 5))
         certified = np.empty(b, np.bool_)
@@ -175,7 +187,8 @@ class Gatekeeper:
                  np.ascontiguousarray(obstacle_velocities, dtype=np.float64),
                  np.ascontiguousarray(safety_distances, dtype=np.float64),
                  np.ascontiguousarray(sensed, dtype=np.bool_),
-                 np.ascontiguousarray(u, dtype=np.float64), J, self._brakes[1],
+                 np.ascontiguousarray(u, dtype=np.float64),
+                 np.ascontiguousarray(admissible, dtype=np.bool_), J, self._brakes[1],
                  self.bound, self.velocities, float(dt), steps,
                  float(self.config.input_depth), float(self.config.backup_depth),
                  self.dims_cap, self.committed, out, certified, backup,
@@ -353,8 +366,9 @@ def plan_margin(x0: Any, first: Any, use_first: bool, target_x: float, target_y:
 
 @batched
 def gatekeep(center: Any, center_rate: Any, dims: Any, dims_rate: Any, yaw: Any,
-             yaw_rate: Any, q: Any, qv: Any, D: Any, sensed: Any, u: Any, J: Any,
-             brakes: Any, bound: Any, velocities: Any, dt: float, steps: int, input_depth: float,
+             yaw_rate: Any, q: Any, qv: Any, D: Any, sensed: Any, u: Any, admissible: Any,
+             J: Any, brakes: Any, bound: Any, velocities: Any, dt: float, steps: int,
+             input_depth: float,
              backup_depth: float, dims_cap: Any,
              committed: Any, out: Any, certified: Any, backup: Any, margin: Any) -> None:
     """The gatekeeper for B boxes (module docstring); ``committed`` is updated in place.
@@ -379,6 +393,8 @@ def gatekeep(center: Any, center_rate: Any, dims: Any, dims_rate: Any, yaw: Any,
         best, best_m, best_first = -np.inf, 0, False
         found = False
         for use_first in (True, False):  # u then the backup; else the backup from now
+            if use_first and not admissible[b]:
+                continue
             # u's plans may use input_depth of D (the CBF-QP's own rows ride D on virtual
             # points, which the footprint's rectangle can undercut by a few centimetres);
             # the backup's backup_depth > input_depth, so that the plan in force starts

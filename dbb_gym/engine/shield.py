@@ -34,7 +34,8 @@ stepped.
 docs/design.md §15): the CBF-QP's input is applied only if, from the state it leads to,
 a backup manoeuvre (braking, or an escape chosen against all sensed obstacles at once)
 keeps the box model clear of every D for all time; else the backup of the last valid plan
-is applied. On by default.
+is applied; a relaxed CBF-QP answer (some of its rows given up) is never applied while an
+obstacle is sensed, the backup is. On by default.
 
 With ``model="online"`` the CBF-QP keeps, in each environment, the rows of J re-estimated
 every step by recursive least squares (:class:`~dbb_gym.model.online.ClosedLoopEstimator`:
@@ -392,7 +393,12 @@ class Shield:
             models = self._offline_models()
         J = np.stack([m.interaction_matrix for m in models])
         pos, vel = snap.obstacles
-        cert = self.gatekeeper(task.core.state, pos, vel, D, snap.sensed, u, task.core.dt, J)
+        # A relaxed answer broke some of the QP's rows (the limits first: d_z <= d_z^max
+        # among them), a state the plan's model does not cover: it is not applied
+        # (docs/design.md section 15, Inadmissible candidates).
+        met_rows = np.array([r.status == "optimal" for r in results], np.bool_)
+        cert = self.gatekeeper(task.core.state, pos, vel, D, snap.sensed, u, task.core.dt, J,
+                               met_rows)
         self.certified, self.backup, self.plan_margin = cert.certified, cert.backup, cert.margin
         results = [replace(r, correction=float(np.linalg.norm(cert.u[i] - u_n[i])))
                    if cert.backup[i] else r for i, r in enumerate(results)]
