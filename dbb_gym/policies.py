@@ -194,9 +194,11 @@ class ObstacleSeekingPolicy(NominalPolicy):
 class PumpingPolicy(ObstacleSeekingPolicy):
     """An adversary of the shield: swing the box by the nearest obstacle, sides squeezed.
 
-    The box is pushed at the full action scale towards the nearest sensed obstacle's side
-    and swung across it at a frequency drawn per row from ``frequencies`` (Hz), while both
-    sides are driven to shrink: the sheet sags and its sag is pumped, towards the floor.
+    The box is pushed at the full action scale towards the nearest sensed obstacle (the
+    target while none is sensed) and swung, at a frequency drawn per row from
+    ``frequencies`` (Hz) and along a direction drawn per row (from towards the obstacle to
+    across it), while both sides are driven to shrink: the sheet sags and its sag is
+    pumped, towards the floor.
     This is the motion of the leak met in training (docs/safety.md, *The sheet on the
     floor*): the states it reaches lie outside the DBB model, where d_z is held only by
     the CBF-QP's limit rows. Each row's swing runs on from its first call.
@@ -218,20 +220,24 @@ class PumpingPolicy(ObstacleSeekingPolicy):
         self.dt = task_of(env).core.dt
         self._phase: NDArray[np.float64] | None = None
         self._rate: NDArray[np.float64] | None = None
+        self._angle = np.zeros(0)
 
     def _u(self, obs: NDArray[np.float64]) -> NDArray[np.float64]:
         u = super()._u(obs)  # heading (full scale) and random deformation inputs
         b = obs.shape[0]
         if self._phase is None or self._phase.shape[0] != b:
-            draws = self.rng.uniform(0.0, 1.0, size=(b, 2))
+            draws = self.rng.uniform(0.0, 1.0, size=(b, 3))
             low, high = self.frequencies
             self._rate = 2 * np.pi * (low + (high - low) * draws[:, 0]) * self.dt
             self._phase = 2 * np.pi * draws[:, 1]
+            self._angle = 0.5 * np.pi * draws[:, 2]  # 0: towards the obstacle, pi/2: across
         assert self._rate is not None
         self._phase = self._phase + self._rate
         heading = u[:, 3:5] / self.scale
-        across = np.stack([-heading[:, 1], heading[:, 0]], axis=1) * np.sin(self._phase)[:, None]
-        push = 0.4 * heading + across
+        c, s = np.cos(self._angle), np.sin(self._angle)
+        swing = np.stack([c * heading[:, 0] - s * heading[:, 1],
+                          s * heading[:, 0] + c * heading[:, 1]], axis=1)
+        push = 0.4 * heading + swing * np.sin(self._phase)[:, None]
         push /= np.maximum(np.linalg.norm(push, axis=1, keepdims=True), 1e-9)
         u[:, 3:5] = push * self.scale
         u[:, 0:2] = -self.scale  # both sides squeezed: the sheet sags

@@ -107,6 +107,22 @@ def test_shrinking_sides_are_left_to_shrink_and_growing_ones_braked():
     assert acc[0] < 0 and acc[1] == pytest.approx(0.0, abs=1e-12)  # only d_x braked
 
 
+def test_a_sagging_sheet_s_backup_brakes_the_shrinking_too():
+    """``hold_sides``: both sides' rates braked to rest (shorter sides sag deeper)."""
+    brake = np.linalg.pinv(J[[0, 1, 3]])
+    out = np.empty(5)
+    backup_input(0.0, 0.0, -0.01, -0.004, 0.0, 1.0, 0.0, 0.0, 0.0, brake, BOUND, DT, out,
+                 True)
+    acc = J @ out[:3]  # unsaturated: the rates reach rest in one step
+    np.testing.assert_allclose(acc[[0, 1, 3]], [0.01 / DT, 0.004 / DT, 0.0], atol=1e-12)
+    x0 = state_vector(dd=(-0.3, -0.2))
+    q, qv, D = [[4.0, 0.5, 0.0]], [[0.0, 0.0, 0.0]], [1.0]
+    brake_plan = plan_margin(x0, np.zeros(5), False, 0.0, 0.0, J, brake, BOUND,
+                             np.array(q), np.array(qv), np.array(D), np.ones(1, bool), DT,
+                             120, 0.0, np.inf, np.inf, True)
+    assert brake_plan[1] and brake_plan[0] > 0  # still settles: sides at rest count
+
+
 def test_shrinking_sides_neither_help_nor_hurt_the_plan():
     """The plan's footprint is floored at today's sides: a shrinking box's margin is a
     rigid one's less only the curvature allowance its side rates add, and its plan is

@@ -14,7 +14,12 @@ import pytest
 import dbb_gym
 from dbb_gym.analysis.stress import soak
 from dbb_gym.engine.generator import RandomScenarioGenerator
-from dbb_gym.engine.shield import DEFORMATION_ENVELOPE, MODEL_ERROR_MARGIN, shield_distances
+from dbb_gym.engine.shield import (
+    DEFORMATION_ENVELOPE,
+    MODEL_ERROR_MARGIN,
+    SAG_MARGIN,
+    shield_distances,
+)
 from dbb_gym.envs.vector_env import DeformableTransportVectorEnv
 from dbb_gym.model.dbb import rotation_2d
 from dbb_gym.policies import ObstacleSeekingPolicy, PumpingPolicy
@@ -134,20 +139,22 @@ def test_the_pumping_adversary_squeezes_and_swings_per_row():
 
 
 @pytest.mark.parametrize("mode", ["dbb", "grippers"])
-def test_a_relaxed_answer_is_never_applied_by_a_sensed_obstacle(mode):
-    """The pumping adversary relaxes the CBF-QP on about half its steps; each such step
-    with an obstacle sensed must apply the backup (docs/design.md section 15)."""
+def test_a_relaxed_answer_is_never_applied_to_a_sagging_sheet_by_an_obstacle(mode):
+    """The pumping adversary drives the sag to d_z^max with the CBF-QP relaxed; each such
+    step with an obstacle sensed must apply the backup (docs/design.md section 15)."""
     env = CBFSafetyVectorFilter(DeformableTransportVectorEnv(
         8, scenario=RandomScenarioGenerator(difficulty=1.0), action_mode=mode), timing=False)
     policy = PumpingPolicy(env, seed=list(range(8)))
     obs, _ = env.reset(seed=3)
     task = env.unwrapped.task
-    relaxed_near = 0
-    for _ in range(300):
+    dz_max = env.shield.filter.config.limits.dims_max[2]
+    exercised = 0
+    for _ in range(400):
         sensed = task.snapshot.sensed.any(axis=1)
+        sagging = task.core.state.dims[:, 2] >= dz_max - SAG_MARGIN
         obs, _, _, _, info = env.step(policy.predict(obs)[0])
-        near = (info["cbf"]["status"] != "optimal") & sensed
-        relaxed_near += int(near.sum())
-        assert np.all(info["cbf"]["backup"][near])
+        must = (info["cbf"]["status"] != "optimal") & sensed & sagging
+        exercised += int(must.sum())
+        assert np.all(info["cbf"]["backup"][must])
         assert np.all(info["min_clearance"] > 0.0)
-    assert relaxed_near > 0  # the property was exercised
+    assert exercised > 0  # the property was exercised

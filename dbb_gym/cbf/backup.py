@@ -35,11 +35,12 @@ reasons and the guarantee; in short, each control period and each environment:
    beyond the margin) is the step *uncertified*; then the backup whose plan keeps the
    most clearance is applied.
 
-*Inadmissible candidates.* A candidate may be marked inadmissible (``admissible``): the
-shield marks the CBF-QP's relaxed answers, which broke some of its rows, the limits on
-d_z among them. The plan's model has no d_z and no floor, so such a state is outside what
-a valid plan proves; while an obstacle is sensed the backup is applied instead (step 3
-without its first branch).
+*A sagging sheet.* The plan's model has no d_z and no floor. Where the sheet sags near
+d_z^max the shield marks the CBF-QP's answer inadmissible (``admissible``) if it is a
+relaxed one (one that gave up rows, the limit rows on d_z among the first), and asks the
+backup to brake the sides' shrinking too (``hold_sides``: shorter sides sag deeper).
+While an obstacle is sensed an inadmissible candidate is never applied: the backup is
+(step 3 without its first branch).
 
 Everything runs compiled (numba) for a whole batch in one call; a candidate that passes
 ends the search, the last valid candidate is tried first, and an environment with no
@@ -156,7 +157,8 @@ class Gatekeeper:
                  safety_distances: NDArray[np.float64], sensed: NDArray[np.bool_],
                  u: NDArray[np.float64], dt: float,
                  interaction_matrices: NDArray[np.float64],
-                 admissible: NDArray[np.bool_] | None = None) -> Certificate:
+                 admissible: NDArray[np.bool_] | None = None,
+                 hold_sides: NDArray[np.bool_] | None = None) -> Certificate:
         """Certify the candidate inputs ``u`` ``(B, 5)`` or replace them by the backup.
 
         Args:
@@ -167,10 +169,14 @@ class Gatekeeper:
             admissible: ``(B,)`` which candidates may be applied at all (default: every
                 one); where False and an obstacle is sensed, the backup is applied
                 (step 3 of the module docstring, *Inadmissible candidates*).
+            hold_sides: ``(B,)`` where True, the backup brakes a shrinking side too (the
+                sheet sags near d_z^max; default: nowhere).
         """
         b = u.shape[0]
         if admissible is None:
             admissible = np.ones(b, np.bool_)
+        if hold_sides is None:
+            hold_sides = np.zeros(b, np.bool_)
         steps = max(1, int(np.ceil(self.config.horizon / dt)))
         out = np.empty((b, 5))
         certified = np.empty(b, np.bool_)
@@ -188,7 +194,8 @@ class Gatekeeper:
                  np.ascontiguousarray(safety_distances, dtype=np.float64),
                  np.ascontiguousarray(sensed, dtype=np.bool_),
                  np.ascontiguousarray(u, dtype=np.float64),
-                 np.ascontiguousarray(admissible, dtype=np.bool_), J, self._brakes[1],
+                 np.ascontiguousarray(admissible, dtype=np.bool_),
+                 np.ascontiguousarray(hold_sides, dtype=np.bool_), J, self._brakes[1],
                  self.bound, self.velocities, float(dt), steps,
                  float(self.config.input_depth), float(self.config.backup_depth),
                  self.dims_cap, self.committed, out, certified, backup,
@@ -226,10 +233,11 @@ def footprint_distance(cx: float, cy: float, dx: float, dy: float, cos_t: float,
 @njit(cache=True, error_model="numpy")
 def backup_input(vx: float, vy: float, ddx: float, ddy: float, w: float, cos_t: float,
                  sin_t: float, target_x: float, target_y: float, brake: Any, bound: Any,
-                 h: float, out: Any) -> None:
+                 h: float, out: Any, hold_sides: bool = False) -> None:
     """The backup's u (eq. 18) for one step h: deadbeat towards v_m, theta' = 0, d'_+ = 0.
 
-    Only a side's growth ``ddx``, ``ddy`` > 0 is braked; a shrinking side is left to shrink.
+    Only a side's growth ``ddx``, ``ddy`` > 0 is braked; a shrinking side is left to shrink,
+    unless ``hold_sides`` (the sheet sags near d_z^max): then both sides are braked to rest.
     ``brake`` ``(3, 3)`` maps the wanted ``[d_x'', d_y'', theta'']`` to ``[G_x'', G_y'',
     phi'']`` (the inverse of J's rows d_x, d_y, theta); ``cos_t, sin_t`` of the yaw. Each
     part is scaled down as one vector to the input bound, so its direction is kept.
@@ -243,7 +251,11 @@ def backup_input(vx: float, vy: float, ddx: float, ddy: float, w: float, cos_t: 
     if abs(u5) * k > bound[4]:
         k = bound[4] / abs(u5)
     out[3], out[4] = k * u4, k * u5
-    want0, want1, want2 = -max(ddx, 0.0) / h, -max(ddy, 0.0) / h, -w / h
+    if hold_sides:
+        want0, want1 = -ddx / h, -ddy / h
+    else:
+        want0, want1 = -max(ddx, 0.0) / h, -max(ddy, 0.0) / h
+    want2 = -w / h
     k = 1.0
     for i in range(3):
         out[i] = brake[i, 0] * want0 + brake[i, 1] * want1 + brake[i, 2] * want2
@@ -258,7 +270,7 @@ def backup_input(vx: float, vy: float, ddx: float, ddy: float, w: float, cos_t: 
 def plan_margin(x0: Any, first: Any, use_first: bool, target_x: float, target_y: float,
                 J: Any, brake: Any, bound: Any, q: Any, qv: Any, D: Any, sensed: Any,
                 dt: float, steps: int, depth: float = 0.0, cap_x: float = np.inf,
-                cap_y: float = np.inf) -> tuple[float, bool]:
+                cap_y: float = np.inf, hold_sides: bool = False) -> tuple[float, bool]:
     """``(margin, settled)`` of one plan: ``first`` for dt (if ``use_first``), then the backup.
 
     ``x0`` = ``[c_x, c_y, c'_x, c'_y, d_x, d_y, d'_x, d'_y, theta, theta']``. Each sensed
@@ -296,7 +308,7 @@ def plan_margin(x0: Any, first: Any, use_first: bool, target_x: float, target_y:
                 u[m] = first[m]
         else:  # a side at its cap has stopped growing: no input spent on it
             backup_input(vx, vy, ddx if dx < cap_x else 0.0, ddy if dy < cap_y else 0.0, w,
-                         c, s, target_x, target_y, brake, bound, dt, u)
+                         c, s, target_x, target_y, brake, bound, dt, u, hold_sides)
         # The box model (eqs. 4, 18): c''_xy = R [u4, u5], [d'', theta''] = J u[:3].
         ax, ay = c * u[3] - s * u[4], s * u[3] + c * u[4]
         adx = J[0, 0] * u[0] + J[0, 1] * u[1] + J[0, 2] * u[2]
@@ -367,7 +379,7 @@ def plan_margin(x0: Any, first: Any, use_first: bool, target_x: float, target_y:
 @batched
 def gatekeep(center: Any, center_rate: Any, dims: Any, dims_rate: Any, yaw: Any,
              yaw_rate: Any, q: Any, qv: Any, D: Any, sensed: Any, u: Any, admissible: Any,
-             J: Any, brakes: Any, bound: Any, velocities: Any, dt: float, steps: int,
+             hold_sides: Any, J: Any, brakes: Any, bound: Any, velocities: Any, dt: float, steps: int,
              input_depth: float,
              backup_depth: float, dims_cap: Any,
              committed: Any, out: Any, certified: Any, backup: Any, margin: Any) -> None:
@@ -405,7 +417,7 @@ def gatekeep(center: Any, center_rate: Any, dims: Any, dims_rate: Any, yaw: Any,
                 value, settled = plan_margin(x0, u[b], use_first, velocities[m, 0],
                                              velocities[m, 1], J[b], brake, bound, q[b],
                                              qv[b], D[b], sensed[b], dt, steps, depth,
-                                             dims_cap[0], dims_cap[1])
+                                             dims_cap[0], dims_cap[1], hold_sides[b])
                 if value >= 0.0 and settled:
                     committed[b], best, best_m, best_first, found = m, value, m, use_first, True
                     break
@@ -420,4 +432,4 @@ def gatekeep(center: Any, center_rate: Any, dims: Any, dims_rate: Any, yaw: Any,
                          x0[7] if x0[5] < dims_cap[1] else 0.0, x0[9], np.cos(x0[8]),
                          np.sin(x0[8]),
                          velocities[best_m, 0], velocities[best_m, 1], brake, bound, dt,
-                         out[b])
+                         out[b], hold_sides[b])

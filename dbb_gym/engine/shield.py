@@ -34,8 +34,8 @@ stepped.
 docs/design.md §15): the CBF-QP's input is applied only if, from the state it leads to,
 a backup manoeuvre (braking, or an escape chosen against all sensed obstacles at once)
 keeps the box model clear of every D for all time; else the backup of the last valid plan
-is applied; a relaxed CBF-QP answer (some of its rows given up) is never applied while an
-obstacle is sensed, the backup is. On by default.
+is applied; where the sheet sags within ``SAG_MARGIN`` of d_z^max, a relaxed CBF-QP answer
+is not applied while an obstacle is sensed and the backup holds the sides. On by default.
 
 With ``model="online"`` the CBF-QP keeps, in each environment, the rows of J re-estimated
 every step by recursive least squares (:class:`~dbb_gym.model.online.ClosedLoopEstimator`:
@@ -78,6 +78,8 @@ SENSING = ("own", "shared")
 MODELS = ("offline", "online")
 #: omega (1/s) of the environments' recovery rows (FilterConfig.recovery_rate).
 RECOVERY_RATE = 2.0
+#: m: a sheet whose sag d_z is within this of d_z^max is *sagging* (docs/design.md §15).
+SAG_MARGIN = 0.05
 #: omega_d (1/s) of the environments' deformation barrier (FilterConfig.dims_barrier_rate).
 DIMS_BARRIER_RATE = 0.5
 #: The environments' shield keeps d_x, d_y within these fractions of the rest sheet.
@@ -393,12 +395,14 @@ class Shield:
             models = self._offline_models()
         J = np.stack([m.interaction_matrix for m in models])
         pos, vel = snap.obstacles
-        # A relaxed answer broke some of the QP's rows (the limits first: d_z <= d_z^max
-        # among them), a state the plan's model does not cover: it is not applied
-        # (docs/design.md section 15, Inadmissible candidates).
-        met_rows = np.array([r.status == "optimal" for r in results], np.bool_)
+        # The plan's model has no d_z: near d_z^max a relaxed answer (its d_z rows among
+        # the first given up) is not applied and the backup holds the sides
+        # (docs/design.md section 15, A sagging sheet).
+        dz_max = self.filter.config.limits.dims_max[2]
+        sagging = task.core.state.dims[:, 2] >= dz_max - SAG_MARGIN
+        relaxed = np.array([r.status != "optimal" for r in results], np.bool_)
         cert = self.gatekeeper(task.core.state, pos, vel, D, snap.sensed, u, task.core.dt, J,
-                               met_rows)
+                               admissible=~(sagging & relaxed), hold_sides=sagging)
         self.certified, self.backup, self.plan_margin = cert.certified, cert.backup, cert.margin
         results = [replace(r, correction=float(np.linalg.norm(cert.u[i] - u_n[i])))
                    if cert.backup[i] else r for i, r in enumerate(results)]
