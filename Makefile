@@ -126,7 +126,7 @@ figures:
 FALSIFY := $(VENV)/bin/dbb-gym falsify --out docs/safety/falsify --quiet
 MODEL_ZIP := agents/models/DeformableTransport-v0__residual_ppo_dbb_shield__0__1797309218/model.zip
 traps:
-	for p in seeking random fast-nominal; do for m in dbb grippers; do \
+	for p in seeking pumping random fast-nominal; do for m in dbb grippers; do \
 		$(FALSIFY) --method uniform --policy $$p --action-mode $$m --generations 10 \
 			--population 64 --episode-seconds 60; \
 	done; done

@@ -22,8 +22,8 @@ its own generator, so a sub-environment's episode does not depend on the others)
 
 Policies (:data:`FALSIFY_POLICIES`): ``"seeking"`` (:class:`~dbb_gym.policies.
 ObstacleSeekingPolicy`), ``"pumping"`` (:class:`~dbb_gym.policies.PumpingPolicy`: the
-sheet's sag pumped by an obstacle), ``"random"`` (uniform actions), ``"fast-nominal"`` (the nominal
-controller with the fast translation gains) and ``"model"`` (an SB3 model's ``.zip``,
+sheet's sag pumped by an obstacle), ``"random"`` (uniform actions), ``"fast-nominal"`` (the
+nominal controller with the fast translation gains) and ``"model"`` (an SB3 model's ``.zip``,
 ``model_path``; the batch's forward pass makes its replay equal within rounding, not bit
 for bit).
 """

@@ -168,7 +168,7 @@ class Gatekeeper:
             interaction_matrices: ``(B, 4, 3)`` each box's J.
             admissible: ``(B,)`` which candidates may be applied at all (default: every
                 one); where False and an obstacle is sensed, the backup is applied
-                (step 3 of the module docstring, *Inadmissible candidates*).
+                (module docstring, *A sagging sheet*).
             hold_sides: ``(B,)`` where True, the backup brakes a shrinking side too (the
                 sheet sags near d_z^max; default: nowhere).
         """
@@ -379,9 +379,8 @@ def plan_margin(x0: Any, first: Any, use_first: bool, target_x: float, target_y:
 @batched
 def gatekeep(center: Any, center_rate: Any, dims: Any, dims_rate: Any, yaw: Any,
              yaw_rate: Any, q: Any, qv: Any, D: Any, sensed: Any, u: Any, admissible: Any,
-             hold_sides: Any, J: Any, brakes: Any, bound: Any, velocities: Any, dt: float, steps: int,
-             input_depth: float,
-             backup_depth: float, dims_cap: Any,
+             hold_sides: Any, J: Any, brakes: Any, bound: Any, velocities: Any, dt: float,
+             steps: int, input_depth: float, backup_depth: float, dims_cap: Any,
              committed: Any, out: Any, certified: Any, backup: Any, margin: Any) -> None:
     """The gatekeeper for B boxes (module docstring); ``committed`` is updated in place.
 
