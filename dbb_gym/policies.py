@@ -218,20 +218,18 @@ class PumpingPolicy(ObstacleSeekingPolicy):
                              f"{frequencies!r}")
         self.frequencies = (low, high)
         self.dt = task_of(env).core.dt
-        self._phase: NDArray[np.float64] | None = None
-        self._rate: NDArray[np.float64] | None = None
-        self._angle = np.zeros(0)
+        # Per row, drawn at the first call: phase step per call, phase, swing direction.
+        self._rate = self._phase = self._angle = np.zeros(0)
 
     def _u(self, obs: NDArray[np.float64]) -> NDArray[np.float64]:
         u = super()._u(obs)  # heading (full scale) and random deformation inputs
         b = obs.shape[0]
-        if self._phase is None or self._phase.shape[0] != b:
+        if self._phase.shape[0] != b:
             draws = self.rng.uniform(0.0, 1.0, size=(b, 3))
             low, high = self.frequencies
             self._rate = 2 * np.pi * (low + (high - low) * draws[:, 0]) * self.dt
             self._phase = 2 * np.pi * draws[:, 1]
             self._angle = 0.5 * np.pi * draws[:, 2]  # 0: towards the obstacle, pi/2: across
-        assert self._rate is not None
         self._phase = self._phase + self._rate
         heading = u[:, 3:5] / self.scale
         c, s = np.cos(self._angle), np.sin(self._angle)
@@ -242,6 +240,11 @@ class PumpingPolicy(ObstacleSeekingPolicy):
         u[:, 3:5] = push * self.scale
         u[:, 0:2] = -self.scale  # both sides squeezed: the sheet sags
         return u
+
+
+#: The shield's adversaries by name (``dbb-gym falsify --policy``, the soaks' ``policy``).
+ADVERSARIES: dict[str, type[ObstacleSeekingPolicy]] = {
+    "seeking": ObstacleSeekingPolicy, "pumping": PumpingPolicy}
 
 
 class DecentralisedNominalPolicy:

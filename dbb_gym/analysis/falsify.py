@@ -56,18 +56,12 @@ def _episode_seed(seed: int, generation: int, index: int) -> int:
 
 
 def _policy(policy: str, env: Any, seeds: list[int], model_path: str | None) -> Any:
-    from dbb_gym.policies import NominalPolicy, ObstacleSeekingPolicy, PumpingPolicy, RandomPolicy
+    from dbb_gym.policies import ADVERSARIES, NominalPolicy, RandomPolicy
 
     rows = [s + 1 for s in seeds]  # each candidate's own draws, whatever shares its batch
-    if policy == "seeking":
-        seeker = ObstacleSeekingPolicy(env, seed=rows)
-        return lambda obs: seeker.predict(obs)[0]
-    if policy == "pumping":
-        pumper = PumpingPolicy(env, seed=rows)
-        return lambda obs: pumper.predict(obs)[0]
-    if policy == "random":
-        uniform = RandomPolicy(env, seed=rows)
-        return lambda obs: uniform.predict(obs)[0]
+    if policy in ADVERSARIES or policy == "random":
+        drawn = ADVERSARIES.get(policy, RandomPolicy)(env, seed=rows)
+        return lambda obs: drawn.predict(obs)[0]
     if policy == "fast-nominal":
         nominal = NominalPolicy(env, gains="fast")
         return lambda obs: nominal.predict(obs)[0]

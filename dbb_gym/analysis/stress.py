@@ -28,7 +28,7 @@ import numpy as np
 from dbb_gym import _validation as check
 from dbb_gym.engine.generator import RandomScenarioGenerator
 from dbb_gym.envs.vector_env import DeformableTransportVectorEnv
-from dbb_gym.policies import ObstacleSeekingPolicy, PumpingPolicy
+from dbb_gym.policies import ADVERSARIES, ObstacleSeekingPolicy
 from dbb_gym.safety import CBFSafetyVectorFilter
 
 STRESS_POLICIES = ("random", "sticky", "seeking", "pumping")
@@ -65,7 +65,7 @@ def soak(
     if shield:
         env = CBFSafetyVectorFilter(env, timing=False)
     rng = np.random.default_rng(seed)
-    seeker = (PumpingPolicy if policy == "pumping" else ObstacleSeekingPolicy)(env, seed=seed)
+    adversary = ADVERSARIES.get(policy, ObstacleSeekingPolicy)(env, seed=seed)
     hold_steps = max(int(round(_STICKY_SECONDS / control_dt)), 1)
     obs, _ = env.reset(seed=seed)
     shape = env.action_space.shape
@@ -74,8 +74,8 @@ def soak(
               "relaxed": 0, "fallback": 0, "backup": 0, "uncertified": 0}
     worst_clearance = worst_margin = np.inf
     for k in range(steps):
-        if policy in ("seeking", "pumping"):
-            action = seeker.predict(obs)[0]
+        if policy in ADVERSARIES:
+            action = adversary.predict(obs)[0]
         elif policy == "sticky":
             if k % hold_steps == 0:
                 held = rng.uniform(-1.0, 1.0, shape)
