@@ -18,6 +18,7 @@ from dbb_gym.engine.shield import (
     DEFORMATION_ENVELOPE,
     MODEL_ERROR_MARGIN,
     SAG_MARGIN,
+    ShieldConfig,
     shield_distances,
 )
 from dbb_gym.envs.vector_env import DeformableTransportVectorEnv
@@ -156,5 +157,29 @@ def test_a_relaxed_answer_is_never_applied_to_a_sagging_sheet_by_an_obstacle(mod
         must = (info["cbf"]["status"] != "optimal") & sensed & sagging
         exercised += int(must.sum())
         assert np.all(info["cbf"]["backup"][must])
+        assert np.all(info["min_clearance"] > 0.0)
+    assert exercised > 0  # the property was exercised
+
+
+@pytest.mark.parametrize("sensing", ["own", pytest.param("shared", marks=pytest.mark.slow)])
+def test_the_per_gripper_shield_never_applies_a_relaxed_answer_to_a_sagging_sheet(sensing):
+    """The same property for the decentralised shield, whose status is relaxed when any
+    gripper's QP relaxed: every gripper then applies its part of the box's backup."""
+    env = DeformableTransportVectorEnv(16, scenario=RandomScenarioGenerator(difficulty=1.0),
+                                       action_mode="grippers")
+    task = env.unwrapped.task
+    shield = ShieldConfig(shield_mode="decentralised", sensing=sensing).build(task)
+    policy = PumpingPolicy(env, seed=list(range(10, 26)))
+    obs, _ = env.reset(seed=5)
+    dz_max = shield.filter.config.limits.dims_max[2]
+    exercised = 0
+    for _ in range(400):
+        sensed = task.snapshot.sensed.any(axis=1)
+        sagging = task.core.state.dims[:, 2] >= dz_max - SAG_MARGIN
+        obs, _, _, _, info = env.step(policy.predict(obs)[0])
+        relaxed = np.array([r.status != "optimal" for r in shield.last_results])
+        must = relaxed & sensed & sagging
+        exercised += int(must.sum())
+        assert np.all(shield.backup[must])
         assert np.all(info["min_clearance"] > 0.0)
     assert exercised > 0  # the property was exercised
