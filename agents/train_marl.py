@@ -7,7 +7,9 @@ observation (with its one-hot) and outputs its acceleration; the team reward is 
     python agents/train_marl.py --total-timesteps 200000 --shield
 
 Outputs as ``agents/train.py`` (TensorBoard, checkpoints, ``model.zip``, ``summary.json``
-with the safety violations, counted once per task step).
+with the safety violations, counted once per task step), and per-agent and team metrics
+(``dbb_gym.training.team_metrics_callback``): TensorBoard ``agents/<i>/...`` and
+``team/...``, and ``summary.json``'s ``agents`` and ``team``.
 """
 
 from __future__ import annotations
@@ -27,6 +29,7 @@ from dbb_gym.training import (
     cost_callback,
     parse_args,
     run_name,
+    team_metrics_callback,
     trap_share,
     write_summary,
 )
@@ -80,12 +83,14 @@ def main(argv: list[str] | None = None) -> dict:
     model = PPO("MlpPolicy", env, learning_rate=args.learning_rate, seed=args.seed,
                 tensorboard_log=str(run_dir / "tb"), verbose=0,
                 **args.ppo_kwargs(env.num_envs))
-    costs = cost_callback(slots_per_task=env.num_envs // args.num_tasks)
+    agents = env.num_envs // args.num_tasks
+    costs = cost_callback(slots_per_task=agents)
+    team = team_metrics_callback(agents)
     checkpoints = CheckpointCallback(max(args.checkpoint_every // env.num_envs, 1),
                                      str(run_dir / "checkpoints"), name_prefix="model")
     start = time.time()
     model.learn(args.total_timesteps,
-                callback=CallbackList([*args.callbacks(), costs, checkpoints]),
+                callback=CallbackList([*args.callbacks(), costs, team, checkpoints]),
                 progress_bar=args.progress, tb_log_name="run")
     model.save(run_dir / "model")
     args.save_normalisation(env, run_dir)
@@ -95,7 +100,7 @@ def main(argv: list[str] | None = None) -> dict:
                "safety_violations": violations, "slot_steps": costs.steps,
                "steps_inside_safety_distance": costs.inside_safety_distance,
                "shield_interventions": costs.interventions / max(costs.steps, 1),
-               "wall_time_s": time.time() - start}
+               **team.summary(), "wall_time_s": time.time() - start}
     write_summary(run_dir / "summary.json", summary)
     print(f"{name}: {costs.steps} slot steps, safety violations {violations:.0f}, "
           f"wrote {run_dir}")

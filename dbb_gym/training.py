@@ -302,6 +302,101 @@ def cost_callback(slots_per_task: int = 1) -> Any:
     return CostCallback()
 
 
+def team_metrics_callback(num_agents: int) -> Any:
+    """An SB3 callback of per-agent and team metrics for a shared-parameter VecEnv.
+
+    Slots are ``(task, agent)`` pairs in task-major order
+    (:class:`~dbb_gym.envs.shared_vec_env.SharedParameterVecEnv`). Per agent ``i``
+    (TensorBoard ``agents/i/...``): the mean norm of its policy action, the share of its
+    steps with a saturated component (``|a| >= 0.99``), the share the shield changed its
+    gripper's action (``info["shield_correction"]``) and the mean norm of that change. Per
+    team (``team/...``): the success rate, the mean cost and the mean length (steps) of the
+    last 100 finished episodes. :meth:`summary` returns them for the run's summary.
+    """
+    require("stable_baselines3", "train", "the training callbacks")
+    from stable_baselines3.common.callbacks import BaseCallback
+
+    n = int(num_agents)
+    if n < 1:
+        raise ValueError(f"num_agents must be >= 1, got {num_agents!r}")
+
+    class TeamMetricsCallback(BaseCallback):
+        def __init__(self) -> None:
+            super().__init__()
+            self.steps = np.zeros(n)
+            self.action_norm = np.zeros(n)
+            self.saturated = np.zeros(n)
+            self.intervened = np.zeros(n)
+            self.correction = np.zeros(n)
+            self.episodes = 0
+            self._cost: np.ndarray | None = None
+            self._length: np.ndarray | None = None
+            self._finished: deque[tuple[float, float, float]] = deque(maxlen=100)
+            self._all = np.zeros(3)  # success, cost, length summed over every episode
+
+        def _on_step(self) -> bool:
+            infos = self.locals.get("infos", [])
+            if not infos:
+                return True
+            actions = np.asarray(self.locals.get("clipped_actions",
+                                                 self.locals.get("actions")), float)
+            actions = actions.reshape(len(infos), -1)
+            dones = np.asarray(self.locals.get("dones", np.zeros(len(infos), bool)))
+            tasks = len(infos) // n
+            if self._cost is None:
+                self._cost, self._length = np.zeros(tasks), np.zeros(tasks)
+            assert self._length is not None
+            agent = np.arange(len(infos)) % n
+            norm = np.linalg.norm(actions, axis=1)
+            change = np.array([np.linalg.norm(info.get("shield_correction", 0.0))
+                               for info in infos])
+            np.add.at(self.steps, agent, 1.0)
+            np.add.at(self.action_norm, agent, norm)
+            np.add.at(self.saturated, agent, (np.abs(actions) >= 0.99).any(axis=1))
+            np.add.at(self.intervened, agent, change > 1e-9)
+            np.add.at(self.correction, agent, change)
+            for b in range(tasks):  # the team's episode: its first slot's report
+                info = infos[b * n]
+                self._cost[b] += float(info.get("cost", 0.0))
+                self._length[b] += 1
+                if dones[b * n]:
+                    record = (float(bool(info.get("is_success", False))),
+                              float(self._cost[b]), float(self._length[b]))
+                    self._finished.append(record)
+                    self._all += record
+                    self.episodes += 1
+                    self._cost[b] = self._length[b] = 0.0
+            for key, value in self._agent_means().items():
+                for i in range(n):
+                    self.logger.record(f"agents/{i}/{key}", float(value[i]))
+            if self._finished:
+                success, cost, length = np.mean(self._finished, axis=0)
+                self.logger.record("team/success_rate", float(success))
+                self.logger.record("team/episode_cost", float(cost))
+                self.logger.record("team/episode_steps", float(length))
+            return True
+
+        def _agent_means(self) -> dict[str, np.ndarray]:
+            steps = np.maximum(self.steps, 1.0)
+            return {"action_norm": self.action_norm / steps,
+                    "saturation": self.saturated / steps,
+                    "interventions": self.intervened / steps,
+                    "correction": self.correction / steps}
+
+        def summary(self) -> dict[str, Any]:
+            """Per-agent means over the run and team means over its finished episodes."""
+            means = self._agent_means()
+            agents = [{"agent": i, "steps": int(self.steps[i]),
+                       **{k: float(v[i]) for k, v in means.items()}} for i in range(n)]
+            episodes = max(self.episodes, 1)
+            success, cost, length = self._all / episodes
+            team = {"episodes": self.episodes, "success_rate": float(success),
+                    "mean_episode_cost": float(cost), "mean_episode_steps": float(length)}
+            return {"agents": agents, "team": team}
+
+    return TeamMetricsCallback()
+
+
 def applied_action_callback() -> Any:
     """An SB3 callback that makes PPO learn from the action the environment applied.
 

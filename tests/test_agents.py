@@ -23,7 +23,7 @@ def trained(tmp_path_factory):
     run("train.py", "--total-timesteps", "256", "--num-envs", "2", "--shield", "--out",
         str(out), "--no-progress", "--checkpoint-every", "128", "--max-episode-seconds", "2")
     run("train_marl.py", "--total-timesteps", "256", "--num-tasks", "1", "--out", str(out),
-        "--no-progress")
+        "--no-progress", "--shield", "--max-episode-seconds", "1")
     return out
 
 
@@ -48,6 +48,21 @@ def test_train_marl_writes_model_logs_and_summary(trained):
     summary = json.loads((marl / "summary.json").read_text())
     assert "safety_violations" in summary and summary["slot_steps"] >= 256
     assert (marl / "model.zip").exists()
+    # Per-agent and team metrics (issue 29): one row per gripper, episodes of 20 steps.
+    agents, team = summary["agents"], summary["team"]
+    assert [a["agent"] for a in agents] == [0, 1, 2, 3]
+    assert all(a["steps"] == summary["slot_steps"] // 4 for a in agents)
+    assert all(0.0 <= a[k] <= 1.0 for a in agents for k in ("saturation", "interventions"))
+    assert all(a["action_norm"] > 0.0 for a in agents)
+    assert team["episodes"] >= 3 and 0.0 <= team["success_rate"] <= 1.0
+    assert team["mean_episode_steps"] == pytest.approx(20.0)
+    (events,) = (marl / "tb").rglob("events.out.tfevents.*")
+    from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
+
+    acc = EventAccumulator(str(events.parent))
+    acc.Reload()
+    assert {"agents/0/interventions", "agents/3/action_norm", "team/success_rate",
+            "team/episode_cost"} <= set(acc.Tags()["scalars"])
 
 
 def test_train_sac_option(tmp_path):

@@ -281,6 +281,29 @@ def test_the_shared_parameter_vec_env_takes_the_decentralised_shield():
     assert (venv.shield.shares, venv.shield.sensing) == ("fixed", "shared")
 
 
+def test_each_slot_reports_the_shield_s_change_to_its_gripper():
+    from dbb_gym.envs.shared_vec_env import SharedParameterVecEnv
+
+    venv = SharedParameterVecEnv(2, seed=1, shield=True, scenario="random")
+    venv.reset()
+    rng = np.random.default_rng(0)
+    changed = 0
+    for _ in range(30):
+        actions = rng.uniform(-1, 1, (venv.num_envs, 2)).astype(np.float32)
+        _, _, dones, infos = venv.step(actions)
+        for k, info in enumerate(infos):
+            assert info["shield_correction"].shape == (2,)
+            if not dones[k]:  # the applied action minus the slot's own proposal
+                np.testing.assert_allclose(info["shield_correction"],
+                                           info["applied_action"] - actions[k], atol=1e-6)
+            changed += bool(np.any(info["shield_correction"] != 0.0))
+    assert changed > 0
+    plain = SharedParameterVecEnv(1, seed=1, scenario="random")
+    plain.reset()
+    _, _, _, infos = plain.step(np.zeros((plain.num_envs, 2), np.float32))
+    assert all(np.all(info["shield_correction"] == 0.0) for info in infos)
+
+
 def test_the_study_command_writes_its_table(tmp_path, monkeypatch):
     import json
 

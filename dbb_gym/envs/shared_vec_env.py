@@ -7,8 +7,10 @@ grippers as N slots, so one SB3 policy is trained on every agent's experience
 task b; its observation is the PettingZoo agent observation (optionally with the agent's
 one-hot), its action that gripper's acceleration, its reward the team reward. Episodes end
 for all N slots of a task together and reset in the same step (``terminal_observation``
-and ``TimeLimit.truncated`` in the infos, as SB3 expects). It needs neither PettingZoo's
-wrappers nor SuperSuit.
+and ``TimeLimit.truncated`` in the infos, as SB3 expects). Each slot's info carries its
+gripper's ``applied_action`` and ``shield_correction`` (the shield's change to that
+gripper's action, normalised; zero unshielded). It needs neither PettingZoo's wrappers nor
+SuperSuit.
 """
 
 from __future__ import annotations
@@ -101,6 +103,7 @@ class SharedParameterVecEnv(BatchedVecEnv):
         reward, terminated, truncated = self.task.step(joint)
         cbf = None if self.shield is None else self.shield.last_results
         infos_all = self.task.infos()
+        correction = self.task.correction  # the shield's change, per gripper
         done = terminated | truncated
         obs = self._obs()
         n = self.num_agents
@@ -112,6 +115,7 @@ class SharedParameterVecEnv(BatchedVecEnv):
             for i in range(n):
                 slot = dict(info)
                 slot["applied_action"] = info["applied_action"][2 * i:2 * i + 2]
+                slot["shield_correction"] = correction[b, 2 * i:2 * i + 2].copy()
                 if done[b]:
                     slot["terminal_observation"] = obs[b * n + i].copy()
                     slot["TimeLimit.truncated"] = bool(truncated[b] and not terminated[b])
