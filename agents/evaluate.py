@@ -81,6 +81,9 @@ class Args:
         "help": "the random tasks once per team size (e.g. 3 4 5), each in its layout "
                 "(dbb_gym.engine.generator.TEAM_GRASPS); the summary gives success per size; "
                 "trained models act for their own team only; default: the four corners"})
+    difficulty: float = field(default=0.5, metadata={
+        "help": "the random tasks' difficulty in [0, 1] (RandomScenarioGenerator.difficulty; "
+                "0.5: the held-out set)"})
     held_targets: bool = field(default=False, metadata={
         "help": "the random tasks' targets the grasp can hold (RandomScenarioGenerator."
                 "held_targets); the same tasks otherwise"})
@@ -147,7 +150,7 @@ def main(argv: list[str] | None = None) -> list[dict]:
         rows = json.loads(Path(args.from_results).read_text())
     else:
         scenarios = evaluation_scenarios(args.num_random, args.scenario_seed,
-                                         presets=args.presets,
+                                         difficulty=args.difficulty, presets=args.presets,
                                          team_sizes=tuple(args.team_sizes) or None,
                                          held_targets=args.held_targets)
         rows = evaluate(specs, scenarios, args.episodes, args.seed, args.max_seconds or None,

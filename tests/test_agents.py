@@ -286,3 +286,16 @@ def test_evaluate_runs_models_with_the_resolver_too(trained, tmp_path):
     names = {r["policy"] for r in json.loads((tmp_path / "results.json").read_text())}
     assert {"ppo-dbb(shield-trained 256)+shield",
             "ppo-dbb(shield-trained 256)+shield+deadlock"} <= names
+
+
+def test_evaluate_draws_the_random_tasks_at_the_given_difficulty(tmp_path):
+    """--difficulty: the travel is 6 + 6 d m, so after 2 s the paper's controller is still
+    about that far away."""
+    far = {}
+    for d in ("0.0", "1.0"):
+        run("evaluate.py", "--num-random", "1", "--no-presets", "--no-shipped", "--max-seconds",
+            "2", "--difficulty", d, "--policies", "nominal", "--no-progress", "--out",
+            str(tmp_path / d))
+        (row,) = json.loads((tmp_path / d / "results.json").read_text())
+        far[d] = row["error_center"]
+    assert 5.0 < far["0.0"] < 6.5 and 11.0 < far["1.0"] < 12.5
