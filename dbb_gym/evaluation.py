@@ -492,6 +492,8 @@ def to_markdown(rows: list[dict[str, Any]],
             return "—"
         if key == "wall_time_per_step":
             return f"{1e3 * value:.2f}"
+        if key in ("time_to_target", "median_time_to_target"):
+            return f"{value:.1f}"
         if isinstance(value, list):
             return "[" + ", ".join(f"{v:.2f}" for v in value) + "]"
         if isinstance(value, float):
@@ -509,6 +511,7 @@ SUMMARY_COLUMNS = [("policy", "policy"), ("scenarios", "scenarios"),
                    ("collision_rate", "collision"),
                    ("worst_clearance", "worst clear. (m)"), ("error_center", "mean e_c (m)"),
                    ("error_center_ci", "± 95 %"), ("error_yaw", "mean e_θ (rad)"),
+                   ("median_time_to_target", "median t (s)"),
                    ("interventions_per_step", "interventions/step")]
 #: The summary's column of success within the horizon (``evaluate(horizon=...)``).
 HORIZON_COLUMNS = [("success_at_horizon", "success ≤ horizon"),
@@ -539,7 +542,8 @@ def summarise(rows: list[dict[str, Any]]) -> list[dict[str, Any]]:
     Rows of the same policy name pool (e.g. one model per training seed). Success comes
     with its 95 % Wilson interval over the episodes, over all scenarios and over the
     random tasks alone (``success_random``); the mean centre error with the half-width of
-    its 95 % normal interval over the scenarios (None below two). When the random tasks
+    its 95 % normal interval over the scenarios (None below two); the median time to
+    target over the scenarios it reached (``median_time_to_target``, s; None if none). When the random tasks
     come with several team sizes, ``success_<N>g`` is the random tasks' success with N
     grippers (None for a policy that cannot act for N).
     """
@@ -551,6 +555,7 @@ def summarise(rows: list[dict[str, Any]]) -> list[dict[str, Any]]:
         clear = [r["worst_clearance"] for r in sel if r["worst_clearance"] is not None]
         episodes = sum(r["episodes"] for r in sel)
         centre = np.array([r["error_center"] for r in sel])
+        times = [r["time_to_target"] for r in sel if r.get("time_to_target") is not None]
         summary: dict[str, Any] = {
             "policy": policy, "scenarios": len(sel), "episodes": episodes,
             "success_rate": float(np.mean([r["success_rate"] for r in sel])),
@@ -561,6 +566,7 @@ def summarise(rows: list[dict[str, Any]]) -> list[dict[str, Any]]:
             "error_center_ci": float(1.96 * centre.std(ddof=1) / math.sqrt(centre.size))
             if centre.size > 1 else None,
             "error_yaw": float(np.mean([r["error_yaw"] for r in sel])),
+            "median_time_to_target": float(np.median(times)) if times else None,
             "interventions_per_step": float(np.mean([r["interventions_per_step"] for r in sel])),
             "success_at_horizon": None, "success_at_horizon_ci": None,
             "success_random": None, "success_random_ci": None, "success_random_episodes": 0,

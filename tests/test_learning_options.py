@@ -130,6 +130,24 @@ def test_summary_pools_seeds_and_reports_success_within_the_horizon():
             assert r["success_at_horizon"] == r["success_rate"]
 
 
+def test_the_summary_gives_the_median_time_over_the_tasks_reached():
+    from dbb_gym.evaluation import summarise, summary_columns
+
+    def row(scenario, time):
+        return {"policy": "p", "scenario": scenario, "episodes": 1,
+                "success_rate": float(time is not None), "collision_rate": 0.0,
+                "worst_clearance": 0.2, "error_center": 0.1, "error_yaw": 0.0,
+                "interventions_per_step": 0.5, "time_to_target": time}
+
+    rows = [row("random-0", 40.0), row("random-1", None), row("random-2", 10.0),
+            row("random-3", 31.0)]
+    (summary,) = summarise(rows)
+    assert summary["median_time_to_target"] == 31.0  # of 10, 31, 40; the miss left out
+    assert ("median_time_to_target", "median t (s)") in summary_columns([summary])
+    (none,) = summarise([row("random-0", None)])
+    assert none["median_time_to_target"] is None
+
+
 def test_default_time_feature_spans_the_episode():
     from dbb_gym.engine.config import TaskConfig
 
