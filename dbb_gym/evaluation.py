@@ -543,9 +543,9 @@ def summarise(rows: list[dict[str, Any]]) -> list[dict[str, Any]]:
     with its 95 % Wilson interval over the episodes, over all scenarios and over the
     random tasks alone (``success_random``); the mean centre error with the half-width of
     its 95 % normal interval over the scenarios (None below two); the median time to
-    target over the scenarios it reached (``median_time_to_target``, s; None if none). When the random tasks
-    come with several team sizes, ``success_<N>g`` is the random tasks' success with N
-    grippers (None for a policy that cannot act for N).
+    target over the scenarios it reached (``median_time_to_target``, s; None if none).
+    When the random tasks come with several team sizes, ``success_<N>g`` is the random
+    tasks' success with N grippers (None for a policy that cannot act for N).
     """
     out = []
     teams = sorted({r["grippers"] for r in rows
