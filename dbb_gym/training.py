@@ -329,8 +329,7 @@ def team_metrics_callback(num_agents: int) -> Any:
             self.intervened = np.zeros(n)
             self.correction = np.zeros(n)
             self.episodes = 0
-            self._cost: np.ndarray | None = None
-            self._length: np.ndarray | None = None
+            self._cost = self._length = np.zeros(0)  # per task, sized at the first step
             self._finished: deque[tuple[float, float, float]] = deque(maxlen=100)
             self._all = np.zeros(3)  # success, cost, length summed over every episode
 
@@ -343,9 +342,8 @@ def team_metrics_callback(num_agents: int) -> Any:
             actions = actions.reshape(len(infos), -1)
             dones = np.asarray(self.locals.get("dones", np.zeros(len(infos), bool)))
             tasks = len(infos) // n
-            if self._cost is None:
+            if self._cost.shape[0] != tasks:
                 self._cost, self._length = np.zeros(tasks), np.zeros(tasks)
-            assert self._length is not None
             agent = np.arange(len(infos)) % n
             norm = np.linalg.norm(actions, axis=1)
             change = np.array([np.linalg.norm(info.get("shield_correction", 0.0))
