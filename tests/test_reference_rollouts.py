@@ -50,6 +50,9 @@ History of the reference file, so that a difference is never explained away:
     attribute the pickled states lacked), on an Intel Xeon (the previous files: an AMD
     EPYC): over all 40 steps of every rollout, every array the previous file held came out
     within 1.8e-14 of it (scaled as above); the new keys are the ``costs`` terms only.
+11. Re-recorded when each shared-parameter slot's info gained ``shield_correction`` (issue
+    29): every array the previous file held came out identical (difference 0); the new
+    keys are that one per slot.
 """
 
 from __future__ import annotations
