@@ -139,25 +139,35 @@ def test_the_pumping_adversary_squeezes_and_swings_per_row():
         PumpingPolicy(env, frequencies=(0.0, 0.5))
 
 
+def _relaxed_sags_take_the_backup(env, shield, policy, obs, cbf_of, steps=400):
+    """Step the adversary: every step whose CBF-QP answer relaxed while the sheet sags within
+    SAG_MARGIN of d_z^max by a sensed obstacle applies the backup (docs/design.md section
+    15), and nothing collides. Returns how many such steps there were."""
+    task = shield.task
+    dz_max = shield.filter.config.limits.dims_max[2]
+    exercised = 0
+    for _ in range(steps):
+        sensed = task.snapshot.sensed.any(axis=1)
+        sagging = task.core.state.dims[:, 2] >= dz_max - SAG_MARGIN
+        obs, _, _, _, info = env.step(policy.predict(obs)[0])
+        cbf = cbf_of(info)
+        must = (cbf["status"] != "optimal") & sensed & sagging
+        exercised += int(must.sum())
+        assert np.all(cbf["backup"][must])
+        assert np.all(info["min_clearance"] > 0.0)
+    return exercised
+
+
 @pytest.mark.parametrize("mode", ["dbb", "grippers"])
 def test_a_relaxed_answer_is_never_applied_to_a_sagging_sheet_by_an_obstacle(mode):
     """The pumping adversary drives the sag to d_z^max with the CBF-QP relaxed; each such
-    step with an obstacle sensed must apply the backup (docs/design.md section 15)."""
+    step with an obstacle sensed must apply the backup (the wrapper's info["cbf"])."""
     env = CBFSafetyVectorFilter(DeformableTransportVectorEnv(
         8, scenario=RandomScenarioGenerator(difficulty=1.0), action_mode=mode), timing=False)
     policy = PumpingPolicy(env, seed=list(range(8)))
     obs, _ = env.reset(seed=3)
-    task = env.unwrapped.task
-    dz_max = env.shield.filter.config.limits.dims_max[2]
-    exercised = 0
-    for _ in range(400):
-        sensed = task.snapshot.sensed.any(axis=1)
-        sagging = task.core.state.dims[:, 2] >= dz_max - SAG_MARGIN
-        obs, _, _, _, info = env.step(policy.predict(obs)[0])
-        must = (info["cbf"]["status"] != "optimal") & sensed & sagging
-        exercised += int(must.sum())
-        assert np.all(info["cbf"]["backup"][must])
-        assert np.all(info["min_clearance"] > 0.0)
+    exercised = _relaxed_sags_take_the_backup(env, env.shield, policy, obs,
+                                              lambda info: info["cbf"])
     assert exercised > 0  # the property was exercised
 
 
@@ -167,19 +177,10 @@ def test_the_per_gripper_shield_never_applies_a_relaxed_answer_to_a_sagging_shee
     gripper's QP relaxed: every gripper then applies its part of the box's backup."""
     env = DeformableTransportVectorEnv(16, scenario=RandomScenarioGenerator(difficulty=1.0),
                                        action_mode="grippers")
-    task = env.unwrapped.task
-    shield = ShieldConfig(shield_mode="decentralised", sensing=sensing).build(task)
+    shield = ShieldConfig(shield_mode="decentralised", sensing=sensing).build(
+        env.unwrapped.task)
     policy = PumpingPolicy(env, seed=list(range(10, 26)))
     obs, _ = env.reset(seed=5)
-    dz_max = shield.filter.config.limits.dims_max[2]
-    exercised = 0
-    for _ in range(400):
-        sensed = task.snapshot.sensed.any(axis=1)
-        sagging = task.core.state.dims[:, 2] >= dz_max - SAG_MARGIN
-        obs, _, _, _, info = env.step(policy.predict(obs)[0])
-        relaxed = np.array([r.status != "optimal" for r in shield.last_results])
-        must = relaxed & sensed & sagging
-        exercised += int(must.sum())
-        assert np.all(shield.backup[must])
-        assert np.all(info["min_clearance"] > 0.0)
+    exercised = _relaxed_sags_take_the_backup(env, shield, policy, obs,
+                                              lambda _: shield.record())
     assert exercised > 0  # the property was exercised
