@@ -115,6 +115,8 @@ class PolicySpec:
                 ("residual", "residual"), ("observe_correction", "observed"),
                 ("train_on_applied", "applied"))
                 if args.get(option) not in (None, False, "none"))
+            if args.get("residual_space", "action") == "box":
+                base += "-box"
             if args.get("lagrangian"):
                 base += f"-d{args.get('cost_limit', 0.0):g}"
             trained = "shield-trained" if args.get("shield") else "trained"
@@ -161,11 +163,12 @@ class PolicySpec:
         return {"time_feature": args.get("time_feature", "scenario"),
                 "observe_correction": bool(args.get("observe_correction", False))}
 
-    def residual_options(self) -> dict[str, float]:
-        """The residual wrapper's ``scale`` and ``fade`` the model was trained with."""
+    def residual_options(self) -> dict[str, Any]:
+        """The residual wrapper's ``scale``, ``fade`` and ``space`` the model was trained with."""
         args = self.training_args()
         return {"scale": float(args.get("residual_scale", 0.3)),
-                "fade": float(args.get("residual_fade", 0.0))}
+                "fade": float(args.get("residual_fade", 0.0)),
+                "space": str(args.get("residual_space", "action"))}
 
     def load_model(self) -> Any:
         """The stable-baselines3 model at ``path``.

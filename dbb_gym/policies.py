@@ -265,14 +265,34 @@ class DecentralisedNominalPolicy:
         task = task_of(env)
         self.gains = resolve_gains(gains, task.template.gains)
         self.layout, self.unit = task.layout, task.gripper_scale
+        self.box_unit = task.scale  # the unit of u in the centralised "dbb" action mode
 
-    def act(self, obs: NDArray[np.float64]) -> NDArray[np.float32]:
-        """Normalised accelerations ``(M, 2)`` for M agent observations."""
+    def act(self, obs: NDArray[np.float64], correction: NDArray[np.float64] | None = None
+            ) -> NDArray[np.float32]:
+        """Normalised accelerations ``(M, 2)`` for M agent observations.
+
+        ``correction``: ``(M, 5)``, added to u (eq. 18, m/s^2 and rad/s^2) before the
+        agent's row of eq. (9), each agent its own.
+        """
         box = self.layout.box(obs)
         u = pd_law(self.gains, box.center_error, box.dims_error, box.yaw_error,
                    box.center_rate, box.dims_rate, box.yaw_rate)
+        if correction is not None:
+            u = u + correction
         a = eq9_from_observation(self.layout, obs, u, agent=True, box=box)
         return np.clip(a / self.unit, -1.0, 1.0).astype(np.float32)
+
+    def row_jacobian(self, obs: NDArray[np.float64]) -> NDArray[np.float64]:
+        """``(M, 2, 5)``: d(normalised acceleration) / du of each agent's row of eq. (9).
+
+        Eq. (9) is affine in u, so each column is the row's response to a unit input
+        (before the clip to [-1, 1]).
+        """
+        m = obs.shape[0]
+        inputs = np.concatenate([np.zeros((1, 5)), np.eye(5)])  # u = 0, then e_1 .. e_5
+        rows = eq9_from_observation(self.layout, np.repeat(obs, 6, axis=0),
+                                    np.tile(inputs, (m, 1)), agent=True).reshape(m, 6, 2)
+        return np.transpose(rows[:, 1:] - rows[:, :1], (0, 2, 1)) / self.unit
 
     def predict(self, observation: Any, state: Any = None, episode_start: Any = None,
                 deterministic: bool = True) -> tuple[NDArray[np.float32], Any]:

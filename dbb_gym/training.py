@@ -76,6 +76,10 @@ class ResidualOptions:
     residual_fade: float = dataclasses.field(default=0.0, metadata={
         "help": "residual mode: no correction within this centre error (m), full from "
                 "twice it; 0: everywhere"})
+    residual_space: str = dataclasses.field(default="action", metadata={
+        "help": "residual mode: the policy corrects its own action, or (train_marl.py) "
+                "each gripper the box input of its row of eq. (9)",
+        "choices": ("action", "box")})
 
     def residual_env(self, venv: Any) -> Any:
         """``venv`` (an SB3 VecEnv) with the residual wrapper when asked for, else itself."""
@@ -84,7 +88,7 @@ class ResidualOptions:
         from dbb_gym.envs.sb3 import ResidualVecEnv
 
         return ResidualVecEnv(venv, gains=self.residual, scale=self.residual_scale,
-                              fade=self.residual_fade)
+                              fade=self.residual_fade, space=self.residual_space)
 
 
 @dataclasses.dataclass

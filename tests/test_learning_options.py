@@ -302,6 +302,81 @@ def test_residual_over_shared_parameter_slots_corrects_the_decentralised_control
                                near_nominal[~far & (wrapped.authority(o1) == 0.0)])
 
 
+def test_box_space_residual_corrects_each_grippers_box_input():
+    """space="box": a zero correction is the decentralised controller; corrections the
+    agents of a task agree on give accelerations of one box input (the fit of one u to the
+    team's rows leaves nothing), disagreeing ones do not; the applied action maps back to
+    an agent action whose row gives it; a ResidualPolicy applies the same."""
+    pytest.importorskip("stable_baselines3")
+    from dbb_gym.envs.residual import ResidualPolicy
+    from dbb_gym.envs.sb3 import ResidualVecEnv
+    from dbb_gym.envs.shared_vec_env import SharedParameterVecEnv
+
+    tasks, n = 3, 4
+    make = lambda: SharedParameterVecEnv(tasks, seed=7, shield=True, scenario="random")  # noqa: E731
+    wrapped, plain = ResidualVecEnv(make(), gains="fast", scale=0.5, space="box"), make()
+    assert wrapped.action_space.shape == (5,)
+    nominal = DecentralisedNominalPolicy(plain, gains="fast")
+    o1, o2 = wrapped.reset(), plain.reset()
+    for _ in range(10):
+        o1, r1, _, infos = wrapped.step(np.zeros((wrapped.num_envs, 5), np.float32))
+        o2, r2, *_ = plain.step(nominal.predict(o2)[0])
+        np.testing.assert_array_equal(o1, o2)
+        np.testing.assert_array_equal(r1, r2)
+
+    obs = np.asarray(o1, np.float64)
+    rng = np.random.default_rng(0)
+    jac = nominal.row_jacobian(obs).reshape(tasks, n * 2, 5)
+    base = wrapped._applied(np.zeros((wrapped.num_envs, 5))).astype(np.float64)
+    gain = 0.5 * nominal.box_unit
+    for agree in (True, False):
+        delta = rng.uniform(-0.2, 0.2, (tasks, 1 if agree else n, 5))
+        delta = np.broadcast_to(delta, (tasks, n, 5)).reshape(-1, 5)
+        change = (wrapped._applied(delta) - base).reshape(tasks, n * 2)
+        assert np.abs(base).max() < 1.0 - 0.1
+        for t in range(tasks):
+            u, *_ = np.linalg.lstsq(jac[t], change[t], rcond=None)
+            misfit = np.linalg.norm(jac[t] @ u - change[t])
+            if agree:
+                assert misfit < 1e-5
+                np.testing.assert_allclose(u, gain * delta[t * n], atol=1e-4)
+            else:
+                assert misfit > 1e-3
+
+    delta = rng.uniform(-1.0, 1.0, (wrapped.num_envs, 5))
+    *_, infos = wrapped.step(delta.astype(np.float32))
+    rows, checked = nominal.row_jacobian(obs) * gain, 0
+    for i, info in enumerate(infos):
+        if "applied_action" in info and "terminal_observation" not in info:
+            agent = info["applied_action"]
+            assert agent.shape == (5,) and np.abs(agent).max() <= 1.0
+            if np.abs(agent).max() < 1.0 and np.abs(wrapped._accel[i]).max() < 1.0:
+                checked += 1  # the agent's change moves its row by the shield's change
+                np.testing.assert_allclose(rows[i] @ (agent - delta[i]),
+                                           info["shield_correction"], atol=1e-5)
+    assert checked >= 4
+
+    class Constant:
+        def predict(self, obs, state=None, episode_start=None, deterministic=True):
+            return np.full(np.shape(obs)[:-1] + (5,), 0.3, np.float32), state
+
+    policy = ResidualPolicy(Constant(), DecentralisedNominalPolicy(wrapped.venv, gains="fast"),
+                            scale=0.5, space="box")
+    now = wrapped._obs
+    expect = policy.predict(now)[0]
+    assert expect.shape == (wrapped.num_envs, 2)
+    np.testing.assert_allclose(wrapped._applied(np.full((len(now), 5), 0.3)), expect,
+                               atol=1e-6)  # the model acts in float32
+    np.testing.assert_allclose(policy.predict(now[0])[0], expect[0])
+
+
+def test_box_space_residual_needs_agent_observations():
+    with pytest.raises(ValueError, match="space='box'"):
+        ResidualAction(gym.make(ENV_ID, scenario="static"), space="box")
+    with pytest.raises(ValueError, match="space must be one of"):
+        ResidualAction(gym.make(ENV_ID, scenario="static"), space="gripper")
+
+
 def test_residual_fade_leaves_the_last_approach_to_the_nominal_controller():
     env = ResidualAction(gym.make(ENV_ID, scenario="static"), gains="fast", scale=1.0, fade=1.0)
     layout = env.unwrapped.task.layout

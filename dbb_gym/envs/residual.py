@@ -16,6 +16,15 @@ env, correcting the decentralised controller), :class:`ResidualPolicy` the polic
 Each maps ``info["applied_action"]`` into the agent's space, ``clip((a_applied -
 a_nominal) / (scale w), -1, 1)``: the agent's action the applied (safe) one corresponds
 to, what ``--train-on-applied`` learns from.
+
+``space="box"`` (agent observations only: the shared-parameter VecEnv, a PettingZoo
+agent) makes each agent's action a correction of the box input instead, ``a in [-1,
+1]^5`` in the unit of the centralised ``"dbb"`` action mode: the agent applies its own
+row of eq. (9) to ``u_nominal + scale w s a`` (``s`` = that unit). When the agents agree
+on ``a`` the team's accelerations are those of one box input, which the box model (and
+the shield's ``residual="drop"``) keeps whole; a per-gripper correction is not, in
+general. Its applied action in the agent's space is the proposed one plus the least-norm
+change of ``a`` that gives the applied acceleration.
 """
 
 from __future__ import annotations
@@ -29,18 +38,31 @@ from numpy.typing import NDArray
 
 from dbb_gym import _validation as check
 from dbb_gym.control.nominal import NominalGains
-from dbb_gym.policies import NominalPolicy
+from dbb_gym.policies import DecentralisedNominalPolicy, NominalPolicy
+
+#: What an agent's action corrects: its own action, or (agent observations) the box input.
+RESIDUAL_SPACES = ("action", "box")
 
 
 class _Residual:
     """The nominal part, the authority and the sum, shared by the wrappers and the policy."""
 
     def _setup(self, env: Any, gains: NominalGains | str, scale: float, fade: float,
-               nominal: Any = None) -> None:
+               nominal: Any = None, space: str = "action") -> None:
         self.scale = check.in_range("scale", scale, 0.0, 2.0)
         self.fade = check.non_negative("fade", fade)
-        self.nominal = NominalPolicy(env, gains=gains) if nominal is None else nominal
+        self.space = check.one_of("space", space, RESIDUAL_SPACES)
+        self.nominal: Any = NominalPolicy(env, gains=gains) if nominal is None else nominal
+        if space == "box" and not isinstance(self.nominal, DecentralisedNominalPolicy):
+            raise ValueError("space='box' needs agent observations (a SharedParameterVecEnv "
+                             "or DecentralisedNominalPolicy): the centralised 'dbb' action "
+                             "mode already corrects the box input")
         self._obs: Any = None
+
+    @property
+    def action_dim(self) -> int | None:
+        """The agent's action length when it differs from the env's (5 in box space)."""
+        return 5 if self.space == "box" else None
 
     def authority(self, obs: Any) -> NDArray[np.float64]:
         """``w`` of the module docstring for observations ``(M, dim)``, ``(M,)``."""
@@ -54,23 +76,40 @@ class _Residual:
         if self._obs is None:
             raise RuntimeError("reset the environment before stepping it")
         a = np.asarray(action, dtype=np.float64)
+        if self.space == "box":
+            return self._applied_box(np.atleast_2d(a)).reshape(
+                a.shape[:-1] + (2,)).astype(np.float32)
         self._base = self.nominal.predict(self._obs)[0].astype(np.float64)
         w = self.authority(self._obs).reshape(-1, 1) if a.ndim == 2 else \
             self.authority(self._obs)[0]
         self._gain = self.scale * w
         return np.clip(self._base + self._gain * a, -1.0, 1.0).astype(np.float32)
 
+    def _applied_box(self, a: NDArray[np.float64]) -> NDArray[np.float64]:
+        """Each agent's row of eq. (9) for its corrected box input (``(M, 5)`` -> ``(M, 2)``)."""
+        nominal: DecentralisedNominalPolicy = self.nominal  # checked in _setup
+        obs = np.atleast_2d(np.asarray(self._obs, dtype=np.float64))
+        gain = self.scale * self.authority(obs)[:, None] * nominal.box_unit  # (M, 1)
+        self._proposed = a
+        self._accel = nominal.act(obs, correction=gain * a).astype(np.float64)
+        self._pinv = np.linalg.pinv(nominal.row_jacobian(obs) * gain[:, :, None])
+        return self._accel
+
     def _agent_space(self, info: dict[str, Any]) -> None:
         """``info["applied_action"]`` (also in a vector info's ``final_info``), agent's space."""
         for record in (info, info.get("final_info")):
             if isinstance(record, dict) and "applied_action" in record:
-                record["applied_action"] = self._undo(record["applied_action"], self._base,
-                                                      self._gain)
+                record["applied_action"] = self._undo(record["applied_action"])
 
-    def _undo(self, applied: Any, base: Any, gain: Any) -> NDArray[np.float64]:
-        """The agent's action whose sum with ``base`` is ``applied``, clipped to [-1, 1]."""
+    def _undo(self, applied: Any, rows: Any = Ellipsis) -> NDArray[np.float64]:
+        """The agent's action (of the last step's ``rows``) that gives ``applied``, in [-1, 1]."""
         applied = np.asarray(applied, dtype=np.float64)
-        gain = np.broadcast_to(gain, applied.shape)
+        if self.space == "box":  # the proposed action plus the least-norm change
+            change = applied.reshape(-1, 2) - self._accel[rows].reshape(-1, 2)
+            agent = self._proposed[rows].reshape(-1, 5) + np.einsum(
+                "mij,mj->mi", self._pinv[rows].reshape(-1, 5, 2), change)
+            return np.clip(agent.reshape(applied.shape[:-1] + (5,)), -1.0, 1.0)
+        base, gain = self._base[rows], np.broadcast_to(self._gain[rows], applied.shape)
         change = np.divide(applied - base, gain, out=np.zeros_like(applied),
                            where=gain > 0.0)  # no authority: any action would do
         return np.clip(change, -1.0, 1.0)
@@ -102,22 +141,23 @@ class ResidualAction(_GymResidual, gym.Wrapper[Any, Any, Any, Any],
         scale: weight of the agent's action, in [0, 2].
         fade: the centre error (m, >= 0) within which the agent's authority is 0 (full
             from twice that); 0: full authority everywhere.
+        space: ``"action"`` (``"box"`` needs agent observations; module docstring).
     """
 
     def __init__(self, env: gym.Env[Any, Any], gains: NominalGains | str = "fast",
-                 scale: float = 0.3, fade: float = 0.0) -> None:
+                 scale: float = 0.3, fade: float = 0.0, space: str = "action") -> None:
         gym.utils.RecordConstructorArgs.__init__(self, gains=gains, scale=scale, fade=fade)
         gym.Wrapper.__init__(self, env)
-        self._setup(env, gains, scale, fade)
+        self._setup(env, gains, scale, fade, space=space)
 
 
 class ResidualVectorAction(_GymResidual, VectorWrapper):
     """:class:`ResidualAction` for a vector env (actions and observations ``(B, ...)``)."""
 
     def __init__(self, env: Any, gains: NominalGains | str = "fast", scale: float = 0.3,
-                 fade: float = 0.0) -> None:
+                 fade: float = 0.0, space: str = "action") -> None:
         VectorWrapper.__init__(self, env)
-        self._setup(env, gains, scale, fade)
+        self._setup(env, gains, scale, fade, space=space)
 
 
 class ResidualPolicy(_Residual):
@@ -132,12 +172,14 @@ class ResidualPolicy(_Residual):
         nominal: the nominal policy (``predict`` on the same observations).
         scale: as for :class:`ResidualAction`.
         fade: as for :class:`ResidualAction`.
+        space: as for :class:`~dbb_gym.envs.sb3.ResidualVecEnv` (``"box"`` with a
+            :class:`~dbb_gym.policies.DecentralisedNominalPolicy`).
     """
 
-    def __init__(self, model: Any, nominal: Any, scale: float = 0.3, fade: float = 0.0
-                 ) -> None:
+    def __init__(self, model: Any, nominal: Any, scale: float = 0.3, fade: float = 0.0,
+                 space: str = "action") -> None:
         self.model = model
-        self._setup(None, "fast", scale, fade, nominal)
+        self._setup(None, "fast", scale, fade, nominal, space)
 
     def predict(self, observation: Any, state: Any = None, episode_start: Any = None,
                 deterministic: bool = True) -> tuple[NDArray[np.float32], Any]:

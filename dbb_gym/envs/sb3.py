@@ -91,19 +91,26 @@ class ResidualVecEnv(_Residual, VecEnvWrapper):
         gains: as for :class:`~dbb_gym.envs.residual.ResidualAction`.
         scale: as for :class:`~dbb_gym.envs.residual.ResidualAction`.
         fade: as for :class:`~dbb_gym.envs.residual.ResidualAction`.
+        space: ``"action"``, or ``"box"`` over a shared-parameter VecEnv: each slot's
+            action (length 5) corrects the box input of its gripper's row of eq. (9)
+            (:mod:`dbb_gym.envs.residual`).
     """
 
     def __init__(self, venv: Any, gains: NominalGains | str = "fast", scale: float = 0.3,
-                 fade: float = 0.0) -> None:
+                 fade: float = 0.0, space: str = "action") -> None:
+        from gymnasium import spaces
+
         from dbb_gym.envs.shared_vec_env import SharedParameterVecEnv
         from dbb_gym.policies import DecentralisedNominalPolicy
 
-        VecEnvWrapper.__init__(self, venv)
         inner = venv.unwrapped if hasattr(venv, "unwrapped") else venv
         nominal = DecentralisedNominalPolicy(inner, gains=gains) \
             if isinstance(inner, SharedParameterVecEnv) else None
         self._setup(inner if nominal is not None else _inner_vector_env(venv), gains, scale,
-                    fade, nominal)
+                    fade, nominal, space)
+        action_space = None if self.action_dim is None else \
+            spaces.Box(-1.0, 1.0, (self.action_dim,), np.float32)
+        VecEnvWrapper.__init__(self, venv, action_space=action_space)
 
     def reset(self) -> Any:
         """Reset the wrapped VecEnv and the nominal controller's inputs."""
@@ -119,8 +126,7 @@ class ResidualVecEnv(_Residual, VecEnvWrapper):
         self._obs, rewards, dones, infos = self.venv.step_wait()
         for i, info in enumerate(infos):
             if "applied_action" in info:
-                info["applied_action"] = self._undo(info["applied_action"], self._base[i],
-                                                    self._gain[i])
+                info["applied_action"] = self._undo(info["applied_action"], i)
         return self._obs, rewards, dones, infos
 
 
