@@ -13,10 +13,12 @@ the deadlock resolver (``+deadlock``, the best scripted baselines), each ``--mod
 the shield (a residual model with the nominal controller it corrects, a VecNormalize model
 with its saved statistics), and the models shipped in ``agents/models/`` with the shield,
 with and without the resolver (``--no-shipped`` leaves them out). Writes ``results.json``
-(one row per policy and scenario), ``results.csv``, ``results.md``, ``results.png``, the
-per-policy ``summary.json`` / ``summary.md`` (also printed; rows of one name, e.g. the
-seeds of one recipe, pooled) and, with ``--runs``, ``learning_curves.png`` from the
-TensorBoard logs.
+(one row per policy and scenario), ``results.csv``, ``results.md``, the task map
+``results.png`` (each policy's outcome on each task), the per-policy ``summary.json`` /
+``summary.md`` (rows of one name, e.g. the seeds of one recipe, pooled) and its figure
+``summary.png`` (``dbb_gym.figures``) and, with ``--runs``, ``learning_curves.png`` from
+the TensorBoard logs. Prints a progress bar, then the summary and the files written
+(``--verbose``: the per-episode table too).
 """
 
 from __future__ import annotations
@@ -31,12 +33,13 @@ from dbb_gym.evaluation import (
     PolicySpec,
     evaluate,
     evaluation_scenarios,
-    plot_learning_curves,
     summarise,
     summary_columns,
     to_markdown,
+    with_horizon,
     write_results,
 )
+from dbb_gym.figures import plot_learning_curves
 from dbb_gym.training import parse_args, run_parts
 
 SHIPPED = Path(__file__).parent / "models"
@@ -55,9 +58,9 @@ class Args:
     pool_seeds: bool = field(default=True, metadata={
         "help": "pool the models of one recipe in the summary (else one row per seed)"})
     max_seconds: float = field(default=0.0, metadata={"help": "cap episodes (s); 0: none"})
-    horizon: float = field(default=0.0, metadata={
-        "help": "also report success within this many seconds (e.g. the training episodes' "
-                "60 s); 0: no"})
+    horizon: float = field(default=60.0, metadata={
+        "help": "also report success within this many seconds (the training episodes' "
+                "60 s; with --from-results, derived for one-episode rows); 0: no"})
     models: list[str] = field(default_factory=list,
                               metadata={"help": "SB3 models (Gymnasium env)"})
     marl_models: list[str] = field(default_factory=list,
@@ -72,6 +75,8 @@ class Args:
     unshielded: bool = field(default=True, metadata={
         "help": "also evaluate each --models / --marl-models path without the shield"})
     progress: bool = field(default=True, metadata={"help": "show a progress bar"})
+    verbose: bool = field(default=False, metadata={
+        "help": "also print the per-episode table (it is in results.md either way)"})
     jobs: int = field(default=1, metadata={"help": "processes running episodes"})
     beyond: bool = field(default=False, metadata={
         "help": "also the options beyond the paper: the per-gripper shield (+dshield) and "
@@ -148,6 +153,8 @@ def main(argv: list[str] | None = None) -> list[dict]:
         specs = [s for s in specs if s.name in args.policies]
     if args.from_results:
         rows = json.loads(Path(args.from_results).read_text())
+        if args.horizon:
+            rows = with_horizon(rows, args.horizon)
     else:
         scenarios = evaluation_scenarios(args.num_random, args.scenario_seed,
                                          difficulty=args.difficulty, presets=args.presets,
@@ -155,8 +162,9 @@ def main(argv: list[str] | None = None) -> list[dict]:
                                          held_targets=args.held_targets)
         rows = evaluate(specs, scenarios, args.episodes, args.seed, args.max_seconds or None,
                         progress=args.progress, jobs=args.jobs, horizon=args.horizon or None)
-    print(to_markdown(rows))
-    print()
+    if args.verbose:
+        print(to_markdown(rows))
+        print()
     summary = summarise(rows)
     print(to_markdown(summary, summary_columns(summary)))
     out = Path(args.out)

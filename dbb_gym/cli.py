@@ -151,8 +151,11 @@ def _deadlocks(args: argparse.Namespace) -> int:
 def _decentralised(args: argparse.Namespace) -> int:
     from dbb_gym.analysis.decentralised import decentralised_study, to_markdown, write_study
 
-    study = decentralised_study(args.num_random, args.scenario_seed, tuple(args.models),
-                                args.jobs, progress=not args.quiet)
+    if args.from_results:
+        study = json.loads(Path(args.from_results).read_text())
+    else:
+        study = decentralised_study(args.num_random, args.scenario_seed, tuple(args.models),
+                                    args.jobs, progress=not args.quiet)
     return _report(to_markdown(study), write_study(study, Path(args.out)))
 
 
@@ -393,6 +396,9 @@ def build_parser() -> argparse.ArgumentParser:
                    help="shared-parameter SB3 models to add (four grippers; train extra)")
     p.add_argument("--jobs", type=_int_at_least(1), default=1, help="processes")
     p.add_argument("--quiet", action="store_true", help="no progress bar")
+    p.add_argument("--from-results", default="",
+                   help="write the table and figures of an earlier run's decentralised.json "
+                        "instead of running episodes")
     p.set_defaults(func=_decentralised)
 
     p = command("online-id", "online identification of J against the offline model")

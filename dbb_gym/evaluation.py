@@ -23,7 +23,6 @@ from typing import Any
 
 import gymnasium as gym
 import numpy as np
-from numpy.typing import NDArray
 
 import dbb_gym
 from dbb_gym import _validation as check
@@ -35,7 +34,6 @@ from dbb_gym.envs.residual import ResidualAction, ResidualPolicy
 from dbb_gym.policies import DecentralisedNominalPolicy, NominalPolicy, RandomPolicy
 from dbb_gym.safety import CBFSafetyFilter
 from dbb_gym.scenarios import PRESET_NAMES, Scenario, preset
-from dbb_gym.training import run_parts
 
 
 @dataclass(frozen=True)
@@ -461,6 +459,27 @@ def _row(policy: str, scenario: str, results: list[dict[str, Any]],
     }
 
 
+def with_horizon(rows: list[dict[str, Any]], horizon: float) -> list[dict[str, Any]]:
+    """Rows of an earlier run with ``success_at_horizon`` for ``horizon`` (s).
+
+    Exact for one-episode rows (the success and its time); a row of several episodes
+    keeps only their mean time, so it must already hold the value (else ValueError).
+    Rows that hold it keep theirs.
+    """
+    check.positive("horizon", horizon)
+    out = []
+    for row in rows:
+        if row.get("success_at_horizon") is None:
+            if row["episodes"] != 1:
+                raise ValueError(f"{row['policy']} on {row['scenario']}: success within "
+                                 "the horizon needs each episode's time; rerun with --horizon")
+            t = row.get("time_to_target")
+            row = {**row, "success_at_horizon": float(
+                row["success_rate"] > 0 and t is not None and t <= horizon + 1e-9)}
+        out.append(row)
+    return out
+
+
 def wilson_interval(successes: float, trials: int, z: float = 1.96) -> tuple[float, float]:
     """95 % Wilson score interval of a success rate (``(0, 1)`` without trials)."""
     if trials == 0:
@@ -598,7 +617,15 @@ def pooled_rate(rows: list[dict[str, Any]], key: str) -> tuple[float, list[float
 
 
 def write_results(rows: list[dict[str, Any]], out: Path) -> list[Path]:
-    """``results.{json,csv,md,png}`` and the per-policy ``summary.{json,md}`` in ``out``."""
+    """The tables and figures of an evaluation in ``out``.
+
+    ``results.{json,csv,md}`` (per policy and scenario), the per-policy
+    ``summary.{json,md}``, and the figures ``summary.png``
+    (:func:`~dbb_gym.figures.plot_summary`) and ``results.png``, the task map
+    (:func:`~dbb_gym.figures.plot_task_map`).
+    """
+    from dbb_gym.figures import plot_summary, plot_task_map
+
     out.mkdir(parents=True, exist_ok=True)
     paths = [out / "results.json", out / "results.csv", out / "results.md"]
     paths[0].write_text(json.dumps(rows, indent=2))
@@ -609,106 +636,9 @@ def write_results(rows: list[dict[str, Any]], out: Path) -> list[Path]:
             writer.writerow({k: json.dumps(v) if isinstance(v, dict) else v
                              for k, v in row.items()})
     paths[2].write_text(to_markdown(rows) + "\n")
-    paths.append(plot_results(rows, out / "results.png"))
     summary = summarise(rows)
     paths += [out / "summary.json", out / "summary.md"]
     paths[-2].write_text(json.dumps(summary, indent=2))
     paths[-1].write_text(to_markdown(summary, summary_columns(summary)) + "\n")
-    return paths
-
-
-def plot_results(rows: list[dict[str, Any]], path: Path) -> Path:
-    """Bar charts of success, collision and worst clearance per policy and scenario."""
-    require("matplotlib", "viz", "the figures")
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    policies = list(dict.fromkeys(r["policy"] for r in rows))
-    scenarios = list(dict.fromkeys(r["scenario"] for r in rows))
-    fig, axes = plt.subplots(1, 3, figsize=(15, 4.5))
-    width = 0.8 / len(policies)
-    colors = plt.get_cmap("tab20" if len(policies) > 10 else "tab10")
-    for k, policy in enumerate(policies):
-        sel = {r["scenario"]: r for r in rows if r["policy"] == policy}
-        x = np.arange(len(scenarios)) + k * width
-        for ax, key in zip(axes, ("success_rate", "collision_rate", "worst_clearance"),
-                           strict=True):
-            values = [sel[s][key] if s in sel and sel[s][key] is not None else np.nan
-                      for s in scenarios]
-            ax.bar(x, values, width, label=policy, color=colors(k))
-    for ax, title in zip(axes, ("success rate", "collision rate", "worst min clearance (m)"),
-                         strict=True):
-        ax.set_xticks(np.arange(len(scenarios)) + 0.4 - width / 2, scenarios, rotation=30)
-        ax.set_title(title)
-        ax.axhline(0.0, color="k", lw=0.6)
-    fig.legend(*axes[0].get_legend_handles_labels(), loc="lower center", fontsize=7,
-               ncol=min(len(policies), 4), frameon=False)
-    fig.tight_layout(rect=(0, 0.05 + 0.035 * math.ceil(len(policies) / 4), 1, 1))
-    fig.savefig(path, dpi=100)
-    plt.close(fig)
-    return path
-
-
-def plot_learning_curves(run_dirs: list[Path], path: Path) -> Path | None:
-    """Episode reward, training success rate and safety violations against steps.
-
-    Read from the runs' TensorBoard logs, one line per run (experiment name and seed).
-    """
-    require("matplotlib", "viz", "the figures")
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    panels = {"rollout/ep_rew_mean": "mean episode reward",
-              "rollout/success_rate": "success rate of the training episodes",
-              "safety/violations": "safety violations during training (sum of cost)"}
-    fig, axes = plt.subplots(1, len(panels), figsize=(15, 4.5))
-    found = False
-    colours: dict[str, str] = {}  # one colour per recipe, one line style per seed
-    styles = ("-", "--", ":", "-.")
-    lowest = 0.0
-    for run in run_dirs:
-        parts = run_parts(Path(run).name)
-        recipe, seed = parts if parts else (Path(run).name, "")
-        label = f"{recipe} s{seed}" if parts else recipe
-        colour = colours.setdefault(recipe, f"C{len(colours) % 10}")
-        style = styles[int(seed) % len(styles)] if seed.isdigit() else "-"
-        for events in sorted(Path(run).glob("tb/*")):
-            logged = tensorboard_scalars(events, panels)
-            for ax, tag in zip(axes, panels, strict=True):
-                if tag in logged:
-                    steps, values = logged[tag]
-                    ax.plot(steps, values, label=label, color=colour, ls=style, lw=1.2)
-                    lowest = min(lowest, float(values.min()))
-                    found = True
-    if not found:
-        plt.close(fig)
-        return None
-
-    for ax, title in zip(axes, panels.values(), strict=True):
-        ax.set_title(title)
-        ax.set_xlabel("environment steps")
-        ax.legend(fontsize=7)
-    if lowest < -100.0:  # unshielded runs reach -1e3 and below
-        axes[0].set_yscale("symlog", linthresh=10.0)
-        axes[0].set_title("mean episode reward (symlog)")
-    fig.tight_layout()
-    fig.savefig(path, dpi=100)
-    plt.close(fig)
-    return path
-
-
-def tensorboard_scalars(events: Path, tags: Any) -> dict[str, tuple[NDArray[np.float64],
-                                                                    NDArray[np.float64]]]:
-    """Steps and values of those of ``tags`` that one TensorBoard log folder holds."""
-    from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
-
-    acc = EventAccumulator(str(events))
-    acc.Reload()
-    logged = set(acc.Tags().get("scalars", []))
-    return {tag: (np.array([v.step for v in acc.Scalars(tag)], float),
-                  np.array([v.value for v in acc.Scalars(tag)], float))
-            for tag in tags if tag in logged}
+    return [*paths, plot_summary(summary, out / "summary.png"),
+            plot_task_map(rows, out / "results.png")]

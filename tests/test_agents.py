@@ -79,7 +79,9 @@ def test_evaluate_writes_the_documented_results(trained, tmp_path):
                  str(tmp_path), "--no-progress", "--no-shipped", "--models",
                  str(single / "model.zip"), "--marl-models", str(marl / "model.zip"),
                  "--runs", str(single), str(marl))
-    assert "| policy |" in stdout
+    assert "| policy | scenarios |" in stdout  # the summary, not the per-episode table
+    assert "| policy | scenario |" not in stdout
+    assert f"wrote {tmp_path / 'summary.png'}" in stdout
     rows = json.loads((tmp_path / "results.json").read_text())
     names = {r["policy"] for r in rows}
     assert {"random+shield", "nominal", "nominal+shield", "fast-nominal+shield",
@@ -92,7 +94,8 @@ def test_evaluate_writes_the_documented_results(trained, tmp_path):
                     "min_clearance"):
             assert key in row
     assert (tmp_path / "results.csv").read_text().startswith("policy,scenario")
-    assert (tmp_path / "results.png").stat().st_size > 5000
+    assert (tmp_path / "results.png").stat().st_size > 5000  # the task map
+    assert (tmp_path / "summary.png").stat().st_size > 5000
     assert (tmp_path / "learning_curves.png").exists()
     summary = {r["policy"]: r for r in json.loads((tmp_path / "summary.json").read_text())}
     assert set(summary) == names
@@ -104,8 +107,9 @@ def test_evaluate_writes_the_documented_results(trained, tmp_path):
     assert summary["nominal"]["success_random"] == pytest.approx(
         sum(r["success_rate"] for r in random_rows) / len(random_rows))
     again = tmp_path / "again"  # the tables again from the rows, without running episodes
-    run("evaluate.py", "--from-results", str(tmp_path / "results.json"), "--out", str(again),
-        "--no-shipped")
+    verbose = run("evaluate.py", "--from-results", str(tmp_path / "results.json"), "--out",
+                  str(again), "--no-shipped", "--verbose")
+    assert "| policy | scenario |" in verbose
     assert json.loads((again / "summary.json").read_text()) == \
         json.loads((tmp_path / "summary.json").read_text())
 

@@ -20,7 +20,8 @@ from typing import Any
 import numpy as np
 
 from dbb_gym._extras import require
-from dbb_gym.evaluation import pooled_rate, summarise, tensorboard_scalars
+from dbb_gym.evaluation import pooled_rate, summarise
+from dbb_gym.figures import tensorboard_scalars
 from dbb_gym.training import run_parts
 
 #: The methods compared: name -> (experiment name, ``agents/train.py`` arguments besides

@@ -20,7 +20,7 @@ from typing import Any
 from dbb_gym.analysis import write_table_study
 from dbb_gym.engine.generator import TEAM_GRASPS
 from dbb_gym.engine.shield import SHIELD_MODES
-from dbb_gym.evaluation import PolicySpec, evaluate, evaluation_scenarios
+from dbb_gym.evaluation import PolicySpec, evaluate, evaluation_scenarios, summarise
 
 #: Grasp layouts compared: the random tasks' teams of 3, 4 and 5
 #: (:data:`~dbb_gym.engine.generator.TEAM_GRASPS`; the paper's three hangs the sheet
@@ -90,5 +90,15 @@ def to_markdown(study: dict[str, Any]) -> str:
 
 
 def write_study(study: dict[str, Any], out: Path) -> list[Path]:
-    """Write ``decentralised.json`` and ``decentralised.md`` into ``out``."""
-    return write_table_study(study, out, "decentralised", to_markdown(study))
+    """Write ``decentralised.json``, ``decentralised.md`` and the figures into ``out``.
+
+    ``summary.png`` and the task map ``results.png`` (:mod:`dbb_gym.figures`) name each
+    policy with its team size.
+    """
+    from dbb_gym.figures import plot_summary, plot_task_map
+
+    paths = write_table_study(study, out, "decentralised", to_markdown(study))
+    rows = [{**r, "policy": f"{r['policy']}, {r['grippers']} grippers"}
+            for r in study["rows"]]
+    return [*paths, plot_summary(summarise(rows), out / "summary.png"),
+            plot_task_map(rows, out / "results.png")]
