@@ -148,7 +148,8 @@ def plot_summary(summary: list[dict[str, Any]], path: Path,
     if title:
         fig.suptitle(title, fontsize=11)
     fig.tight_layout()
-    fig.subplots_adjust(bottom=0.65 / (2 * height + 0.5))  # room for the legend
+    lines = math.ceil(len(used) / 3)  # room for the legend
+    fig.subplots_adjust(bottom=(0.45 + 0.25 * lines) / (2 * height + 0.5))
     fig.savefig(path, dpi=110)
     plt.close(fig)
     return path
