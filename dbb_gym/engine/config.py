@@ -152,9 +152,10 @@ class TaskConfig:
         """Build from keyword arguments, naming any that is not a task argument."""
         names = [f.name for f in dataclasses.fields(cls)]
         unknown = sorted(set(kwargs) - set(names))
-        if unknown:
-            raise TypeError(f"unknown task argument(s) {unknown}; the task arguments are "
-                            f"{names}")
+        if unknown:  # Python's own wording, which wrappers (TorchRL's GymEnv) look for
+            said = "; ".join(f"unexpected keyword argument {name!r}" for name in unknown)
+            raise TypeError(f"{said} (unknown task argument(s); the task arguments are "
+                            f"{names})")
         return cls(**kwargs)
 
     def replace(self, **changes: Any) -> TaskConfig:

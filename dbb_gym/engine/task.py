@@ -417,7 +417,7 @@ class TaskBatch:
         return out
 
     def info(self, i: int, after_step: bool = True) -> dict[str, Any]:
-        """Environment i's ``info`` dict (plain Python numbers)."""
+        """Environment i's ``info`` dict (numpy scalars and arrays)."""
         return select(self.infos(after_step), i)
 
     # ---------------------------------------------------------------- observation
@@ -444,12 +444,12 @@ class TaskBatch:
 
 
 def select(infos: dict[str, Any], i: int) -> dict[str, Any]:
-    """Entry i of a dict of arrays (nested dicts too), as plain Python values."""
+    """Entry i of a dict of arrays (nested dicts too), as numpy scalars and arrays.
+
+    Numpy scalars carry a dtype, which array readers (TorchRL's info readers) need;
+    ``np.float64`` is a Python ``float`` too, ``bool(...)`` / ``int(...)`` give the others.
+    """
     out: dict[str, Any] = {}
     for key, value in infos.items():
-        if isinstance(value, dict):
-            out[key] = select(value, i)
-        else:
-            item = np.asarray(value)[i]
-            out[key] = item.item() if item.ndim == 0 else item
+        out[key] = select(value, i) if isinstance(value, dict) else np.asarray(value)[i]
     return out

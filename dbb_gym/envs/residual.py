@@ -33,11 +33,11 @@ from typing import Any
 
 import gymnasium as gym
 import numpy as np
-from gymnasium.vector import VectorWrapper
 from numpy.typing import NDArray
 
 from dbb_gym import _validation as check
 from dbb_gym.control.nominal import NominalGains
+from dbb_gym.envs.vector_env import VectorLayer
 from dbb_gym.policies import DecentralisedNominalPolicy, NominalPolicy
 
 #: What an agent's action corrects: its own action, or (agent observations) the box input.
@@ -151,12 +151,12 @@ class ResidualAction(_GymResidual, gym.Wrapper[Any, Any, Any, Any],
         self._setup(env, gains, scale, fade, space=space)
 
 
-class ResidualVectorAction(_GymResidual, VectorWrapper):
+class ResidualVectorAction(_GymResidual, VectorLayer):
     """:class:`ResidualAction` for a vector env (actions and observations ``(B, ...)``)."""
 
     def __init__(self, env: Any, gains: NominalGains | str = "fast", scale: float = 0.3,
                  fade: float = 0.0, space: str = "action") -> None:
-        VectorWrapper.__init__(self, env)
+        VectorLayer.__init__(self, env)
         self._setup(env, gains, scale, fade, space=space)
 
 

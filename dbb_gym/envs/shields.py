@@ -26,12 +26,13 @@ from typing import Any
 
 import gymnasium as gym
 import numpy as np
-from gymnasium.vector import VectorEnv, VectorWrapper
+from gymnasium.vector import VectorEnv
 from numpy.typing import NDArray
 from pettingzoo.utils import BaseParallelWrapper
 
 from dbb_gym.engine.shield import RESIDUAL_MODES, Shield, ShieldConfig
 from dbb_gym.engine.task import TaskBatch
+from dbb_gym.envs.vector_env import VectorLayer
 
 __all__ = ["RESIDUAL_MODES", "CBFSafetyFilter", "CBFSafetyVectorFilter",
            "DecentralisedCBFSafetyFilter", "ParallelCBFSafetyFilter", "ShieldConfig"]
@@ -108,7 +109,7 @@ class CBFSafetyFilter(_ShieldWrapper, gym.Wrapper, gym.utils.RecordConstructorAr
         return obs, reward, terminated, truncated, info
 
 
-class CBFSafetyVectorFilter(_ShieldWrapper, VectorWrapper):
+class CBFSafetyVectorFilter(_ShieldWrapper, VectorLayer):
     """The shield for :class:`~dbb_gym.envs.vector_env.DeformableTransportVectorEnv`.
 
     Arguments as :class:`CBFSafetyFilter`. ``infos["cbf"]`` holds one dict of arrays (one

@@ -24,7 +24,7 @@ from typing import Any
 import gymnasium as gym
 import numpy as np
 from gymnasium import spaces
-from gymnasium.vector import AutoresetMode, VectorEnv
+from gymnasium.vector import AutoresetMode, VectorEnv, VectorWrapper
 from gymnasium.vector.utils import batch_space
 
 from dbb_gym.engine.config import TaskConfig
@@ -166,8 +166,26 @@ def with_masks(infos: dict[str, Any], mask: np.ndarray) -> dict[str, Any]:
     return out
 
 
+class VectorLayer(VectorWrapper):
+    """A Gymnasium ``VectorWrapper`` that passes the env's ``autoreset_mode`` through.
+
+    Gymnasium declares the mode in ``metadata``; TorchRL's ``GymWrapper`` (and other
+    tools) read the ``autoreset_mode`` attribute, which ``VectorWrapper`` does not forward.
+    Every vector wrapper of this package derives from it.
+    """
+
+    @property
+    def autoreset_mode(self) -> AutoresetMode | None:
+        """The wrapped env's autoreset mode (its attribute, else its ``metadata``'s)."""
+        mode = getattr(self.env, "autoreset_mode", None)
+        return mode if mode is not None else self.env.metadata.get("autoreset_mode")
+
+
 def env_info(infos: dict[str, Any], i: int, skip: tuple[str, ...] = ()) -> dict[str, Any]:
-    """Sub-environment i's info out of a vector env's dict of arrays (nested dicts too)."""
+    """Sub-environment i's info out of a vector env's dict of arrays (nested dicts too).
+
+    Values as numpy scalars and arrays (as the single env's ``info``).
+    """
     out: dict[str, Any] = {}
     for key, value in infos.items():
         if key.startswith("_") or key in skip:
@@ -178,7 +196,6 @@ def env_info(infos: dict[str, Any], i: int, skip: tuple[str, ...] = ()) -> dict[
         if isinstance(value, dict):
             out[key] = env_info(value, i)
         else:
-            item = value[i]
-            out[key] = item.item() if isinstance(item, np.generic) else item
+            out[key] = value[i]
     return out
 
