@@ -223,3 +223,41 @@ def test_every_task_argument_works_on_every_face():
     penv.reset(seed=0)
     penv.step({a: np.zeros(2, np.float32) for a in penv.agents})
     assert not penv.agents  # truncated after one cycle
+
+
+def test_the_spaces_are_also_dicts_as_pettingzoo_users_read_them():
+    from dbb_gym.marl import parallel_env
+
+    for env in (parallel_env(scenario="static"), parallel_env(scenario="static", shield=True)):
+        assert set(env.observation_spaces) == set(env.action_spaces) == set(env.possible_agents)
+        for agent in env.possible_agents:
+            assert env.observation_spaces[agent] == env.observation_space(agent)
+            assert env.action_spaces[agent] == env.action_space(agent)
+
+
+def test_team_evaluation_counts_task_episodes_not_slots():
+    pytest.importorskip("stable_baselines3")
+    from stable_baselines3.common.evaluation import evaluate_policy
+    from stable_baselines3.common.vec_env import VecMonitor
+
+    from dbb_gym.envs.shared_vec_env import SharedParameterVecEnv, evaluate_team_policy
+    from dbb_gym.policies import DecentralisedNominalPolicy
+
+    make = lambda: VecMonitor(SharedParameterVecEnv(  # noqa: E731
+        2, seed=3, scenario="static", max_episode_steps=7))
+    env = make()
+    policy = DecentralisedNominalPolicy(env.unwrapped)
+    returns, lengths = evaluate_team_policy(policy, env, n_eval_episodes=3,
+                                            return_episode_rewards=True)
+    assert lengths == [7, 7, 7] and len(returns) == 3
+    slot_returns, _ = evaluate_policy(policy, make(), n_eval_episodes=3,
+                                      return_episode_rewards=True)
+    assert sorted(returns)[:2] == pytest.approx(sorted(slot_returns)[:2])  # the team's
+    four, _ = evaluate_team_policy(policy, make(), n_eval_episodes=4,
+                                   return_episode_rewards=True)
+    mean, std = evaluate_team_policy(policy, make(), n_eval_episodes=4)
+    assert (mean, std) == pytest.approx((np.mean(four), np.std(four)))
+    with pytest.raises(TypeError, match="SharedParameterVecEnv"):
+        evaluate_team_policy(policy, object())
+    with pytest.raises(ValueError, match="n_eval_episodes"):
+        evaluate_team_policy(policy, make(), n_eval_episodes=0)

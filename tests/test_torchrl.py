@@ -85,7 +85,7 @@ def test_flat_vector_info_keeps_the_keys_and_flattens_final_info():
         2, scenario="static", max_episode_steps=3)))
     _, reset_info = venv.reset(seed=0)
     keys = {k for k in reset_info if not k.startswith("_")}
-    for step in range(3):
+    for _ in range(3):
         _, _, terminated, truncated, info = venv.step(np.zeros((2, 5), np.float32))
         assert {k for k in info if not k.startswith("_")} - {"final_info", "final_obs"} == keys
         for key in keys:

@@ -90,10 +90,10 @@ class DeformableTransportParallelEnv(RenderingMixin, ParallelEnv):
         self.possible_agents = [f"gripper_{i}" for i in range(n)]
         self.agents: list[str] = []
         dim = self.task.layout.agent_size(agent_id)
-        self._observation_spaces = {a: spaces.Box(-OBS_LIMIT, OBS_LIMIT, (dim,), np.float32)
-                                    for a in self.possible_agents}
-        self._action_spaces = {a: spaces.Box(-1.0, 1.0, (2,), np.float32)
-                               for a in self.possible_agents}
+        self.observation_spaces = {a: spaces.Box(-OBS_LIMIT, OBS_LIMIT, (dim,), np.float32)
+                                   for a in self.possible_agents}
+        self.action_spaces = {a: spaces.Box(-1.0, 1.0, (2,), np.float32)
+                              for a in self.possible_agents}
         self.state_space = spaces.Box(-OBS_LIMIT, OBS_LIMIT, (self.task.observation_dim,),
                                       np.float32)
         self._rng = np.random.default_rng()
@@ -101,11 +101,11 @@ class DeformableTransportParallelEnv(RenderingMixin, ParallelEnv):
 
     def observation_space(self, agent: str) -> spaces.Box:
         """The agent's observation space (the same for every agent)."""
-        return self._observation_spaces[agent]
+        return self.observation_spaces[agent]
 
     def action_space(self, agent: str) -> spaces.Box:
         """The agent's planar acceleration, ``Box(-1, 1, (2,))``."""
-        return self._action_spaces[agent]
+        return self.action_spaces[agent]
 
     def state(self) -> NDArray[np.float32]:
         """The global observation (the Gymnasium env's flat observation)."""

@@ -20,6 +20,7 @@ from typing import Any
 import numpy as np
 from gymnasium import spaces
 
+from dbb_gym import _validation as check
 from dbb_gym._extras import require
 from dbb_gym.engine.config import TaskConfig
 from dbb_gym.engine.layout import OBS_LIMIT
@@ -133,3 +134,46 @@ class SharedParameterVecEnv(BatchedVecEnv):
     def get_images(self) -> list[Any]:
         """No frames (render the PettingZoo env instead)."""
         return []
+
+
+def evaluate_team_policy(model: Any, env: Any, n_eval_episodes: int = 10,
+                         deterministic: bool = True, return_episode_rewards: bool = False
+                         ) -> tuple[Any, Any]:
+    """SB3's ``evaluate_policy`` for a :class:`SharedParameterVecEnv`: episodes of tasks.
+
+    SB3's own counts every slot's episode, N per task episode (all N end together with the
+    same team return). This counts one per task, balanced over the tasks as SB3 balances
+    over its envs (task b runs ``(n_eval_episodes + b) // B`` episodes, so short episodes
+    are not favoured). ``env`` may be wrapped (VecMonitor, VecNormalize: set its
+    ``norm_reward = False`` for the raw team return, as with SB3's).
+
+    Returns:
+        ``(mean, std)`` of the team return, or with ``return_episode_rewards`` the lists of
+        returns and lengths (steps).
+    """
+    slots = env.unwrapped if hasattr(env, "unwrapped") else env
+    if not isinstance(slots, SharedParameterVecEnv):
+        raise TypeError("evaluate_team_policy needs a SharedParameterVecEnv (possibly "
+                        f"wrapped), got {type(slots).__name__}; for other VecEnvs use "
+                        "stable_baselines3's evaluate_policy")
+    n_eval_episodes = check.integer_at_least("n_eval_episodes", n_eval_episodes, 1)
+    tasks, n = slots.num_tasks, slots.num_agents
+    targets = np.array([(n_eval_episodes + b) // tasks for b in range(tasks)])
+    counts, running, steps = np.zeros(tasks, int), np.zeros(tasks), np.zeros(tasks, int)
+    returns: list[float] = []
+    lengths: list[int] = []
+    obs = env.reset()
+    while (counts < targets).any():
+        actions, _ = model.predict(obs, deterministic=deterministic)
+        obs, rewards, dones, _ = env.step(actions)
+        running += np.asarray(rewards, float).reshape(tasks, n)[:, 0]  # the team reward
+        steps += 1
+        for b in np.flatnonzero(np.asarray(dones).reshape(tasks, n)[:, 0]):
+            if counts[b] < targets[b]:
+                returns.append(float(running[b]))
+                lengths.append(int(steps[b]))
+                counts[b] += 1
+            running[b], steps[b] = 0.0, 0
+    if return_episode_rewards:
+        return returns, lengths
+    return float(np.mean(returns)), float(np.std(returns))
