@@ -50,3 +50,22 @@ def test_after_warmup_a_new_process_compiles_nothing(tmp_path):
                          capture_output=True, text=True, timeout=600)
     assert out.stdout.strip().splitlines()[-1] == "[]", out.stdout
     assert set(FACES) == {"env", "vector", "pettingzoo"}
+
+
+def test_the_first_task_built_on_an_empty_cache_says_it_compiles_once(tmp_path):
+    """One line on stderr before the first compile; nothing once the cache holds it."""
+    from dbb_gym.warmup import FIRST_COMPILE_NOTE
+
+    code = ("from dbb_gym.engine.task import TaskBatch\n"
+            "TaskBatch(scenario='static'); TaskBatch(scenario='static')\n")
+    cold = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
+                          env={**os.environ, "NUMBA_CACHE_DIR": str(tmp_path)}, check=True)
+    assert cold.stderr.count(FIRST_COMPILE_NOTE) == 1
+    assert "dbb-gym warmup" in FIRST_COMPILE_NOTE
+    step = code + ("import numpy as np\nt = TaskBatch(scenario='static')\n"
+                   "t.reset(np.ones(1, bool), [np.random.default_rng(0)])\n"
+                   "t.step(np.zeros((1, 5)))\n")  # compiles the kernel if not yet cached
+    subprocess.run([sys.executable, "-c", step], check=True, capture_output=True)
+    warm = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
+                          check=True)
+    assert FIRST_COMPILE_NOTE not in warm.stderr  # the kernel is in the cache now

@@ -29,6 +29,7 @@ from dbb_gym.model.dbb import DBBModel
 from dbb_gym.model.identification import identify_model
 from dbb_gym.scenarios import PRESET_NAMES, Scenario, preset, scenario_from_dict
 from dbb_gym.sim.sheet import GraspLayout, SheetConfig, grasp_reach
+from dbb_gym.warmup import announce_first_compile
 
 
 class TaskShield(Protocol):
@@ -102,6 +103,7 @@ class TaskBatch:
         elif kwargs:
             config = config.replace(**kwargs)
         num_envs = check.integer_at_least("num_envs", num_envs, 1)
+        announce_first_compile()  # one line on stderr if the kernels are not compiled yet
         self.config = config
         template, self.generator = resolve_scenario(config.scenario)
         sizes = None if self.generator is None else self.generator.team_sizes
