@@ -13,6 +13,7 @@ Subcommands:
 ``falsify``        search trap tasks for a leak of the shield (report + violating cases)
 ``bench``          speed of the hot paths (medians)
 ``warmup``         compile the kernels into numba's cache (``make setup`` runs it)
+``evaluate``       the main job (:mod:`dbb_gym.main_job`; ``agents/evaluate.py`` too)
 """
 
 from __future__ import annotations
@@ -323,6 +324,10 @@ def build_parser() -> argparse.ArgumentParser:
         return sub.add_parser(name, help=help_text,
                               formatter_class=argparse.ArgumentDefaultsHelpFormatter)
 
+    p = command("evaluate", "the main job: every baseline on the held-out tasks; its "
+                "options: dbb-gym evaluate --help")
+    p.set_defaults(func=lambda _: _evaluate([]))
+
     p = command("identify", "identify J for a Section V-A configuration")
     p.add_argument("--configuration", type=int, choices=(1, 2, 3, 4), default=1,
                    help="1: 4 corners; 2: 3 grippers; 3: 5 grippers; 4: 4 corners, 200 N/m")
@@ -486,12 +491,22 @@ def build_parser() -> argparse.ArgumentParser:
     return parser
 
 
+def _evaluate(argv: list[str]) -> int:
+    from dbb_gym.main_job import main as main_job
+
+    main_job(argv, prog="dbb-gym evaluate")
+    return 0
+
+
 def main(argv: list[str] | None = None) -> int:
     """Entry point of the ``dbb-gym`` console script.
 
     Bad arguments exit with status 2 and a one-line usage error, as argparse's own: those
     argparse checks, and the ``ValueError`` the library raises for a value it refuses.
     """
+    argv = sys.argv[1:] if argv is None else list(argv)
+    if argv[:1] == ["evaluate"]:  # its own options (dbb_gym.main_job.Args)
+        return _evaluate(argv[1:])
     parser = build_parser()
     args = parser.parse_args(argv)
     if args.command == "identify" and args.pool < args.samples:

@@ -163,7 +163,8 @@ class LagrangianOptions:
                 "multiplier_init": self.multiplier_init, "cost_terms": tuple(self.cost_terms)}
 
 
-def parse_args(cls: type[T], argv: list[str] | None = None, description: str = "") -> T:
+def parse_args(cls: type[T], argv: list[str] | None = None, description: str = "",
+               prog: str | None = None) -> T:
     """Fill a dataclass from the command line: ``--field value`` per field.
 
     The help string of a field is its ``metadata["help"]`` (``metadata["choices"]``, if
@@ -171,7 +172,7 @@ def parse_args(cls: type[T], argv: list[str] | None = None, description: str = "
     (:data:`RECIPES`) puts that recipe's arguments before the others.
     """
     argv = with_recipe(argv)
-    parser = argparse.ArgumentParser(description=description,
+    parser = argparse.ArgumentParser(prog=prog, description=description,
                                      formatter_class=argparse.ArgumentDefaultsHelpFormatter)
     for f in dataclasses.fields(cls):  # type: ignore[arg-type]
         name = "--" + f.name.replace("_", "-")

@@ -25,7 +25,6 @@ from typing import Any
 
 from dbb_gym import _validation as check
 
-
 #: The line :func:`announce_first_compile` prints.
 FIRST_COMPILE_NOTE = (
     "dbb_gym: compiling the simulator's kernels (numba) into the on-disk cache, once per "

@@ -99,3 +99,20 @@ def test_one_lagrangian_iteration_trains_through_the_cmdp_step():
     assert any(not torch.equal(b, p) for b, p in zip(before, policy.parameters(),
                                                      strict=True))
     assert sum(costs) == 0.0 and multiplier == 0.5  # shielded: no cost, the multiplier holds
+
+
+def test_record_video_writes_an_episode(tmp_path):
+    """Gymnasium's RecordVideo with the viz extra (MoviePy)."""
+    pytest.importorskip("moviepy")
+    pytest.importorskip("matplotlib")
+    env = gym.wrappers.RecordVideo(
+        gym.make(ID, scenario="static", render_mode="rgb_array", max_episode_steps=4),
+        str(tmp_path), episode_trigger=lambda episode: True, disable_logger=True)
+    env.reset(seed=0)
+    done = False
+    while not done:
+        *_, terminated, truncated, _ = env.step(env.action_space.sample())
+        done = terminated or truncated
+    env.close()
+    videos = list(tmp_path.glob("*.mp4"))
+    assert len(videos) == 1 and videos[0].stat().st_size > 1000
