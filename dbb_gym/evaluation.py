@@ -617,15 +617,11 @@ def pooled_rate(rows: list[dict[str, Any]], key: str) -> tuple[float, list[float
 
 
 def write_results(rows: list[dict[str, Any]], out: Path) -> list[Path]:
-    """The tables and figures of an evaluation in ``out``.
+    """The tables of an evaluation in ``out``.
 
-    ``results.{json,csv,md}`` (per policy and scenario), the per-policy
-    ``summary.{json,md}``, and the figures ``summary.png``
-    (:func:`~dbb_gym.figures.plot_summary`) and ``results.png``, the task map
-    (:func:`~dbb_gym.figures.plot_task_map`).
+    ``results.{json,csv,md}`` (per policy and scenario) and the per-policy
+    ``summary.{json,md}``; :func:`dbb_gym.figures.write_figures` draws its figures.
     """
-    from dbb_gym.figures import plot_summary, plot_task_map
-
     out.mkdir(parents=True, exist_ok=True)
     paths = [out / "results.json", out / "results.csv", out / "results.md"]
     paths[0].write_text(json.dumps(rows, indent=2))
@@ -640,5 +636,4 @@ def write_results(rows: list[dict[str, Any]], out: Path) -> list[Path]:
     paths += [out / "summary.json", out / "summary.md"]
     paths[-2].write_text(json.dumps(summary, indent=2))
     paths[-1].write_text(to_markdown(summary, summary_columns(summary)) + "\n")
-    return [*paths, plot_summary(summary, out / "summary.png"),
-            plot_task_map(rows, out / "results.png")]
+    return paths

@@ -1,4 +1,4 @@
-"""The evaluation's figures (needs the ``viz`` extra).
+"""The evaluation's figures (needs the ``viz`` extra); :func:`write_figures` draws both.
 
 :func:`plot_summary` draws one row per policy of a summary
 (:func:`~dbb_gym.evaluation.summarise`): success with its 95 % interval over all tasks
@@ -22,7 +22,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from dbb_gym._extras import require
-from dbb_gym.evaluation import wilson_interval
+from dbb_gym.evaluation import summarise, wilson_interval
 from dbb_gym.training import run_parts
 
 #: Colours of the policy families (tab10); other families take one from their name.
@@ -153,6 +153,13 @@ def plot_summary(summary: list[dict[str, Any]], path: Path,
     fig.savefig(path, dpi=110)
     plt.close(fig)
     return path
+
+
+def write_figures(rows: list[dict[str, Any]], out: Path) -> list[Path]:
+    """An evaluation's figures in ``out``: ``summary.png`` and the task map ``results.png``."""
+    out.mkdir(parents=True, exist_ok=True)
+    return [plot_summary(summarise(rows), out / "summary.png"),
+            plot_task_map(rows, out / "results.png")]
 
 
 def task_outcomes(rows: list[dict[str, Any]]) -> dict[tuple[str, str], tuple[str, float]]:

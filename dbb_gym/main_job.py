@@ -41,7 +41,7 @@ from dbb_gym.evaluation import (
     with_horizon,
     write_results,
 )
-from dbb_gym.figures import plot_learning_curves
+from dbb_gym.figures import plot_learning_curves, write_figures
 from dbb_gym.training import parse_args, run_parts
 
 #: The shipped models of a checkout (``agents/models``), else of the working directory.
@@ -184,7 +184,7 @@ def main(argv: list[str] | None = None, prog: str | None = None) -> list[dict]:
     summary = summarise(rows)
     print(to_markdown(summary, summary_columns(summary)))
     out = Path(args.out)
-    for written in write_results(rows, out):
+    for written in [*write_results(rows, out), *write_figures(rows, out)]:
         print(f"wrote {written}")
     if args.runs:
         curves = plot_learning_curves([Path(r) for r in args.runs], out / "learning_curves.png")

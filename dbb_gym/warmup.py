@@ -10,8 +10,8 @@ every later process loads the kernels from the cache (under a second).
 
 numba keys its cache to the source files and the CPU: after an upgrade of dbb_gym or on
 another machine the kernels compile again (once). A process that builds the first task
-with an empty cache says so in one line on stderr (:func:`announce_first_compile`), so a
-first run is not silent.
+with an empty cache says so in one line on stderr
+(:func:`~dbb_gym.sim.kernels.announce_first_compile`), so a first run is not silent.
 """
 
 from __future__ import annotations
@@ -24,38 +24,6 @@ from collections.abc import Callable
 from typing import Any
 
 from dbb_gym import _validation as check
-
-#: The line :func:`announce_first_compile` prints.
-FIRST_COMPILE_NOTE = (
-    "dbb_gym: compiling the simulator's kernels (numba) into the on-disk cache, once per "
-    "installation and CPU: the first step takes ~10 s, the first shielded step 15-30 s "
-    "more (on 2 cores). `dbb-gym warmup` compiles them ahead.")
-_announced = False
-
-
-def announce_first_compile() -> bool:
-    """Print :data:`FIRST_COMPILE_NOTE` to stderr if the cache lacks the physics kernel.
-
-    At most once per process (later calls return False); called when a task is built.
-    Returns whether it printed. Reads numba's index file of the physics kernel: a cache
-    made on another CPU is not detected (its kernels compile again, unannounced).
-    """
-    global _announced
-    if _announced:
-        return False
-    _announced = True
-    from dbb_gym.sim.kernels import PHYSICS_COMPILED, advance
-
-    if not PHYSICS_COMPILED:
-        return False
-    try:
-        index = advance.serial._cache._cache_file._index_path  # numba's FunctionCache
-    except AttributeError:  # another numba layout: say nothing rather than guess
-        return False
-    if os.path.exists(index):
-        return False
-    print(FIRST_COMPILE_NOTE, file=sys.stderr, flush=True)
-    return True
 
 
 def _shielded_env() -> None:

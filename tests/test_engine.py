@@ -459,8 +459,9 @@ LAYERS = [
     ("dbb_gym.rllib",),
     ("dbb_gym",),
     ("dbb_gym.evaluation",),
+    ("dbb_gym.figures",),
     ("dbb_gym.analysis",),
-    ("dbb_gym.bench",),
+    ("dbb_gym.bench", "dbb_gym.main_job"),
     ("dbb_gym.cli",),
 ]
 

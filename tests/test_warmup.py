@@ -54,7 +54,7 @@ def test_after_warmup_a_new_process_compiles_nothing(tmp_path):
 
 def test_the_first_task_built_on_an_empty_cache_says_it_compiles_once(tmp_path):
     """One line on stderr before the first compile; nothing once the cache holds it."""
-    from dbb_gym.warmup import FIRST_COMPILE_NOTE
+    from dbb_gym.sim.kernels import FIRST_COMPILE_NOTE
 
     code = ("from dbb_gym.engine.task import TaskBatch\n"
             "TaskBatch(scenario='static'); TaskBatch(scenario='static')\n")

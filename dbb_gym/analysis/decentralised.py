@@ -20,7 +20,7 @@ from typing import Any
 from dbb_gym.analysis import write_table_study
 from dbb_gym.engine.generator import TEAM_GRASPS
 from dbb_gym.engine.shield import SHIELD_MODES
-from dbb_gym.evaluation import PolicySpec, evaluate, evaluation_scenarios, summarise
+from dbb_gym.evaluation import PolicySpec, evaluate, evaluation_scenarios
 
 #: Grasp layouts compared: the random tasks' teams of 3, 4 and 5
 #: (:data:`~dbb_gym.engine.generator.TEAM_GRASPS`; the paper's three hangs the sheet
@@ -95,10 +95,9 @@ def write_study(study: dict[str, Any], out: Path) -> list[Path]:
     ``summary.png`` and the task map ``results.png`` (:mod:`dbb_gym.figures`) name each
     policy with its team size.
     """
-    from dbb_gym.figures import plot_summary, plot_task_map
+    from dbb_gym.figures import write_figures
 
     paths = write_table_study(study, out, "decentralised", to_markdown(study))
     rows = [{**r, "policy": f"{r['policy']}, {r['grippers']} grippers"}
             for r in study["rows"]]
-    return [*paths, plot_summary(summarise(rows), out / "summary.png"),
-            plot_task_map(rows, out / "results.png")]
+    return [*paths, *write_figures(rows, out)]

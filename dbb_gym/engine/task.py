@@ -28,8 +28,8 @@ from dbb_gym.engine.snapshot import StepSnapshot
 from dbb_gym.model.dbb import DBBModel
 from dbb_gym.model.identification import identify_model
 from dbb_gym.scenarios import PRESET_NAMES, Scenario, preset, scenario_from_dict
+from dbb_gym.sim.kernels import announce_first_compile
 from dbb_gym.sim.sheet import GraspLayout, SheetConfig, grasp_reach
-from dbb_gym.warmup import announce_first_compile
 
 
 class TaskShield(Protocol):

@@ -28,6 +28,7 @@ from __future__ import annotations
 import functools
 import importlib.util
 import os
+import sys
 import types
 from collections.abc import Callable
 from typing import Any
@@ -309,3 +310,34 @@ def advance(x, v, gp, gv, grasp_force, acc, first, second, rest_length, stiffnes
                     + vg[node, 2, w] * vg[node, 2, w]
                 if not speed2 <= limit:  # faster, inf or NaN
                     bad[e] = True
+
+
+#: The line :func:`announce_first_compile` prints.
+FIRST_COMPILE_NOTE = (
+    "dbb_gym: compiling the simulator's kernels (numba) into the on-disk cache, once per "
+    "installation and CPU: the first step takes ~10 s, the first shielded step 15-30 s "
+    "more (on 2 cores). `dbb-gym warmup` compiles them ahead.")
+_announced = False
+
+
+def announce_first_compile() -> bool:
+    """Print :data:`FIRST_COMPILE_NOTE` to stderr if the cache lacks the physics kernel.
+
+    At most once per process (later calls return False); called when a task is built.
+    Returns whether it printed. Reads numba's index file of the physics kernel: a cache
+    made on another CPU is not detected (its kernels compile again, unannounced).
+    """
+    global _announced
+    if _announced:
+        return False
+    _announced = True
+    if not PHYSICS_COMPILED:
+        return False
+    try:
+        index = advance.serial._cache._cache_file._index_path  # numba's FunctionCache
+    except AttributeError:  # another numba layout: say nothing rather than guess
+        return False
+    if os.path.exists(index):
+        return False
+    print(FIRST_COMPILE_NOTE, file=sys.stderr, flush=True)
+    return True
