@@ -4,10 +4,12 @@ PIPFLAGS ?=
 PY := $(VENV)/bin/python
 
 RLLIB_VENV ?= .venv-rllib
+BENCHMARL_VENV ?= .venv-benchmarl
 RLLIB_PY := $(RLLIB_VENV)/bin/python
 
 .PHONY: setup main learned identify test test-slow test-numerics spread spread-run lint typecheck \
-	bench figures traps rllib-setup test-rllib rllib-speed docs docs-serve clean-numba-cache
+	bench figures traps rllib-setup test-rllib rllib-speed benchmarl-setup test-benchmarl \
+	benchmarl docs docs-serve clean-numba-cache
 
 setup:
 	python3 -m venv $(VENV)
@@ -153,6 +155,36 @@ rllib-setup:
 
 test-rllib:
 	$(RLLIB_PY) -m pytest -q tests/test_rllib.py
+
+# BenchMARL in its own venv: benchmarl 1.5.2 pins torchrl<0.12 (the torchrl extra is newer).
+benchmarl-setup:
+	python3 -m venv $(BENCHMARL_VENV)
+	$(BENCHMARL_VENV)/bin/python -m pip install $(PIPFLAGS) torch==2.13.0
+	$(BENCHMARL_VENV)/bin/python -m pip install $(PIPFLAGS) -e ".[benchmarl,dev]"
+
+test-benchmarl:
+	$(BENCHMARL_VENV)/bin/python -m pytest -q tests/test_benchmarl.py tests/test_torchrl_team.py
+
+# docs/learning.md's BenchMARL tables: MAPPO and IPPO, three seeds each on 1M task steps
+# (two runs at a time, ~30 min a pair on 2 cores), then the held-out evaluation beside the
+# SB3 shared-parameter runs (runs/marl4m, the same budget: docs/learning.md's command) and
+# the shipped policies.
+benchmarl:
+	mkdir -p runs
+	for s in 0 1 2; do \
+		for a in mappo ippo; do \
+			$(BENCHMARL_VENV)/bin/python agents/train_benchmarl.py --algorithm $$a --seed $$s \
+				--frames 1000000 --out runs/benchmarl > runs/benchmarl-$$a-$$s.log 2>&1 & \
+		done; wait; \
+	done
+	mkdir -p docs/evaluation/benchmarl
+	$(PY) agents/train_benchmarl.py --table runs/benchmarl > docs/evaluation/benchmarl/training.md
+	$(PY) agents/evaluate.py --out docs/evaluation/benchmarl --jobs 2 --no-presets \
+		--no-unshielded --marl-models runs/marl4m/*/model.zip runs/benchmarl/*/actor.pt2 \
+		--policies "fast-nominal+shield" "ppo-dbb-residual(shield-trained 1M)+shield" \
+		"ppo-shared-residual(shield-trained 4M)+shield" \
+		"mappo-shared-residual(shield-trained 4M)+shield" \
+		"ippo-shared-residual(shield-trained 4M)+shield"
 
 # The throughput table of docs/ray.md: env steps/s in each summary.json.
 rllib-speed:

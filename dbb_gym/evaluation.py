@@ -31,7 +31,12 @@ from dbb_gym.control.deadlock import StallRule
 from dbb_gym.engine.generator import RandomScenarioGenerator
 from dbb_gym.engine.shield import ShieldConfig, shield_option
 from dbb_gym.envs.residual import ResidualAction, ResidualPolicy
-from dbb_gym.policies import DecentralisedNominalPolicy, NominalPolicy, RandomPolicy
+from dbb_gym.policies import (
+    DecentralisedNominalPolicy,
+    ExportedPolicy,
+    NominalPolicy,
+    RandomPolicy,
+)
 from dbb_gym.safety import CBFSafetyFilter
 from dbb_gym.scenarios import PRESET_NAMES, Scenario, preset
 
@@ -46,7 +51,8 @@ class PolicySpec:
             ``"decentralised-nominal"``, ``"model"`` (an SB3 model on the Gymnasium env; a
             residual model corrects the nominal controller it was trained on, and a model
             trained with VecNormalize sees observations normalised by its saved
-            statistics), ``"marl-model"`` (a shared-parameter model on the PettingZoo env),
+            statistics), ``"marl-model"`` (a shared-parameter model on the PettingZoo env:
+            SB3's ``model.zip``, or the ``actor.pt2`` of ``agents/train_benchmarl.py``),
             ``"rllib"`` (an RLlib checkpoint of ``agents/train_rllib.py`` on the Gymnasium
             env) or ``"rllib-marl"`` (a multi-agent one on the PettingZoo env: each agent
             its own module, else the shared one).
@@ -169,11 +175,13 @@ class PolicySpec:
                 "space": str(args.get("residual_space", "action"))}
 
     def load_model(self) -> Any:
-        """The stable-baselines3 model at ``path``.
+        """The stable-baselines3 model at ``path`` (or a BenchMARL run's exported actor).
 
         Its observations are normalised by the saved ``vecnormalize.pkl`` statistics if it
         was trained with them.
         """
+        if str(self.path).endswith(".pt2"):  # agents/train_benchmarl.py: torch alone
+            return ExportedPolicy(str(self.path))
         require("stable_baselines3", "train", "loading trained models")
         from stable_baselines3 import PPO, SAC
 

@@ -10,6 +10,7 @@ the paper's method. :class:`RandomPolicy` samples the action space;
 from __future__ import annotations
 
 from collections.abc import Sequence
+from pathlib import Path
 from typing import Any
 
 import numpy as np
@@ -301,3 +302,28 @@ class DecentralisedNominalPolicy:
         single = obs.ndim == 1
         action = self.act(np.atleast_2d(obs))
         return (action[0] if single else action), state
+
+
+class ExportedPolicy:
+    """A gripper's actor exported by :func:`dbb_gym.benchmarl.export_policy`; SB3's ``predict``.
+
+    Needs torch alone. ``predict(obs)`` takes one gripper's observation ``(dim,)`` or rows
+    of them ``(M, dim)``: the actor shares its parameters over the grippers and reads each
+    one's own observation (its one-hot says which gripper it is).
+    """
+
+    def __init__(self, path: str | Path) -> None:
+        import torch
+
+        self.path = Path(path)
+        self.actor = torch.export.load(str(self.path)).module()
+
+    def predict(self, observation: Any, state: Any = None, episode_start: Any = None,
+                deterministic: bool = True) -> tuple[NDArray[np.float32], Any]:
+        """The deterministic actions (the exported actor has no other mode) and ``state``."""
+        import torch
+
+        obs = np.asarray(observation, dtype=np.float32)
+        with torch.no_grad():
+            actions = self.actor(torch.as_tensor(np.atleast_2d(obs))).numpy()
+        return (actions if obs.ndim == 2 else actions[0]), state

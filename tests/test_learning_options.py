@@ -415,3 +415,20 @@ def test_held_out_and_validation_tasks():
     assert not trained_on & {sc for _, sc in alone}
     with pytest.raises(ValueError, match="num_random"):
         evaluation_scenarios(-1)
+
+
+def test_residual_vec_env_pickles_and_steps_alike():
+    """SB3's VecEnvWrapper keeps a mappingproxy; ResidualVecEnv drops and rebuilds it."""
+    pytest.importorskip("stable_baselines3")
+    import pickle
+
+    from dbb_gym.envs.sb3 import ResidualVecEnv
+    from dbb_gym.envs.shared_vec_env import SharedParameterVecEnv
+
+    env = ResidualVecEnv(SharedParameterVecEnv(2, seed=1, shield=True, scenario="random"),
+                         gains="fast", scale=0.5)
+    env.reset()
+    copy = pickle.loads(pickle.dumps(env))
+    action = np.full((env.num_envs, 2), 0.3, np.float32)
+    np.testing.assert_array_equal(env.step(action)[0], copy.step(action)[0])
+    assert copy.get_attr("num_agents") == env.get_attr("num_agents")

@@ -112,6 +112,18 @@ class ResidualVecEnv(_Residual, VecEnvWrapper):
             spaces.Box(-1.0, 1.0, (self.action_dim,), np.float32)
         VecEnvWrapper.__init__(self, venv, action_space=action_space)
 
+    def __getstate__(self) -> dict[str, Any]:
+        # SB3's VecEnvWrapper keeps its class's members (a mappingproxy among them)
+        state = self.__dict__.copy()
+        state.pop("class_attributes", None)
+        return state
+
+    def __setstate__(self, state: dict[str, Any]) -> None:
+        import inspect
+
+        self.__dict__.update(state)
+        self.class_attributes = dict(inspect.getmembers(self.__class__))
+
     def reset(self) -> Any:
         """Reset the wrapped VecEnv and the nominal controller's inputs."""
         self._obs = self.venv.reset()

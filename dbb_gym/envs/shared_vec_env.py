@@ -94,6 +94,18 @@ class SharedParameterVecEnv(BatchedVecEnv):
         self.task.reset(np.ones(self.num_tasks, bool), self._rngs)
         return self._obs()
 
+    def reset_tasks(self, mask: Any) -> Any:
+        """Reset the tasks ``mask`` selects (``(B,)`` bools) mid-episode; every slot's observation.
+
+        For a caller that resets some tasks itself (TorchRL's ``"_reset"`` mask); the
+        others carry on. ``step`` already resets the tasks that end.
+        """
+        mask = np.asarray(mask, bool).reshape(self.num_tasks)
+        if self._seed is not None:
+            raise RuntimeError("reset every task once (reset()) before resetting some")
+        self.task.reset(mask, self._rngs)
+        return self._obs()
+
     def step_async(self, actions: Any) -> None:
         """Remember the agents' actions, ``(B N, 2)`` in slot order."""
         self._actions = np.asarray(actions, dtype=np.float64).reshape(self.num_tasks, -1)
