@@ -92,50 +92,61 @@ class DBBTaskClass(TaskClass):
 
     def get_env_fun(self, num_envs: int, continuous_actions: bool, seed: int | None,
                     device: Any) -> Callable[[], Any]:
+        """A maker of the task's :class:`~dbb_gym.envs.torchrl_team.TeamTorchRLEnv`."""
         if not continuous_actions:
             raise ValueError("the transport task has continuous actions only")
         name, config = self.name, task_config(self.config)
         return lambda: make_team_env(name, config, num_envs, seed, device)
 
     def supports_continuous_actions(self) -> bool:
+        """True: the grippers' accelerations."""
         return True
 
     def supports_discrete_actions(self) -> bool:
+        """False."""
         return False
 
     def has_render(self, env: Any) -> bool:
+        """False: render the PettingZoo env (``dbb_gym.parallel_env``) instead."""
         return False
 
     def max_steps(self, env: Any) -> int:
-        # An evaluation rollout's length: the longest random task (240 s) at this period.
+        """An evaluation rollout's length: the episode cap, else the longest random task (240 s)."""
         config = task_config(self.config)
         seconds = config["max_episode_seconds"] or 240.0
         return int(round(seconds / config["control_dt"]))
 
     def group_map(self, env: Any) -> dict[str, list[str]]:
+        """``{"agents": ["gripper_0", ...]}``."""
         return dict(_team(env).group_map)
 
     def observation_spec(self, env: Any) -> Any:
+        """The agents' observation (the env's observation spec without the info)."""
         spec = env.full_observation_spec_unbatched.clone()
         del spec[("agents", "info")]
         return spec
 
     def info_spec(self, env: Any) -> Any:
+        """``("agents", "info")``: the task's cost, clearance, success and intervention."""
         spec = env.full_observation_spec_unbatched.clone()
         del spec[("agents", "observation")]
         return spec
 
     def state_spec(self, env: Any) -> Any:
-        return None  # MAPPO's critic reads every gripper's observation
+        """None: MAPPO's centralised critic reads every gripper's observation."""
+        return None
 
     def action_mask_spec(self, env: Any) -> Any:
+        """None: every action is allowed (the shield filters, it does not mask)."""
         return None
 
     def action_spec(self, env: Any) -> Any:
+        """``("agents", "action")`` in [-1, 1]."""
         return env.full_action_spec_unbatched
 
     @staticmethod
     def env_name() -> str:
+        """``"dbb_gym"``."""
         return "dbb_gym"
 
     @staticmethod
@@ -156,6 +167,7 @@ class DBBTask(Task):
 
     @staticmethod
     def associated_class() -> type[TaskClass]:
+        """:class:`DBBTaskClass`."""
         return DBBTaskClass
 
     def get_from_yaml(self, path: str | None = None) -> TaskClass:
@@ -189,6 +201,7 @@ class SafetyCounter(Callback):
         self._running: np.ndarray | None = None
 
     def on_batch_collected(self, batch: Any) -> None:
+        """Count a collected batch (``(B, T)`` task steps)."""
         info = batch.get(("next", "agents", "info"))
         cost = info.get("cost")[..., 0, 0].cpu().numpy() > 0  # (B, T): one per task
         intervened = info.get("intervened")[..., 0, 0].cpu().numpy() > 0

@@ -456,7 +456,7 @@ LAYERS = [
     ("dbb_gym.policies",),
     ("dbb_gym.envs",),
     ("dbb_gym.safety", "dbb_gym.marl", "dbb_gym.training"),
-    ("dbb_gym.rllib",),
+    ("dbb_gym.rllib", "dbb_gym.benchmarl"),
     ("dbb_gym",),
     ("dbb_gym.evaluation",),
     ("dbb_gym.figures",),
