@@ -76,6 +76,7 @@ def plot_summary(summary: list[dict[str, Any]], path: Path,
     """Dot-and-whisker panels of a summary, one row per policy, best success on top."""
     plt = _pyplot()
     from matplotlib.lines import Line2D
+    from matplotlib.ticker import FuncFormatter, LogLocator, NullFormatter
 
     rows = sorted(summary, key=lambda r: (-r["success_rate"], r["error_center"]))
     y = np.arange(len(rows))[::-1]
@@ -139,6 +140,10 @@ def plot_summary(summary: list[dict[str, Any]], path: Path,
             ax.set_xlim(min(errors) / 2, 2 * max(
                 e + (r.get("error_center_ci") or 0.0) for e, r in zip(errors, rows,
                                                                         strict=True)))
+            # ticks at 1, 2, 5 per decade, plainly labelled (minor labels overlap)
+            ax.xaxis.set_major_locator(LogLocator(subs=(1.0, 2.0, 5.0)))
+            ax.xaxis.set_major_formatter(FuncFormatter(lambda v, _: f"{v:g}"))
+            ax.xaxis.set_minor_formatter(NullFormatter())
         ax.set_ylim(-0.6, len(rows) - 0.4)
     grid[0, 0].set_yticks(y, [r["policy"] for r in rows], fontsize=9)
     used = {policy_marker(r["policy"]) for r in rows}
