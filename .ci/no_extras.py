@@ -29,7 +29,9 @@ venv.step(venv.action_space.sample())
 penv = ParallelCBFSafetyFilter(dbb_gym.parallel_env(scenario="static"))
 penv.reset(seed=0)
 penv.step({a: np.zeros(2, np.float32) for a in penv.agents})
-for module, extra in (("dbb_gym.envs.sb3", "train"), ("dbb_gym.envs.shared_vec_env", "train")):
+for module, extra in (("dbb_gym.envs.sb3", "train"), ("dbb_gym.envs.shared_vec_env", "train"),
+                      ("dbb_gym.envs.torchrl_team", "torchrl"),
+                      ("dbb_gym.benchmarl", "benchmarl")):
     try:
         importlib.import_module(module)
     except ImportError as err:
