@@ -93,3 +93,25 @@ def test_the_env_pickles_with_its_residual_and_shield() -> None:
     a = env.step(env.reset().set(("agents", "action"), action))
     b = copy.step(copy.reset().set(("agents", "action"), action))
     assert torch.equal(a["next", "agents", "observation"], b["next", "agents", "observation"])
+
+
+@pytest.mark.parametrize("shield", ["none", "centralised"])
+def test_the_team_env_is_the_pettingzoo_envs_agents_batched(shield: str) -> None:
+    """Same agents, observations, rewards and shield as ``dbb_gym.parallel_env``."""
+    import numpy as np
+
+    from dbb_gym import marl
+
+    penv = marl.parallel_env(scenario="static", agent_id=True, shield=shield != "none")
+    team = TeamTorchRLEnv(1, seed=0, scenario="static", shield=shield)
+    obs, _ = penv.reset(seed=0)
+    td = team.reset()
+    rng = np.random.default_rng(0)
+    for _ in range(5):
+        expected = np.stack([obs[a] for a in penv.possible_agents])
+        np.testing.assert_allclose(td["agents", "observation"][0].numpy(), expected, atol=1e-6)
+        actions = rng.uniform(-1, 1, (4, 2)).astype(np.float32)
+        obs, rewards, *_ = penv.step(dict(zip(penv.possible_agents, actions, strict=True)))
+        td = team.step(td.set(("agents", "action"), torch.as_tensor(actions)[None]))["next"]
+        np.testing.assert_allclose(td["agents", "reward"][0, :, 0].numpy(),
+                                   [rewards[a] for a in penv.possible_agents], atol=1e-6)  # float32
