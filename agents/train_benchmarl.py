@@ -115,7 +115,7 @@ def main(argv: list[str] | None = None) -> dict:
         print(training_table(Path(args.table)))
         return {}
     torch.set_num_threads(1)
-    from dbb_gym.benchmarl import SafetyCounter, export_policy
+    from dbb_gym.benchmarl import SafetyCounter, export_policy, task_config
 
     name = run_name("DeformableTransport-parallel", f"{args.exp_name}_{args.algorithm}"
                     f"{'' if args.shield == 'none' else '_shield'}", args.seed)
@@ -126,14 +126,14 @@ def main(argv: list[str] | None = None) -> dict:
     run.run()
     wall = time.time() - start
     actor = export_policy(run, run_dir / "actor.pt2")
-    team = run.test_env.base_env
+    team, task = run.test_env.base_env, task_config(run.task.config)
     summary = {
         # the evaluation's PolicySpec reads these (name, team size, residual, observation)
         "args": {**asdict(args), "algo": args.algorithm, "policies": "shared",
                  "shield": args.shield != "none", "shield_mode": args.shield,
-                 "total_timesteps": args.frames * team.num_agents, "agent_id": True,
-                 "num_grippers": team.num_agents, "control_dt": 0.05,
-                 "time_feature": "episode", "observe_correction": False},
+                 "total_timesteps": args.frames * team.num_agents,
+                 "num_grippers": team.num_agents, "observe_correction": False,
+                 **{key: task[key] for key in ("agent_id", "control_dt", "time_feature")}},
         "command": command_line("agents/train_benchmarl.py", argv), "run": name,
         "model": str(actor), **counter.summary(), "wall_time_s": wall}
     write_summary(run_dir / "summary.json", summary)

@@ -66,19 +66,20 @@ def make_team_env(name: str, config: dict[str, Any], num_envs: int, seed: int | 
     """The :class:`~dbb_gym.envs.torchrl_team.TeamTorchRLEnv` of task ``name`` (RANDOM, STATIC)."""
     from dbb_gym.engine.generator import RandomScenarioGenerator
     from dbb_gym.envs.torchrl_team import TeamTorchRLEnv
+    from dbb_gym.training import TaskOptions
 
     c = task_config(config)
     name = check.one_of("task", name.upper(), ("RANDOM", "STATIC"))
     scenario: Any = (RandomScenarioGenerator(difficulty=c["difficulty"])
                      if name == "RANDOM" else "static")
-    seconds = check.non_negative("max_episode_seconds", c["max_episode_seconds"])
-    steps = int(round(seconds / c["control_dt"])) if seconds else None
+    task_args = TaskOptions(control_dt=c["control_dt"],  # as the SB3 training scripts'
+                            max_episode_seconds=c["max_episode_seconds"],
+                            time_feature=c["time_feature"]).task_kwargs()
     return TeamTorchRLEnv(
         num_envs, seed=seed, shield=c["shield"], residual=c["residual"],
         residual_scale=c["residual_scale"], residual_fade=c["residual_fade"],
         residual_space=c["residual_space"], agent_id=c["agent_id"], device=device,
-        scenario=scenario, control_dt=c["control_dt"], max_episode_steps=steps,
-        time_feature=c["time_feature"])
+        scenario=scenario, **task_args)
 
 
 require("benchmarl", "benchmarl", "dbb_gym.benchmarl")

@@ -39,6 +39,11 @@ from dbb_gym.envs.rendering import RenderingMixin
 from dbb_gym.envs.shields import ParallelCBFSafetyFilter
 
 
+def agent_names(num_grippers: int) -> list[str]:
+    """The agents' names, ``"gripper_0"`` ... ``"gripper_{N-1}"``."""
+    return [f"gripper_{i}" for i in range(num_grippers)]
+
+
 def agent_observations(task: TaskBatch, agent_id: bool) -> NDArray[np.float32]:
     """Per-agent observations ``(B, N, dim)`` (:meth:`TaskBatch.agent_observations`)."""
     return task.agent_observations(agent_id)
@@ -87,7 +92,7 @@ class DeformableTransportParallelEnv(RenderingMixin, ParallelEnv):
         self.render_mode = render_mode
         self.max_cycles = self.task.config.max_episode_steps
         n = self.task.num_grippers
-        self.possible_agents = [f"gripper_{i}" for i in range(n)]
+        self.possible_agents = agent_names(n)
         self.agents: list[str] = []
         dim = self.task.layout.agent_size(agent_id)
         self.observation_spaces = {a: spaces.Box(-OBS_LIMIT, OBS_LIMIT, (dim,), np.float32)

@@ -63,6 +63,7 @@ class TeamTorchRLEnv(EnvBase):
                  residual: str = "none", residual_scale: float = 0.3,
                  residual_fade: float = 0.0, residual_space: str = "action",
                  agent_id: bool = True, device: Any = "cpu", **task_args: Any) -> None:
+        from dbb_gym.envs.parallel_env import agent_names
         from dbb_gym.envs.sb3 import ResidualVecEnv
         from dbb_gym.envs.shared_vec_env import SharedParameterVecEnv
 
@@ -77,8 +78,7 @@ class TeamTorchRLEnv(EnvBase):
             self.slots, gains=residual, scale=residual_scale, fade=residual_fade,
             space=residual_space)
         self.num_tasks, self.num_agents = num_tasks, self.slots.num_agents
-        self.agent_names = [f"gripper_{i}" for i in range(self.num_agents)]
-        self.group_map = {GROUP: list(self.agent_names)}
+        self.group_map = {GROUP: agent_names(self.num_agents)}
         obs_space, act_space = self.venv.observation_space, self.venv.action_space
         assert isinstance(obs_space, Box) and isinstance(act_space, Box)
         b, n = num_tasks, self.num_agents
