@@ -88,6 +88,10 @@ def main(argv: list[str] | None = None) -> dict:
         raise SystemExit("--train-on-applied is a PPO option (the rollout's log-probabilities)")
     if args.lagrangian and args.algo != "ppo":
         raise SystemExit("--lagrangian is PPO-Lagrangian: it needs --algo ppo")
+    if args.agent_sensing != "own":
+        raise SystemExit("--agent-sensing is the per-gripper agents' option "
+                         "(agents/train_marl.py): the centralised observation holds what "
+                         "any gripper senses")
     torch.set_num_threads(1)  # on 2 shared cores more threads made PPO 10-25x slower
     torch.manual_seed(args.seed)  # SB3 seeds numpy, torch and the env from args.seed too
     algo_name = "ppolag" if args.lagrangian else args.algo

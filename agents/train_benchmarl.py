@@ -45,6 +45,9 @@ class Args:
     residual_space: str = field(default="action", metadata={
         "help": "the gripper corrects its own action or its row's box input",
         "choices": ("action", "box")})
+    agent_sensing: str = field(default="own", metadata={
+        "help": "each gripper's obstacle slots from its own sensing range or the team's "
+                "broadcast detections (TaskConfig.agent_sensing)", "choices": ("own", "shared")})
     difficulty: float = field(default=0.5, metadata={"help": "random tasks' difficulty"})
     frames: int = field(default=1_000_000, metadata={"help": "task steps of training"})
     num_tasks: int = field(default=8, metadata={"help": "tasks stepped as one batch"})
@@ -73,7 +76,8 @@ def experiment(args: Args, run_dir: Path, callbacks: list) -> object:
     task = getattr(DBBTask, args.task.upper()).get_task(config={
         "shield": args.shield, "residual": args.residual,
         "residual_scale": args.residual_scale, "residual_fade": args.residual_fade,
-        "residual_space": args.residual_space, "difficulty": args.difficulty})
+        "residual_space": args.residual_space, "agent_sensing": args.agent_sensing,
+        "difficulty": args.difficulty})
     algorithm = {"mappo": MappoConfig, "ippo": IppoConfig}[args.algorithm].get_from_yaml()
     algorithm.scale_mapping = f"biased_softplus_{args.initial_scale:g}"
     config = ExperimentConfig.get_from_yaml()
@@ -133,7 +137,8 @@ def main(argv: list[str] | None = None) -> dict:
                  "shield": args.shield != "none", "shield_mode": args.shield,
                  "total_timesteps": args.frames * team.num_agents,
                  "num_grippers": team.num_agents, "observe_correction": False,
-                 **{key: task[key] for key in ("agent_id", "control_dt", "time_feature")}},
+                 **{key: task[key] for key in ("agent_id", "control_dt", "time_feature",
+                                               "agent_sensing")}},
         "command": command_line("agents/train_benchmarl.py", argv), "run": name,
         "model": str(actor), **counter.summary(), "wall_time_s": wall}
     write_summary(run_dir / "summary.json", summary)

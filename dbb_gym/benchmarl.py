@@ -48,6 +48,7 @@ DEFAULT_TASK_CONFIG: dict[str, Any] = {
     "control_dt": 0.05,
     "max_episode_seconds": 0.0,   # 0: the scenario's duration
     "time_feature": "episode",
+    "agent_sensing": "own",       # own gripper's detections, or the team's (shared)
 }
 
 
@@ -74,7 +75,8 @@ def make_team_env(name: str, config: dict[str, Any], num_envs: int, seed: int | 
                      if name == "RANDOM" else "static")
     task_args = TaskOptions(control_dt=c["control_dt"],  # as the SB3 training scripts'
                             max_episode_seconds=c["max_episode_seconds"],
-                            time_feature=c["time_feature"]).task_kwargs()
+                            time_feature=c["time_feature"],
+                            agent_sensing=c["agent_sensing"]).task_kwargs()
     return TeamTorchRLEnv(
         num_envs, seed=seed, shield=c["shield"], residual=c["residual"],
         residual_scale=c["residual_scale"], residual_fade=c["residual_fade"],

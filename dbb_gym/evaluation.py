@@ -121,6 +121,8 @@ class PolicySpec:
                 if args.get(option) not in (None, False, "none"))
             if args.get("residual_space", "action") == "box":
                 base += "-box"
+            if args.get("agent_sensing", "own") == "shared":
+                base += "-sensing"
             if args.get("lagrangian"):
                 base += f"-d{args.get('cost_limit', 0.0):g}"
             trained = "shield-trained" if args.get("shield") else "trained"
@@ -160,12 +162,13 @@ class PolicySpec:
     def observation_options(self) -> dict[str, Any]:
         """The env's observation options the model was trained with.
 
-        ``time_feature`` and ``observe_correction``; runs older than these options had
-        ``"scenario"`` and False.
+        ``time_feature``, ``observe_correction`` and ``agent_sensing``; runs older than
+        these options had ``"scenario"``, False and ``"own"``.
         """
         args = self.training_args()
         return {"time_feature": args.get("time_feature", "scenario"),
-                "observe_correction": bool(args.get("observe_correction", False))}
+                "observe_correction": bool(args.get("observe_correction", False)),
+                "agent_sensing": str(args.get("agent_sensing", "own"))}
 
     def residual_options(self) -> dict[str, Any]:
         """The residual wrapper's ``scale``, ``fade`` and ``space`` the model was trained with."""

@@ -49,6 +49,10 @@ class TaskOptions:
     observe_correction: bool = dataclasses.field(default=False, metadata={
         "help": "the shield's last correction in the observation "
                 "(TaskConfig.observe_correction)"})
+    agent_sensing: str = dataclasses.field(default="own", metadata={
+        "help": "per-gripper agents' obstacle slots: from their own gripper's sensing "
+                "range, or from the team's (broadcast detections; TaskConfig.agent_sensing)",
+        "choices": ("own", "shared")})
 
     def task_kwargs(self) -> dict[str, Any]:
         """These options as task arguments (``TaskConfig``)."""
@@ -60,6 +64,7 @@ class TaskOptions:
                 "max_episode_steps": max(steps, 1) if self.max_episode_seconds else None,
                 "time_feature": self.time_feature,
                 "observe_correction": self.observe_correction,
+                "agent_sensing": self.agent_sensing,
                 "reward_weights": {"precision": self.reward_precision,
                                    "correction": self.reward_correction}}
 

@@ -23,7 +23,7 @@ def trained(tmp_path_factory):
     run("train.py", "--total-timesteps", "256", "--num-envs", "2", "--shield", "--out",
         str(out), "--no-progress", "--checkpoint-every", "128", "--max-episode-seconds", "2")
     run("train_marl.py", "--total-timesteps", "256", "--num-tasks", "1", "--out", str(out),
-        "--no-progress", "--shield", "--max-episode-seconds", "1")
+        "--no-progress", "--shield", "--max-episode-seconds", "1", "--agent-sensing", "shared")
     return out
 
 
@@ -47,6 +47,7 @@ def test_train_marl_writes_model_logs_and_summary(trained):
     (marl,) = [p for p in trained.iterdir() if "parallel" in p.name]
     summary = json.loads((marl / "summary.json").read_text())
     assert "safety_violations" in summary and summary["slot_steps"] >= 256
+    assert summary["args"]["agent_sensing"] == "shared"
     assert (marl / "model.zip").exists()
     # Per-agent and team metrics (issue 29): one row per gripper, episodes of 20 steps.
     agents, team = summary["agents"], summary["team"]
@@ -170,6 +171,12 @@ def test_parallel_evaluation_gives_the_same_rows():
     for a, b in zip(one, two, strict=True):
         a.pop("wall_time_per_step"), b.pop("wall_time_per_step")
         assert a == b
+
+
+def test_train_refuses_the_per_gripper_sensing_option():
+    out = subprocess.run([sys.executable, str(ROOT / "agents" / "train.py"), "--agent-sensing",
+                          "shared"], capture_output=True, text=True, timeout=600, cwd=ROOT)
+    assert out.returncode != 0 and "per-gripper agents' option" in out.stderr
 
 
 def test_evaluate_refuses_an_unknown_policy_name(tmp_path):

@@ -432,3 +432,22 @@ def test_residual_vec_env_pickles_and_steps_alike():
     action = np.full((env.num_envs, 2), 0.3, np.float32)
     np.testing.assert_array_equal(env.step(action)[0], copy.step(action)[0])
     assert copy.get_attr("num_agents") == env.get_attr("num_agents")
+
+
+def test_the_evaluation_rebuilds_a_runs_agent_sensing(tmp_path):
+    """A run trained on the team's detections is evaluated on them, and says so."""
+    import json
+
+    from dbb_gym.evaluation import PolicySpec
+
+    summary = {"args": {"algo": "mappo", "policies": "shared", "residual": "fast",
+                        "residual_space": "box", "agent_sensing": "shared", "shield": True,
+                        "total_timesteps": 4_000_000, "time_feature": "episode"}}
+    (tmp_path / "summary.json").write_text(json.dumps(summary))
+    spec = PolicySpec("marl-model", True, path=str(tmp_path / "actor.pt2"))
+    assert spec.name == "mappo-shared-residual-box-sensing(shield-trained 4M)+shield"
+    assert spec.observation_options()["agent_sensing"] == "shared"
+    summary["args"].pop("agent_sensing")  # runs before the option: their own detections
+    (tmp_path / "summary.json").write_text(json.dumps(summary))
+    assert spec.observation_options()["agent_sensing"] == "own"
+    assert "-sensing" not in spec.name

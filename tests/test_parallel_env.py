@@ -195,7 +195,7 @@ def test_every_task_argument_works_on_every_face():
               "success_tolerance": (0.2, 0.1, 0.05), "hold_time": 0.5,
               "terminate_on_collision": True, "reward_weights": {"progress": 5.0},
               "formation_gain": 0.5, "max_episode_steps": 2, "time_feature": "scenario",
-              "observe_correction": True}
+              "observe_correction": True, "agent_sensing": "shared"}
     assert set(values) == {f.name for f in dataclasses.fields(TaskConfig)}
     for name, value in values.items():
         kw = {name: value}
@@ -223,6 +223,40 @@ def test_every_task_argument_works_on_every_face():
     penv.reset(seed=0)
     penv.step({a: np.zeros(2, np.float32) for a in penv.agents})
     assert not penv.agents  # truncated after one cycle
+
+
+@pytest.mark.parametrize("seed", [3, 11])
+def test_agents_sense_their_own_obstacles_or_the_teams(seed):
+    """``agent_sensing``: "own" slots are the nearest of what the agent's own gripper
+    senses (eq.: |q_j - p_i| - rho_j <= R), "shared" ones the flat observation's, every
+    step; the two differ on some steps (the team senses more than one gripper)."""
+    from dbb_gym.engine.layout import BOX_FEATURES, GRIPPER_FEATURES
+
+    differing = 0
+    for sensing in ("own", "shared"):
+        env = dbb_gym.parallel_env(scenario="random", agent_sensing=sensing)
+        obs, _ = env.reset(seed=seed)
+        task, rng = env.unwrapped.task, np.random.default_rng(seed)
+        layout = task.layout
+        slots = slice(BOX_FEATURES + GRIPPER_FEATURES, layout.agent_size())
+        for _ in range(300):
+            flat = layout.flat(task.snapshot, task.elapsed_fraction(), task.correction)[0]
+            own = task.snapshot.sensed_by_gripper[0]  # (N, K)
+            for i, agent in enumerate(env.agents):
+                seen = obs[agent][slots]
+                if sensing == "shared":
+                    np.testing.assert_array_equal(seen, flat[layout.obstacles])
+                else:
+                    differing += not np.array_equal(seen, flat[layout.obstacles])
+                    if not own[i].any():
+                        assert not seen.any()  # nothing sensed, empty slots
+            obs, *_ = env.step({a: rng.uniform(-0.3, 0.3, 2).astype(np.float32)
+                                for a in env.agents})
+            if not env.agents:
+                break
+    assert differing > 0
+    with pytest.raises(ValueError, match="agent_sensing"):
+        dbb_gym.parallel_env(agent_sensing="team")
 
 
 def test_the_spaces_are_also_dicts_as_pettingzoo_users_read_them():

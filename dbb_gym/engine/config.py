@@ -19,6 +19,9 @@ from dbb_gym.scenarios import control_period
 ACTION_MODES = ("dbb", "grippers")
 #: What the observation's time feature divides the elapsed time by (:class:`TaskConfig`).
 TIME_FEATURES = ("scenario", "episode", "none")
+#: Whose detections a gripper uses: its own, or every gripper's (broadcast in the team).
+#: ``TaskConfig.agent_sensing`` and ``DecentralisedShield(sensing=...)``.
+SENSING = ("own", "shared")
 
 
 @dataclass(frozen=True)
@@ -104,6 +107,11 @@ class TaskConfig:
             action, normalised units, 0 when unshielded or after a reset) to the
             observation (:class:`~dbb_gym.engine.layout.ObservationLayout`), so that a
             policy can see what the shield did to its previous action.
+        agent_sensing: the obstacle slots of a PettingZoo agent's observation: the K
+            nearest among the obstacles within its own gripper's sensing range
+            (``"own"``), or among those within any gripper's range (``"shared"``: the
+            grippers broadcast their detections as they broadcast the box state, so every
+            agent sees the flat observation's slots). :data:`SENSING`.
     """
 
     scenario: Any = "static"
@@ -120,6 +128,7 @@ class TaskConfig:
     max_episode_steps: int | None = None
     time_feature: str = "episode"
     observe_correction: bool = False
+    agent_sensing: str = "own"
 
     def __post_init__(self) -> None:
         put = lambda name, value: object.__setattr__(self, name, value)  # noqa: E731
@@ -146,6 +155,7 @@ class TaskConfig:
                 check.integer_at_least("max_episode_steps", self.max_episode_steps, 1))
         check.one_of("time_feature", self.time_feature, TIME_FEATURES)
         check.boolean("observe_correction", self.observe_correction)
+        check.one_of("agent_sensing", self.agent_sensing, SENSING)
 
     @classmethod
     def of(cls, **kwargs: Any) -> TaskConfig:

@@ -77,6 +77,9 @@ class ObservationLayout:
         correction_dim: length of the shield's last correction at the end of the flat
             observation (the action's length with ``observe_correction``, else 0); an
             agent observation holds its own gripper's 2 components of it.
+        agent_sensing: an agent observation's obstacles, those in its own gripper's range
+            (``"own"``) or in any gripper's (``"shared"``;
+            :attr:`~dbb_gym.engine.config.TaskConfig.agent_sensing`).
     """
 
     num_grippers: int
@@ -86,6 +89,7 @@ class ObservationLayout:
     yaw_rate_scale: float
     sensing_range: float
     correction_dim: int = 0
+    agent_sensing: str = "own"
 
     @property
     def size(self) -> int:
@@ -213,12 +217,16 @@ class ObservationLayout:
         return self.nearest(self.slot_features(snap), distance)
 
     def agent_obstacles(self, snap: StepSnapshot) -> NDArray[np.float64]:
-        """``(B, N, K, 9)``: each agent's K obstacle slots (its own sensing range).
+        """``(B, N, K, 9)``: each agent's K obstacle slots (:attr:`agent_sensing`).
 
         The K obstacles nearest the box centre among those within the agent's own range,
-        ``|q_j - p_i| - rho_j <= R``.
+        ``|q_j - p_i| - rho_j <= R``; with ``agent_sensing="shared"`` within any
+        gripper's, the flat observation's slots.
         """
         b, n = len(snap.core.state.yaw), self.num_grippers
+        if self.agent_sensing == "shared":
+            return np.broadcast_to(self.sensed_obstacles(snap)[:, None],
+                                   (b, n, self.num_obstacles, OBSTACLE_FEATURES))
         core = snap.core
         pos, vel = snap.obstacles
         own = snap.sensed_by_gripper
@@ -272,7 +280,8 @@ class ObservationLayout:
         """PettingZoo agent observations ``(B, N, agent_size)`` (:meth:`agent_size`).
 
         Each agent sees the box part, its own gripper and the K nearest obstacles within
-        its own sensing range (``|q_j - p_i| - rho_j <= R``), then its own 2 components of
+        its own sensing range (``|q_j - p_i| - rho_j <= R``; within any gripper's with
+        ``agent_sensing="shared"``), then its own 2 components of
         ``correction`` (``(B, 2N)``, the joint gripper action's) and, with ``agent_id``, the
         one-hot of its index.
         """

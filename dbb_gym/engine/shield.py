@@ -60,6 +60,7 @@ from dbb_gym.cbf.decentralised import SHARE_RULES, filter_team
 from dbb_gym.cbf.filter import QP_BACKENDS, CBFQPFilter, FilterConfig, FilterResult
 from dbb_gym.cbf.rows import CBF_FORMS
 from dbb_gym.control.deadlock import DeadlockConfig, DeadlockResolver
+from dbb_gym.engine.config import SENSING
 from dbb_gym.model.online import ClosedLoopEstimator
 from dbb_gym.sim.sheet import held_dims
 
@@ -72,8 +73,6 @@ RESIDUAL_MODES = ("drop", "keep")
 SHIELD_FLAGS = ("resolving", "certified", "backup")
 #: One CBF-QP for the box (:class:`Shield`) or one QP per gripper (:class:`DecentralisedShield`).
 SHIELD_MODES = ("centralised", "decentralised")
-#: ``DecentralisedShield(sensing=...)``: each gripper's own detections, or all of them.
-SENSING = ("own", "shared")
 #: ``Shield(model=...)``: the task's identified J, or J re-estimated online.
 MODELS = ("offline", "online")
 #: omega (1/s) of the environments' recovery rows (FilterConfig.recovery_rate).
@@ -543,7 +542,8 @@ class DecentralisedShield(Shield):
         shares: the rule of :data:`~dbb_gym.cbf.decentralised.SHARE_RULES`.
         sensing: ``"own"`` (each gripper builds the rows of the obstacles in its own range)
             or ``"shared"`` (the grippers also broadcast what they sense: every gripper
-            builds the rows of every obstacle any of them senses), :data:`SENSING`.
+            builds the rows of every obstacle any of them senses),
+            :data:`~dbb_gym.engine.config.SENSING`.
     """
 
     def __init__(self, task: TaskBatch, margin: float = 0.0, timing: bool = False,

@@ -150,7 +150,7 @@ class TaskBatch:
         self.layout = ObservationLayout(
             self.num_grippers, self.num_obstacles, self.length, self.speed,
             self.yaw_rate_scale, float(template.sensing_range),
-            self.action_dim if config.observe_correction else 0)
+            self.action_dim if config.observe_correction else 0, config.agent_sensing)
         self.observation_dim = self.layout.size
         self.dims_limits = deformation_limits(template)  # d^min, d^max of info["costs"]
         self.shield: TaskShield | None = None  # filters what step() applies (attach_shield)

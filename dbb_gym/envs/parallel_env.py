@@ -11,8 +11,9 @@
 Each agent sees what that robot could know: the shared box state and target errors
 (indices 0-18 of the Gymnasium observation, broadcast within the team), its own position
 and velocity relative to the box (4), the K nearest obstacles within *its own* sensing
-range (9 each, same features as the Gymnasium observation), and, with
-``agent_id=True``, a one-hot of its index. ``state()`` is the global observation for
+range (9 each, same features as the Gymnasium observation; with
+``agent_sensing="shared"`` within any gripper's range, the team's broadcast detections),
+and, with ``agent_id=True``, a one-hot of its index. ``state()`` is the global observation for
 centralised critics. Every agent's info holds ``cost``, ``min_clearance``, ``errors`` and
 the other Gymnasium info keys (``applied_action``: the agent's own 2 components). When the
 episode ends all agents leave ``agents``. With ``observe_correction`` an agent also sees
