@@ -27,6 +27,7 @@ import numpy as np
 import dbb_gym
 from dbb_gym import _validation as check
 from dbb_gym._extras import require
+from dbb_gym.cbf.filter import INTERVENTION_THRESHOLD
 from dbb_gym.control.deadlock import StallRule
 from dbb_gym.engine.generator import RandomScenarioGenerator
 from dbb_gym.engine.shield import ShieldConfig, shield_option
@@ -362,7 +363,7 @@ class _Recorder:
         cbf = info.get("cbf")
         if cbf is not None:
             self.statuses[cbf["status"]] += 1
-            self.interventions += cbf["correction"] > 1e-9
+            self.interventions += cbf["correction"] > INTERVENTION_THRESHOLD
             self.uncertified += not cbf["certified"]
             self.backups += cbf["backup"]
 

@@ -17,6 +17,7 @@ from typing import Any, TypeVar
 import numpy as np
 
 from dbb_gym._extras import require
+from dbb_gym.cbf.filter import INTERVENTION_THRESHOLD
 
 T = TypeVar("T")
 
@@ -299,7 +300,7 @@ def cost_callback(slots_per_task: int = 1) -> Any:
                     self.inside_safety_distance += 1.0 / slots_per_task
                 self.steps += 1
                 cbf = info.get("cbf")
-                if cbf is not None and cbf.get("correction", 0.0) > 1e-9:
+                if cbf is not None and cbf.get("correction", 0.0) > INTERVENTION_THRESHOLD:
                     self.interventions += 1
             self.logger.record("safety/violations", self.violations)
             if self._finished:
@@ -361,7 +362,7 @@ def team_metrics_callback(num_agents: int) -> Any:
             np.add.at(self.steps, agent, 1.0)
             np.add.at(self.action_norm, agent, norm)
             np.add.at(self.saturated, agent, (np.abs(actions) >= 0.99).any(axis=1))
-            np.add.at(self.intervened, agent, change > 1e-9)
+            np.add.at(self.intervened, agent, change > INTERVENTION_THRESHOLD)
             np.add.at(self.correction, agent, change)
             for b in range(tasks):  # the team's episode: its first slot's report
                 info = infos[b * n]

@@ -187,6 +187,11 @@ class FilterConfig:
             check.positive("dims_barrier_rate", self.dims_barrier_rate)
 
 
+#: A step counts as one of the shield's interventions when its correction
+#: ``|a_safe - a|`` (``info["cbf"]["correction"]``) exceeds this: above the QP's round-off.
+INTERVENTION_THRESHOLD = 1e-9
+
+
 @dataclass(frozen=True)
 class FilterResult:
     """What the filter did on one step of one environment (see the module docstring)."""

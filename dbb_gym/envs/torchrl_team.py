@@ -27,6 +27,7 @@ from gymnasium.spaces import Box
 
 from dbb_gym import _validation as check
 from dbb_gym._extras import require
+from dbb_gym.cbf.filter import INTERVENTION_THRESHOLD
 
 require("torchrl", "torchrl", "TeamTorchRLEnv")
 import torch  # noqa: E402
@@ -152,7 +153,7 @@ class TeamTorchRLEnv(EnvBase):
             first = infos[t * n]
             cbf = first.get("cbf") or {}
             info[t] = (first["cost"], first["min_clearance"], first["is_success"],
-                       float(cbf.get("correction", 0.0)) > 1e-9)
+                       float(cbf.get("correction", 0.0)) > INTERVENTION_THRESHOLD)
             if done[t]:
                 truncated[t] = first["TimeLimit.truncated"]
                 for i in range(n):
