@@ -9,7 +9,7 @@ RLLIB_PY := $(RLLIB_VENV)/bin/python
 
 .PHONY: setup main learned identify test test-slow test-numerics spread spread-run lint typecheck \
 	bench figures traps rllib-setup test-rllib rllib-speed benchmarl-setup test-benchmarl \
-	benchmarl docs docs-serve clean-numba-cache
+	benchmarl benchmarl-sensing docs docs-serve clean-numba-cache
 
 setup:
 	python3 -m venv $(VENV)
@@ -185,6 +185,30 @@ benchmarl:
 		"ppo-shared-residual(shield-trained 4M)+shield" \
 		"mappo-shared-residual(shield-trained 4M)+shield" \
 		"ippo-shared-residual(shield-trained 4M)+shield"
+
+# docs/learning.md's decentralised learner with the team's detections (issue 29, item 6):
+# MAPPO correcting the box input of each gripper's row, every gripper seeing what any
+# gripper senses; three seeds at once (~55 min on 2 cores), then the held-out tasks and a
+# validation set beside the shipped centralised policy and the fast controller.
+SENSING_RUN := --algorithm mappo --frames 1000000 --agent-sensing shared --residual-space box \
+	--exp-name sensing --out runs/benchmarl-sensing
+SENSING_POLICIES := "fast-nominal+shield" "ppo-dbb-residual(shield-trained 1M)+shield" \
+	"mappo-shared-residual-box-sensing(shield-trained 4M)+shield"
+benchmarl-sensing:
+	mkdir -p runs
+	for s in 0 1 2; do \
+		$(BENCHMARL_VENV)/bin/python agents/train_benchmarl.py $(SENSING_RUN) --seed $$s \
+			> runs/benchmarl-sensing-$$s.log 2>&1 & \
+	done; wait
+	mkdir -p docs/evaluation/benchmarl-sensing
+	$(PY) agents/train_benchmarl.py --table runs/benchmarl-sensing \
+		> docs/evaluation/benchmarl-sensing/training.md
+	$(PY) agents/evaluate.py --out docs/evaluation/benchmarl-sensing --jobs 2 --no-presets \
+		--no-unshielded --marl-models runs/benchmarl-sensing/*/actor.pt2 \
+		--policies $(SENSING_POLICIES)
+	$(PY) agents/evaluate.py --out docs/evaluation/benchmarl-sensing/validation --jobs 2 \
+		--no-presets --no-unshielded --scenario-seed 2026 \
+		--marl-models runs/benchmarl-sensing/*/actor.pt2 --policies $(SENSING_POLICIES)
 
 # The throughput table of docs/ray.md: env steps/s in each summary.json.
 rllib-speed:
