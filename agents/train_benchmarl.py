@@ -23,6 +23,7 @@ from pathlib import Path
 
 import torch
 
+from dbb_gym.engine.config import SENSING
 from dbb_gym.training import command_line, parse_args, run_name, write_summary
 
 
@@ -47,7 +48,7 @@ class Args:
         "choices": ("action", "box")})
     agent_sensing: str = field(default="own", metadata={
         "help": "each gripper's obstacle slots from its own sensing range or the team's "
-                "broadcast detections (TaskConfig.agent_sensing)", "choices": ("own", "shared")})
+                "broadcast detections (TaskConfig.agent_sensing)", "choices": SENSING})
     difficulty: float = field(default=0.5, metadata={"help": "random tasks' difficulty"})
     frames: int = field(default=1_000_000, metadata={"help": "task steps of training"})
     num_tasks: int = field(default=8, metadata={"help": "tasks stepped as one batch"})

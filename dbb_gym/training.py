@@ -18,6 +18,7 @@ import numpy as np
 
 from dbb_gym._extras import require
 from dbb_gym.cbf.filter import INTERVENTION_THRESHOLD
+from dbb_gym.engine.config import SENSING
 
 T = TypeVar("T")
 
@@ -53,7 +54,7 @@ class TaskOptions:
     agent_sensing: str = dataclasses.field(default="own", metadata={
         "help": "per-gripper agents' obstacle slots: from their own gripper's sensing "
                 "range, or from the team's (broadcast detections; TaskConfig.agent_sensing)",
-        "choices": ("own", "shared")})
+        "choices": SENSING})
 
     def task_kwargs(self) -> dict[str, Any]:
         """These options as task arguments (``TaskConfig``)."""
