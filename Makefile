@@ -194,6 +194,15 @@ SENSING_RUN := --algorithm mappo --frames 1000000 --agent-sensing shared --resid
 	--exp-name sensing --out runs/benchmarl-sensing
 SENSING_POLICIES := "fast-nominal+shield" "ppo-dbb-residual(shield-trained 1M)+shield" \
 	"mappo-shared-residual-box-sensing(shield-trained 4M)+shield"
+# ... and all of them with the deadlock resolver in the shield (+deadlock), on the same
+# two task streams, and a third (--scenario-seed 31) with and without it.
+RESOLVER_POLICIES := "fast-nominal+shield+deadlock" \
+	"ppo-dbb-residual(shield-trained 1M)+shield+deadlock" \
+	"mappo-shared-residual-box-sensing(shield-trained 4M)+shield+deadlock"
+STREAM_POLICIES := "ppo-dbb-residual(shield-trained 1M)+shield" \
+	"mappo-shared-residual-box-sensing(shield-trained 4M)+shield" \
+	"ppo-dbb-residual(shield-trained 1M)+shield+deadlock" \
+	"mappo-shared-residual-box-sensing(shield-trained 4M)+shield+deadlock"
 benchmarl-sensing:
 	mkdir -p runs
 	for s in 0 1 2; do \
@@ -209,6 +218,19 @@ benchmarl-sensing:
 	$(PY) agents/evaluate.py --out docs/evaluation/benchmarl-sensing/validation --jobs 2 \
 		--no-presets --no-unshielded --scenario-seed 2026 \
 		--marl-models runs/benchmarl-sensing/*/actor.pt2 --policies $(SENSING_POLICIES)
+	$(PY) agents/evaluate.py --out docs/evaluation/benchmarl-sensing/resolver --jobs 2 \
+		--no-presets --no-unshielded --resolver \
+		--marl-models runs/benchmarl-sensing/*/actor.pt2 --policies $(RESOLVER_POLICIES)
+	$(PY) agents/evaluate.py --out docs/evaluation/benchmarl-sensing/resolver/validation \
+		--jobs 2 --no-presets --no-unshielded --resolver --scenario-seed 2026 \
+		--marl-models runs/benchmarl-sensing/*/actor.pt2 --policies $(RESOLVER_POLICIES)
+	$(PY) agents/evaluate.py --out docs/evaluation/benchmarl-sensing/resolver/stream-31 \
+		--jobs 2 --no-presets --no-unshielded --resolver --scenario-seed 31 \
+		--marl-models runs/benchmarl-sensing/*/actor.pt2 \
+		--policies $(STREAM_POLICIES)
+	$(PY) agents/evaluate.py --out docs/evaluation/benchmarl-sensing/resolver/stream-31/scripted \
+		--jobs 2 --no-presets --no-shipped --scenario-seed 31 \
+		--policies "fast-nominal+shield" "fast-nominal+shield+deadlock"
 
 # The throughput table of docs/ray.md: env steps/s in each summary.json.
 rllib-speed:
