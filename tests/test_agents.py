@@ -291,12 +291,18 @@ def test_train_with_the_deadlock_resolver_and_its_refusal_without_the_shield(tmp
 
 def test_evaluate_runs_models_with_the_resolver_too(trained, tmp_path):
     single = next(p for p in trained.iterdir() if "parallel" not in p.name)
+    shared = next(p for p in trained.iterdir() if "parallel" in p.name)
     run("evaluate.py", "--num-random", "1", "--no-presets", "--max-seconds", "3", "--out",
         str(tmp_path), "--no-progress", "--no-shipped", "--no-unshielded", "--resolver",
-        "--models", str(single / "model.zip"), "--held-targets")
+        "--models", str(single / "model.zip"), "--marl-models", str(shared / "model.zip"),
+        "--held-targets")
     names = {r["policy"] for r in json.loads((tmp_path / "results.json").read_text())}
     assert {"ppo-dbb(shield-trained 256)+shield",
             "ppo-dbb(shield-trained 256)+shield+deadlock"} <= names
+    # the per-gripper policy too (the rows of make benchmarl-sensing's resolver tables)
+    assert sum(name.startswith("ppo-shared") for name in names) == 2
+    assert any(name.startswith("ppo-shared") and name.endswith("+shield+deadlock")
+               for name in names)
 
 
 def test_evaluate_draws_the_random_tasks_at_the_given_difficulty(tmp_path):
