@@ -192,17 +192,16 @@ benchmarl:
 # validation set beside the shipped centralised policy and the fast controller.
 SENSING_RUN := --algorithm mappo --frames 1000000 --agent-sensing shared --residual-space box \
 	--exp-name sensing --out runs/benchmarl-sensing
-SENSING_POLICIES := "fast-nominal+shield" "ppo-dbb-residual(shield-trained 1M)+shield" \
-	"mappo-shared-residual-box-sensing(shield-trained 4M)+shield"
+CENTRALISED_POLICY := ppo-dbb-residual(shield-trained 1M)
+SENSING_POLICY := mappo-shared-residual-box-sensing(shield-trained 4M)
+SENSING_POLICIES := "fast-nominal+shield" "$(CENTRALISED_POLICY)+shield" \
+	"$(SENSING_POLICY)+shield"
 # ... and all of them with the deadlock resolver in the shield (+deadlock), on the same
 # two task streams, and a third (--scenario-seed 31) with and without it.
-RESOLVER_POLICIES := "fast-nominal+shield+deadlock" \
-	"ppo-dbb-residual(shield-trained 1M)+shield+deadlock" \
-	"mappo-shared-residual-box-sensing(shield-trained 4M)+shield+deadlock"
-STREAM_POLICIES := "ppo-dbb-residual(shield-trained 1M)+shield" \
-	"mappo-shared-residual-box-sensing(shield-trained 4M)+shield" \
-	"ppo-dbb-residual(shield-trained 1M)+shield+deadlock" \
-	"mappo-shared-residual-box-sensing(shield-trained 4M)+shield+deadlock"
+RESOLVER_POLICIES := "fast-nominal+shield+deadlock" "$(CENTRALISED_POLICY)+shield+deadlock" \
+	"$(SENSING_POLICY)+shield+deadlock"
+STREAM_POLICIES := "$(CENTRALISED_POLICY)+shield" "$(SENSING_POLICY)+shield" \
+	"$(CENTRALISED_POLICY)+shield+deadlock" "$(SENSING_POLICY)+shield+deadlock"
 benchmarl-sensing:
 	mkdir -p runs
 	for s in 0 1 2; do \
