@@ -7,16 +7,37 @@ RLLIB_VENV ?= .venv-rllib
 BENCHMARL_VENV ?= .venv-benchmarl
 RLLIB_PY := $(RLLIB_VENV)/bin/python
 
-.PHONY: setup main learned identify test test-slow test-numerics spread spread-run lint typecheck \
+.PHONY: setup lock test-latest test-boundscheck main learned identify test test-slow test-numerics spread spread-run lint typecheck \
 	bench figures traps rllib-setup test-rllib rllib-speed benchmarl-setup test-benchmarl \
 	benchmarl benchmarl-sensing docs docs-serve clean-numba-cache
 
+# Every venv CI makes installs the pinned stack of requirements/ (pip constraints written
+# by `make lock`), so that a new release upstream cannot turn main red; pyproject.toml
+# keeps its ranges for users. The build backend is pinned too (--no-build-isolation: the
+# venv's own setuptools builds the editable install).
+LOCKED = -m pip install $(PIPFLAGS) -c requirements/$(1).txt
 setup:
 	python3 -m venv $(VENV)
-	$(PY) -m pip install $(PIPFLAGS) --upgrade pip
-	$(PY) -m pip install $(PIPFLAGS) torch==2.13.0
-	$(PY) -m pip install $(PIPFLAGS) -e ".[all]"
+	$(PY) $(call LOCKED,main) pip setuptools wheel
+	$(PY) $(call LOCKED,main) torch==2.13.0
+	$(PY) $(call LOCKED,main) --no-build-isolation -e ".[all]"
 	$(VENV)/bin/dbb-gym warmup
+
+# Regenerate the locks from the ranges (each in a fresh venv; ~10 min): .ci/lock.
+lock:
+	.ci/lock
+
+# Meet an upgrade on purpose (not in .ci/run): the newest releases the ranges admit, then
+# lint, typecheck and the default suite.
+LATEST_VENV ?= .venv-latest
+test-latest:
+	rm -rf $(LATEST_VENV)
+	python3 -m venv $(LATEST_VENV)
+	$(LATEST_VENV)/bin/python -m pip install $(PIPFLAGS) --upgrade pip
+	$(LATEST_VENV)/bin/python -m pip install $(PIPFLAGS) torch==2.13.0
+	$(LATEST_VENV)/bin/python -m pip install $(PIPFLAGS) --upgrade --upgrade-strategy eager \
+		-e ".[all]"
+	$(MAKE) lint typecheck test VENV=$(LATEST_VENV)
 
 main: setup
 	$(PY) agents/evaluate.py --out results --jobs 2
@@ -67,6 +88,14 @@ SECOND_TARGET = NUMBA_CPU_NAME=generic NUMBA_CACHE_DIR=.numba-generic \
 	NPY_DISABLE_CPU_FEATURES='$(NPY_DISPATCH)' GLIBC_TUNABLES=glibc.cpu.hwcaps=-AVX2,-FMA
 test-numerics:
 	$(SECOND_TARGET) $(PY) -m pytest $(NUMERICS_TESTS)
+
+# The compiled kernels with numba's bounds checks on (into a cache of their own: numba's
+# cache does not key on the flag): a read past an array's end raises IndexError instead of
+# returning garbage or crashing the interpreter once in a few runs. The edge sizes of every
+# face (tests/test_edge_sizes.py) and the numerics subset; about 4 min on the CI machine.
+test-boundscheck:
+	NUMBA_BOUNDSCHECK=1 NUMBA_CACHE_DIR=.numba-boundscheck $(PY) -m pytest \
+		tests/test_edge_sizes.py $(NUMERICS_TESTS)
 
 # docs/reproduction.md, "The same figures on another machine": each preset's spread over 8 starts 1 um
 # apart (and static without formation keeping), on this CPU's target and on the second.
@@ -150,17 +179,22 @@ traps:
 # Ray RLlib in its own venv: the rllib extra pins gymnasium as RLlib does.
 rllib-setup:
 	python3 -m venv $(RLLIB_VENV)
-	$(RLLIB_PY) -m pip install $(PIPFLAGS) torch==2.13.0
-	$(RLLIB_PY) -m pip install $(PIPFLAGS) -e ".[rllib,dev]"
+	$(RLLIB_PY) $(call LOCKED,rllib) pip setuptools wheel
+	$(RLLIB_PY) $(call LOCKED,rllib) torch==2.13.0
+	$(RLLIB_PY) $(call LOCKED,rllib) --no-build-isolation -e ".[rllib,dev]"
 
 test-rllib:
 	$(RLLIB_PY) -m pytest -q tests/test_rllib.py
 
-# BenchMARL in its own venv: benchmarl 1.5.2 pins torchrl<0.12 (the torchrl extra is newer).
+# BenchMARL in its own venv: benchmarl 1.5.2 pins torchrl<0.12 (the torchrl extra is newer)
+# and needs torchvision, which PyPI's build cannot import beside the CPU torch 2.13.0: this
+# venv takes the torch 2.14.1 / torchvision 0.29.1 pair from this machine's disk (the lock).
 benchmarl-setup:
 	python3 -m venv $(BENCHMARL_VENV)
-	$(BENCHMARL_VENV)/bin/python -m pip install $(PIPFLAGS) torch==2.13.0
-	$(BENCHMARL_VENV)/bin/python -m pip install $(PIPFLAGS) -e ".[benchmarl,dev]"
+	$(BENCHMARL_VENV)/bin/python $(call LOCKED,benchmarl) pip setuptools wheel
+	$(BENCHMARL_VENV)/bin/python $(call LOCKED,benchmarl) torch torchvision
+	$(BENCHMARL_VENV)/bin/python $(call LOCKED,benchmarl) --no-build-isolation \
+		-e ".[benchmarl,dev]"
 
 test-benchmarl:
 	$(BENCHMARL_VENV)/bin/python -m pytest -q tests/test_benchmarl.py tests/test_torchrl_team.py

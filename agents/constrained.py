@@ -24,6 +24,7 @@ from pathlib import Path
 
 import torch
 
+from dbb_gym._arguments import int_at_least, job_count, output_dir
 from dbb_gym.analysis import write_table_study
 from dbb_gym.analysis.constrained import METHODS, comparison, plot_curves, to_markdown
 from dbb_gym.evaluation import PolicySpec, evaluate, evaluation_scenarios
@@ -34,16 +35,20 @@ TRAIN = Path(__file__).parent / "train.py"
 
 @dataclass
 class Args:
-    total_timesteps: int = field(default=200_000, metadata={"help": "steps per run"})
+    total_timesteps: int = field(default=200_000, metadata={
+        "type": int_at_least(1), "help": "steps per run"})
     seeds: list[int] = field(default_factory=lambda: [0, 1, 2],
                              metadata={"help": "training seeds"})
     methods: list[str] = field(default_factory=list, metadata={
         "help": "methods to run (METHODS' names); default: all"})
-    num_random: int = field(default=32, metadata={"help": "held-out random tasks"})
+    num_random: int = field(default=32, metadata={
+        "type": int_at_least(1), "help": "held-out random tasks"})
     horizon: float = field(default=60.0, metadata={"help": "also success within (s)"})
     runs: str = field(default="runs/constrained", metadata={"help": "training runs folder"})
-    out: str = field(default="out/constrained", metadata={"help": "output folder"})
-    jobs: int = field(default=1, metadata={"help": "training runs / evaluation processes"})
+    out: str = field(default="out/constrained", metadata={
+        "type": output_dir, "help": "output folder"})
+    jobs: int = field(default=1, metadata={
+        "type": job_count, "help": "training runs / evaluation processes"})
     progress: bool = field(default=True, metadata={"help": "show a progress bar"})
     from_study: str = field(default="", metadata={
         "help": "write the table and figure of an earlier run's constrained.json (its runs "

@@ -26,24 +26,26 @@ from pathlib import Path
 from tqdm import tqdm
 
 import dbb_gym
+from dbb_gym._arguments import existing_dir, int_at_least, job_count, output_dir
 from dbb_gym.analysis.stress import soak
 from dbb_gym.training import command_line, parse_args
 
 
 @dataclass
 class Args:
-    runs: list[str] = field(default_factory=list, metadata={"help": "folders of training runs"})
-    out: str = field(default="docs/safety", metadata={"help": "output folder"})
+    runs: list[str] = field(default_factory=list, metadata={
+        "type": existing_dir, "help": "folders of training runs"})
+    out: str = field(default="docs/safety", metadata={"type": output_dir, "help": "output folder"})
     difficulties: list[str] = field(default_factory=lambda: ["0", "0.5", "1"],
                                     metadata={"help": "random-task difficulties"})
     policies: list[str] = field(default_factory=lambda: ["random", "seeking"],
                                 metadata={"help": "stress policies"})
-    num_envs: int = field(default=16, metadata={"help": "tasks per soak"})
+    num_envs: int = field(default=16, metadata={"type": int_at_least(1), "help": "tasks per soak"})
     steps: int = field(default=1200, metadata={"help": "steps per soak (60 s at 50 ms)"})
     seed: int = field(default=0, metadata={"help": "seed of the soaks"})
     traps: float = field(default=0.0, metadata={"help": "share of the soaks' tasks that are traps"})
     episode_seconds: float = field(default=60.0, metadata={"help": "episode cap of the soaks (s)"})
-    jobs: int = field(default=2, metadata={"help": "processes running soaks"})
+    jobs: int = field(default=2, metadata={"type": job_count, "help": "processes running soaks"})
     progress: bool = field(default=True, metadata={"help": "show a progress bar"})
 
 

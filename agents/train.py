@@ -20,6 +20,7 @@ from pathlib import Path
 
 import torch
 
+from dbb_gym._arguments import float_in, int_at_least, output_dir, scenario_name
 from dbb_gym.training import (
     TRAPS_HELP,
     LagrangianOptions,
@@ -38,22 +39,27 @@ from dbb_gym.training import (
 @dataclass
 class Args(TaskOptions, LearnerOptions, ResidualOptions, LagrangianOptions):
     algo: str = field(default="ppo", metadata={"help": "algorithm", "choices": ("ppo", "sac")})
-    scenario: str = field(default="random", metadata={"help": "preset, 'random' or a file"})
+    scenario: str = field(default="random", metadata={
+        "type": scenario_name, "help": "preset, 'random' or a file"})
     action_mode: str = field(default="dbb", metadata={"help": "action mode",
                                                       "choices": ("dbb", "grippers")})
     shield: bool = field(default=False, metadata={"help": "filter actions with the CBF-QP"})
     deadlock: bool = field(default=False, metadata={
         "help": "with --shield, the shield's deadlock resolver (dbb_gym.control.deadlock)"})
-    difficulty: float = field(default=0.5, metadata={"help": "random scenario difficulty"})
+    difficulty: float = field(default=0.5, metadata={
+        "type": float_in(0.0, 1.0), "help": "random scenario difficulty"})
     traps: str = field(default="default", metadata={"help": TRAPS_HELP})
     held_targets: bool = field(default=False, metadata={
         "help": "random targets the grasp can hold (RandomScenarioGenerator.held_targets)"})
-    num_envs: int = field(default=16, metadata={"help": "parallel environments (one batch)"})
-    total_timesteps: int = field(default=200_000, metadata={"help": "environment steps"})
+    num_envs: int = field(default=16, metadata={
+        "type": int_at_least(1), "help": "parallel environments (one batch)"})
+    total_timesteps: int = field(default=200_000, metadata={
+        "type": int_at_least(1), "help": "environment steps"})
     learning_rate: float = field(default=3e-4, metadata={"help": "optimiser step size"})
     seed: int = field(default=0, metadata={"help": "seed of everything"})
-    checkpoint_every: int = field(default=50_000, metadata={"help": "steps between checkpoints"})
-    out: str = field(default="runs", metadata={"help": "output folder"})
+    checkpoint_every: int = field(default=50_000, metadata={
+        "type": int_at_least(1), "help": "steps between checkpoints"})
+    out: str = field(default="runs", metadata={"type": output_dir, "help": "output folder"})
     exp_name: str = field(default="train", metadata={"help": "experiment name in the run name"})
     progress: bool = field(default=True, metadata={"help": "show a progress bar"})
 

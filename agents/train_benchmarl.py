@@ -23,6 +23,7 @@ from pathlib import Path
 
 import torch
 
+from dbb_gym._arguments import float_in, int_at_least, output_dir
 from dbb_gym.engine.config import SENSING
 from dbb_gym.training import command_line, parse_args, run_name, write_summary
 
@@ -49,10 +50,14 @@ class Args:
     agent_sensing: str = field(default="own", metadata={
         "help": "each gripper's obstacle slots from its own sensing range or the team's "
                 "broadcast detections (TaskConfig.agent_sensing)", "choices": SENSING})
-    difficulty: float = field(default=0.5, metadata={"help": "random tasks' difficulty"})
-    frames: int = field(default=1_000_000, metadata={"help": "task steps of training"})
-    num_tasks: int = field(default=8, metadata={"help": "tasks stepped as one batch"})
-    frames_per_batch: int = field(default=4096, metadata={"help": "task steps per update"})
+    difficulty: float = field(default=0.5, metadata={
+        "type": float_in(0.0, 1.0), "help": "random tasks' difficulty"})
+    frames: int = field(default=1_000_000, metadata={
+        "type": int_at_least(1), "help": "task steps of training"})
+    num_tasks: int = field(default=8, metadata={
+        "type": int_at_least(1), "help": "tasks stepped as one batch"})
+    frames_per_batch: int = field(default=4096, metadata={
+        "type": int_at_least(1), "help": "task steps per update"})
     minibatch_size: int = field(default=512, metadata={"help": "task steps per minibatch"})
     epochs: int = field(default=10, metadata={"help": "passes over each batch"})
     learning_rate: float = field(default=1e-4, metadata={"help": "Adam's step size"})
@@ -60,7 +65,8 @@ class Args:
     initial_scale: float = field(default=0.6, metadata={
         "help": "the Gaussian's initial scale before the tanh (exploration)"})
     seed: int = field(default=0, metadata={"help": "seed of everything"})
-    out: str = field(default="runs/benchmarl", metadata={"help": "output folder"})
+    out: str = field(default="runs/benchmarl", metadata={
+        "type": output_dir, "help": "output folder"})
     exp_name: str = field(default="bm", metadata={"help": "experiment name in the run name"})
     table: str = field(default="", metadata={
         "help": "print the training table of the runs under this folder (no training)"})

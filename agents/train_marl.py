@@ -20,6 +20,7 @@ from pathlib import Path
 
 import torch
 
+from dbb_gym._arguments import float_in, int_at_least, output_dir, scenario_name
 from dbb_gym.training import (
     TRAPS_HELP,
     LearnerOptions,
@@ -37,17 +38,22 @@ from dbb_gym.training import (
 
 @dataclass
 class Args(TaskOptions, LearnerOptions, ResidualOptions):
-    scenario: str = field(default="random", metadata={"help": "preset, 'random' or a file"})
+    scenario: str = field(default="random", metadata={
+        "type": scenario_name, "help": "preset, 'random' or a file"})
     shield: bool = field(default=False, metadata={"help": "filter the joint action (CBF-QP)"})
-    difficulty: float = field(default=0.5, metadata={"help": "random scenario difficulty"})
+    difficulty: float = field(default=0.5, metadata={
+        "type": float_in(0.0, 1.0), "help": "random scenario difficulty"})
     traps: str = field(default="default", metadata={"help": TRAPS_HELP})
-    num_tasks: int = field(default=4, metadata={"help": "tasks per batch (slots = tasks x N)"})
-    total_timesteps: int = field(default=200_000, metadata={"help": "slot steps"})
+    num_tasks: int = field(default=4, metadata={
+        "type": int_at_least(1), "help": "tasks per batch (slots = tasks x N)"})
+    total_timesteps: int = field(default=200_000, metadata={
+        "type": int_at_least(1), "help": "slot steps"})
     agent_id: bool = field(default=True, metadata={"help": "one-hot agent identity feature"})
     learning_rate: float = field(default=3e-4, metadata={"help": "optimiser step size"})
     seed: int = field(default=0, metadata={"help": "seed of everything"})
-    checkpoint_every: int = field(default=50_000, metadata={"help": "steps between checkpoints"})
-    out: str = field(default="runs", metadata={"help": "output folder"})
+    checkpoint_every: int = field(default=50_000, metadata={
+        "type": int_at_least(1), "help": "steps between checkpoints"})
+    out: str = field(default="runs", metadata={"type": output_dir, "help": "output folder"})
     exp_name: str = field(default="marl", metadata={"help": "experiment name in the run name"})
     progress: bool = field(default=True, metadata={"help": "show a progress bar"})
 

@@ -23,14 +23,17 @@ import time
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 
+from dbb_gym._arguments import float_in, int_at_least, output_dir, scenario_name
 from dbb_gym.rllib import POLICY_LAYOUTS
 from dbb_gym.training import TaskOptions, command_line, parse_args, run_name, write_summary
 
 
 @dataclass
 class Args(TaskOptions):
-    scenario: str = field(default="random", metadata={"help": "preset, 'random' or a file"})
-    difficulty: float = field(default=0.5, metadata={"help": "random scenario difficulty"})
+    scenario: str = field(default="random", metadata={
+        "type": scenario_name, "help": "preset, 'random' or a file"})
+    difficulty: float = field(default=0.5, metadata={
+        "type": float_in(0.0, 1.0), "help": "random scenario difficulty"})
     action_mode: str = field(default="dbb", metadata={
         "help": "action mode of the single-agent env", "choices": ("dbb", "grippers")})
     multi_agent: bool = field(default=False, metadata={
@@ -41,7 +44,8 @@ class Args(TaskOptions):
     agent_id: bool = field(default=True, metadata={
         "help": "multi-agent: the agent's one-hot in its observation"})
     shield: bool = field(default=False, metadata={"help": "filter actions with the CBF-QP"})
-    iterations: int = field(default=10, metadata={"help": "training iterations"})
+    iterations: int = field(default=10, metadata={
+        "type": int_at_least(1), "help": "training iterations"})
     train_batch_size: int = field(default=4000, metadata={
         "help": "env steps (agent steps, multi-agent) per iteration"})
     minibatch_size: int = field(default=256, metadata={"help": "SGD minibatch size"})
@@ -50,14 +54,15 @@ class Args(TaskOptions):
     gamma: float = field(default=0.99, metadata={"help": "discount factor"})
     env_runners: int = field(default=2, metadata={
         "help": "remote env runners (0: sample in the driver)"})
-    envs_per_runner: int = field(default=1, metadata={"help": "environments per env runner"})
+    envs_per_runner: int = field(default=1, metadata={
+        "type": int_at_least(1), "help": "environments per env runner"})
     learners: int = field(default=0, metadata={"help": "remote learners (0: in the driver)"})
     address: str = field(default="", metadata={
         "help": "Ray cluster address ('' : $RAY_ADDRESS if set, else a local Ray)"})
     num_cpus: int = field(default=0, metadata={
         "help": "CPUs of the local Ray (0: all); ignored on a cluster"})
     seed: int = field(default=0, metadata={"help": "seed of everything"})
-    out: str = field(default="runs", metadata={"help": "output folder"})
+    out: str = field(default="runs", metadata={"type": output_dir, "help": "output folder"})
     checkpoint_dir: str = field(default="", metadata={
         "help": "where the checkpoint goes ('': {out}/{run}/checkpoint)"})
     checkpoint_every: int = field(default=0, metadata={

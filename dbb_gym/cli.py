@@ -25,6 +25,21 @@ import time
 from pathlib import Path
 from typing import Any
 
+from dbb_gym._arguments import (
+    JOBS_HELP,
+    HelpFormatter,
+    description,
+    existing_dir,
+    existing_file,
+    int_at_least,
+    job_count,
+    model_file,
+    non_negative_float,
+    output_dir,
+    output_file,
+    positive_float,
+    scenario_name,
+)
 from dbb_gym._extras import require
 from dbb_gym.engine.config import FORMATION_GAIN
 
@@ -34,86 +49,9 @@ from dbb_gym.engine.config import FORMATION_GAIN
 
 def _held_out_tasks(p: argparse.ArgumentParser, default: int, help_text: str) -> None:
     """``--num-random`` and ``--scenario-seed`` of a study on the held-out random tasks."""
-    p.add_argument("--num-random", type=_int_at_least(1), default=default, help=help_text)
+    p.add_argument("--num-random", type=int_at_least(1), default=default, help=help_text)
     p.add_argument("--scenario-seed", type=int, default=1234,
                    help="seed of the tasks (1234: the evaluation's held-out set)")
-
-
-def _int_at_least(low: int) -> Any:
-    def parse(text: str) -> int:
-        try:
-            value = int(text)
-        except ValueError:
-            raise argparse.ArgumentTypeError(f"expected an integer, got {text!r}") from None
-        if value < low:
-            raise argparse.ArgumentTypeError(f"must be >= {low}, got {value}")
-        return value
-    return parse
-
-
-def _positive_float(text: str) -> float:
-    try:
-        value = float(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"expected a number, got {text!r}") from None
-    if not value > 0.0 or value == float("inf"):
-        raise argparse.ArgumentTypeError(f"must be a finite number > 0, got {text}")
-    return value
-
-
-def _non_negative_float(text: str) -> float:
-    try:
-        value = float(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"expected a number, got {text!r}") from None
-    if not value >= 0.0 or value == float("inf"):
-        raise argparse.ArgumentTypeError(f"must be a finite number >= 0, got {text}")
-    return value
-
-
-def _writable(path: Path, folder: bool = False) -> None:
-    """Raise ArgumentTypeError unless ``path`` can be written.
-
-    Checked now, before any long work, by creating its folder and a probe file in it.
-    """
-    import tempfile
-
-    where = path if folder else path.parent
-    try:
-        where.mkdir(parents=True, exist_ok=True)
-        if not folder and path.exists():
-            with path.open("a"):
-                pass
-        with tempfile.TemporaryFile(dir=where):
-            pass
-    except OSError as err:
-        raise argparse.ArgumentTypeError(f"cannot write {path}: {err.strerror}") from None
-
-
-def _output_file(text: str) -> str:
-    path = Path(text)
-    if path.is_dir():
-        raise argparse.ArgumentTypeError(f"{text} is a folder, expected a file name")
-    _writable(path)
-    return text
-
-
-def _output_dir(text: str) -> str:
-    path = Path(text)
-    if path.exists() and not path.is_dir():
-        raise argparse.ArgumentTypeError(f"{text} is a file, expected a folder")
-    _writable(path, folder=True)
-    return text
-
-
-def _scenario(text: str) -> str:
-    from dbb_gym.scenarios import PRESET_NAMES
-
-    if text in PRESET_NAMES or (text.endswith((".json", ".yaml", ".yml"))
-                                and Path(text).is_file()):
-        return text
-    raise argparse.ArgumentTypeError(f"expected one of {list(PRESET_NAMES)} or a .json / "
-                                     f".yaml scenario file, got {text!r}")
 
 
 def _identify(args: argparse.Namespace) -> int:
@@ -312,8 +250,8 @@ def _warmup(args: argparse.Namespace) -> int:
 
 def build_parser() -> argparse.ArgumentParser:
     """The argument parser of ``dbb-gym``."""
-    parser = argparse.ArgumentParser(prog="dbb-gym", description=__doc__,
-                                     formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser = argparse.ArgumentParser(prog="dbb-gym", description=description(__doc__ or ""),
+                                     formatter_class=HelpFormatter)
 
     from dbb_gym import __version__
 
@@ -321,8 +259,8 @@ def build_parser() -> argparse.ArgumentParser:
     sub = parser.add_subparsers(dest="command", required=True)
 
     def command(name: str, help_text: str) -> argparse.ArgumentParser:
-        return sub.add_parser(name, help=help_text,
-                              formatter_class=argparse.ArgumentDefaultsHelpFormatter)
+        return sub.add_parser(name, help=help_text, description=help_text,
+                              formatter_class=HelpFormatter)
 
     p = command("evaluate", "the main job: every baseline on the held-out tasks; its "
                 "options: dbb-gym evaluate --help")
@@ -331,46 +269,46 @@ def build_parser() -> argparse.ArgumentParser:
     p = command("identify", "identify J for a Section V-A configuration")
     p.add_argument("--configuration", type=int, choices=(1, 2, 3, 4), default=1,
                    help="1: 4 corners; 2: 3 grippers; 3: 5 grippers; 4: 4 corners, 200 N/m")
-    p.add_argument("--samples", type=_int_at_least(3), default=7, help="experiment size S")
+    p.add_argument("--samples", type=int_at_least(3), default=7, help="experiment size S")
     p.add_argument("--index", choices=("O1", "O2", "O3", "O4", "O5"), default="O1",
                    help="observability index maximised by Algorithm 1")
-    p.add_argument("--pool", type=_int_at_least(3), default=2500,
+    p.add_argument("--pool", type=int_at_least(3), default=2500,
                    help="candidate inputs in the pool (>= S)")
-    p.add_argument("--validation", type=_int_at_least(0), default=256,
+    p.add_argument("--validation", type=int_at_least(0), default=256,
                    help="held-out random inputs measured for a validation MSE (0: none)")
-    p.add_argument("--tolerance", type=_positive_float, default=1e-3,
+    p.add_argument("--tolerance", type=positive_float, default=1e-3,
                    help="Algorithm 1 tolerance")
     p.add_argument("--seed", type=int, default=0, help="seed of the pool and measurements")
-    p.add_argument("--json", metavar="FILE", type=_output_file,
+    p.add_argument("--json", metavar="FILE", type=output_file,
                    help="write the result as JSON")
     p.set_defaults(func=_identify)
 
     p = command("observability", "reproduce Figures 2 and 3 (Section V-A)")
-    p.add_argument("--out", default="out/observability", type=_output_dir,
+    p.add_argument("--out", default="out/observability", type=output_dir,
                    help="output folder")
     p.add_argument("--configurations", type=int, nargs="+", default=[1, 2, 3, 4],
                    choices=(1, 2, 3, 4), help="Section V-A configurations")
-    p.add_argument("--pool", type=_int_at_least(3), default=2500,
+    p.add_argument("--pool", type=int_at_least(3), default=2500,
                    help="candidates per configuration (>= --max-size)")
-    p.add_argument("--max-size", type=_int_at_least(3), default=50,
+    p.add_argument("--max-size", type=int_at_least(3), default=50,
                    help="largest experiment size S")
-    p.add_argument("--restarts", type=_int_at_least(1), default=20,
+    p.add_argument("--restarts", type=int_at_least(1), default=20,
                    help="designs per (index, S)")
     p.add_argument("--seed", type=int, default=0, help="seed of the pools")
-    p.add_argument("--deformation-max", type=_positive_float, default=0.4,
+    p.add_argument("--deformation-max", type=positive_float, default=0.4,
                    help="bound G on the candidates' |G_x''|, |G_y''| (m/s^2; the paper's is "
                         "not given; 0.89 with --rotation-max 0.67 gives the paper's O1 "
                         "peak value, 0.81)")
-    p.add_argument("--rotation-max", type=_positive_float, default=0.3,
+    p.add_argument("--rotation-max", type=positive_float, default=0.3,
                    help="bound Phi on the candidates' |phi''| (rad/s^2)")
     p.add_argument("--quiet", action="store_true", help="no progress bars")
     p.set_defaults(func=_observability)
 
     p = command("reproduce", "run the paper's method on a Section V scenario")
     p.add_argument("scenario", choices=("static", "dynamic", "realistic"), help="preset")
-    p.add_argument("--out", required=True, type=_output_dir, help="output folder")
+    p.add_argument("--out", required=True, type=output_dir, help="output folder")
     p.add_argument("--no-shield", action="store_true", help="nominal controllers alone")
-    p.add_argument("--formation-gain", type=_non_negative_float, default=FORMATION_GAIN,
+    p.add_argument("--formation-gain", type=non_negative_float, default=FORMATION_GAIN,
                    help="the robots' formation keeping (1/s^2; 0: the paper's robots as "
                         "printed, whose sheet shears)")
     p.add_argument("--resolve-deadlocks", action="store_true",
@@ -379,7 +317,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--online", action="store_true",
                    help="re-estimate J online (recursive least squares from the offline J; "
                         "metrics.json['online'] compares both models' prediction errors)")
-    p.add_argument("--spread", type=_int_at_least(0), default=0, metavar="RUNS",
+    p.add_argument("--spread", type=int_at_least(0), default=0, metavar="RUNS",
                    help="also rerun from RUNS starts 1 um away and report [min, median, max] "
                         "of the figures (metrics.json['spread']: the chaos a machine's last "
                         "bits feed)")
@@ -387,28 +325,28 @@ def build_parser() -> argparse.ArgumentParser:
     p.set_defaults(func=_reproduce)
 
     p = command("deadlocks", "the deadlock resolution on held-out random tasks")
-    p.add_argument("--out", default="out/deadlocks", type=_output_dir, help="output folder")
+    p.add_argument("--out", default="out/deadlocks", type=output_dir, help="output folder")
     _held_out_tasks(p, 32, "held-out random tasks (dbb_gym.evaluation.evaluation_scenarios)")
-    p.add_argument("--jobs", type=_int_at_least(1), default=1, help="processes")
+    p.add_argument("--jobs", type=job_count, default=1, help=JOBS_HELP)
     p.add_argument("--quiet", action="store_true", help="no progress bar")
     p.set_defaults(func=_deadlocks)
 
     p = command("decentralised", "the per-gripper shield against the centralised one")
-    p.add_argument("--out", default="out/decentralised", type=_output_dir,
+    p.add_argument("--out", default="out/decentralised", type=output_dir,
                    help="output folder")
     _held_out_tasks(p, 16, "held-out random tasks, each run with 3, 4 and 5 grippers")
-    p.add_argument("--models", nargs="*", default=[],
+    p.add_argument("--models", nargs="*", default=[], type=model_file,
                    help="shared-parameter SB3 models to add (four grippers; train extra)")
-    p.add_argument("--jobs", type=_int_at_least(1), default=1, help="processes")
+    p.add_argument("--jobs", type=job_count, default=1, help=JOBS_HELP)
     p.add_argument("--quiet", action="store_true", help="no progress bar")
-    p.add_argument("--from-results", default="",
+    p.add_argument("--from-results", default="", type=existing_file, metavar="JSON",
                    help="write the table and figures of an earlier run's decentralised.json "
                         "instead of running episodes")
     p.set_defaults(func=_decentralised)
 
     p = command("online-id", "online identification of J against the offline model")
-    p.add_argument("--out", default="out/online", type=_output_dir, help="output folder")
-    p.add_argument("--num-random", type=_int_at_least(0), default=8,
+    p.add_argument("--out", default="out/online", type=output_dir, help="output folder")
+    p.add_argument("--num-random", type=int_at_least(0), default=8,
                    help="random tasks of random material and grasp")
     p.add_argument("--seed", type=int, default=0, help="seed of the random tasks")
     p.add_argument("--no-presets", action="store_true", help="random tasks only")
@@ -416,14 +354,14 @@ def build_parser() -> argparse.ArgumentParser:
     p.set_defaults(func=_online_id)
 
     p = command("yaw-study", "compare the yaw estimators (docs/design.md §3, §11)")
-    p.add_argument("--out", default="out/yaw", type=_output_dir, help="output folder")
+    p.add_argument("--out", default="out/yaw", type=output_dir, help="output folder")
     p.set_defaults(func=_yaw_study)
 
     p = command("gif", "GIF of an episode of nominal + shield via gym.make")
-    p.add_argument("--scenario", default="dynamic", type=_scenario,
+    p.add_argument("--scenario", default="dynamic", type=scenario_name,
                    help="preset or scenario file")
-    p.add_argument("--out", default="episode.gif", type=_output_file, help="GIF file")
-    p.add_argument("--every", type=_positive_float, default=4.0,
+    p.add_argument("--out", default="episode.gif", type=output_file, help="GIF file")
+    p.add_argument("--every", type=positive_float, default=4.0,
                    help="simulated seconds per frame")
     p.add_argument("--seed", type=int, default=0, help="episode seed")
     p.add_argument("--no-shield", action="store_true", help="nominal controllers alone")
@@ -441,26 +379,28 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--method", choices=SEARCH_METHODS, default="cem",
                    help="cem: cross-entropy search; uniform: a census of the generator's "
                         "traps")
-    p.add_argument("--generations", type=_int_at_least(1), default=8, help="search steps")
-    p.add_argument("--population", type=_int_at_least(2), default=32,
+    p.add_argument("--generations", type=int_at_least(1), default=8, help="search steps")
+    p.add_argument("--population", type=int_at_least(2), default=32,
                    help="candidates per generation, run side by side in one vector env")
-    p.add_argument("--elite", type=_positive_float, default=0.25,
+    p.add_argument("--elite", type=positive_float, default=0.25,
                    help="share of a generation that refits the search distribution")
     p.add_argument("--seed", type=int, default=0, help="seed of the search and episodes")
-    p.add_argument("--episode-seconds", type=_positive_float, default=60.0,
+    p.add_argument("--episode-seconds", type=positive_float, default=60.0,
                    help="length of each episode (s)")
     p.add_argument("--kinds", nargs="+", choices=TRAP_KINDS, default=list(TRAP_KINDS),
                    help="trap kinds searched")
-    p.add_argument("--model", metavar="ZIP", help="the SB3 model of --policy model")
+    p.add_argument("--model", metavar="ZIP", type=model_file,
+                   help="the SB3 model of --policy model")
     p.add_argument("--no-shield", action="store_true",
                    help="the policy alone (for comparison)")
     p.add_argument("--online", action="store_true",
                    help="the shield with J re-estimated online (model='online')")
-    p.add_argument("--table", metavar="DIR",
+    p.add_argument("--table", metavar="DIR", type=existing_dir,
                    help="print the table of every report.json under DIR and exit")
-    p.add_argument("--out", default="out/falsify", type=_output_dir,
+    p.add_argument("--out", default="out/falsify", type=output_dir,
                    help="output folder (a subfolder per policy and action mode)")
-    p.add_argument("--replay", metavar="CASE", help="replay a saved case JSON and exit")
+    p.add_argument("--replay", metavar="CASE", type=existing_file,
+                   help="replay a saved case JSON and exit")
     p.add_argument("--quiet", action="store_true", help="no progress bar")
     p.set_defaults(func=_falsify)
 
@@ -469,11 +409,11 @@ def build_parser() -> argparse.ArgumentParser:
     p = command("bench", "benchmark the hot paths")
     p.add_argument("--only", nargs="+", choices=BENCH_GROUPS, default=list(BENCH_GROUPS),
                    help="groups of rows to run")
-    p.add_argument("--repeats", type=_int_at_least(1), default=5,
+    p.add_argument("--repeats", type=int_at_least(1), default=5,
                    help="timed repeats per row (medians)")
-    p.add_argument("--json", metavar="FILE", type=_output_file,
+    p.add_argument("--json", metavar="FILE", type=output_file,
                    help="also write the rows as JSON")
-    p.add_argument("--plot", metavar="FILE", type=_output_file,
+    p.add_argument("--plot", metavar="FILE", type=output_file,
                    help="also plot throughput against B (PNG)")
     p.add_argument("--anchors", action="store_true",
                    help="also run VMAS's transport beside ours and print the ratios (the "
@@ -485,8 +425,8 @@ def build_parser() -> argparse.ArgumentParser:
     p = command("warmup", "compile the kernels into numba's cache before the first run")
     p.add_argument("--faces", nargs="+", choices=tuple(FACES), default=list(FACES),
                    help="the faces to step once (each in its own process)")
-    p.add_argument("--jobs", type=_int_at_least(1), default=None,
-                   help="processes at once (None: the cores available)")
+    p.add_argument("--jobs", type=job_count, default="0",
+                   help="processes at once (0, the default: one per available core)")
     p.set_defaults(func=_warmup)
     return parser
 

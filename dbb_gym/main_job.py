@@ -31,6 +31,17 @@ import sys
 from dataclasses import dataclass, field
 from pathlib import Path
 
+from dbb_gym._arguments import (
+    JOBS_HELP,
+    existing_dir,
+    existing_file,
+    float_in,
+    int_at_least,
+    job_count,
+    model_file,
+    non_negative_float,
+    output_dir,
+)
 from dbb_gym.evaluation import (
     PolicySpec,
     evaluate,
@@ -54,39 +65,47 @@ SHIPPED = next((p for p in (Path(__file__).resolve().parents[1] / "agents" / "mo
 class Args:
     """The main job's options (``--help``)."""
 
-    out: str = field(default="results", metadata={"help": "output folder"})
+    out: str = field(default="results", metadata={"type": output_dir, "help": "output folder"})
     num_random: int = field(default=32, metadata={
+        "type": int_at_least(0),
         "help": "held-out random tasks besides the presets (dbb_gym.evaluation.HELD_OUT_KEY)"})
-    episodes: int = field(default=1, metadata={"help": "episodes per policy and scenario"})
+    episodes: int = field(default=1, metadata={
+        "type": int_at_least(1), "help": "episodes per policy and scenario"})
     seed: int = field(default=0, metadata={"help": "episode seed"})
     scenario_seed: int = field(default=1234, metadata={
         "help": "seed of the random tasks (1234: the held-out set; another: a validation set)"})
     presets: bool = field(default=True, metadata={"help": "include the three presets"})
     pool_seeds: bool = field(default=True, metadata={
         "help": "pool the models of one recipe in the summary (else one row per seed)"})
-    max_seconds: float = field(default=0.0, metadata={"help": "cap episodes (s); 0: none"})
+    max_seconds: float = field(default=0.0, metadata={
+        "type": non_negative_float, "help": "cap episodes (s); 0: none"})
     horizon: float = field(default=60.0, metadata={
+        "type": non_negative_float,
         "help": "also report success within this many seconds (the training episodes' "
                 "60 s; with --from-results, derived for one-episode rows); 0: no"})
-    models: list[str] = field(default_factory=list,
-                              metadata={"help": "SB3 models (Gymnasium env)"})
-    marl_models: list[str] = field(default_factory=list,
-                                   metadata={"help": "shared-parameter models (PettingZoo)"})
+    models: list[str] = field(default_factory=list, metadata={
+        "type": model_file, "help": "SB3 models (Gymnasium env)"})
+    marl_models: list[str] = field(default_factory=list, metadata={
+        "type": model_file,
+        "help": "shared-parameter models (PettingZoo; SB3 .zip or BenchMARL actor.pt2)"})
     rllib_models: list[str] = field(default_factory=list, metadata={
+        "type": existing_dir,
         "help": "RLlib checkpoint folders of agents/train_rllib.py (needs the rllib extra)"})
-    runs: list[str] = field(default_factory=list, metadata={"help": "run dirs for curves"})
+    runs: list[str] = field(default_factory=list, metadata={
+        "type": existing_dir, "help": "run dirs for curves"})
     resolver: bool = field(default=False, metadata={
         "help": "also each --models / --marl-models path with the shield and the deadlock "
                 "resolver (+deadlock)"})
     shipped: bool = field(default=True, metadata={"help": "include the shipped models"})
     models_dir: str = field(default="", metadata={
+        "type": existing_dir,
         "help": "the shipped models' folder (default: the repository's agents/models)"})
     unshielded: bool = field(default=True, metadata={
         "help": "also evaluate each --models / --marl-models path without the shield"})
     progress: bool = field(default=True, metadata={"help": "show a progress bar"})
     verbose: bool = field(default=False, metadata={
         "help": "also print the per-episode table (it is in results.md either way)"})
-    jobs: int = field(default=1, metadata={"help": "processes running episodes"})
+    jobs: int = field(default=1, metadata={"type": job_count, "help": JOBS_HELP})
     beyond: bool = field(default=False, metadata={
         "help": "also the options beyond the paper: the per-gripper shield (+dshield) and "
                 "the online J (+online) for the nominal controllers and shipped models"})
@@ -96,7 +115,8 @@ class Args:
                 "(dbb_gym.engine.generator.TEAM_GRASPS); the summary gives success per size; "
                 "trained models act for their own team only; default: the four corners"})
     difficulty: float = field(default=0.5, metadata={
-        "help": "the random tasks' difficulty in [0, 1] (RandomScenarioGenerator.difficulty; "
+        "type": float_in(0.0,
+        1.0), "help": "the random tasks' difficulty in [0, 1] (RandomScenarioGenerator.difficulty; "
                 "0.5: the held-out set)"})
     held_targets: bool = field(default=False, metadata={
         "help": "the random tasks' targets the grasp can hold (RandomScenarioGenerator."
@@ -105,6 +125,7 @@ class Args:
         "help": "run only the policies of these names (as the table names them, e.g. "
                 "nominal+shield); default: all"})
     from_results: str = field(default="", metadata={
+        "type": existing_file,
         "help": "write the tables and figures of an earlier run's results.json instead of "
                 "running episodes"})
 

@@ -16,6 +16,8 @@ from typing import Any, TypeVar
 
 import numpy as np
 
+from dbb_gym._arguments import HelpFormatter, plain_text
+from dbb_gym._arguments import description as describe
 from dbb_gym._extras import require
 from dbb_gym.cbf.filter import INTERVENTION_THRESHOLD
 from dbb_gym.engine.config import SENSING
@@ -175,29 +177,34 @@ def parse_args(cls: type[T], argv: list[str] | None = None, description: str = "
     """Fill a dataclass from the command line: ``--field value`` per field.
 
     The help string of a field is its ``metadata["help"]`` (``metadata["choices"]``, if
-    given, are the allowed values); booleans take ``--flag/--no-flag``. ``--recipe NAME``
-    (:data:`RECIPES`) puts that recipe's arguments before the others.
+    given, are the allowed values; ``metadata["type"]``, an argument type of
+    :mod:`dbb_gym._arguments`, checks each value, e.g. that a path exists, before any work
+    starts); booleans take ``--flag/--no-flag``. ``--recipe NAME`` (:data:`RECIPES`) puts
+    that recipe's arguments before the others. The description is printed as written, reST
+    markup removed.
     """
     argv = with_recipe(argv)
-    parser = argparse.ArgumentParser(prog=prog, description=description,
-                                     formatter_class=argparse.ArgumentDefaultsHelpFormatter)
+    parser = argparse.ArgumentParser(prog=prog, description=describe(description),
+                                     formatter_class=HelpFormatter)
     for f in dataclasses.fields(cls):  # type: ignore[arg-type]
         name = "--" + f.name.replace("_", "-")
         default = f.default
         if default is dataclasses.MISSING:
             factory = f.default_factory
             default = factory() if factory is not dataclasses.MISSING else None
-        help_text = f.metadata.get("help", "")
+        help_text = plain_text(f.metadata.get("help", ""))
+        check = f.metadata.get("type")
         if f.type in (bool, "bool"):
             parser.add_argument(name, action=argparse.BooleanOptionalAction, default=default,
                                 help=help_text)
         elif f.type in ("list[str]", list):
-            parser.add_argument(name, nargs="*", default=default, help=help_text)
+            parser.add_argument(name, nargs="*", default=default, help=help_text,
+                                type=check or str)
         elif f.type == "list[int]":
-            parser.add_argument(name, nargs="*", type=int, default=default, help=help_text,
-                                choices=f.metadata.get("choices"))
+            parser.add_argument(name, nargs="*", type=check or int, default=default,
+                                help=help_text, choices=f.metadata.get("choices"))
         else:
-            kind = {"int": int, "float": float, "str": str}.get(str(f.type), str)
+            kind = check or {"int": int, "float": float, "str": str}.get(str(f.type), str)
             parser.add_argument(name, type=kind, default=default, help=help_text,
                                 choices=f.metadata.get("choices"))
     return cls(**vars(parser.parse_args(argv)))

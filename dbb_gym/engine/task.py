@@ -74,6 +74,9 @@ def resolve_scenario(scenario: Any) -> tuple[Scenario, RandomScenarioGenerator |
         if scenario == "random":
             generator = RandomScenarioGenerator()
             return generator(np.random.default_rng(0)), generator
+        if scenario not in SCENARIO_NAMES:
+            raise ValueError(f"scenario must be one of {SCENARIO_NAMES} or a .json / .yaml "
+                             f"scenario file, got {scenario!r}")
         return preset(scenario), None
     if isinstance(scenario, Scenario):
         return scenario, None
@@ -364,7 +367,7 @@ class TaskBatch:
         if env_mask is not None:  # no reward for a step not taken
             for key in REWARD_TERMS:
                 self.last[key] = np.where(moving, self.last[key], 0.0)
-        reward = sum(self.last[k] for k in REWARD_TERMS)
+        reward: NDArray[np.float64] = np.sum([self.last[k] for k in REWARD_TERMS], axis=0)
         if not np.isfinite(reward).all():
             reward = np.nan_to_num(reward)
         return reward, terminated, truncated

@@ -235,8 +235,10 @@ def smallest(values: Any, count: int) -> Any:
     a sorted list of ``count`` (one pass; most values are rejected at one comparison).
     """
     n = values.shape[0]
-    count = min(count, n)
+    count = max(0, min(count, n))
     best = np.empty(count, np.int64)
+    if count == 0:  # no slot (K = 0) or no value: nothing to keep, nothing to compare with
+        return best
     size = 0
     for i in range(n):
         v = values[i]
