@@ -111,7 +111,7 @@ spread-run:
 	  --out $(SPREAD_OUT)/static-no-formation
 
 lint:
-	$(VENV)/bin/ruff check dbb_gym tests agents
+	$(VENV)/bin/ruff check dbb_gym tests agents examples
 
 typecheck:
 	$(VENV)/bin/mypy

@@ -1,6 +1,7 @@
 site_name: dbb_gym
 site_description: Multirobot transport of a large deformable sheet, as Gymnasium and PettingZoo environments with a certified CBF-QP shield.
-repo_name: dbb_gym
+repo_name: dbb-gym/dbb_gym
+repo_url: https://github.com/dbb-gym/dbb_gym
 docs_dir: docs
 site_dir: site
 strict: true

@@ -19,7 +19,7 @@ if ENV_ID not in registry:
     register(
         id=ENV_ID,
         entry_point="dbb_gym.envs.transport_env:DeformableTransportEnv",
-        vector_entry_point="dbb_gym.envs.vector_env:DeformableTransportVectorEnv",
+        vector_entry_point="dbb_gym.envs.vector_entry:make_vector_env",
         # Episodes end at the scenario's own duration (truncation inside the env);
         # pass max_episode_steps to gym.make for shorter ones.
         max_episode_steps=None,

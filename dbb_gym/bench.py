@@ -313,8 +313,9 @@ def _vector_env_rate(b: int, shield: bool, steps: int, repeats: int,
     import dbb_gym
     from dbb_gym.safety import CBFSafetyVectorFilter
 
+    # the engine's own infos (flat_info=False): the rows stay comparable across releases
     venv = gym.make_vec(dbb_gym.ENV_ID, num_envs=b, vectorization_mode="vector_entry_point",
-                        scenario=scenario)
+                        scenario=scenario, flat_info=False)
     if shield:
         venv = CBFSafetyVectorFilter(venv, certificate=certificate)
     venv.reset(seed=0)
@@ -552,7 +553,7 @@ def shield_option_rates(steps: int = 400, repeats: int = 3) -> list[dict[str, An
     )
 
     def parallel(shield: Callable[[Any], Any]) -> Callable[[], None]:
-        penv = shield(marl.parallel_env(scenario="static"))
+        penv = shield(marl.parallel_env(scenario="static", flat_info=False))
         policy = DecentralisedNominalPolicy(penv)
 
         def run() -> None:

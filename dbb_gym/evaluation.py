@@ -36,6 +36,7 @@ from dbb_gym.policies import (
     DecentralisedNominalPolicy,
     ExportedPolicy,
     NominalPolicy,
+    NormalisedPolicy,
     RandomPolicy,
 )
 from dbb_gym.safety import CBFSafetyFilter
@@ -197,7 +198,7 @@ class PolicySpec:
             algo = PPOLagrangian
         model = algo.load(self.path, device="cpu")
         stats = Path(str(self.path)).with_name("vecnormalize.pkl")
-        return _Normalised(model, stats) if stats.exists() else model
+        return NormalisedPolicy(model, stats) if stats.exists() else model
 
 
 #: Policy kinds that act through the PettingZoo env, one agent per gripper.
@@ -291,7 +292,7 @@ def _episode_parallel(spec: PolicySpec, scenario: Scenario, seed: int,
     if max_seconds is not None:
         scenario = scenario.replace(duration=min(scenario.duration, max_seconds))
     learned = spec.kind not in ("decentralised-nominal", "decentralised-random")
-    penv: Any = marl.parallel_env(scenario=scenario,
+    penv: Any = marl.parallel_env(scenario=scenario, flat_info=False,
                                   agent_id=bool(args.get("agent_id", learned)),
                                   **spec.observation_options())
     config = spec.shield_config()
@@ -324,23 +325,6 @@ def _episode_parallel(spec: PolicySpec, scenario: Scenario, seed: int,
         obs, _, _, _, infos = penv.step(actions)
         record.step(infos[first])
     return record.result(infos[first], penv.unwrapped.task.core.dt, min(scenario.sheet.size))
-
-
-class _Normalised:
-    """A model trained under VecNormalize: observations normalised by its saved statistics."""
-
-    def __init__(self, model: Any, stats: Path) -> None:
-        import pickle
-
-        self.model = model
-        with stats.open("rb") as f:
-            self.normaliser = pickle.load(f)  # VecNormalize without its env
-        self.normaliser.training = False
-
-    def predict(self, observation: Any, state: Any = None, episode_start: Any = None,
-                deterministic: bool = True) -> Any:
-        obs = self.normaliser.normalize_obs(np.asarray(observation, dtype=np.float32))
-        return self.model.predict(obs, state, episode_start, deterministic)
 
 
 class _Recorder:

@@ -19,15 +19,18 @@ from dbb_gym.envs.parallel_env import DeformableTransportParallelEnv, ParallelCB
 
 
 def parallel_env(shield: bool = False, shield_timing: bool = False, deadlock: Any = None,
-                 model: str = "offline", flat_info: bool = False, **kwargs: Any) -> Any:
+                 model: str = "offline", flat_info: bool = True, **kwargs: Any) -> Any:
     """The ParallelEnv; ``shield=True`` wraps it in ParallelCBFSafetyFilter.
 
     ``shield_timing`` is the shield's ``timing`` (default False: deterministic infos);
     ``deadlock`` its deadlock resolution (default off; needs the shield), ``model`` its J
     (``"offline"`` or ``"online"``): :class:`~dbb_gym.engine.shield.ShieldConfig` fields.
-    ``flat_info=True``: each agent's ``info`` flat and numeric, the same keys at reset and
-    step (:class:`~dbb_gym.envs.flat_info.ParallelFlatInfo`, outermost), as TorchRL's
-    ``PettingZooWrapper`` reads them.
+    ``flat_info=True`` (the default): each agent's ``info`` flat and numeric, the same keys
+    at reset and step (:class:`~dbb_gym.envs.flat_info.ParallelFlatInfo`, outermost), as
+    TorchRL's ``PettingZooWrapper`` reads them (a shield wrapped around it reports flat
+    keys too); ``flat_info=False``: the nested infos of
+    :class:`~dbb_gym.envs.parallel_env.DeformableTransportParallelEnv`
+    (``infos[agent]["cbf"]["certified"]``).
     """
     config = shield_option(shield, timing=shield_timing, deadlock=deadlock, model=model)
     penv: Any = DeformableTransportParallelEnv(**kwargs)
@@ -37,7 +40,7 @@ def parallel_env(shield: bool = False, shield_timing: bool = False, deadlock: An
 
 
 def env(shield: bool = False, shield_timing: bool = False, deadlock: Any = None,
-        model: str = "offline", flat_info: bool = False, **kwargs: Any) -> Any:
+        model: str = "offline", flat_info: bool = True, **kwargs: Any) -> Any:
     """The AEC version of :func:`parallel_env`."""
     return parallel_to_aec(parallel_env(shield=shield, shield_timing=shield_timing,
                                         deadlock=deadlock, model=model, flat_info=flat_info,

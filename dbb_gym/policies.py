@@ -327,3 +327,234 @@ class ExportedPolicy:
         with torch.no_grad():
             actions = self.actor(torch.as_tensor(np.atleast_2d(obs))).numpy()
         return (actions if obs.ndim == 2 else actions[0]), state
+
+
+# ---------------------------------------------------------------- residual policies
+#: What an agent's action corrects: its own action, or (agent observations) the box input.
+RESIDUAL_SPACES = ("action", "box")
+
+
+class _Residual:
+    """The nominal part, the authority and the sum, shared by the wrappers and the policy."""
+
+    def _setup(self, env: Any, gains: NominalGains | str, scale: float, fade: float,
+               nominal: Any = None, space: str = "action") -> None:
+        self.scale = check.in_range("scale", scale, 0.0, 2.0)
+        self.fade = check.non_negative("fade", fade)
+        self.space = check.one_of("space", space, RESIDUAL_SPACES)
+        self.nominal: Any = NominalPolicy(env, gains=gains) if nominal is None else nominal
+        if space == "box" and not isinstance(self.nominal, DecentralisedNominalPolicy):
+            raise ValueError("space='box' needs agent observations (a SharedParameterVecEnv "
+                             "or DecentralisedNominalPolicy): the centralised 'dbb' action "
+                             "mode already corrects the box input")
+        self._obs: Any = None
+
+    @property
+    def action_dim(self) -> int | None:
+        """The agent's action length when it differs from the env's (5 in box space)."""
+        return 5 if self.space == "box" else None
+
+    def authority(self, obs: Any) -> NDArray[np.float64]:
+        """``w`` of the module docstring for observations ``(M, dim)``, ``(M,)``."""
+        o = np.atleast_2d(np.asarray(obs, dtype=np.float64))
+        if self.fade == 0.0:
+            return np.ones(len(o))
+        distance = np.linalg.norm(self.nominal.layout.box(o).center_error, axis=1)
+        return np.clip(distance / self.fade - 1.0, 0.0, 1.0)
+
+    def _applied(self, action: Any) -> NDArray[np.float32]:
+        if self._obs is None:
+            raise RuntimeError("reset the environment before stepping it")
+        a = np.asarray(action, dtype=np.float64)
+        if self.space == "box":
+            return self._applied_box(np.atleast_2d(a)).reshape(
+                a.shape[:-1] + (2,)).astype(np.float32)
+        self._base = self.nominal.predict(self._obs)[0].astype(np.float64)
+        w = self.authority(self._obs).reshape(-1, 1) if a.ndim == 2 else \
+            self.authority(self._obs)[0]
+        self._gain = self.scale * w
+        return np.clip(self._base + self._gain * a, -1.0, 1.0).astype(np.float32)
+
+    def _applied_box(self, a: NDArray[np.float64]) -> NDArray[np.float64]:
+        """Each agent's row of eq. (9) for its corrected box input (``(M, 5)`` -> ``(M, 2)``)."""
+        nominal: DecentralisedNominalPolicy = self.nominal  # checked in _setup
+        obs = np.atleast_2d(np.asarray(self._obs, dtype=np.float64))
+        gain = self.scale * self.authority(obs)[:, None] * nominal.box_unit  # (M, 1)
+        self._proposed = a
+        self._accel = nominal.act(obs, correction=gain * a).astype(np.float64)
+        self._pinv = np.linalg.pinv(nominal.row_jacobian(obs) * gain[:, :, None])
+        return self._accel
+
+    def _agent_space(self, info: dict[str, Any]) -> None:
+        """``info["applied_action"]`` (also in a vector info's ``final_info``), agent's space."""
+        for record in (info, info.get("final_info")):
+            if isinstance(record, dict) and "applied_action" in record:
+                record["applied_action"] = self._undo(record["applied_action"])
+
+    def _undo(self, applied: Any, rows: Any = Ellipsis) -> NDArray[np.float64]:
+        """The agent's action (of the last step's ``rows``) that gives ``applied``, in [-1, 1]."""
+        applied = np.asarray(applied, dtype=np.float64)
+        if self.space == "box":  # the proposed action plus the least-norm change
+            change = applied.reshape(-1, 2) - self._accel[rows].reshape(-1, 2)
+            agent = self._proposed[rows].reshape(-1, 5) + np.einsum(
+                "mij,mj->mi", self._pinv[rows].reshape(-1, 5, 2), change)
+            return np.clip(agent.reshape(applied.shape[:-1] + (5,)), -1.0, 1.0)
+        base, gain = self._base[rows], np.broadcast_to(self._gain[rows], applied.shape)
+        change = np.divide(applied - base, gain, out=np.zeros_like(applied),
+                           where=gain > 0.0)  # no authority: any action would do
+        return np.clip(change, -1.0, 1.0)
+
+
+class ResidualPolicy(_Residual):
+    """A trained correction and the nominal controller it corrects, as one policy.
+
+    ``predict(obs)`` returns what the residual wrappers apply for the model's action on
+    ``obs``: for evaluating a residual model where no wrapper sits, e.g. one agent of the
+    PettingZoo env with :class:`~dbb_gym.policies.DecentralisedNominalPolicy`.
+
+    Args:
+        model: anything with SB3's ``predict``.
+        nominal: the nominal policy (``predict`` on the same observations).
+        scale: as for :class:`ResidualAction`.
+        fade: as for :class:`ResidualAction`.
+        space: as for :class:`~dbb_gym.envs.sb3.ResidualVecEnv` (``"box"`` with a
+            :class:`~dbb_gym.policies.DecentralisedNominalPolicy`).
+    """
+
+    def __init__(self, model: Any, nominal: Any, scale: float = 0.3, fade: float = 0.0,
+                 space: str = "action") -> None:
+        self.model = model
+        self._setup(None, "fast", scale, fade, nominal, space)
+
+    def predict(self, observation: Any, state: Any = None, episode_start: Any = None,
+                deterministic: bool = True) -> tuple[NDArray[np.float32], Any]:
+        """SB3's ``predict``: the nominal action plus the model's scaled correction."""
+        action, state = self.model.predict(observation, state, episode_start, deterministic)
+        self._obs = np.asarray(observation)
+        return self._applied(action), state
+
+
+class NormalisedPolicy:
+    """A model trained under VecNormalize: observations normalised by its saved statistics.
+
+    Args:
+        model: anything with SB3's ``predict``.
+        stats: the ``vecnormalize.pkl`` saved beside it (``VecNormalize.save``).
+    """
+
+    def __init__(self, model: Any, stats: str | Path) -> None:
+        import pickle
+
+        self.model = model
+        with Path(stats).open("rb") as f:
+            self.normaliser = pickle.load(f)  # VecNormalize without its env
+        self.normaliser.training = False
+
+    def predict(self, observation: Any, state: Any = None, episode_start: Any = None,
+                deterministic: bool = True) -> Any:
+        """SB3's ``predict`` on the normalised observation."""
+        obs = self.normaliser.normalize_obs(np.asarray(observation, dtype=np.float32))
+        return self.model.predict(obs, state, episode_start, deterministic)
+
+
+def load_policy(path: str | Path, env: Any = None) -> Any:
+    """A trained policy of ``agents/train*.py``, ready to act: SB3's ``predict``.
+
+    Reads the run's ``summary.json`` (beside the model) for what the model was trained
+    with and rebuilds it around the model: the observation normalisation
+    (``vecnormalize.pkl``) and, for a residual model, the nominal controller it corrects
+    (:class:`ResidualPolicy`), so that ``predict(obs)`` returns the action to apply, as the
+    evaluation applies it. A bare ``model.zip`` loaded by hand lacks both and acts wrongly
+    without a word; this refuses a model whose run files are missing.
+
+    Args:
+        path: the model (``model.zip``, a BenchMARL ``actor.pt2``) or its run folder.
+        env: the environment the policy will act on, under any wrappers (its
+            ``unwrapped`` a transport env): needed by a residual model, whose nominal
+            controller reads that task's model and gains. A per-gripper model takes the
+            PettingZoo env and acts for one agent's observation (or rows of them).
+
+    Raises:
+        FileNotFoundError: no model at ``path``, or a file its training left beside it
+            (``summary.json``, ``vecnormalize.pkl``) is missing.
+        ValueError: a residual model without ``env``, or an ``env`` of another team size
+            or action mode than the model's.
+    """
+    import json
+
+    model_path = Path(path)
+    if model_path.is_dir():
+        found = [p for p in (model_path / "model.zip", model_path / "actor.pt2") if p.exists()]
+        if not found:
+            raise FileNotFoundError(f"load_policy: no model.zip or actor.pt2 in {model_path}")
+        model_path = found[0]
+    if not model_path.is_file():
+        raise FileNotFoundError(f"load_policy: no such model file: {model_path}")
+    summary = model_path.with_name("summary.json")
+    if not summary.is_file():
+        raise FileNotFoundError(
+            f"load_policy: {model_path} has no summary.json beside it, so its wrappers "
+            "(residual, VecNormalize) and options are unknown; keep the run folder whole, "
+            "or load a plain model with stable_baselines3's PPO.load")
+    args = json.loads(summary.read_text())["args"]
+    multi_agent = model_path.suffix == ".pt2" or bool(args.get("multi_agent")) or \
+        "parallel" in model_path.parent.name
+    if model_path.suffix == ".pt2":
+        policy: Any = ExportedPolicy(model_path)
+    else:
+        from dbb_gym._extras import require
+
+        require("stable_baselines3", "train", "load_policy")
+        from stable_baselines3 import PPO, SAC
+
+        algo: Any = {"ppo": PPO, "sac": SAC}[args.get("algo", "ppo")]
+        if args.get("lagrangian"):
+            from dbb_gym.lagrangian import PPOLagrangian
+
+            algo = PPOLagrangian
+        policy = algo.load(str(model_path), device="cpu")
+        stats = model_path.with_name("vecnormalize.pkl")
+        if args.get("vec_normalize") and not stats.is_file():
+            raise FileNotFoundError(f"load_policy: the model was trained under VecNormalize "
+                                    f"and its statistics are missing: {stats}")
+        if stats.is_file():
+            policy = NormalisedPolicy(policy, stats)
+    if env is not None:
+        _check_env_matches(env, args, multi_agent)
+    gains = args.get("residual", "none")
+    if gains == "none":
+        return policy
+    if env is None:
+        raise ValueError(f"load_policy: {model_path} is a residual model: it corrects the "
+                         f"nominal controller ({gains!r} gains) of the env it acts on; pass "
+                         "env=")
+    nominal = DecentralisedNominalPolicy(env, gains=gains) if multi_agent else \
+        NominalPolicy(env, gains=gains)
+    return ResidualPolicy(policy, nominal, scale=float(args.get("residual_scale", 0.3)),
+                          fade=float(args.get("residual_fade", 0.0)),
+                          space=str(args.get("residual_space", "action")))
+
+
+def _check_env_matches(env: Any, args: dict[str, Any], multi_agent: bool) -> None:
+    """Raise unless ``env`` has the action mode, team and observation the model had."""
+    task = task_of(env)
+    mode = "grippers" if multi_agent else args.get("action_mode", "dbb")
+    if task.action_mode != mode:
+        raise ValueError(f"load_policy: the model acts in {mode!r} mode, the env in "
+                         f"{task.action_mode!r} mode")
+    if "num_grippers" in args and int(args["num_grippers"]) != task.num_grippers:
+        raise ValueError(f"load_policy: the model acts for {args['num_grippers']} grippers, "
+                         f"the env has {task.num_grippers}")
+    if multi_agent:
+        trained, given = bool(args.get("agent_id", True)), getattr(env.unwrapped, "agent_id",
+                                                                  None)
+        if given is not None and trained != given:
+            raise ValueError(f"load_policy: the model was trained with agent_id={trained}, the "
+                             f"env has agent_id={given}: make the env with "
+                             f"agent_id={trained}")
+    for option, old in (("time_feature", "scenario"), ("observe_correction", False)):
+        trained, given = args.get(option, old), getattr(task.config, option)
+        if trained != given:
+            raise ValueError(f"load_policy: the model was trained with {option}="
+                             f"{trained!r}, the env has {option}={given!r}: make the env "
+                             f"with {option}={trained!r}")

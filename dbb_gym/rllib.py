@@ -77,7 +77,7 @@ def parallel_env_creator(config: dict[str, Any]) -> Any:
     task, own = _task_args(config)
     if "max_episode_steps" in task:  # the PettingZoo env's name for the task argument
         task["max_cycles"] = task.pop("max_episode_steps")
-    penv = marl.parallel_env(shield=bool(own.get("shield", False)),
+    penv = marl.parallel_env(shield=bool(own.get("shield", False)), flat_info=False,
                              deadlock=own.get("deadlock"),
                              agent_id=bool(own.get("agent_id", True)), **task)
     return ParallelPettingZooEnv(penv)

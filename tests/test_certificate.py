@@ -54,7 +54,7 @@ def _parallel_rollout(env, seed, steps):
 def test_the_pettingzoo_shields_report_and_hold_the_certificate(shield):
     lowest = []
     for i, scenario in enumerate(traps(3, 5, 30.0)):
-        env = shield(marl.parallel_env(scenario=scenario))
+        env = shield(marl.parallel_env(flat_info=False, scenario=scenario))
         low, flags = _parallel_rollout(env, i, 600)
         assert all(isinstance(f, bool) for f in flags)
         lowest.append(low)

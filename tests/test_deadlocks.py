@@ -218,7 +218,7 @@ def test_deadlock_without_the_shield_is_refused():
     with pytest.raises(ValueError, match="shield"):
         run_scenario(preset("static").replace(duration=1.0), shield=False, deadlock=True)
     with pytest.raises(ValueError, match="shield"):
-        marl.parallel_env(scenario="static", deadlock=True)
+        marl.parallel_env(flat_info=False, scenario="static", deadlock=True)
     with pytest.raises(SystemExit):
         main(["reproduce", "static", "--out", "/tmp/x", "--no-shield", "--resolve-deadlocks"])
 
@@ -282,9 +282,11 @@ def test_every_shield_form_takes_the_option_and_pickles():
 
     from dbb_gym.envs.shared_vec_env import SharedParameterVecEnv
 
-    parallel_api_test(marl.parallel_env(scenario="random", shield=True, deadlock=True),
+    parallel_api_test(marl.parallel_env(flat_info=False,
+                                        scenario="random", shield=True, deadlock=True),
                       num_cycles=20)
     venv = gym.make_vec(ENV_ID, num_envs=2, vectorization_mode="vector_entry_point",
+                        flat_info=False,
                         scenario="random")
     from dbb_gym.safety import CBFSafetyVectorFilter
 

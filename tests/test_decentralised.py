@@ -123,8 +123,8 @@ def test_with_shared_detections_the_grippers_apply_the_centralised_shields_input
 
     scenario = task if task != "random-4" else dict(
         evaluation_scenarios(5, 1234, presets=False))[task]
-    central = ParallelCBFSafetyFilter(marl.parallel_env(scenario=scenario))
-    local = DecentralisedCBFSafetyFilter(marl.parallel_env(scenario=scenario),
+    central = ParallelCBFSafetyFilter(marl.parallel_env(flat_info=False, scenario=scenario))
+    local = DecentralisedCBFSafetyFilter(marl.parallel_env(flat_info=False, scenario=scenario),
                                          sensing="shared")
     obs_c, _ = central.reset(seed=3)
     obs_l, _ = local.reset(seed=3)
@@ -172,9 +172,9 @@ def test_share_rules_are_checked():
     from dbb_gym.safety import DecentralisedCBFSafetyFilter as Filter
 
     with pytest.raises(ValueError, match="shares"):
-        Filter(marl.parallel_env(scenario="static"), shares="equal")
+        Filter(marl.parallel_env(flat_info=False, scenario="static"), shares="equal")
     with pytest.raises(ValueError, match="sensing"):
-        Filter(marl.parallel_env(scenario="static"), sensing="telepathy")
+        Filter(marl.parallel_env(flat_info=False, scenario="static"), sensing="telepathy")
 
 
 def test_the_gripper_qp_projects_and_relaxes():
@@ -237,7 +237,7 @@ def test_the_decentralised_shield_steps_the_pettingzoo_env(grasp):
     from dbb_gym.scenarios import preset
 
     sc = preset("static").replace(grasp=grasp)
-    env = DecentralisedCBFSafetyFilter(marl.parallel_env(scenario=sc))
+    env = DecentralisedCBFSafetyFilter(marl.parallel_env(flat_info=False, scenario=sc))
     obs, _ = env.reset(seed=0)
     rng = np.random.default_rng(0)
     for _ in range(20):
@@ -357,7 +357,8 @@ def test_the_bench_measures_the_shield_options():
 def test_the_decentralised_shield_pickles_with_its_options():
     import pickle
 
-    env = DecentralisedCBFSafetyFilter(marl.parallel_env(scenario="static"), shares="fixed",
+    env = DecentralisedCBFSafetyFilter(marl.parallel_env(flat_info=False,
+                                                         scenario="static"), shares="fixed",
                                        sensing="shared")
     env.reset(seed=0)
     copy = pickle.loads(pickle.dumps(env))

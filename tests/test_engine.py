@@ -134,7 +134,7 @@ def parallel_rollout(env, actions):
 
 
 def test_the_parallel_shield_certifies_the_action_that_reaches_the_task():
-    make = lambda: dbb_gym.parallel_env(scenario="random")  # noqa: E731
+    make = lambda: dbb_gym.parallel_env(flat_info=False, scenario="random")  # noqa: E731
     rng = np.random.default_rng(2)
     actions = [rng.uniform(-1, 1, (4, 2)).astype(np.float32) for _ in range(STEPS)]
     reference = parallel_rollout(ParallelCBFSafetyFilter(make(), timing=False),
@@ -232,7 +232,7 @@ def test_task_config_names_the_bad_field(field, value):
 def test_unknown_task_arguments_are_named_on_every_face():
     for make in (lambda: gym.make(ENV_ID, sceanrio="static"),
                  lambda: DeformableTransportVectorEnv(2, sceanrio="static"),
-                 lambda: dbb_gym.parallel_env(sceanrio="static"),
+                 lambda: dbb_gym.parallel_env(flat_info=False, sceanrio="static"),
                  lambda: SharedParameterVecEnv(2, sceanrio="static")):
         with pytest.raises(TypeError, match="sceanrio"):
             make()
@@ -253,7 +253,7 @@ def test_reward_weights_dict_works_on_every_face():
         return env.step(np.full((2, 5), 0.3, np.float32))[4]["reward_progress"][0]
 
     def parallel(w):
-        env = dbb_gym.parallel_env(scenario="static", reward_weights=w)
+        env = dbb_gym.parallel_env(flat_info=False, scenario="static", reward_weights=w)
         env.reset(seed=0)
         infos = env.step({a: np.full(2, 0.3, np.float32) for a in env.agents})[4]
         return infos["gripper_0"]["reward_progress"]
@@ -276,7 +276,7 @@ def test_max_episode_steps_is_the_one_truncation():
 
     # (gym.make's own max_episode_steps adds Gymnasium's TimeLimit, as for any env.)
     for env in (DeformableTransportEnv(scenario="static", max_episode_steps=3),
-                dbb_gym.parallel_env(scenario="static", max_cycles=3)):
+                dbb_gym.parallel_env(flat_info=False, scenario="static", max_cycles=3)):
         assert env.task.config.max_episode_steps == 3
     venv = DeformableTransportVectorEnv(2, scenario="static", max_episode_steps=3)
     venv.reset(seed=0)
@@ -403,7 +403,7 @@ def test_nominal_policy_is_the_controller_through_the_model(mode):
 
 
 def test_decentralised_nominal_equals_the_centralised_one():
-    penv = dbb_gym.parallel_env(scenario="static")
+    penv = dbb_gym.parallel_env(flat_info=False, scenario="static")
     obs, _ = penv.reset(seed=0)
     central = NominalPolicy(gym.make(ENV_ID, scenario="static", action_mode="grippers"))
     joint = central.predict(penv.state())[0]
@@ -453,6 +453,7 @@ LAYERS = [
     ("dbb_gym.control", "dbb_gym.cbf"),
     ("dbb_gym.scenarios",),
     ("dbb_gym.engine",),
+    ("dbb_gym._arguments",),
     ("dbb_gym.policies",),
     ("dbb_gym.envs",),
     ("dbb_gym.safety", "dbb_gym.marl", "dbb_gym.training"),

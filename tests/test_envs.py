@@ -85,7 +85,8 @@ def test_env_pickles_and_continues_identically():
 @pytest.mark.parametrize("mode", MODES)
 def test_vector_env_matches_independent_envs(mode):
     kwargs = {"scenario": "random", "action_mode": mode, "hold_time": 0.1}
-    native = gym.make_vec(ENV_ID, num_envs=3, vectorization_mode="vector_entry_point", **kwargs)
+    native = gym.make_vec(ENV_ID, num_envs=3, vectorization_mode="vector_entry_point",
+                          flat_info=False, **kwargs)
     assert native.metadata["autoreset_mode"] == AutoresetMode.SAME_STEP
     sync = SyncVectorEnv([lambda: gym.make(ENV_ID, **kwargs) for _ in range(3)],
                          autoreset_mode=AutoresetMode.SAME_STEP)
@@ -116,7 +117,7 @@ def test_batched_shield_on_random_sheets_matches_independent_shielded_envs(mode)
               "time_feature": "scenario"}  # gym.make: the cap is TimeLimit, outside the env
     native = CBFSafetyVectorFilter(gym.make_vec(ENV_ID, num_envs=3,
                                                 vectorization_mode="vector_entry_point",
-                                                **kwargs))
+                                                flat_info=False, **kwargs))
     sync = SyncVectorEnv([lambda: CBFSafetyFilter(gym.make(ENV_ID, **kwargs))
                           for _ in range(3)], autoreset_mode=AutoresetMode.SAME_STEP)
     o1, _ = native.reset(seed=11)
@@ -140,7 +141,7 @@ def test_batched_shield_on_random_sheets_matches_independent_shielded_envs(mode)
 
 def test_sb3_vec_env_adapter_and_batched_shield():
     native = gym.make_vec(ENV_ID, num_envs=4, vectorization_mode="vector_entry_point",
-                          scenario="random", hold_time=0.05)
+                          flat_info=False, scenario="random", hold_time=0.05)
     venv = SB3VecEnv(CBFSafetyVectorFilter(native), seed=0)
     obs = venv.reset()
     assert obs.shape == (4, native.single_observation_space.shape[0])
@@ -173,7 +174,7 @@ def test_bad_actions_raise_and_out_of_range_clips():
 def test_bad_arguments_raise():
     with pytest.raises(ValueError, match="action_mode must be one of"):
         gym.make(ENV_ID, action_mode="joints")
-    with pytest.raises(ValueError, match="scenario preset must be one of"):
+    with pytest.raises(ValueError, match="scenario must be one of"):
         gym.make(ENV_ID, scenario="nowhere")
     with pytest.raises(ValueError, match="unknown key"):
         gym.make(ENV_ID, scenario={"base": "static", "speed": 3})

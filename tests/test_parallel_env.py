@@ -32,7 +32,7 @@ def test_pettingzoo_checkers(shield):
 
 @pytest.mark.parametrize("scenario", ["static", "realistic"])
 def test_agents_spaces_state_and_pickling(scenario):
-    penv = dbb_gym.parallel_env(scenario=scenario, max_cycles=5)
+    penv = dbb_gym.parallel_env(scenario=scenario, max_cycles=5, flat_info=False)
     n = len(penv.possible_agents)
     assert penv.possible_agents == [f"gripper_{i}" for i in range(n)]
     agent = penv.possible_agents[0]
@@ -102,7 +102,7 @@ def test_random_joint_actions_under_the_parallel_shield_never_collide_on_20_rand
 
 
 def test_decentralised_nominal_reproduces_the_centralised_result_on_static():
-    penv = ParallelCBFSafetyFilter(dbb_gym.parallel_env(scenario="static"))
+    penv = ParallelCBFSafetyFilter(dbb_gym.parallel_env(scenario="static", flat_info=False))
     central = CBFSafetyFilter(gym.make(dbb_gym.ENV_ID, scenario="static",
                                        action_mode="grippers"))
     policy = NominalPolicy(central)

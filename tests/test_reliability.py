@@ -56,7 +56,8 @@ def test_a_solved_status_with_nan_entries_is_not_applied(monkeypatch):
 def _step_with_a_corrupted_answer(monkeypatch, num_envs, corrupt):
     """One shielded vector step whose compiled filter answer ``corrupt(u)`` changes."""
     venv = CBFSafetyVectorFilter(gym.make_vec(ENV_ID, num_envs=num_envs,
-                                              vectorization_mode="vector_entry_point"))
+                                              vectorization_mode="vector_entry_point",
+                                              flat_info=False))
     if venv.shield.filter.backend != "active-set":
         pytest.skip("numba not installed: the compiled batch is not used")
     real = compiled_filter.filter_batch
@@ -162,7 +163,7 @@ def test_an_obstacle_beside_the_start_is_accepted():
 def test_pettingzoo_actions_are_checked(shield):
     from dbb_gym import marl
 
-    penv = marl.parallel_env(scenario="static", shield=shield, max_cycles=2)
+    penv = marl.parallel_env(flat_info=False, scenario="static", shield=shield, max_cycles=2)
     penv.reset(seed=0)
     good = {a: np.zeros(2, np.float32) for a in penv.agents}
     with pytest.raises(ValueError, match="unknown agent"):
@@ -286,7 +287,7 @@ def test_flat_info_has_the_same_numeric_keys_at_reset_and_step(shield):
             assert np.issubdtype(np.asarray(value).dtype, np.number) or \
                 np.asarray(value).dtype == bool, key
     check_env(env, skip_render_check=True)
-    penv = ParallelFlatInfo(marl.parallel_env(scenario="static", shield=shield))
+    penv = ParallelFlatInfo(marl.parallel_env(flat_info=False, scenario="static", shield=shield))
     _, infos0 = penv.reset(seed=0)
     *_, infos1 = penv.step({a: np.zeros(2, np.float32) for a in penv.agents})
     agent = penv.possible_agents[0]
@@ -355,7 +356,7 @@ def test_a_target_the_shield_excludes_is_refused_by_the_shield():
     with pytest.raises(ValueError, match="d_x in"):
         CBFSafetyFilter(env)
     with pytest.raises(ValueError, match="max_cycles"):
-        marl.parallel_env(max_cycles=-1)
+        marl.parallel_env(flat_info=False, max_cycles=-1)
 
 
 _OBSTACLE = {"position": [0.0, 0.0, 1.0], "radius": 0.3, "safety_distance": 0.6}

@@ -189,11 +189,12 @@ def test_info_costs_are_the_separate_cmdp_terms():
     _, reset_info = flat.reset(seed=0)
     step_info = flat.step(np.zeros(5, np.float32))[-1]
     assert {f"costs/{t}" for t in COST_TERMS} <= set(reset_info) == set(step_info)
-    venv = gym.make_vec(dbb_gym.ENV_ID, num_envs=2, vectorization_mode="vector_entry_point")
+    venv = gym.make_vec(dbb_gym.ENV_ID, num_envs=2, vectorization_mode="vector_entry_point",
+                        flat_info=False)
     venv.reset(seed=0)
     infos = venv.step(np.zeros((2, 5), np.float32))[-1]
     assert infos["costs"]["collision"].shape == (2,) and infos["_costs"].all()
-    penv = dbb_gym.parallel_env(scenario="static")
+    penv = dbb_gym.parallel_env(flat_info=False, scenario="static")
     penv.reset(seed=0)
     infos = penv.step({a: np.zeros(2, np.float32) for a in penv.agents})[-1]
     assert all(set(i["costs"]) == set(COST_TERMS) for i in infos.values())

@@ -118,3 +118,52 @@ def test_the_info_values_carry_a_dtype():
     with warnings.catch_warnings():
         warnings.simplefilter("error")
         assert float(info["cost"]) in (0.0, 1.0) and isinstance(info["min_clearance"], float)
+
+
+# ---------------------------------------------------------------- the defaults (issue 46, item 4)
+@pytest.mark.parametrize("shield", [None, "ParallelCBFSafetyFilter",
+                                    "DecentralisedCBFSafetyFilter"])
+def test_pettingzoo_wrapper_takes_the_default_parallel_env_plain_and_shielded(shield):
+    """``PettingZooWrapper(dbb_gym.parallel_env())``: flat numeric infos by default, and a
+    shield wrapped around them reports its record as flat keys, present from the reset."""
+    import dbb_gym.safety
+
+    penv = dbb_gym.parallel_env(scenario="static")
+    if shield:
+        penv = getattr(dbb_gym.safety, shield)(penv)
+    td = _checked(PettingZooWrapper(penv), 6)
+    info = td["next", "gripper", "info"]
+    assert ("cbf/certified" in info.keys()) == bool(shield)
+    assert "errors/center" in info.keys() and "cbf" not in info.keys()
+
+
+@pytest.mark.parametrize("shield", [False, True])
+def test_gym_wrapper_takes_the_default_make_vec_across_an_autoreset(shield):
+    venv = gym.make_vec(ID, num_envs=3, vectorization_mode="vector_entry_point",
+                        max_episode_steps=3)
+    if shield:
+        venv = CBFSafetyVectorFilter(venv)
+    wrapped = GymWrapper(venv)
+    td = wrapped.rollout(8, break_when_any_done=False)  # two autoresets
+    assert td.batch_size == (3, 8)
+    assert td["next", "truncated"].sum() >= 6
+
+
+def test_the_default_info_reader_reads_the_default_vector_infos():
+    venv = CBFSafetyVectorFilter(gym.make_vec(ID, num_envs=2,
+                                              vectorization_mode="vector_entry_point"))
+    wrapped = GymWrapper(venv)
+    wrapped.set_info_dict_reader(default_info_dict_reader())
+    td = wrapped.rollout(3)
+    assert {"cost", "cbf/certified", "costs/overstretch"} <= set(td["next"].keys())
+
+
+def test_the_nested_infos_stay_one_argument_away():
+    venv = gym.make_vec(ID, num_envs=2, vectorization_mode="vector_entry_point",
+                        flat_info=False)
+    assert isinstance(venv, DeformableTransportVectorEnv)
+    _, infos = venv.reset(seed=0)
+    assert "errors" in infos and isinstance(infos["errors"], dict)
+    penv = dbb_gym.parallel_env(flat_info=False)
+    _, infos = penv.reset(seed=0)
+    assert isinstance(next(iter(infos.values()))["errors"], dict)

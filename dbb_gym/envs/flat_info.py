@@ -27,7 +27,7 @@ from dbb_gym.engine.shield import SHIELD_FLAGS
 from dbb_gym.engine.task import REWARD_TERMS
 from dbb_gym.envs.vector_env import VectorLayer
 
-__all__ = ["FlatInfo", "FlatVectorInfo", "ParallelFlatInfo", "flatten_info"]
+__all__ = ["FlatInfo", "FlatVectorInfo", "ParallelFlatInfo", "flat_layer", "flatten_info"]
 
 #: The numeric ``info["cbf"]`` keys: the filter's report and the shield's own flags.
 _CBF_FIELDS = (*(f for f in FilterResult.__dataclass_fields__ if f != "reason"),
@@ -98,6 +98,32 @@ def flatten_vector_info(infos: dict[str, Any], defaults: dict[str, Any],
     if "final_obs" in infos:
         out["final_obs"], out["_final_obs"] = infos["final_obs"], infos["_final_obs"]
     return out
+
+
+def cbf_defaults(num_envs: int | None = None) -> dict[str, Any]:
+    """The flat ``cbf/...`` keys with their reset values (``num_envs``: the vector form)."""
+    return {k: v for k, v in step_defaults(0, True, num_envs).items() if k.startswith("cbf/")}
+
+
+def flat_record(record: dict[str, Any], num_envs: int | None = None) -> dict[str, Any]:
+    """A shield's ``info["cbf"]`` record as flat keys (``num_envs``: with ``_key`` masks)."""
+    out = {key: np.asarray(value)[()] for key, value in _flat_items({"cbf": record})}
+    if num_envs is not None:
+        out.update({"_" + key: np.ones(num_envs, bool) for key in list(out)})
+    return out
+
+
+def flat_layer(env: Any) -> Any:
+    """The flat-info layer (:class:`FlatInfo` and its kin) in ``env``'s stack, or None.
+
+    A shield over one reports its record as flat keys too.
+    """
+    layer = env
+    while layer is not None:
+        if isinstance(layer, FlatInfo | FlatVectorInfo | ParallelFlatInfo):
+            return layer
+        layer = getattr(layer, "env", None)
+    return None
 
 
 def _shielded(env: Any) -> bool:

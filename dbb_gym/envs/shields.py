@@ -16,7 +16,10 @@ the certificate always covers the applied input, in either wrapper order (e.g.
 | :class:`ParallelCBFSafetyFilter` | any stack over the PettingZoo env | a dict per agent |
 
 A task takes one shield: a second one is refused (by the task), and the task resets its
-shield with its own episodes.
+shield with its own episodes. Over a stack with flat infos (a
+:class:`~dbb_gym.envs.flat_info.FlatInfo` layer below, as ``gym.make_vec`` and
+``dbb_gym.parallel_env()`` build by default) the record is flat too: ``"cbf/certified"``
+and the others, present from the reset on, the status as its index.
 """
 
 from __future__ import annotations
@@ -32,6 +35,7 @@ from pettingzoo.utils import BaseParallelWrapper
 
 from dbb_gym.engine.shield import RESIDUAL_MODES, Shield, ShieldConfig
 from dbb_gym.engine.task import TaskBatch
+from dbb_gym.envs.flat_info import cbf_defaults, flat_layer, flat_record
 from dbb_gym.envs.vector_env import VectorLayer
 
 __all__ = ["RESIDUAL_MODES", "CBFSafetyFilter", "CBFSafetyVectorFilter",
@@ -67,6 +71,7 @@ class _ShieldWrapper:
             raise ValueError(f"{name} needs a dbb_gym {self._base} at the bottom of the "
                              f"wrapper stack, got {type(env.unwrapped).__name__}")
         self.config, self.task, self.shield = config, task, config.build(task)
+        self._flat = flat_layer(env) is not None  # report the record as flat keys
 
 
     def _step(self, step: Any, action: Any) -> tuple[Any, ...]:
@@ -105,8 +110,19 @@ class CBFSafetyFilter(_ShieldWrapper, gym.Wrapper, gym.utils.RecordConstructorAr
     def step(self, action: Any) -> tuple[Any, Any, bool, bool, dict[str, Any]]:
         """Step with the shield: the action that reaches the task is certified; ``info["cbf"]``."""
         obs, reward, terminated, truncated, info = self._step(self.env.step, action)
-        info["cbf"] = self.shield.record_of(0)
+        record = self.shield.record_of(0)
+        if self._flat:
+            info.update(flat_record(record))
+        else:
+            info["cbf"] = record
         return obs, reward, terminated, truncated, info
+
+    def reset(self, **kwargs: Any) -> tuple[Any, dict[str, Any]]:
+        """Reset the env (over flat infos: the ``cbf/...`` keys present at reset too)."""
+        obs, info = self.env.reset(**kwargs)
+        if self._flat:
+            info = {**cbf_defaults(), **info}
+        return obs, info
 
 
 class CBFSafetyVectorFilter(_ShieldWrapper, VectorLayer):
@@ -127,8 +143,21 @@ class CBFSafetyVectorFilter(_ShieldWrapper, VectorLayer):
     def step(self, actions: Any) -> tuple[Any, Any, Any, Any, dict[str, Any]]:
         """Step with the shield: every sub-environment's action certified; ``infos["cbf"]``."""
         obs, reward, terminated, truncated, infos = self._step(self.env.step, actions)
-        infos["cbf"] = self.shield.record()
+        record = self.shield.record()
+        if self._flat:
+            infos.update(flat_record(record, self.num_envs))
+        else:
+            infos["cbf"] = record
         return obs, reward, terminated, truncated, infos
+
+    def reset(self, **kwargs: Any) -> tuple[Any, dict[str, Any]]:
+        """Reset the envs (over flat infos: the ``cbf/...`` keys present at reset too)."""
+        obs, infos = self.env.reset(**kwargs)
+        if self._flat:
+            defaults = cbf_defaults(self.num_envs)
+            masks = {"_" + k: np.ones(self.num_envs, bool) for k in defaults}
+            infos = {**defaults, **masks, **infos}
+        return obs, infos
 
 
 class ParallelCBFSafetyFilter(_ShieldWrapper, BaseParallelWrapper):
@@ -151,8 +180,19 @@ class ParallelCBFSafetyFilter(_ShieldWrapper, BaseParallelWrapper):
         obs, rewards, terms, truncs, infos = self._step(self.env.step, actions)
         record = self.shield.record_of(0)
         for agent in infos:
-            infos[agent]["cbf"] = dict(record)
+            if self._flat:
+                infos[agent].update(flat_record(record))
+            else:
+                infos[agent]["cbf"] = dict(record)
         return obs, rewards, terms, truncs, infos
+
+    def reset(self, seed: int | None = None, options: dict[str, Any] | None = None
+              ) -> tuple[dict[str, Any], dict[str, Any]]:
+        """Reset the env (over flat infos: the ``cbf/...`` keys present at reset too)."""
+        obs, infos = self.env.reset(seed=seed, options=options)
+        if self._flat:
+            infos = {agent: {**cbf_defaults(), **info} for agent, info in infos.items()}
+        return obs, infos
 
     def state(self) -> NDArray[np.float32]:
         """The env's global state (its flat observation), as the wrapped env's."""
