@@ -118,7 +118,8 @@ def events_single(env: Any, apply: _Recorder) -> Iterator[Event]:
 
 def build_vector(mode: str, shielded: bool) -> Any:
     env: Any = gym.make_vec(dbb_gym.ENV_ID, num_envs=3, vectorization_mode="vector_entry_point",
-                            action_mode=mode, max_episode_steps=EPISODE, **KWARGS)
+                            action_mode=mode, max_episode_steps=EPISODE, flat_info=False,
+                            **KWARGS)
     return CBFSafetyVectorFilter(env, timing=False) if shielded else env
 
 
@@ -131,7 +132,7 @@ def events_vector(env: Any, apply: _Recorder) -> Iterator[Event]:
 
 def build_parallel(shielded: bool) -> Any:
     return dbb_gym.parallel_env(shield=shielded, shield_timing=False, max_cycles=EPISODE,
-                                **KWARGS)
+                                flat_info=False, **KWARGS)
 
 
 def apply_parallel(env: Any, event: Event) -> Outputs:

@@ -453,7 +453,7 @@ LAYERS = [
     ("dbb_gym.control", "dbb_gym.cbf"),
     ("dbb_gym.scenarios",),
     ("dbb_gym.engine",),
-    ("dbb_gym._arguments",),
+    ("dbb_gym._arguments", "dbb_gym.lagrangian"),
     ("dbb_gym.policies",),
     ("dbb_gym.envs",),
     ("dbb_gym.safety", "dbb_gym.marl", "dbb_gym.training"),

@@ -53,6 +53,7 @@ class _ShieldWrapper:
 
     _base = "DeformableTransportEnv"  # the env the stack must hold at its bottom
     _mode = "centralised"
+    _flat = False  # report the record as flat keys (a flat-info layer below; _attach)
     config: ShieldConfig
     task: TaskBatch
     shield: Shield
