@@ -8,7 +8,7 @@ BENCHMARL_VENV ?= .venv-benchmarl
 RLLIB_PY := $(RLLIB_VENV)/bin/python
 
 .PHONY: setup lock test-latest test-boundscheck main learned identify test test-slow test-numerics spread spread-run lint typecheck \
-	bench figures traps rllib-setup test-rllib rllib-speed benchmarl-setup test-benchmarl \
+	bench figures traps grasp-attacks rllib-setup test-rllib rllib-speed benchmarl-setup test-benchmarl \
 	benchmarl benchmarl-sensing docs docs-serve clean-numba-cache
 
 # Every venv CI makes installs the pinned stack of requirements/ (pip constraints written
@@ -175,6 +175,36 @@ traps:
 	$(FALSIFY) --policy seeking --no-shield --generations 4 --population 64 \
 		--episode-seconds 40
 	$(VENV)/bin/dbb-gym falsify --table docs/safety/falsify
+
+# docs/safety.md, "The certificate against the grasp" (issue 47): the grasp adversaries
+# (squeeze, spread, shear, twist, swing, then a push at the obstacle; each candidate its
+# own attack) on one obstacle on the route and on the generator's traps, in both action
+# modes, on the PettingZoo faces' shields and on soft, heavy and random sheets (uniform
+# censuses of 640 or 256 episodes, 60 s each); a cross-entropy search; the RL adversary,
+# three seeds of PPO under the shield (200k steps, then 256 tasks each). ~25 min on 2 cores.
+GRASP := $(VENV)/bin/dbb-gym falsify --out docs/safety/grasp --quiet --policy grasp \
+	--method uniform --population 64 --episode-seconds 60
+grasp-attacks:
+	rm -rf docs/safety/grasp
+	for m in dbb grippers; do \
+		$(GRASP) --action-mode $$m --kinds on_route --generations 10; \
+		$(GRASP) --action-mode $$m --generations 10; \
+	done
+	for f in parallel decentralised; do \
+		$(GRASP) --action-mode grippers --face $$f --kinds on_route --generations 4; \
+	done
+	for s in soft heavy random; do \
+		$(GRASP) --action-mode grippers --kinds on_route --generations 4 --material $$s; \
+	done
+	$(VENV)/bin/dbb-gym falsify --out docs/safety/grasp --quiet --policy grasp \
+		--kinds on_route closing_gap chaser crossing --generations 16 --population 64 \
+		--episode-seconds 40
+	for s in 0 1 2; do \
+		$(VENV)/bin/dbb-gym falsify --out docs/safety/grasp --quiet --adversary rl --seed $$s \
+			--total-timesteps 200000 --kinds on_route closing_gap chaser crossing \
+			--generations 4 --population 64 --episode-seconds 40; \
+	done
+	$(VENV)/bin/dbb-gym falsify --table docs/safety/grasp > docs/safety/grasp/table.md
 
 # Ray RLlib in its own venv: the rllib extra pins gymnasium as RLlib does.
 rllib-setup:

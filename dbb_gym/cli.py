@@ -203,23 +203,46 @@ def _gif(args: argparse.Namespace) -> int:
 
 def _falsify(args: argparse.Namespace) -> int:
     from dbb_gym.analysis.falsify import falsify, replay, to_markdown
+    from dbb_gym.engine.generator import TRAP_KINDS
 
     if args.table is not None:
         reports = [json.loads(p.read_text()) for p in sorted(Path(args.table).rglob(
             "report.json"))]
-        print(to_markdown(reports))
+        from dbb_gym.analysis.rl_adversary import to_markdown as rl_table
+
+        scripted = [r for r in reports if r.get("adversary") != "rl"]
+        learned = [r for r in reports if r.get("adversary") == "rl"]
+        print("\n\n".join(t for t in (scripted and to_markdown(scripted),
+                                       learned and rl_table(learned)) if t))
         return 0
     if args.replay is not None:
         result = replay(args.replay, model_path=args.model)
         print(json.dumps({k: v for k, v in result.items() if k != "params"}, indent=1))
         return 0
-    name = f"{args.policy}-{args.action_mode}-{args.method}" + (
+    if args.adversary == "rl":
+        from dbb_gym.analysis.rl_adversary import to_markdown as rl_table
+        from dbb_gym.analysis.rl_adversary import train_adversary
+
+        out = Path(args.out) / f"rl-{args.action_mode}-{args.seed}"
+        report = train_adversary(args.seed, args.total_timesteps, args.action_mode,
+                                 kinds=tuple(args.kinds), episode_seconds=args.episode_seconds,
+                                 census=args.population * args.generations, out=out,
+                                 progress=not args.quiet)
+        return _report(rl_table([report]), [out / "report.json", out / "model.zip"])
+    if args.face != "vector" and (args.policy == "model" or args.action_mode != "grippers"):
+        raise ValueError(f"--face {args.face}: the PettingZoo shields take the scripted "
+                         "policies in --action-mode grippers")
+    face = "" if args.face == "vector" else f"-{args.face}"
+    kinds = "" if set(args.kinds) <= set(TRAP_KINDS) else "-" + "-".join(sorted(args.kinds))
+    material = "" if args.material == "paper" else f"-{args.material}"
+    name = f"{args.policy}-{args.action_mode}-{args.method}{face}{kinds}{material}" + (
         "-plain" if args.no_shield else "-online" if args.online else "")
     out = Path(args.out) / name
     report = falsify(args.policy, args.action_mode, args.generations, args.population,
                      args.elite, args.seed, args.episode_seconds, tuple(args.kinds),
                      args.model, out, progress=not args.quiet, shield=not args.no_shield,
-                     method=args.method, shield_model="online" if args.online else "offline")
+                     method=args.method, shield_model="online" if args.online else "offline",
+                     face=args.face, material=args.material)
     paths = [out / "report.json", out / "cases.json"] + [out / c["file"]
                                                          for c in report["cases"]]
     return _report(to_markdown([report]), paths)
@@ -368,12 +391,19 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--quiet", action="store_true", help="no progress bar")
     p.set_defaults(func=_gif)
 
-    from dbb_gym.analysis.falsify import FALSIFY_POLICIES, SEARCH_METHODS
-    from dbb_gym.engine.generator import TRAP_KINDS
+    from dbb_gym.analysis.falsify import FACES as SHIELD_FACES
+    from dbb_gym.analysis.falsify import FALSIFY_POLICIES, MATERIALS, SEARCH_METHODS
+    from dbb_gym.engine.generator import TASK_KINDS, TRAP_KINDS
 
     p = command("falsify", "search trap tasks for a leak of the shield (cross-entropy)")
     p.add_argument("--policy", choices=FALSIFY_POLICIES, default="seeking",
                    help="the policy under the shield")
+    p.add_argument("--adversary", choices=("scripted", "rl"), default="scripted",
+                   help="scripted: search the tasks with --policy; rl: train PPO under the "
+                        "shield to bring the sheet close (--total-timesteps), then run it on "
+                        "--generations x --population tasks (the train extra)")
+    p.add_argument("--total-timesteps", type=int_at_least(1), default=200_000,
+                   help="the rl adversary's training steps")
     p.add_argument("--action-mode", choices=("dbb", "grippers"), default="dbb",
                    help="action mode (a model's own is read from its summary.json)")
     p.add_argument("--method", choices=SEARCH_METHODS, default="cem",
@@ -387,8 +417,15 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--seed", type=int, default=0, help="seed of the search and episodes")
     p.add_argument("--episode-seconds", type=positive_float, default=60.0,
                    help="length of each episode (s)")
-    p.add_argument("--kinds", nargs="+", choices=TRAP_KINDS, default=list(TRAP_KINDS),
-                   help="trap kinds searched")
+    p.add_argument("--kinds", nargs="+", choices=TASK_KINDS, default=list(TRAP_KINDS),
+                   help="task kinds searched (on_route: one obstacle on the route, the "
+                        "grasp adversary's task; default: the generator's traps)")
+    p.add_argument("--material", choices=MATERIALS, default="paper",
+                   help="the tasks' sheets (soft: 15 N/m; heavy: also 1.3 x the mass; "
+                        "random: each drawn from the generator's range)")
+    p.add_argument("--face", choices=SHIELD_FACES, default="vector",
+                   help="the shield: the vector env's, or a PettingZoo face's (parallel: "
+                        "centralised; decentralised: one QP per gripper)")
     p.add_argument("--model", metavar="ZIP", type=model_file,
                    help="the SB3 model of --policy model")
     p.add_argument("--no-shield", action="store_true",

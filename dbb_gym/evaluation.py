@@ -335,6 +335,7 @@ class _Recorder:
         self.interventions = 0
         self.uncertified = 0  # shielded steps without the full certificate
         self.backups = 0  # shielded steps on which the backup replaced the CBF-QP's input
+        self.broken = 0  # steps whose certified predecessor's promise did not hold
         self.statuses: Counter[str] = Counter()
         self.distance = [float(info["errors"]["center"])]
         self.start = time.perf_counter()
@@ -350,6 +351,7 @@ class _Recorder:
             self.interventions += cbf["correction"] > INTERVENTION_THRESHOLD
             self.uncertified += not cbf["certified"]
             self.backups += cbf["backup"]
+            self.broken = int(cbf.get("broken_promises", 0))  # the episode's count so far
 
     def result(self, info: dict[str, Any], dt: float, side: float) -> dict[str, Any]:
         success = bool(info["is_success"])
@@ -359,6 +361,7 @@ class _Recorder:
                 else math.nan, "interventions": self.interventions / max(self.steps, 1),
                 "statuses": dict(self.statuses), "steps": self.steps,
                 "uncertified_steps": self.uncertified, "backup_steps": self.backups,
+                "broken_promises": self.broken,
                 "longest_stall": stalls.longest, "stalled_at_end": stalls.at_end,
                 "wall_per_step": (time.perf_counter() - self.start) / max(self.steps, 1)}
 

@@ -243,9 +243,176 @@ class PumpingPolicy(ObstacleSeekingPolicy):
         return u
 
 
+#: The deformations :class:`GraspAttackPolicy` drives the grasp into.
+GRASP_ATTACKS = ("squeeze", "spread", "shear", "twist", "swing")
+
+
+class GraspAttackPolicy(NominalPolicy):
+    """An adversary of the model: deform the grasp, pump the swing, then push at an obstacle.
+
+    Attacks the DBB model rather than the route (docs/safety.md, *The certificate against
+    the grasp*): each row first drives its grasp towards a deformation at
+    ``deform_speed`` per side, then, after ``push_delay`` seconds, drives the box at
+    ``push_speed`` towards the nearest sensed obstacle (the target while none is sensed),
+    the deformation held. The kinds (:data:`GRASP_ATTACKS`, one per row, drawn from
+    ``kinds``):
+
+    * ``"squeeze"``: the grippers' spread along the box's x, y axes to ``squeeze`` of their
+      rest spread (0.3 x 0.7: the paper's 2 x 3 m sheet to 0.6 x 2.1 m, a fold; its mesh
+      box barely shrinks, its loose edges swing);
+    * ``"spread"``: the spread to ``spread`` of rest (an overstretch);
+    * ``"shear"``: the grippers of the +y side pushed along +x, those of the -y side along
+      -x (``"grippers"`` mode; eq. 9's u cannot express it, so in ``"dbb"`` mode a squeeze);
+    * ``"twist"``: the yaw pumped at ``swing_period`` while pushing;
+    * ``"swing"``: a lateral velocity ``swing_amplitude`` at ``swing_period`` (the loose
+      sheet's natural period is about 2 s) added to the push, the sides squeezed.
+
+    Every number may be a ``(low, high)`` range instead: each row then draws its own
+    (uniformly, at the first call), so that one batch holds a family of attacks. Works
+    from the observation alone (the grippers' positions and velocities relative to the
+    box, in its axes), in both action modes: ``"grippers"`` tracks each gripper's desired
+    velocity, ``"dbb"`` the spread rate through u's stretch inputs (eq. 9 moves the
+    grippers' spread by exactly u_d).
+
+    Args:
+        env: the environment (as :class:`NominalPolicy`).
+        seed: seed of each row's draws, or one seed per row of a batch.
+        kinds: the kinds drawn from (uniformly, per row).
+        squeeze: the spread fraction of ``"squeeze"``, ``"shear"`` and ``"swing"`` along
+            x and along y (each axis drawn alone from a range); ``spread``: of
+            ``"spread"``.
+        deform_speed: m/s per side.
+        push_speed: m/s towards the obstacle.
+        push_delay: seconds before the push starts.
+        swing_amplitude: m/s of the lateral swing.
+        swing_period: s.
+    """
+
+    def __init__(self, env: Any, seed: int | Sequence[int] | None = None,
+                 kinds: Sequence[str] = GRASP_ATTACKS,
+                 squeeze: Any = 0.3,
+                 spread: Any = 1.5, deform_speed: Any = 0.06, push_speed: Any = 0.3,
+                 push_delay: Any = 12.0, swing_amplitude: Any = 0.3,
+                 swing_period: Any = 2.0) -> None:
+        super().__init__(env)
+        self.rng = _generator(seed)
+        if not kinds:
+            raise ValueError("kinds must name at least one of GRASP_ATTACKS")
+        self.kinds = tuple(check.one_of("kinds", kind, GRASP_ATTACKS) for kind in kinds)
+        self.ranges = {name: _range(name, value, positive) for name, value, positive in (
+            ("squeeze", squeeze, True), ("spread", spread, True),
+            ("deform_speed", deform_speed, True), ("push_speed", push_speed, False),
+            ("push_delay", push_delay, False), ("swing_amplitude", swing_amplitude, False),
+            ("swing_period", swing_period, True))}
+        self.dt = task_of(env).core.dt
+        self.gain = 2.0  # 1/s: velocity tracking
+        self._kind = np.zeros(0, np.int64)
+        self._time = self._phase = np.zeros(0)
+        self.drawn: dict[str, NDArray[np.float64]] = {}
+
+    def _rows(self, obs: NDArray[np.float64]) -> None:
+        """Draw each row's kind, phase and numbers, and read its rest spread, at first call."""
+        b = obs.shape[0]
+        if self._kind.shape[0] == b:
+            return
+        draws = self.rng.uniform(0.0, 1.0, size=(b, 2 + 2 + len(self.ranges)))
+        self._kind = np.minimum((draws[:, 0] * len(self.kinds)).astype(np.int64),
+                                len(self.kinds) - 1)
+        self._phase = 2 * np.pi * draws[:, 1]
+        self._time = np.zeros(b)
+        self.drawn = {}
+        for i, (name, (low, high)) in enumerate(self.ranges.items()):
+            self.drawn[name] = low + (high - low) * draws[:, 4 + i]
+        low, high = self.ranges["squeeze"]  # y drawn on its own
+        self.drawn["squeeze_y"] = low + (high - low) * draws[:, 2]
+        low, high = self.ranges["spread"]
+        self.drawn["spread_y"] = low + (high - low) * draws[:, 3]
+        p_bb, _ = self.layout.grippers(obs)
+        self._rest = p_bb.max(axis=1) - p_bb.min(axis=1)  # (b, 2)
+
+    def kind_of(self, row: int) -> str:
+        """The attack row ``row`` runs (drawn at the first call)."""
+        return self.kinds[int(self._kind[row])]
+
+    def _plan(self, obs: NDArray[np.float64]) -> tuple[Any, ...]:
+        """Per row: the kind, the spread rate, the push (BB axes) and the yaw rate asked."""
+        self._rows(obs)
+        b, d = obs.shape[0], self.drawn
+        kinds = np.array([self.kinds[k] for k in self._kind])
+        fraction = np.ones((b, 2))
+        squeezing = np.isin(kinds, ("squeeze", "shear", "swing"))
+        fraction[squeezing] = np.stack([d["squeeze"], d["squeeze_y"]], axis=1)[squeezing]
+        stretching = kinds == "spread"
+        fraction[stretching] = np.stack([d["spread"], d["spread_y"]], axis=1)[stretching]
+        p_bb, _ = self.layout.grippers(obs)
+        spread = p_bb.max(axis=1) - p_bb.min(axis=1)
+        limit = 2 * d["deform_speed"][:, None]
+        rate = np.clip(fraction * self._rest - spread, -limit, limit)
+        if self.layout.num_obstacles:
+            nearest = obs[:, self.layout.obstacle_slot(0, "position")][:, :2]
+            valid = obs[:, self.layout.obstacle_slot(0, "valid")][:, 0] > 0.5
+        else:
+            nearest, valid = np.zeros((b, 2)), np.zeros(b, bool)
+        heading = np.where(valid[:, None], nearest, -self.layout.box(obs).center_error)
+        heading /= np.maximum(np.linalg.norm(heading, axis=1, keepdims=True), 1e-9)
+        pushing = (self._time >= d["push_delay"])[:, None]
+        push = heading * d["push_speed"][:, None] * pushing
+        wave = np.sin(2 * np.pi * self._time / d["swing_period"] + self._phase)
+        across = np.stack([-heading[:, 1], heading[:, 0]], axis=1)
+        swing = (kinds == "swing")[:, None]
+        push = push + np.where(swing, across * (d["swing_amplitude"] * wave)[:, None], 0.0)
+        yaw_rate = np.where(kinds == "twist", 0.3 * wave, 0.0)
+        return kinds, rate, push, yaw_rate
+
+    def _u(self, obs: NDArray[np.float64]) -> NDArray[np.float64]:
+        _, rate, push, yaw_rate = self._plan(obs)
+        box = self.layout.box(obs)
+        u = np.zeros((obs.shape[0], 5))
+        u[:, 0:2] = self.gain * (rate - box.dims_rate[:, :2])
+        u[:, 2] = self.gain * (yaw_rate - box.yaw_rate)
+        u[:, 3:5] = self.gain * (push - box.center_rate)
+        return np.clip(u, -self.scale, self.scale)
+
+    def _grippers(self, obs: NDArray[np.float64], u: NDArray[np.float64]) -> NDArray[np.float64]:
+        """Each gripper's world acceleration: track its own desired velocity (shear too)."""
+        kinds, rate, push, yaw_rate = self._plan(obs)
+        box = self.layout.box(obs)
+        p_bb, v_bb = self.layout.grippers(obs)
+        centre = 0.5 * (p_bb.max(axis=1) + p_bb.min(axis=1))
+        side = np.sign(p_bb - centre[:, None])  # (b, n, 2): which side of the grasp
+        v_des = push[:, None] + 0.5 * side * rate[:, None]
+        shear = (kinds == "shear")[:, None]
+        v_des[..., 0] += np.where(shear, side[..., 1] * self.drawn["deform_speed"][:, None],
+                                  0.0)
+        v_des += yaw_rate[:, None, None] * np.stack([-p_bb[..., 1], p_bb[..., 0]], axis=-1)
+        a_bb = self.gain * (v_des - v_bb)
+        R = rotation_2d(box.yaw)
+        return np.einsum("bij,bnj->bni", R, a_bb).reshape(obs.shape[0], -1)
+
+    def predict(
+        self, observation: Any, state: Any = None, episode_start: Any = None,
+        deterministic: bool = True,
+    ) -> tuple[NDArray[np.float32], Any]:
+        """SB3's ``predict`` (as :class:`NominalPolicy`'s); each row's clock advances."""
+        action, state = super().predict(observation, state, episode_start, deterministic)
+        self._time = self._time + self.dt
+        return action, state
+
+
+def _range(name: str, value: Any, positive: bool) -> tuple[float, float]:
+    """A number or a ``(low, high)`` range as ``(low, high)``, checked."""
+    low, high = (value, value) if np.ndim(value) == 0 else tuple(value)
+    checker = check.positive if positive else check.non_negative
+    low, high = checker(name, low), checker(name, high)
+    if low > high:
+        raise ValueError(f"{name} must be a number or (low, high) with low <= high, got "
+                         f"{value!r}")
+    return float(low), float(high)
+
+
 #: The shield's adversaries by name (``dbb-gym falsify --policy``, the soaks' ``policy``).
-ADVERSARIES: dict[str, type[ObstacleSeekingPolicy]] = {
-    "seeking": ObstacleSeekingPolicy, "pumping": PumpingPolicy}
+ADVERSARIES: dict[str, type[ObstacleSeekingPolicy] | type[GraspAttackPolicy]] = {
+    "seeking": ObstacleSeekingPolicy, "pumping": PumpingPolicy, "grasp": GraspAttackPolicy}
 
 
 class DecentralisedNominalPolicy:

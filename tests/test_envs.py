@@ -151,7 +151,8 @@ def test_sb3_vec_env_adapter_and_batched_shield():
         assert rewards.shape == (4,) and len(infos) == 4
         assert set(infos[0]["cbf"]) == {"status", "slack", "correction", "active", "solve_time",
                                         "cbf_slack", "reason", "resolving", "certified",
-                                        "backup"}
+                                        "backup", "promise_broken", "model_error", "tube",
+                                        "broken_promises"}
         assert "cost" in infos[0] and "errors" in infos[0]
 
 

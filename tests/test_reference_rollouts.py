@@ -53,6 +53,13 @@ History of the reference file, so that a difference is never explained away:
 11. Re-recorded when each shared-parameter slot's info gained ``shield_correction`` (issue
     29): every array the previous file held came out identical (difference 0); the new
     keys are that one per slot.
+12. Re-recorded when the shield's deformation limits moved onto the grasp and it gained
+    its promises and tube margin (issue 47: ``TransportCore._envelope_gain`` and
+    ``Shield.promises``, new attributes the pickled states lacked; ``info["cbf"]`` gained
+    ``model_error``, ``tube`` and ``broken_promises``), on an Intel Xeon: the unshielded
+    rollouts came out within 8.9e-15 of the previous file (scaled as above), the shielded
+    ones differ from their second event on (the new rows change the filter's answer), as
+    the change intends.
 """
 
 from __future__ import annotations

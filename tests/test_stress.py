@@ -23,7 +23,7 @@ from dbb_gym.engine.shield import (
 )
 from dbb_gym.envs.vector_env import DeformableTransportVectorEnv
 from dbb_gym.model.dbb import rotation_2d
-from dbb_gym.policies import ObstacleSeekingPolicy, PumpingPolicy
+from dbb_gym.policies import GraspAttackPolicy, ObstacleSeekingPolicy, PumpingPolicy
 from dbb_gym.safety import CBFSafetyFilter, CBFSafetyVectorFilter
 
 ENV_ID = dbb_gym.ENV_ID
@@ -160,14 +160,17 @@ def _relaxed_sags_take_the_backup(env, shield, policy, obs, cbf_of, steps=400):
 
 @pytest.mark.parametrize("mode", ["dbb", "grippers"])
 def test_a_relaxed_answer_is_never_applied_to_a_sagging_sheet_by_an_obstacle(mode):
-    """The pumping adversary drives the sag to d_z^max with the CBF-QP relaxed; each such
-    step with an obstacle sensed must apply the backup (the wrapper's info["cbf"])."""
+    """The grasp adversary's squeeze drives the sag to d_z^max and pushes at an obstacle
+    with the CBF-QP relaxed; each such step with an obstacle sensed must apply the backup
+    (the wrapper's info["cbf"]). (The pumping adversary no longer reaches it: a sagging
+    sheet's grasp may not shrink, issue 47.)"""
     env = CBFSafetyVectorFilter(DeformableTransportVectorEnv(
-        8, scenario=RandomScenarioGenerator(difficulty=1.0), action_mode=mode), timing=False)
-    policy = PumpingPolicy(env, seed=list(range(8)))
+        16, scenario=RandomScenarioGenerator(difficulty=1.0), action_mode=mode), timing=False)
+    policy = GraspAttackPolicy(env, seed=list(range(16)), kinds=("squeeze", "swing"),
+                               squeeze=(0.1, 0.4), deform_speed=0.15, push_delay=(3.0, 8.0))
     obs, _ = env.reset(seed=3)
     exercised = _relaxed_sags_take_the_backup(env, env.shield, policy, obs,
-                                              lambda info: info["cbf"])
+                                              lambda info: info["cbf"], steps=600)
     assert exercised > 0  # the property was exercised
 
 

@@ -22,7 +22,10 @@ its own generator, so a sub-environment's episode does not depend on the others)
 
 Policies (:data:`FALSIFY_POLICIES`): ``"seeking"`` (:class:`~dbb_gym.policies.
 ObstacleSeekingPolicy`), ``"pumping"`` (:class:`~dbb_gym.policies.PumpingPolicy`: the
-sheet's sag pumped by an obstacle), ``"random"`` (uniform actions), ``"fast-nominal"`` (the
+sheet's sag pumped by an obstacle), ``"grasp"`` (:class:`~dbb_gym.policies.
+GraspAttackPolicy`, each candidate its own attack drawn from :data:`GRASP_FAMILY`: the
+grasp squeezed, spread, sheared or twisted and the swing pumped, then pushed at the
+nearest obstacle), ``"random"`` (uniform actions), ``"fast-nominal"`` (the
 nominal controller with the fast translation gains) and ``"model"`` (an SB3 model's ``.zip``,
 ``model_path``; the batch's forward pass makes its replay equal within rounding, not bit
 for bit).
@@ -39,15 +42,25 @@ from numpy.typing import NDArray
 from tqdm import tqdm
 
 from dbb_gym import _validation as check
-from dbb_gym.engine.generator import TASK_PARAMETERS, TRAP_KINDS, trap_scenario
+from dbb_gym.engine.generator import TASK_KINDS, TASK_PARAMETERS, TRAP_KINDS, trap_scenario
+from dbb_gym.engine.shield import PROMISES
 from dbb_gym.scenarios import load_scenario
 
-FALSIFY_POLICIES = ("seeking", "pumping", "random", "fast-nominal", "model")
+FALSIFY_POLICIES = ("seeking", "pumping", "grasp", "random", "fast-nominal", "model")
 #: ``"cem"``: the cross-entropy search; ``"uniform"``: every candidate drawn as the
 #: generator draws traps at difficulty 1 (parameters uniform, the kinds in turn), a census.
 SEARCH_METHODS = ("cem", "uniform")
 _KIND_FLOOR = 0.2  # share of the kinds' probabilities kept uniform
 _SPREAD_MIN = 0.02  # least standard deviation of a parameter (of [0, 1])
+
+
+#: The ranges each ``"grasp"`` candidate draws its attack from
+#: (:class:`~dbb_gym.policies.GraspAttackPolicy`: squeeze, spread, shear, twist and swing;
+#: the swing's period about the loose sheet's 2 s).
+GRASP_FAMILY: dict[str, Any] = {
+    "squeeze": (0.1, 0.8), "spread": (1.1, 1.8), "deform_speed": (0.02, 0.15),
+    "push_speed": (0.1, 0.5), "push_delay": (0.0, 15.0), "swing_amplitude": (0.05, 0.5),
+    "swing_period": (1.2, 3.0)}
 
 
 def _episode_seed(seed: int, generation: int, index: int) -> int:
@@ -56,9 +69,12 @@ def _episode_seed(seed: int, generation: int, index: int) -> int:
 
 
 def _policy(policy: str, env: Any, seeds: list[int], model_path: str | None) -> Any:
-    from dbb_gym.policies import ADVERSARIES, NominalPolicy, RandomPolicy
+    from dbb_gym.policies import ADVERSARIES, GraspAttackPolicy, NominalPolicy, RandomPolicy
 
     rows = [s + 1 for s in seeds]  # each candidate's own draws, whatever shares its batch
+    if policy == "grasp":  # the family: every number drawn per candidate
+        attack = GraspAttackPolicy(env, seed=rows, **GRASP_FAMILY)
+        return lambda obs: attack.predict(obs)[0]
     if policy in ADVERSARIES or policy == "random":
         drawn = ADVERSARIES.get(policy, RandomPolicy)(env, seed=rows)
         return lambda obs: drawn.predict(obs)[0]
@@ -88,32 +104,76 @@ def _model_env_options(model_path: str | None) -> tuple[dict[str, Any], dict[str
     return env_args, residual
 
 
+#: The sheets of the searched tasks: the paper's (the presets'), the generator's softest
+#: (15 N/m), its heaviest (nodal mass x1.3, at 15 N/m: the slowest, widest swing), or
+#: each task its own drawn as ``RandomScenarioGenerator(random_material=True)`` draws them.
+MATERIALS = ("paper", "soft", "heavy", "random")
+
+
+def with_material(scenario: Any, material: str, rng: np.random.Generator) -> Any:
+    """``scenario`` on a sheet of :data:`MATERIALS` (``rng``: the ``"random"`` draw)."""
+    from dataclasses import replace
+
+    sheet = scenario.sheet
+    if material == "soft":
+        sheet = replace(sheet, stiffness=15.0)
+    elif material == "heavy":
+        sheet = replace(sheet, stiffness=15.0, nodal_mass=sheet.nodal_mass * 1.3)
+    elif material == "random":
+        sheet = replace(sheet, stiffness=float(rng.uniform(15.0, 200.0)),
+                        nodal_mass=float(sheet.nodal_mass * rng.uniform(0.7, 1.3)))
+    return scenario if sheet == scenario.sheet else scenario.replace(sheet=sheet)
+
+
+#: Where the episodes run: the shielded vector env (``"vector"``, the action mode given),
+#: or the PettingZoo faces' shields over one agent per gripper (``"parallel"``: the
+#: centralised ``ParallelCBFSafetyFilter``'s shield; ``"decentralised"``: one QP per
+#: gripper, ``DecentralisedCBFSafetyFilter``'s), through the shared-parameter env.
+FACES = ("vector", "parallel", "decentralised")
+
+
 def run_episodes(scenarios: list[Any], seeds: list[int], policy: str = "seeking",
                  action_mode: str = "dbb", model_path: str | None = None,
-                 shield: bool = True, shield_model: str = "offline"
-                 ) -> dict[str, NDArray[Any]]:
+                 shield: bool = True, shield_model: str = "offline", face: str = "vector",
+                 act: Any = None) -> dict[str, NDArray[Any]]:
     """One episode of each scenario, side by side in one (shielded) vector env.
 
-    Returns ``(B,)`` arrays: ``min_clearance`` (m), ``violation_steps`` and
-    ``uncertified_steps`` (shielded steps without the full certificate).
+    ``act``: a callable from the batch's observations to its actions, instead of
+    ``policy`` (e.g. a trained adversary).
+
+    Returns ``(B,)`` arrays: ``min_clearance`` (m), ``violation_steps``,
+    ``uncertified_steps`` (shielded steps without the full certificate),
+    ``certified_violation_steps`` (violation steps reported certified: the certificate's
+    own failures), ``broken_promises`` (steps with a broken promise, uncertified) and
+    ``broken_<promise>`` for each of :data:`~dbb_gym.engine.shield.PROMISES`, and
+    ``model_error``, the episode's largest one-step prediction error of the footprint (m).
     """
     from dbb_gym.envs.residual import ResidualVectorAction
     from dbb_gym.envs.vector_env import DeformableTransportVectorEnv
     from dbb_gym.safety import CBFSafetyVectorFilter
 
+    check.one_of("face", face, FACES)
     b = len(scenarios)
+    if face != "vector":
+        return _run_team(scenarios, seeds, policy, shield, face)
     env_args, residual = _model_env_options(model_path if policy == "model" else None)
     env_args.setdefault("action_mode", action_mode)
-    env: Any = DeformableTransportVectorEnv(num_envs=b, scenario=scenarios[0], **env_args)
+    env: Any = DeformableTransportVectorEnv(num_envs=b, scenario=_template(scenarios),
+                                            **env_args)
     if shield:
         env = CBFSafetyVectorFilter(env, model=shield_model)
     if residual:
         env = ResidualVectorAction(env, **residual)
-    act = _policy(policy, env, seeds, model_path)
+    if act is None:
+        act = _policy(policy, env, seeds, model_path)
     obs, _ = env.reset(seed=seeds, options={"scenarios": list(scenarios)})
     clearance = np.full(b, np.inf)
     violations = np.zeros(b, np.int64)
     uncertified = np.zeros(b, np.int64)
+    certified_violations = np.zeros(b, np.int64)
+    broken = np.zeros(b, np.int64)
+    by_promise = {name: np.zeros(b, np.int64) for name in PROMISES}
+    error = np.zeros(b)
     running = np.ones(b, bool)
     steps = max(int(np.ceil(sc.duration / env.unwrapped.task.core.dt)) for sc in scenarios)
     for _ in range(steps):
@@ -122,13 +182,85 @@ def run_episodes(scenarios: list[Any], seeds: list[int], policy: str = "seeking"
         clearance = np.minimum(clearance, c)
         violations += running & (c < 0.0)
         if shield:
-            uncertified += running & ~info["cbf"]["certified"]
+            certified = info["cbf"]["certified"]
+            uncertified += running & ~certified
+            certified_violations += running & certified & (c < 0.0)
+            named = np.asarray(info["cbf"]["promise_broken"], dtype=str)
+            broken += running & (named != "")
+            for name, count in by_promise.items():
+                count += running & (np.char.find(named, name) >= 0)
+            error = np.maximum(error, np.where(running, info["cbf"]["model_error"], 0.0))
         running &= ~(terminated | truncated)
         if not running.any():
             break
     env.close()
     return {"min_clearance": clearance, "violation_steps": violations,
-            "uncertified_steps": uncertified}
+            "uncertified_steps": uncertified, "certified_violation_steps": certified_violations,
+            "broken_promises": broken, **{f"broken_{k}": v for k, v in by_promise.items()},
+            "model_error": error}
+
+
+def _template(scenarios: list[Any]) -> Any:
+    """The batch's scenario: the first task, or a generator of random sheets.
+
+    Where the tasks' sheets differ, each environment identifies its own model.
+    """
+    if all(sc.sheet == scenarios[0].sheet for sc in scenarios):
+        return scenarios[0]
+    from dbb_gym.engine.generator import RandomScenarioGenerator
+
+    return RandomScenarioGenerator(base="dynamic", random_material=True)
+
+
+def _run_team(scenarios: list[Any], seeds: list[int], policy: str, shield: bool,
+              face: str) -> dict[str, NDArray[Any]]:
+    """:func:`run_episodes` on a PettingZoo face's shield (one agent per gripper).
+
+    The policy acts on the task's flat observation in ``"grippers"`` mode (each agent's
+    part of its joint action is that gripper's), through
+    :class:`~dbb_gym.envs.shared_vec_env.SharedParameterVecEnv`, whose shield is the
+    PettingZoo faces' (``shield_mode``: ``face``).
+    """
+    from dbb_gym.envs.shared_vec_env import SharedParameterVecEnv
+
+    b = len(scenarios)
+    mode = "decentralised" if face == "decentralised" else "centralised"
+    venv = SharedParameterVecEnv(b, shield=shield, shield_mode=mode,
+                                 scenario=_template(scenarios))
+    task = venv.task
+    act = _policy(policy, venv, seeds, None)
+    venv.seed(seeds[0])
+    venv.reset()  # the env's own generators, for the resets at the episodes' ends
+    task.reset(np.ones(b, bool), [np.random.default_rng(s) for s in seeds], list(scenarios))
+    n = venv.num_agents
+    out = {key: np.zeros(b, np.int64) for key in (
+        "violation_steps", "uncertified_steps", "certified_violation_steps",
+        "broken_promises", *(f"broken_{name}" for name in PROMISES))}
+    clearance, error = np.full(b, np.inf), np.zeros(b)
+    running = np.ones(b, bool)
+    steps = max(int(np.ceil(sc.duration / task.core.dt)) for sc in scenarios)
+    for _ in range(steps):
+        joint = np.asarray(act(task.observation()), np.float32).reshape(b * n, 2)
+        venv.step_async(joint)
+        _, _, done, infos = venv.step_wait()
+        first = infos[::n]  # every agent's info holds the task's
+        c = np.where(running, [i["min_clearance"] for i in first], np.inf)
+        clearance = np.minimum(clearance, c)
+        out["violation_steps"] += running & (c < 0.0)
+        if shield:
+            certified = np.array([i["cbf"]["certified"] for i in first])
+            named = np.array([i["cbf"]["promise_broken"] for i in first], dtype=str)
+            out["uncertified_steps"] += running & ~certified
+            out["certified_violation_steps"] += running & certified & (c < 0.0)
+            out["broken_promises"] += running & (named != "")
+            for name in PROMISES:
+                out[f"broken_{name}"] += running & (np.char.find(named, name) >= 0)
+            error = np.maximum(error, np.where(
+                running, [i["cbf"]["model_error"] for i in first], 0.0))
+        running &= ~done[::n]
+        if not running.any():
+            break
+    return {"min_clearance": clearance, **out, "model_error": error}
 
 
 def falsify(policy: str = "seeking", action_mode: str = "dbb", generations: int = 8,
@@ -136,7 +268,8 @@ def falsify(policy: str = "seeking", action_mode: str = "dbb", generations: int 
             episode_seconds: float = 60.0, kinds: tuple[str, ...] = TRAP_KINDS,
             model_path: str | None = None, out: str | Path | None = None,
             progress: bool = True, shield: bool = True, method: str = "cem",
-            shield_model: str = "offline") -> dict[str, Any]:
+            shield_model: str = "offline", face: str = "vector",
+            material: str = "paper") -> dict[str, Any]:
     """The cross-entropy search of the module docstring.
 
     Args:
@@ -147,7 +280,8 @@ def falsify(policy: str = "seeking", action_mode: str = "dbb", generations: int 
         elite: the share of each generation that refits the search distribution.
         seed: seeds the search and every episode.
         episode_seconds: each episode's length (s).
-        kinds: the trap kinds searched.
+        kinds: the task kinds searched (:data:`~dbb_gym.engine.generator.TASK_KINDS`: the
+            generator's traps and ``"on_route"``).
         model_path: the SB3 ``.zip`` of ``policy="model"``.
         out: folder for ``report.json``, ``cases.json`` and one scenario JSON per
             violating episode (``None``: write nothing).
@@ -155,6 +289,9 @@ def falsify(policy: str = "seeking", action_mode: str = "dbb", generations: int 
         shield: run under the shield (``False``: the policy alone, for comparison).
         method: one of :data:`SEARCH_METHODS`.
         shield_model: the shield's J, ``"offline"`` or ``"online"``.
+        face: one of :data:`FACES` (``"parallel"``, ``"decentralised"``: the PettingZoo
+            shields, in ``"grippers"`` mode, the adversary and scripted policies only).
+        material: one of :data:`MATERIALS`.
 
     Returns:
         The report: episodes, worst clearance, violating episodes and steps, the
@@ -168,8 +305,8 @@ def falsify(policy: str = "seeking", action_mode: str = "dbb", generations: int 
     check.integer_at_least("population", population, 2)
     check.in_range("elite", elite, 1.0 / population, 1.0)
     check.positive("episode_seconds", episode_seconds)
-    if isinstance(kinds, str) or not kinds or any(k not in TRAP_KINDS for k in kinds):
-        raise ValueError(f"kinds must be a non-empty tuple of {TRAP_KINDS}, got {kinds!r}")
+    if isinstance(kinds, str) or not kinds or any(k not in TASK_KINDS for k in kinds):
+        raise ValueError(f"kinds must be a non-empty tuple of {TASK_KINDS}, got {kinds!r}")
     rng = np.random.default_rng(seed)
     n_kinds = len(kinds)
     means, spreads = np.full((n_kinds, TASK_PARAMETERS), 0.5), np.full((n_kinds,
@@ -179,9 +316,11 @@ def falsify(policy: str = "seeking", action_mode: str = "dbb", generations: int 
     cases: list[dict[str, Any]] = []
     history: list[float] = []
     totals = {"episodes": 0, "violating_episodes": 0, "violation_steps": 0,
-              "uncertified_steps": 0}
+              "uncertified_steps": 0, "certified_violation_steps": 0, "broken_promises": 0,
+              **{f"broken_{name}": 0 for name in PROMISES}}
     per_kind = dict.fromkeys(kinds, 0)
     worst: dict[str, Any] = {"min_clearance": np.inf}
+    errors: list[NDArray[np.float64]] = []
     folder = None if out is None else Path(out)
     if folder is not None:
         folder.mkdir(parents=True, exist_ok=True)
@@ -196,18 +335,22 @@ def falsify(policy: str = "seeking", action_mode: str = "dbb", generations: int 
         else:
             params = np.clip(means[choice] + spreads[choice] * rng.standard_normal(
                 (population, TASK_PARAMETERS)), 0.0, 1.0)
-        scenarios = [trap_scenario(kinds[c], x, duration=episode_seconds)
+        scenarios = [with_material(trap_scenario(kinds[c], x, duration=episode_seconds),
+                                   material, rng)
                      for c, x in zip(choice, params, strict=True)]
         seeds = [_episode_seed(seed, g, i) for i in range(population)]
         result = run_episodes(scenarios, seeds, policy, action_mode, model_path, shield,
-                              shield_model)
+                              shield_model, face)
         score = result["min_clearance"]
         totals["episodes"] += population
         for c in choice:
             per_kind[kinds[c]] += 1
         totals["violating_episodes"] += int(np.sum(result["violation_steps"] > 0))
         totals["violation_steps"] += int(result["violation_steps"].sum())
-        totals["uncertified_steps"] += int(result["uncertified_steps"].sum())
+        for key in ("uncertified_steps", "certified_violation_steps", "broken_promises",
+                    *(f"broken_{name}" for name in PROMISES)):
+            totals[key] += int(result[key].sum())
+        errors.append(result["model_error"])
         history.append(float(score.min()))
         for i in np.argsort(score):
             entry = {"kind": kinds[choice[i]], "params": params[i].tolist(),
@@ -235,15 +378,22 @@ def falsify(policy: str = "seeking", action_mode: str = "dbb", generations: int 
         counts = np.bincount(choice[best], minlength=n_kinds)
         weights = (1.0 - _KIND_FLOOR) * counts / counts.sum() + _KIND_FLOOR / n_kinds
     report = {"policy": policy, "action_mode": action_mode, "shield": shield,
-              "shield_model": shield_model, "seed": seed,
+              "shield_model": shield_model, "seed": seed, "face": face, "material": material,
               "method": method, "generations": generations, "population": population,
               "episode_seconds": episode_seconds, **totals, "episodes_per_kind": per_kind,
               "worst_clearance": float(worst["min_clearance"]), "worst": worst,
+              "model_error": _quantiles(np.concatenate(errors)) if shield else None,
               "generation_worst": history, "cases": cases}
     if folder is not None:
         (folder / "cases.json").write_text(json.dumps(cases, indent=1))
         (folder / "report.json").write_text(json.dumps(report, indent=1))
     return report
+
+
+def _quantiles(x: NDArray[np.float64]) -> dict[str, float]:
+    """Median, 99th percentile and largest of the episodes' largest errors (m)."""
+    return {"median": float(np.median(x)), "p99": float(np.percentile(x, 99)),
+            "max": float(x.max())}
 
 
 def replay(case: str | Path, model_path: str | None = None) -> dict[str, Any]:
@@ -266,14 +416,25 @@ def replay(case: str | Path, model_path: str | None = None) -> dict[str, Any]:
 
 def to_markdown(reports: list[dict[str, Any]]) -> str:
     """One row per search: policy, mode, episodes, violations, worst clearance."""
-    lines = ["| policy | action mode | search | episodes | violating episodes | "
-             "violation steps | uncertified steps | worst clearance (m) |",
-             "|---|---|---|---|---|---|---|---|"]
+    lines = ["| policy | action mode | search | tasks | episodes | violating episodes | "
+             "violation steps | certified violation steps | uncertified steps | "
+             "broken promises (footprint, sag, error) | worst clearance (m) |",
+             "|---|---|---|---|---|---|---|---|---|---|---|"]
     for r in reports:
         shielded = " (no shield)" if not r.get("shield", True) else \
             " (online J)" if r.get("shield_model") == "online" else ""
+        if r.get("face", "vector") != "vector":
+            shielded += f" ({r['face']} PettingZoo shield)"
+        if r.get("material", "paper") != "paper":
+            shielded += f" ({r['material']} sheets)"
+        kinds = "traps" if set(r.get("episodes_per_kind", {})) <= set(TRAP_KINDS) else \
+            ", ".join(k for k, n in r["episodes_per_kind"].items() if n)
+        known = "broken_promises" in r  # reports made before issue 47 lack these
+        certified = f"{r['certified_violation_steps']:,}" if known else "—"
+        broken = (f"{r['broken_promises']:,} ({', '.join(str(r[f'broken_{p}']) for p in PROMISES)})"
+                  if known else "—")
         lines.append(f"| {r['policy']}{shielded} | {r['action_mode']} | "
-                     f"{r.get('method', 'cem')} | {r['episodes']:,} | "
-                     f"{r['violating_episodes']} | {r['violation_steps']:,} | "
-                     f"{r['uncertified_steps']:,} | {r['worst_clearance']:+.3f} |")
+                     f"{r.get('method', 'cem')} | {kinds} | {r['episodes']:,} | "
+                     f"{r['violating_episodes']} | {r['violation_steps']:,} | {certified} | "
+                     f"{r['uncertified_steps']:,} | {broken} | {r['worst_clearance']:+.3f} |")
     return "\n".join(lines)

@@ -158,7 +158,8 @@ class Gatekeeper:
                  u: NDArray[np.float64], dt: float,
                  interaction_matrices: NDArray[np.float64],
                  admissible: NDArray[np.bool_] | None = None,
-                 hold_sides: NDArray[np.bool_] | None = None) -> Certificate:
+                 hold_sides: NDArray[np.bool_] | None = None,
+                 safest: NDArray[np.bool_] | None = None) -> Certificate:
         """Certify the candidate inputs ``u`` ``(B, 5)`` or replace them by the backup.
 
         Args:
@@ -171,12 +172,17 @@ class Gatekeeper:
                 (module docstring, *A sagging sheet*).
             hold_sides: ``(B,)`` where True, the backup brakes a shrinking side too (the
                 sheet sags near d_z^max; default: nowhere).
+            safest: ``(B,)`` where True (a promise of the last step broke), the backup
+                whose plan keeps the most clearance is applied, uncertified, whatever the
+                candidates' plans say (default: nowhere).
         """
         b = u.shape[0]
         if admissible is None:
             admissible = np.ones(b, np.bool_)
         if hold_sides is None:
             hold_sides = np.zeros(b, np.bool_)
+        if safest is None:
+            safest = np.zeros(b, np.bool_)
         steps = max(1, int(np.ceil(self.config.horizon / dt)))
         out = np.empty((b, 5))
         certified = np.empty(b, np.bool_)
@@ -195,7 +201,8 @@ class Gatekeeper:
                  np.ascontiguousarray(sensed, dtype=np.bool_),
                  np.ascontiguousarray(u, dtype=np.float64),
                  np.ascontiguousarray(admissible, dtype=np.bool_),
-                 np.ascontiguousarray(hold_sides, dtype=np.bool_), J, self._brakes[1],
+                 np.ascontiguousarray(hold_sides, dtype=np.bool_),
+                 np.ascontiguousarray(safest, dtype=np.bool_), J, self._brakes[1],
                  self.bound, self.velocities, float(dt), steps,
                  float(self.config.input_depth), float(self.config.backup_depth),
                  self.dims_cap, self.committed, out, certified, backup,
@@ -379,7 +386,8 @@ def plan_margin(x0: Any, first: Any, use_first: bool, target_x: float, target_y:
 @batched
 def gatekeep(center: Any, center_rate: Any, dims: Any, dims_rate: Any, yaw: Any,
              yaw_rate: Any, q: Any, qv: Any, D: Any, sensed: Any, u: Any, admissible: Any,
-             hold_sides: Any, J: Any, brakes: Any, bound: Any, velocities: Any, dt: float,
+             hold_sides: Any, safest: Any, J: Any, brakes: Any, bound: Any, velocities: Any,
+             dt: float,
              steps: int, input_depth: float, backup_depth: float, dims_cap: Any,
              committed: Any, out: Any, certified: Any, backup: Any, margin: Any) -> None:
     """The gatekeeper for B boxes (module docstring); ``committed`` is updated in place.
@@ -404,7 +412,7 @@ def gatekeep(center: Any, center_rate: Any, dims: Any, dims_rate: Any, yaw: Any,
         best, best_m, best_first = -np.inf, 0, False
         found = False
         for use_first in (True, False):  # u then the backup; else the backup from now
-            if use_first and not admissible[b]:
+            if use_first and (not admissible[b] or safest[b]):
                 continue
             # u's plans may use input_depth of D (the CBF-QP's own rows ride D on virtual
             # points, which the footprint's rectangle can undercut by a few centimetres);
@@ -417,7 +425,7 @@ def gatekeep(center: Any, center_rate: Any, dims: Any, dims_rate: Any, yaw: Any,
                                              velocities[m, 1], J[b], brake, bound, q[b],
                                              qv[b], D[b], sensed[b], dt, steps, depth,
                                              dims_cap[0], dims_cap[1], hold_sides[b])
-                if value >= 0.0 and settled:
+                if value >= 0.0 and settled and not safest[b]:
                     committed[b], best, best_m, best_first, found = m, value, m, use_first, True
                     break
                 if not use_first and value > best:  # uncertified: the safest backup

@@ -272,7 +272,8 @@ def _sensed(q: Any, qd: Any, D: Any, sensed: Any) -> tuple[Any, Any, Any]:
 
 @batched
 def filter_batch(center: Any, dims: Any, yaw: Any, center_rate: Any, dims_rate: Any,
-                 yaw_rate: Any, q: Any, qd: Any, D: Any, sensed: Any, u_n: Any, points: Any,
+                 yaw_rate: Any, limit_dims: Any, limit_rates: Any, q: Any, qd: Any, D: Any,
+                 sensed: Any, u_n: Any, points: Any,
                  J: Any, limit_matrix: Any, J2: Any, limit_matrix2: Any, paired: bool,
                  paired_rows: Any, h: float, dims_min: Any, dims_max: Any,
                  yaw_rate_max: float, center_speed_max: float, dims_rate_max: float,
@@ -282,6 +283,8 @@ def filter_batch(center: Any, dims: Any, yaw: Any, center_rate: Any, dims_rate: 
                  ) -> tuple[Any, Any, Any, Any, Any]:
     """The whole filter for B environments in one call: rows, limits, QPs, fallback.
 
+    ``limit_dims``, ``limit_rates`` ``(B, 3)``: the d and d' the limit rows hold (the box's,
+    or with a grasp envelope its d_x, d_y the grasp's, ``GraspEnvelope``).
     Each environment has its own model: J ``(B, 4, 3)`` and limit_matrix ``(B, 8, 5)``;
     with ``paired``, the input is also kept safe for a second model (J2, limit_matrix2):
     its CBF rows and its limit rows ``paired_rows`` (those that depend on J) are added.
@@ -299,8 +302,8 @@ def filter_batch(center: Any, dims: Any, yaw: Any, center_rate: Any, dims_rate: 
         a, b, norm, stuck = screened_rows(
             center[e], dims[e], yaw[e], center_rate[e], dims_rate[e], yaw_rate[e], points,
             J[e], qe, qde, De, alpha, exact, cubic, gain, recovery_rate, bound)
-        A_lim, lo, hi = limit_rows(limit_matrix[e], dims[e], yaw[e], center_rate[e],
-                                   dims_rate[e], yaw_rate[e], h, dims_min, dims_max,
+        A_lim, lo, hi = limit_rows(limit_matrix[e], limit_dims[e], yaw[e], center_rate[e],
+                                   limit_rates[e], yaw_rate[e], h, dims_min, dims_max,
                                    yaw_rate_max, center_speed_max, dims_rate_max,
                                    dims_barrier_rate)
         if paired:

@@ -202,7 +202,8 @@ def filter_team(filt: CBFQPFilter, state: DBBState, b: int,
                 sees: NDArray[np.bool_], G: NDArray[np.float64], f: NDArray[np.float64],
                 a: NDArray[np.float64], dt: float, model: DBBModel, bound: float,
                 rule: str = "agreed", margin: float = 0.0,
-                G_pinv: NDArray[np.float64] | None = None
+                G_pinv: NDArray[np.float64] | None = None,
+                grasp: tuple[Any, Any, Any] | None = None
                 ) -> tuple[NDArray[np.float64], FilterResult]:
     """Environment b's joint gripper acceleration, each gripper's part from its own QP.
 
@@ -222,6 +223,8 @@ def filter_team(filt: CBFQPFilter, state: DBBState, b: int,
         rule: one of :data:`SHARE_RULES`.
         margin: as :func:`split_rows`.
         G_pinv: G^+ ``(5, 2N)`` if the caller has it (computed otherwise).
+        grasp: environment b's :class:`~dbb_gym.cbf.filter.GraspEnvelope` entries (the
+            d_x, d_y limits on the grasp, :meth:`~dbb_gym.cbf.filter.CBFQPFilter.limit_rows`).
 
     Returns:
         The safe joint acceleration ``(2N,)`` and the step's report: ``status``
@@ -242,7 +245,7 @@ def filter_team(filt: CBFQPFilter, state: DBBState, b: int,
         b_rows.append(rhs)
         owner.append(np.tile(sees[:, k], (len(rhs), 1)))
         soft.append(np.zeros(len(rhs), bool))
-    A_lim, lo, hi = filt.limit_rows(box[1], box[2], box[3], box[4], box[5], dt, model)
+    A_lim, lo, hi = filt.limit_rows(box[1], box[2], box[3], box[4], box[5], dt, model, grasp)
     up, down = np.isfinite(hi), np.isfinite(lo)
     w_rows += [A_lim[up], -A_lim[down]]
     b_rows += [hi[up], -lo[down]]
@@ -267,7 +270,7 @@ def filter_team(filt: CBFQPFilter, state: DBBState, b: int,
                 sel = sees[i]
                 u_i, box_qp = filt.solve(box[0], box[1], float(box[2]), box[3], box[4],
                                          float(box[5]), q[sel], qd[sel], D[sel], u_n, dt,
-                                         env_index=b, model=model)
+                                         env_index=b, model=model, grasp=grasp)
                 around, agreed = G @ u_i + f, box_qp.status
                 fallback |= agreed == "fallback"
             known[key] = (split_rows(W[mine], beta[mine], G, f, margin, soft_rows[mine],

@@ -20,6 +20,10 @@ Departures from the paper, each for a reason (docs/design.md §8):
   (:mod:`dbb_gym.cbf.rows`); for a point inside D only its recovery row is kept.
 * Optional exponential-CBF deformation rows (``FilterConfig.dims_barrier_rate``) in
   place of eq. (34)'s one-horizon bound on d.
+* Optional deformation limits on the grasp (a :class:`GraspEnvelope` per call, as the
+  environments' shield passes): the d_x, d_y rows of eq. (34) and their rate bound then
+  hold on the grippers' spread along the box's axes, which eq. (9) moves by exactly u's
+  stretch inputs, instead of on the mesh's box, which a folding sheet barely shrinks.
 * Infeasibility is handled, never raised: if the hard QP has no solution (or a row with
   zero gradient is violated, e.g. at rest inside D), a relaxed QP adds two slacks, one
   shared by the CBF rows (in the units of the unnormalised rows, h') and one by the limit
@@ -65,6 +69,47 @@ _ACTIVE_TOL = 1e-4  # a row within this of its bound counts as active
 _LIMIT_ROWS = 8  # d'' (3), theta'' (1), world c'' (2), d''_xy for the d' bound (2)
 #: The limit rows that depend on J (d'', theta'', d''_xy): a second model adds these.
 PAIRED_LIMIT_ROWS = np.array([0, 1, 2, 3, 6, 7])
+#: ... and those that still do when a :class:`GraspEnvelope` holds d_x, d_y (d_z, theta).
+PAIRED_LIMIT_ROWS_GRASP = np.array([2, 3])
+_GRASP_ROWS = (0, 1, 6, 7)  # the rows of d_x, d_y and of their rate a GraspEnvelope holds
+
+
+@dataclass(frozen=True)
+class GraspEnvelope:
+    """What the deformation limits on d_x, d_y hold, per environment: the grasp itself.
+
+    The grippers' spread along the box's x and y axes (the largest BB coordinate of a
+    gripper minus the smallest), in the sheet's units: ``dims = gain * spread`` with
+    ``gain`` = the rest sheet's side over the rest grasp's spread (1 for every grasp whose
+    grippers reach both ends of each side), so that the limits of d_x, d_y apply to it
+    unchanged. Eq. (9) moves the spread by exactly u's stretch inputs (``spread'' = u_d``:
+    the gripper at each end accelerates by ``+-u_d / 2``), so its rows are exact, with no
+    model error: no input sequence folds the grasp outside the limits.
+
+    Attributes:
+        dims: ``(B, 2)`` ``gain * spread`` (m).
+        dims_rate: ``(B, 2)`` its rate (m/s; the grippers' own velocities).
+        gain: ``(B, 2)`` d(dims)'' / du_d.
+    """
+
+    dims: NDArray[np.float64]
+    dims_rate: NDArray[np.float64]
+    gain: NDArray[np.float64]
+
+    def limit_inputs(self, dims: NDArray[np.float64], dims_rate: NDArray[np.float64]
+                     ) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
+        """The box's ``(B, 3)`` d and d' with d_x, d_y (and rates) the grasp's."""
+        d, rate = np.array(dims, dtype=np.float64), np.array(dims_rate, dtype=np.float64)
+        d[:, :2], rate[:, :2] = self.dims, self.dims_rate
+        return d, rate
+
+    def matrices(self, limit_matrix: NDArray[np.float64]) -> NDArray[np.float64]:
+        """``(B, 8, 5)`` limit matrices with the grasp's rows: ``gain * u_d``."""
+        A = np.array(limit_matrix, dtype=np.float64)
+        A[:, _GRASP_ROWS, :] = 0.0
+        for row, axis in zip(_GRASP_ROWS, (0, 1, 0, 1), strict=True):
+            A[:, row, axis] = self.gain[:, axis]
+        return A
 
 
 @dataclass(frozen=True)
@@ -381,6 +426,7 @@ class CBFQPFilter:
         sensed: NDArray[np.bool_] | None = None,
         models: Sequence[DBBModel] | None = None,
         also_models: Sequence[DBBModel] | None = None,
+        envelope: GraspEnvelope | None = None,
     ) -> tuple[NDArray[np.float64], list[FilterResult]]:
         """Filter a batch of nominal inputs.
 
@@ -397,6 +443,8 @@ class CBFQPFilter:
             also_models: a second model per environment that the input must be safe for
                 too (its CBF rows and J-dependent limit rows are added); every row is
                 linear in J, so the input is then safe for every J between the two.
+            envelope: the grasp the d_x, d_y limits hold on (:class:`GraspEnvelope`);
+                default: the box's d (eq. 34 as printed).
 
         Returns:
             ``(u_safe (B, 5), results)`` with one :class:`FilterResult` per environment.
@@ -421,13 +469,19 @@ class CBFQPFilter:
         for name, given in (("models", models), ("also_models", also_models)):
             if given is not None and len(given) != b:
                 raise ValueError(f"{name}: need one per environment ({b}), got {len(given)}")
-        return self.filter_checked(state, q, qd, D, mask, u_n, dt, models, also_models)
+        if envelope is not None:
+            for part in ("dims", "dims_rate", "gain"):
+                check.all_finite({f"envelope.{part}": check.float_array(
+                    f"envelope.{part}", getattr(envelope, part), (b, 2))})
+        return self.filter_checked(state, q, qd, D, mask, u_n, dt, models, also_models,
+                                   envelope)
 
     def filter_checked(
         self, state: DBBState, q: NDArray[np.float64], qd: NDArray[np.float64],
         D: NDArray[np.float64], mask: NDArray[np.bool_], u_n: NDArray[np.float64], dt: float,
         models: Sequence[DBBModel] | None = None,
         also_models: Sequence[DBBModel] | None = None,
+        envelope: GraspEnvelope | None = None,
     ) -> tuple[NDArray[np.float64], list[FilterResult]]:
         """:meth:`__call__` on inputs already checked, without checking them again.
 
@@ -439,19 +493,21 @@ class CBFQPFilter:
         b = u_n.shape[0]
         if self.backend == "active-set" and kernels.AVAILABLE:
             u_out, results = self._filter_batch(state, q, qd, D, mask, u_n, dt, models,
-                                                also_models)
+                                                also_models, envelope)
             return self._guarded(u_out, results, state, u_n, dt, models)
         u_out = np.empty((b, 5))
         results = []
         for e in range(b):
             sel = mask[e]
+            grasp = None if envelope is None else (envelope.dims[e], envelope.dims_rate[e],
+                                                   envelope.gain[e])
             try:
                 u_out[e], res = self.solve(
                     state.center[e], state.dims[e], float(state.yaw[e]), state.center_rate[e],
                     state.dims_rate[e], float(state.yaw_rate[e]), q[e, sel], qd[e, sel],
                     D[e, sel], u_n[e], dt, env_index=e,
                     model=None if models is None else models[e],
-                    also_model=None if also_models is None else also_models[e])
+                    also_model=None if also_models is None else also_models[e], grasp=grasp)
             except Exception as err:  # noqa: BLE001 - e.g. OSQP's setup: brake instead
                 self.reset([e])
                 u_out[e] = np.nan  # replaced by the braking input below
@@ -513,15 +569,23 @@ class CBFQPFilter:
     def limit_rows(
         self, dims: NDArray[np.float64], yaw: float, center_rate: NDArray[np.float64],
         dims_rate: NDArray[np.float64], yaw_rate: float, dt: float,
-        model: DBBModel | None = None,
+        model: DBBModel | None = None, grasp: tuple[Any, Any, Any] | None = None,
     ) -> tuple[NDArray[np.float64], NDArray[np.float64], NDArray[np.float64]]:
-        """Rows of eqs. (34)-(35), ``lo <= A u <= hi``, with the frame fix for c'."""
+        """Rows of eqs. (34)-(35), ``lo <= A u <= hi``, with the frame fix for c'.
+
+        ``grasp``: one environment's :class:`GraspEnvelope` entries ``(dims, dims_rate,
+        gain)``, each ``(2,)``: the d_x, d_y rows then hold on it.
+        """
         lim, h = self.config.limits, self.config.limit_horizon or dt
         A = self._limit_matrix.copy() if model is None else _limit_matrix(model)
+        d, d_rate = np.array(dims, dtype=np.float64), np.array(dims_rate, dtype=np.float64)
+        if grasp is not None:
+            envelope = GraspEnvelope(*(np.asarray(x, dtype=np.float64)[None] for x in grasp))
+            A = envelope.matrices(A[None])[0]
+            d[:2], d_rate[:2] = envelope.dims[0], envelope.dims_rate[0]
         c, s = np.cos(yaw), np.sin(yaw)
         A[4, 3], A[4, 4], A[5, 3], A[5, 4] = c, -s, s, c  # world c'' = R [u4, u5]
         lo, hi = np.full(_LIMIT_ROWS, -np.inf), np.full(_LIMIT_ROWS, np.inf)
-        d, d_rate = np.asarray(dims), np.asarray(dims_rate)
         w = self.config.dims_barrier_rate
         if w is None:  # eq. (34): d + d' h + d'' h^2 / 2 within the limits
             drift = 2.0 * (d / h**2 + d_rate / h)
@@ -557,18 +621,19 @@ class CBFQPFilter:
         q: NDArray[np.float64], qd: NDArray[np.float64], D: NDArray[np.float64],
         u_nominal: NDArray[np.float64], dt: float, env_index: int = 0,
         model: DBBModel | None = None, also_model: DBBModel | None = None,
+        grasp: tuple[Any, Any, Any] | None = None,
     ) -> tuple[NDArray[np.float64], FilterResult]:
         """Filter one nominal input (see :meth:`__call__`).
 
         ``q``, ``qd`` and ``D`` hold the sensed obstacles only; ``model``: this box's DBB
         model (default: the filter's); ``also_model``: a second one the input must be safe
-        for too.
+        for too; ``grasp``: this box's :class:`GraspEnvelope` entries (:meth:`limit_rows`).
         """
         start = time.perf_counter()
         if self.backend == "active-set" and kernels.AVAILABLE:
             return self._solve_compiled(center, dims, yaw, center_rate, dims_rate, yaw_rate,
                                         q, qd, D, u_nominal, dt, start, model or self.model,
-                                        also_model)
+                                        also_model, grasp)
         a, b, _ = self.constraint_rows(center, dims, yaw, center_rate, dims_rate, yaw_rate,
                                        q, qd, D, model)
         if also_model is not None:
@@ -582,9 +647,10 @@ class CBFQPFilter:
         a, b = a[~flat] / norm[:, None], b[~flat] / norm
         reachable = np.abs(a) @ self._bound > b  # prune rows inactive on the box
         a, b, norm = a[reachable], b[reachable], norm[reachable]
-        A_lim, lo, hi = self.limit_rows(dims, yaw, center_rate, dims_rate, yaw_rate, dt, model)
+        A_lim, lo, hi = self.limit_rows(dims, yaw, center_rate, dims_rate, yaw_rate, dt, model,
+                                        grasp)
         if also_model is not None:
-            A_lim, lo, hi = self._paired_limits(A_lim, lo, hi, also_model)
+            A_lim, lo, hi = self._paired_limits(A_lim, lo, hi, also_model, grasp is not None)
         hard, relaxed, *limits_relaxed = self._workspace(env_index, A_lim.shape[0])
         for ws in (hard, relaxed, *limits_relaxed):
             ws.error = ""
@@ -627,6 +693,7 @@ class CBFQPFilter:
         self, state: DBBState, q: NDArray[np.float64], qd: NDArray[np.float64],
         D: NDArray[np.float64], sensed: NDArray[np.bool_], u_n: NDArray[np.float64], dt: float,
         models: Sequence[DBBModel] | None, also_models: Sequence[DBBModel] | None = None,
+        envelope: GraspEnvelope | None = None,
     ) -> tuple[NDArray[np.float64], list[FilterResult]]:
         """:meth:`__call__` for every environment in one compiled call (``"active-set"``).
 
@@ -653,10 +720,16 @@ class CBFQPFilter:
          exact, cubic, gain, recovery_rate, bound, weights, slack_penalty, working_set,
          staged, feasibility_tol, active_tol) = self._kernel_constants
         c = np.ascontiguousarray
+        limit_dims, limit_rates, paired_rows = state.dims, state.dims_rate, PAIRED_LIMIT_ROWS
+        if envelope is not None:  # the d_x, d_y rows on the grasp
+            limit_dims, limit_rates = envelope.limit_inputs(state.dims, state.dims_rate)
+            limit_matrix = envelope.matrices(limit_matrix)
+            paired_rows = PAIRED_LIMIT_ROWS_GRASP
         u, codes, slack, cbf_slack, active = compiled_filter.filter_batch(
             c(state.center), c(state.dims), c(state.yaw), c(state.center_rate),
-            c(state.dims_rate), c(state.yaw_rate), c(q), c(qd), c(D), c(sensed), c(u_n),
-            self.points, J, limit_matrix, J2, limit_matrix2, paired, PAIRED_LIMIT_ROWS,
+            c(state.dims_rate), c(state.yaw_rate), c(limit_dims), c(limit_rates), c(q), c(qd),
+            c(D), c(sensed), c(u_n), self.points, J, limit_matrix, J2, limit_matrix2, paired,
+            paired_rows,
             float(cfg.limit_horizon or dt), dims_min, dims_max,
             yaw_rate_max, speed_max, dims_rate_max, dims_barrier_rate, alpha, exact, cubic,
             gain, recovery_rate, bound, weights, slack_penalty, working_set, staged,
@@ -689,7 +762,7 @@ class CBFQPFilter:
         center_rate: NDArray[np.float64], dims_rate: NDArray[np.float64], yaw_rate: float,
         q: NDArray[np.float64], qd: NDArray[np.float64], D: NDArray[np.float64],
         u_nominal: NDArray[np.float64], dt: float, start: float, model: DBBModel,
-        also_model: DBBModel | None = None,
+        also_model: DBBModel | None = None, grasp: tuple[Any, Any, Any] | None = None,
     ) -> tuple[NDArray[np.float64], FilterResult]:
         """:meth:`solve` with the rows and the QP logic compiled (``backend="active-set"``)."""
         cfg = self.config
@@ -705,9 +778,10 @@ class CBFQPFilter:
                 float(cfg.recovery_rate or 0.0), self._bound)
             a, b, norm = np.vstack([a, a_m]), np.r_[b, b_m], np.r_[norm, norm_m]
             stuck = max(stuck, stuck_m)
-        A_lim, lo, hi = self.limit_rows(dims, yaw, center_rate, dims_rate, yaw_rate, dt, model)
+        A_lim, lo, hi = self.limit_rows(dims, yaw, center_rate, dims_rate, yaw_rate, dt, model,
+                                        grasp)
         if also_model is not None:
-            A_lim, lo, hi = self._paired_limits(A_lim, lo, hi, also_model)
+            A_lim, lo, hi = self._paired_limits(A_lim, lo, hi, also_model, grasp is not None)
         braking = self.braking_input(yaw, center_rate, dims_rate, yaw_rate, dt, model)
         u, code, slack, cbf_slack, active = compiled_filter.solve_rows(
             a, b, norm, stuck, A_lim, lo, hi, f64(u_nominal), self._bound,
@@ -721,12 +795,12 @@ class CBFQPFilter:
     # ------------------------------------------------------------------ internals
     @staticmethod
     def _paired_limits(A_lim: NDArray[np.float64], lo: NDArray[np.float64],
-                       hi: NDArray[np.float64], also_model: DBBModel
+                       hi: NDArray[np.float64], also_model: DBBModel, grasp: bool = False
                        ) -> tuple[NDArray[np.float64], NDArray[np.float64], NDArray[np.float64]]:
         """The limit rows with the second model's J-dependent rows added (same bounds)."""
-        extra = _limit_matrix(also_model)[PAIRED_LIMIT_ROWS]
-        return (np.vstack([A_lim, extra]), np.r_[lo, lo[PAIRED_LIMIT_ROWS]],
-                np.r_[hi, hi[PAIRED_LIMIT_ROWS]])
+        rows = PAIRED_LIMIT_ROWS_GRASP if grasp else PAIRED_LIMIT_ROWS
+        extra = _limit_matrix(also_model)[rows]
+        return np.vstack([A_lim, extra]), np.r_[lo, lo[rows]], np.r_[hi, hi[rows]]
 
     def _feasible(self, u: NDArray[np.float64], a: NDArray[np.float64], b: NDArray[np.float64],
                   A_lim: NDArray[np.float64], lo: NDArray[np.float64],

@@ -60,6 +60,10 @@ from dbb_gym.sim.sheet import (
 
 #: The trap layouts of :class:`RandomScenarioGenerator` (module docstring).
 TRAP_KINDS = ("closing_gap", "chaser", "crossing")
+#: The task kinds of :func:`trap_scenario` and ``dbb-gym falsify``: the traps, and one
+#: obstacle on the route (``"on_route"``: static, or moving along or across the route),
+#: the task of the grasp adversaries (docs/safety.md). The generator draws traps only.
+TASK_KINDS = (*TRAP_KINDS, "on_route")
 #: Fastest trap obstacle (m/s): a third of the box's speed limit (``center_speed_max``).
 TRAP_SPEED_MAX = 0.15
 #: The default share of traps at difficulty 1 (:func:`default_trap_share`).
@@ -262,7 +266,7 @@ def trap_obstacles(kind: str, params: Any, scenario: Scenario) -> tuple[Obstacle
     """The obstacles of a trap of ``kind`` on ``scenario``'s route (module docstring).
 
     Args:
-        kind: one of :data:`TRAP_KINDS`.
+        kind: one of :data:`TASK_KINDS` (the generator draws :data:`TRAP_KINDS`).
         params: ``(TRAP_PARAMETERS,)`` in [0, 1]: where along the route, sizes, speeds
             (up to :data:`TRAP_SPEED_MAX`) and distances, each scaled to its range below.
         scenario: the task whose start, target and sheet place the trap.
@@ -271,7 +275,7 @@ def trap_obstacles(kind: str, params: Any, scenario: Scenario) -> tuple[Obstacle
         The trap's obstacles; each starts with its safety sphere at least 0.3 m clear of
         the sheet's start footprint (its half diagonal around the start).
     """
-    check.one_of("kind", kind, TRAP_KINDS)
+    check.one_of("kind", kind, TASK_KINDS)
     u = check.finite_array("params", params, (TRAP_PARAMETERS,))
     if np.any(u < 0.0) or np.any(u > 1.0):
         raise ValueError(f"params must lie in [0, 1], got {u.tolist()}")
@@ -292,6 +296,16 @@ def trap_obstacles(kind: str, params: Any, scenario: Scenario) -> tuple[Obstacle
 
     radius = lambda x: float(0.2 + 0.4 * x)  # noqa: E731 - m, the random tasks' range
     speed = lambda x, low: float(low + (TRAP_SPEED_MAX - low) * x)  # noqa: E731 - m/s
+    if kind == "on_route":  # 3-7 m ahead, within 1 m of the route, D = rho + 0.26 m
+        r = float(0.3 + 0.3 * u[2])
+        ahead = min(3.0 + 4.0 * u[0], length)
+        xy = start + ahead * along_route + (2.0 * u[1] - 1.0) * normal
+        moving = u[3] >= 1.0 / 3.0  # a third static, the rest up to TRAP_SPEED_MAX
+        v = TRAP_SPEED_MAX * (1.5 * u[3] - 0.5) if moving else 0.0
+        direction = normal if u[4] < 0.5 else -along_route  # across, or towards the start
+        xy = xy - v * (ahead / 0.3) * direction * (u[4] < 0.5)  # crosses as the box passes
+        return (Obstacle((float(xy[0]), float(xy[1]), float(1.0 + 0.4 * u[5])), r, r + 0.26,
+                         velocity=(float(v * direction[0]), float(v * direction[1]), 0.0)),)
     if kind == "closing_gap":
         centre = start + (0.3 + 0.4 * u[0]) * route
         out = []
@@ -332,7 +346,7 @@ def trap_scenario(kind: str, params: Any, base: str = "dynamic",
     target d_x, d_y (within +-20 % of the rest sheet), each as the generator draws them at
     difficulty 1. ``base``: the preset whose sheet, gains and filter the task uses.
     """
-    check.one_of("kind", kind, TRAP_KINDS)
+    check.one_of("kind", kind, TASK_KINDS)
     x = check.finite_array("params", params, (TASK_PARAMETERS,))
     if np.any(x < 0.0) or np.any(x > 1.0):
         raise ValueError(f"params must lie in [0, 1], got {x.tolist()}")

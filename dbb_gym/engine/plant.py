@@ -65,6 +65,8 @@ class TransportCore:
         n = self.grasp.num_grippers
         self._shape_projector = np.tile(_grasp_shape_projector(scenario.sheet, self.grasp),
                                         (num_envs, 1, 1))  # (B, 2N, 2N)
+        self._envelope_gain = np.tile(envelope_gain(scenario.sheet, self.grasp),
+                                      (num_envs, 1))  # (B, 2)
         self.heading = np.zeros((num_envs, n))  # unicycle headings psi (rad)
         self._grippers_measured = np.zeros((num_envs, n, 2))
         self._state: DBBState | None = None
@@ -104,6 +106,25 @@ class TransportCore:
     def shape_projectors(self) -> NDArray[np.float64]:
         """``(B, 2N, 2N)`` each environment's :func:`shape_projector` (formation keeping)."""
         return self._shape_projector
+
+    @property
+    def envelope_gains(self) -> NDArray[np.float64]:
+        """``(B, 2)`` each environment's :func:`envelope_gain`."""
+        return self._envelope_gain
+
+    def grasp_spread(self) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
+        """The grippers' spread along the box's axes ``(B, 2)`` (m) and its rate (m/s).
+
+        The largest BB coordinate of a measured gripper minus the smallest, and the
+        velocity of the extreme grippers relative to the rotating box frame
+        (:func:`grasp_rates`): what eq. (9)'s stretch inputs move (by exactly u_d).
+        """
+        st, grippers = self.state, self._grippers_measured
+        R = rotation_2d(st.yaw)
+        p_bb = np.einsum("bji,bnj->bni", R, grippers - st.center[:, None, :2])
+        spread = p_bb.max(axis=1) - p_bb.min(axis=1)
+        _, rate, _ = grasp_rates(grippers, self.sim.gripper_velocities, st.center, st.yaw)
+        return spread, rate
 
     @property
     def grippers_measured(self) -> NDArray[np.float64]:
@@ -172,6 +193,7 @@ class TransportCore:
                     grasp = sc.grasp_layout()
                     self.sim.assign(int(i), sc.sheet, grasp)
                     self._shape_projector[i] = _grasp_shape_projector(sc.sheet, grasp)
+                    self._envelope_gain[i] = envelope_gain(sc.sheet, grasp)
                 self.scenarios[i] = sc
         for i in chosen:
             sc = self.scenarios[i]
@@ -314,6 +336,22 @@ class TransportCore:
         v_point = np.stack([v * c - l_omega * s, v * s + l_omega * c], axis=-1)
         self.heading = self.heading + omega * self.dt
         return (v_point - self.sim.gripper_velocities) / self.dt
+
+
+def envelope_gain(sheet: SheetConfig, grasp: GraspLayout) -> NDArray[np.float64]:
+    """``(2,)`` the rest sheet's sides over the rest grasp's spread along them.
+
+    1 for every grasp whose grippers reach both ends of each side (the corners, the
+    paper's three and five, three-short): the spread is then the sheet's side at rest.
+    """
+    rest = sheet.rest_positions()[list(grasp.nodes), :2]
+    spread = np.ptp(rest, axis=0)
+    size = np.asarray(sheet.size, dtype=np.float64)
+    if np.any(spread < 0.05 * size):
+        raise ValueError(f"grasp {grasp.name or grasp.nodes!r}: its grippers span "
+                         f"{spread.round(3).tolist()} m of the sheet's {size.tolist()} m sides; "
+                         "the deformation envelope needs them to span at least 5 % of each")
+    return np.asarray(size / spread, dtype=np.float64)
 
 
 def _grasp_shape_projector(sheet: SheetConfig, grasp: GraspLayout) -> NDArray[np.float64]:

@@ -57,10 +57,17 @@ from numpy.typing import NDArray
 from dbb_gym import _validation as check
 from dbb_gym.cbf.backup import BackupConfig, Gatekeeper
 from dbb_gym.cbf.decentralised import SHARE_RULES, filter_team
-from dbb_gym.cbf.filter import QP_BACKENDS, CBFQPFilter, FilterConfig, FilterResult
+from dbb_gym.cbf.filter import (
+    QP_BACKENDS,
+    CBFQPFilter,
+    FilterConfig,
+    FilterResult,
+    GraspEnvelope,
+)
 from dbb_gym.cbf.rows import CBF_FORMS
 from dbb_gym.control.deadlock import DeadlockConfig, DeadlockResolver
 from dbb_gym.engine.config import SENSING
+from dbb_gym.model.bbox import DBBState
 from dbb_gym.model.online import ClosedLoopEstimator
 from dbb_gym.sim.sheet import held_dims
 
@@ -71,6 +78,10 @@ if TYPE_CHECKING:
 RESIDUAL_MODES = ("drop", "keep")
 #: The boolean keys the shield adds to the filter's report in ``info["cbf"]``.
 SHIELD_FLAGS = ("resolving", "certified", "backup")
+#: The numeric keys the shield adds to ``info["cbf"]`` besides its flags: the step's
+#: one-step prediction error of the footprint (m), the tube margin added to every D_j
+#: (m) and the episode's count of broken promises so far.
+SHIELD_NUMBERS = ("model_error", "tube", "broken_promises")
 #: One CBF-QP for the box (:class:`Shield`) or one QP per gripper (:class:`DecentralisedShield`).
 SHIELD_MODES = ("centralised", "decentralised")
 #: ``Shield(model=...)``: the task's identified J, or J re-estimated online.
@@ -79,10 +90,30 @@ MODELS = ("offline", "online")
 RECOVERY_RATE = 2.0
 #: m: a sheet whose sag d_z is within this of d_z^max is *sagging* (docs/design.md §15).
 SAG_MARGIN = 0.05
+#: How far (m of spread per m of sag past d_z^max) the rows of a sunk sheet's grasp ask
+#: it to spread (Shield._envelope).
+SAG_LIFT = 2.0
 #: omega_d (1/s) of the environments' deformation barrier (FilterConfig.dims_barrier_rate).
 DIMS_BARRIER_RATE = 0.5
 #: The environments' shield keeps d_x, d_y within these fractions of the rest sheet.
-DEFORMATION_ENVELOPE = (0.75, 1.3)
+DEFORMATION_ENVELOPE = (0.35, 1.3)
+#: The promises a certified step makes about the next one (``info["cbf"]["promise_broken"]``
+#: names those that did not hold, comma-separated): ``"footprint"``, the measured box's
+#: footprint outside every sensed obstacle's ``D_j - backup_depth`` (the plan in force
+#: allows no deeper); ``"sag"``, the sag within d_z^max (the plans have no d_z);
+#: ``"error_bound"``, the box's one-step prediction error within :data:`ERROR_BOUND`.
+PROMISES = ("footprint", "sag", "error_bound")
+#: m: the largest one-step prediction error of the box's footprint the tube margin is
+#: stated for (docs/safety.md, *The certificate against the grasp*).
+ERROR_BOUND = 0.1
+#: s: the sheet's swing period the tube margin assumes: a footprint deviating at speed v
+#: (one step's prediction error over the period dt) from the box model swings
+#: ``v T / pi`` (twice the amplitude) about it, at most, at this period.
+SWING_PERIOD = 2.0
+#: s: how long a prediction error keeps the margin widened (two swing periods).
+ERROR_MEMORY = 4.0
+#: m: the tube margin never falls below this (the error of a still sheet, with a reserve).
+TUBE_FLOOR = 0.0
 #: Least margin D_j - rho_j the environments' shield keeps, as a fraction of the sheet's
 #: longer side: the mesh's swing relative to the box model reached 0.046 of it (0.14 m
 #: for the 3 m sheet; 0.052 on an earlier build) under the obstacle-seeking adversary
@@ -255,6 +286,153 @@ def shield_distances(task: TaskBatch) -> NDArray[np.float64]:
     return np.maximum(core.safety_distances, core.radii + MODEL_ERROR_MARGIN * task.length)
 
 
+class PromiseKeeper:
+    """What a certified step promised about the next, checked when the next arrives.
+
+    A step's plan (:mod:`dbb_gym.cbf.backup`) holds on the DBB model; the real sheet
+    departs from it (its loose edges swing, its sag bounces). Each step this keeper
+
+    1. measures the model's one-step prediction error of the box's footprint: the
+       distance the measured box's rectangle moved from where the model put it, given the
+       input applied, ``|c - c^| + (|d_x - d_x^| + |d_y - d_y^|) / 2 + r |theta - theta^|``
+       (r its half diagonal), :attr:`model_error`;
+    2. widens every D_j by the *tube* :attr:`tube`: the largest error of the last
+       :data:`ERROR_MEMORY` seconds as a deviation speed (error over dt), swung at the
+       sheet's :data:`SWING_PERIOD` (``v T / pi``, twice the swing's amplitude), so that
+       the plans and the CBF rows keep the swing's room;
+    3. checks the promises (:data:`PROMISES`): the measured footprint outside every
+       sensed obstacle's ``D_j - backup_depth`` (D_j the shield's distance without the
+       tube: the deepest any plan in force allows, fixed, so that model error cannot carry
+       it inwards step by step), the sag within d_z^max, the error within
+       :data:`ERROR_BOUND`.
+
+    Where one fails, :attr:`broken` holds for the step (uncertified) and
+    :attr:`promise_broken` names it; where the footprint or the error bound failed
+    (:attr:`unsafe`) the shield applies the backup whose plan keeps the most clearance; a
+    sag past d_z^max alone gets only a CBF-QP answer that met every row (its d_z rows,
+    which spread the grasp to lift the sheet, among them), else the backup.
+    ``broken_promises`` counts, per episode, the steps whose certified predecessor's
+    promise failed.
+
+    Args:
+        num_envs: B.
+        dt: the control period (s).
+        depth: the backup's depth (m, ``BackupConfig.backup_depth``); ``None``: no
+            certificate, nothing promised.
+    """
+
+    def __init__(self, num_envs: int, dt: float, depth: float | None) -> None:
+        self.dt, self.depth = float(dt), depth
+        window = max(1, int(round(ERROR_MEMORY / self.dt)))
+        self._errors = np.zeros((num_envs, window))
+        self._cursor = 0
+        self._predicted = np.full((num_envs, 5), np.nan)  # c_x, c_y, d_x, d_y, theta
+        self._floor: NDArray[np.float64] | None = None  # (B, K) the last D_j - depth
+        self._sensed: NDArray[np.bool_] | None = None
+        self._promised = np.zeros(num_envs, bool)  # the last step was certified
+        self.model_error = np.zeros(num_envs)
+        self.tube = np.full(num_envs, TUBE_FLOOR)
+        self.broken = np.zeros(num_envs, bool)
+        self.unsafe = np.zeros(num_envs, bool)
+        self.promise_broken = np.full(num_envs, "", dtype=object)
+        self.broken_promises = np.zeros(num_envs, np.int64)
+
+    def reset(self, env_indices: Any = None) -> None:
+        """A new episode in some (default: all) environments: nothing promised yet."""
+        idx = slice(None) if env_indices is None else env_indices
+        self._errors[idx] = 0.0
+        self._predicted[idx] = np.nan
+        self._promised[idx] = False
+        self.model_error[idx] = 0.0
+        self.tube[idx] = TUBE_FLOOR
+        self.broken[idx] = False
+        self.unsafe[idx] = False
+        self.promise_broken[idx] = ""
+        self.broken_promises[idx] = 0
+
+    def check(self, state: DBBState, obstacles: NDArray[np.float64],
+              sensed: NDArray[np.bool_], dz_max: float) -> None:
+        """Measure the last step's error, widen the tube, check its promises (class doc)."""
+        predicted = self._predicted
+        valid = np.isfinite(predicted[:, 0])
+        half_diagonal = 0.5 * np.hypot(state.dims[:, 0], state.dims[:, 1])
+        yaw_error = np.angle(np.exp(1j * (state.yaw - np.nan_to_num(predicted[:, 4]))))
+        error = (np.hypot(*(state.center[:, :2] - np.nan_to_num(predicted[:, :2])).T)
+                 + 0.5 * np.abs(state.dims[:, :2] - np.nan_to_num(predicted[:, 2:4])).sum(1)
+                 + half_diagonal * np.abs(yaw_error))
+        self.model_error = np.where(valid, error, 0.0)
+        self._errors[:, self._cursor] = self.model_error
+        self._cursor = (self._cursor + 1) % self._errors.shape[1]
+        speed = self._errors.max(axis=1) / self.dt
+        self.tube = np.maximum(TUBE_FLOOR, speed * SWING_PERIOD / np.pi)
+        if self.depth is None or self._floor is None or self._sensed is None:
+            footprint = np.zeros(len(valid), bool)
+        else:
+            distance = footprint_distances(state, obstacles)
+            both = sensed & self._sensed
+            footprint = np.any(both & (distance < self._floor - _PROMISE_RESOLUTION), axis=1)
+        failed = [footprint & valid,
+                  sensed.any(axis=1) & (state.dims[:, 2] > dz_max + _PROMISE_RESOLUTION),
+                  valid & (self.model_error > ERROR_BOUND)]
+        broken = np.stack(failed, axis=1)
+        self.broken = np.asarray(broken.any(axis=1), dtype=np.bool_)
+        # The footprint or the error: only the backup that keeps the most room will do.
+        self.unsafe = np.asarray(broken[:, 0] | broken[:, 2], dtype=np.bool_)
+        self.promise_broken = np.array([",".join(p for p, f in zip(PROMISES, row, strict=True)
+                                                 if f) for row in broken], dtype=object)
+        self.broken_promises += self.broken & self._promised
+
+    def remember(self, state: DBBState, u: NDArray[np.float64], J: NDArray[np.float64],
+                 D: NDArray[np.float64], sensed: NDArray[np.bool_],
+                 certified: NDArray[np.bool_]) -> None:
+        """The applied input's one-step prediction (eqs. 4, 18) and the promise it makes."""
+        dt = self.dt
+        c, s = np.cos(state.yaw), np.sin(state.yaw)
+        accel = np.stack([c * u[:, 3] - s * u[:, 4], s * u[:, 3] + c * u[:, 4]], axis=1)
+        second = np.einsum("bij,bj->bi", J, u[:, :3])  # d_x'', d_y'', d_z'', theta''
+        self._predicted[:, :2] = (state.center[:, :2] + state.center_rate[:, :2] * dt
+                                  + 0.5 * accel * dt * dt)
+        self._predicted[:, 2:4] = (state.dims[:, :2] + state.dims_rate[:, :2] * dt
+                                   + 0.5 * second[:, :2] * dt * dt)
+        self._predicted[:, 4] = state.yaw + state.yaw_rate * dt + 0.5 * second[:, 3] * dt * dt
+        if self.depth is not None:
+            self._sensed = sensed.copy()
+        self._promised = certified.copy()
+
+    def promise(self, D: NDArray[np.float64]) -> None:
+        """The floor the footprint must stay outside next step: ``D_j - backup_depth``.
+
+        ``D`` ``(B, K)``: the shield's distances without the tube (the tube is the
+        margins' room for the swing; the promise is on the distances themselves, so that
+        model error cannot ratchet it inwards step by step).
+        """
+        if self.depth is not None:
+            self._floor = D - self.depth
+
+    def record(self, n: int) -> dict[str, NDArray[Any]]:
+        """The first n environments' ``info["cbf"]`` entries of the keeper."""
+        return {"promise_broken": self.promise_broken[:n].astype(str),
+                "model_error": self.model_error[:n].copy(), "tube": self.tube[:n].copy(),
+                "broken_promises": self.broken_promises[:n].copy()}
+
+
+_PROMISE_RESOLUTION = 1e-4  # m: the gatekeeper's check resolution
+
+
+def footprint_distances(state: DBBState, obstacles: NDArray[np.float64]) -> NDArray[np.float64]:
+    """``(B, K)`` horizontal distance from each obstacle's centre to the box's footprint.
+
+    The footprint is the measured box's rectangle (c, d_x, d_y, theta), which holds every
+    mesh node's horizontal position (:func:`~dbb_gym.cbf.backup.footprint_distance`).
+    """
+    c, s = np.cos(state.yaw)[:, None], np.sin(state.yaw)[:, None]
+    rel = obstacles[..., :2] - state.center[:, None, :2]
+    lx, ly = c * rel[..., 0] + s * rel[..., 1], -s * rel[..., 0] + c * rel[..., 1]
+    ex = np.maximum(np.abs(lx) - 0.5 * state.dims[:, None, 0], 0.0)
+    ey = np.maximum(np.abs(ly) - 0.5 * state.dims[:, None, 1], 0.0)
+    return np.asarray(np.hypot(ex, ey), dtype=np.float64)
+
+
 class Shield:
     """The CBF-QP filter of one task batch, in its action units (module docstring).
 
@@ -319,6 +497,8 @@ class Shield:
         self.certified = np.zeros(task.num_envs, bool)
         self.backup = np.zeros(task.num_envs, bool)
         self.plan_margin = np.full(task.num_envs, np.inf)
+        self.promises = PromiseKeeper(task.num_envs, task.core.dt,
+                                      None if backup is None else backup.backup_depth)
         if task.generator is None:
             self._refuse_unreachable_target()
 
@@ -326,13 +506,23 @@ class Shield:
         """Refuse a fixed scenario whose target the shield's limits exclude.
 
         It could not succeed under the shield: its target d_x, d_y lie outside the limits
-        (which include the deformation envelope), or the sheet held at them by its grasp
-        hangs deeper than d_z^max (:func:`~dbb_gym.sim.sheet.held_dims`), so the box
-        cannot be at the target dims and within the limits at once.
+        (which include the deformation envelope, on the grasp: the box of the sheet held by
+        the most squeezed grasp along an axis is the least it can be, less the success
+        tolerance), or the sheet held at them by its grasp hangs deeper than d_z^max
+        (:func:`~dbb_gym.sim.sheet.held_dims`), so the box cannot be at the target dims and
+        within the limits at once.
         """
         limits, template = self._filter.config.limits, self.task.template
         dims = np.asarray(template.target.dims)[:2]
         low, high = np.asarray(limits.dims_min)[:2], np.asarray(limits.dims_max)[:2]
+        # The limits hold on the grasp; the box of the sheet hanging from the most squeezed
+        # grasp along an axis is the least the box can be along it (a squeezed sheet
+        # bulges past its grippers).
+        rest = np.asarray(template.sheet.size, dtype=np.float64)
+        grasp = self.task.core.grasp
+        low = np.maximum(low, [held_dims(template.sheet, grasp, (float(low[0] - rest[0]), 0.0))[0],
+                               held_dims(template.sheet, grasp, (0.0, float(low[1] - rest[1])))[1]]
+                         ) - self.task.tolerance[1]
         if np.any(dims < low) or np.any(dims > high):
             raise ValueError(
                 f"scenario target.dims {dims.tolist()} (x, y) lie outside what the shield "
@@ -369,13 +559,48 @@ class Shield:
         if self.online is not None:  # kept safe for the online and the offline J
             offline = self._offline_models()
             models = self.online.learn(core.state, core.dt)
-        D = shield_distances(task)
+        D = self._distances()
         u, results = self.filter.filter_checked(core.state, pos, vel, D, snap.sensed, u_n,
-                                                core.dt, models, offline)
+                                                core.dt, models, offline, self._envelope())
         u, results = self._gatekeep(u, u_n, results, D, models)
         if self.online is not None:
             self.online.applied(u, core.state)
         return u, results
+
+    def _envelope(self) -> GraspEnvelope:
+        """The grasp the d_x, d_y rows hold; a sagging sheet's may not shrink.
+
+        Where the sag is within ``SAG_MARGIN`` of d_z^max, the rows' lower limit moves up to
+        today's spread (the grasp may not shrink: a shorter side sags deeper), and past
+        d_z^max above it by :data:`SAG_LIFT` times the excess, so that the rows spread the
+        grasp and lift the sheet (the plans have no d_z: docs/safety.md).
+        """
+        envelope = self.task.snapshot.grasp_envelope
+        limits = self.filter.config.limits
+        dz, dz_max = self.task.core.state.dims[:, 2], limits.dims_max[2]
+        sagging = dz >= dz_max - SAG_MARGIN
+        if not sagging.any():
+            return envelope
+        floor = np.asarray(limits.dims_min[:2]) - SAG_LIFT * np.maximum(dz - dz_max, 0.0)[:, None]
+        # the row's d - d^min becomes floor - d^min <= 0: shrinking braked (or spreading)
+        dims = np.where(sagging[:, None], np.minimum(envelope.dims, floor), envelope.dims)
+        return GraspEnvelope(dims, envelope.dims_rate, envelope.gain)
+
+    def _distances(self) -> NDArray[np.float64]:
+        """``(B, K)`` the step's D_j: :func:`shield_distances` plus the tube margin.
+
+        First checks the last step's promises against the measured state
+        (:class:`PromiseKeeper`), which also widens the tube by the prediction error seen.
+        """
+        task = self.task
+        D = shield_distances(task)
+        if self.gatekeeper is None:
+            return D
+        dz_max = self.filter.config.limits.dims_max[2]
+        self.promises.check(task.core.state, task.snapshot.obstacles[0],
+                            task.snapshot.sensed, dz_max)
+        self.promises.promise(D)
+        return D + self.promises.tube[:, None]
 
     def _gatekeep(self, u: NDArray[np.float64], u_n: NDArray[np.float64],
                   results: list[FilterResult], D: NDArray[np.float64], models: Any = None
@@ -400,9 +625,14 @@ class Shield:
         dz_max = self.filter.config.limits.dims_max[2]
         sagging = task.core.state.dims[:, 2] >= dz_max - SAG_MARGIN
         relaxed = np.array([r.status != "optimal" for r in results], np.bool_)
+        # Past d_z^max the backup must not hold a side that spreads to lift the sheet.
+        sunk = task.core.state.dims[:, 2] > dz_max
         cert = self.gatekeeper(task.core.state, pos, vel, D, snap.sensed, u, task.core.dt, J,
-                               admissible=~(sagging & relaxed), hold_sides=sagging)
+                               admissible=~((sagging | self.promises.broken) & relaxed),
+                               hold_sides=sagging & ~sunk, safest=self.promises.unsafe)
         self.certified, self.backup, self.plan_margin = cert.certified, cert.backup, cert.margin
+        self.certified &= ~self.promises.broken
+        self.promises.remember(task.core.state, cert.u, J, D, snap.sensed, self.certified)
         results = [replace(r, correction=float(np.linalg.norm(cert.u[i] - u_n[i])))
                    if cert.backup[i] else r for i, r in enumerate(results)]
         return cert.u, results
@@ -423,6 +653,7 @@ class Shield:
     def reset(self, env_indices: Any = None) -> None:
         """Forget the warm starts (and stall histories) of some (default: all) environments."""
         self.filter.reset(env_indices)
+        self.promises.reset(env_indices)
         if self.gatekeeper is not None:
             self.gatekeeper.reset(env_indices)
         if self.resolver is not None:  # a new episode (and sheet): its history and side
@@ -491,9 +722,11 @@ class Shield:
                for key in FilterResult.__dataclass_fields__}
         if not self.timing:
             out["solve_time"] = np.zeros(len(results))
-        out["resolving"] = self._resolving(len(results))
-        out["certified"] = self.certified[:len(results)].copy()
-        out["backup"] = self.backup[:len(results)].copy()
+        n = len(results)
+        out["resolving"] = self._resolving(n)
+        out["certified"] = self.certified[:n].copy()
+        out["backup"] = self.backup[:n].copy()
+        out.update(self.promises.record(n))
         return out
 
     def record_of(self, i: int, results: list[FilterResult] | None = None) -> dict[str, Any]:
@@ -504,6 +737,7 @@ class Shield:
         out["resolving"] = bool(self._resolving(i + 1)[i])
         out["certified"] = bool(self.certified[i])
         out["backup"] = bool(self.backup[i])
+        out.update({key: value[i].item() for key, value in self.promises.record(i + 1).items()})
         return out
 
     def _resolving(self, n: int) -> NDArray[np.bool_]:
@@ -567,16 +801,17 @@ class DecentralisedShield(Shield):
         G_pinv = snap.gripper_map_inverse
         a = actions * task.gripper_scale
         pos, vel = snap.obstacles
-        D = shield_distances(task)
+        D = self._distances()
         sees = self.gripper_senses()
         models = self._offline_models()
+        grasp = self._envelope()
         safe = np.empty_like(a)
         results = []
         for b in range(task.num_envs):
             safe[b], result = filter_team(
                 self.filter, state, b, (pos[b], vel[b], D[b]), sees[b], G[b], f[b], a[b],
                 task.core.dt, models[b], task.gripper_scale, self.shares, self.margin,
-                G_pinv[b])
+                G_pinv[b], (grasp.dims[b], grasp.dims_rate[b], grasp.gain[b]))
             results.append(result)
         safe = self._gatekeep_joint(safe, a, results, D)
         return np.clip(safe / task.gripper_scale, -1.0, 1.0), results

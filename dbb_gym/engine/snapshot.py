@@ -14,6 +14,7 @@ from typing import TYPE_CHECKING
 import numpy as np
 from numpy.typing import NDArray
 
+from dbb_gym.cbf.filter import GraspEnvelope
 from dbb_gym.control.nominal import errors
 from dbb_gym.model import kernels as compiled
 from dbb_gym.model.dbb import gripper_map, rotation_2d
@@ -65,6 +66,18 @@ class StepSnapshot:
         """``|e_c|`` (m), ``max |e_d|`` over x, y (m) and e_theta (rad), each ``(B,)``."""
         e_c, e_d, e_theta = self.errors
         return np.linalg.norm(e_c, axis=1), np.max(np.abs(e_d[:, :2]), axis=1), e_theta
+
+    @cached_property
+    def grasp_envelope(self) -> GraspEnvelope:
+        """The grasp the deformation limits hold on: its spread, in the sheet's units.
+
+        :meth:`~dbb_gym.engine.plant.TransportCore.grasp_spread` times each environment's
+        :func:`~dbb_gym.engine.plant.envelope_gain` (1 for the named grasps), with its rate
+        (the shield's d_x, d_y rows and the ``overstretch`` / ``fold`` costs read it).
+        """
+        gain = self.core.envelope_gains
+        spread, rate = self.core.grasp_spread()
+        return GraspEnvelope(gain * spread, gain * rate, gain)
 
     @cached_property
     def clearances(self) -> tuple[NDArray[np.float64], NDArray[np.float64]]:

@@ -45,6 +45,10 @@ class TaskShield(Protocol):
 
 
 SCENARIO_NAMES = (*PRESET_NAMES, "random")
+#: m: how far past a deformation limit the ``overstretch`` / ``fold`` costs start: the
+#: shield's exponential barrier holds a limit to within the discretisation of one control
+#: period (a few micrometres; measured in tests/test_certificate.py), well inside this.
+LIMIT_TOLERANCE = 1e-3
 #: The cost terms of ``info["costs"]`` (each 0 or 1 per step; the env docstring).
 COST_TERMS = ("collision", "inside_d", "overstretch", "fold")
 #: The reward's terms, each in ``info`` as ``reward_<term>`` (the env docstring).
@@ -377,16 +381,19 @@ class TaskBatch:
 
         ``collision``: a mesh node inside an obstacle (``cost``); ``inside_d``: a mesh node
         inside some safety distance D_j (``min_safety_margin < 0``); ``overstretch`` /
-        ``fold``: the box's d_x or d_y above / below :attr:`dims_limits` (the shield's
-        eq. 34 limits within the deformation envelope).
+        ``fold``: the grasp's spread (in the sheet's units, what the shield's d_x, d_y rows
+        hold: :attr:`~dbb_gym.engine.snapshot.StepSnapshot.grasp_envelope`) beyond
+        :attr:`dims_limits` by more than :data:`LIMIT_TOLERANCE`, so that a sheet the
+        shield holds at a limit costs nothing.
         """
         clearance, margin = self.snapshot.clearances
-        dims = self.core.state.dims[:, :2]
+        dims = self.snapshot.grasp_envelope.dims
         low, high = self.dims_limits
         return {"collision": (clearance < 0.0).astype(np.float64),
                 "inside_d": (margin < 0.0).astype(np.float64),
-                "overstretch": np.any(dims > high[:2], axis=1).astype(np.float64),
-                "fold": np.any(dims < low[:2], axis=1).astype(np.float64)}
+                "overstretch": np.any(dims > high[:2] + LIMIT_TOLERANCE,
+                                      axis=1).astype(np.float64),
+                "fold": np.any(dims < low[:2] - LIMIT_TOLERANCE, axis=1).astype(np.float64)}
 
     def errors(self) -> tuple[NDArray[np.float64], NDArray[np.float64], NDArray[np.float64]]:
         """``|e_c|`` (m), ``max |e_d|`` over x, y (m) and e_theta (rad), each ``(B,)``."""

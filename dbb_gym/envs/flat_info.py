@@ -23,15 +23,16 @@ import numpy as np
 from pettingzoo.utils import BaseParallelWrapper
 
 from dbb_gym.cbf.filter import STATUSES, FilterResult
-from dbb_gym.engine.shield import SHIELD_FLAGS
+from dbb_gym.engine.shield import SHIELD_FLAGS, SHIELD_NUMBERS
 from dbb_gym.engine.task import REWARD_TERMS
 from dbb_gym.envs.vector_env import VectorLayer
 
 __all__ = ["FlatInfo", "FlatVectorInfo", "ParallelFlatInfo", "flat_layer", "flatten_info"]
 
-#: The numeric ``info["cbf"]`` keys: the filter's report and the shield's own flags.
+#: The numeric ``info["cbf"]`` keys: the filter's report and the shield's own flags and
+#: numbers (``promise_broken``, a string like ``reason``, is left out).
 _CBF_FIELDS = (*(f for f in FilterResult.__dataclass_fields__ if f != "reason"),
-               *SHIELD_FLAGS)
+               *SHIELD_FLAGS, *SHIELD_NUMBERS)
 
 
 def step_defaults(action_dim: int, shielded: bool, num_envs: int | None = None
@@ -43,7 +44,8 @@ def step_defaults(action_dim: int, shielded: bool, num_envs: int | None = None
     out: dict[str, Any] = {key: np.float64(0.0) for key in REWARD_TERMS}
     out["applied_action"] = np.zeros(action_dim)
     if shielded:
-        out.update({f"cbf/{key}": np.int64(0) if key in ("status", "active") else
+        out.update({f"cbf/{key}": np.int64(0) if key in ("status", "active",
+                                                         "broken_promises") else
                     np.bool_(False) if key in SHIELD_FLAGS else np.float64(0.0)
                     for key in _CBF_FIELDS})
     if num_envs is not None:
