@@ -378,8 +378,10 @@ class PromiseKeeper:
         self.broken = np.asarray(broken.any(axis=1), dtype=np.bool_)
         # The footprint or the error: only the backup that keeps the most room will do.
         self.unsafe = np.asarray(broken[:, 0] | broken[:, 2], dtype=np.bool_)
-        self.promise_broken = np.array([",".join(p for p, f in zip(PROMISES, row, strict=True)
-                                                 if f) for row in broken], dtype=object)
+        self.promise_broken = np.full(len(valid), "", dtype=object)
+        for i in np.flatnonzero(self.broken):  # rare: named only where one broke
+            self.promise_broken[i] = ",".join(p for p, f in zip(PROMISES, broken[i],
+                                                                strict=True) if f)
         self.broken_promises += self.broken & self._promised
 
     def remember(self, state: DBBState, u: NDArray[np.float64], J: NDArray[np.float64],
