@@ -181,7 +181,8 @@ traps:
 # own attack) on one obstacle on the route and on the generator's traps, in both action
 # modes, on the PettingZoo faces' shields and on soft, heavy and random sheets (uniform
 # censuses of 640 or 256 episodes, 60 s each); a cross-entropy search; the RL adversary,
-# three seeds of PPO under the shield (200k steps, then 256 tasks each). ~25 min on 2 cores.
+# three seeds of PPO under the shield (200k steps, then 256 tasks each); the fast nominal
+# controller on the same tasks, for its model error. ~30 min on 2 cores.
 GRASP := $(VENV)/bin/dbb-gym falsify --out docs/safety/grasp --quiet --policy grasp \
 	--method uniform --population 64 --episode-seconds 60
 grasp-attacks:
@@ -204,6 +205,7 @@ grasp-attacks:
 			--total-timesteps 200000 --kinds on_route closing_gap chaser crossing \
 			--generations 4 --population 64 --episode-seconds 40; \
 	done
+	$(GRASP) --policy fast-nominal --kinds on_route --generations 4
 	$(VENV)/bin/dbb-gym falsify --table docs/safety/grasp > docs/safety/grasp/table.md
 
 # Ray RLlib in its own venv: the rllib extra pins gymnasium as RLlib does.

@@ -44,7 +44,8 @@ class Args:
     num_random: int = field(default=32, metadata={
         "type": int_at_least(1), "help": "held-out random tasks"})
     horizon: float = field(default=60.0, metadata={"help": "also success within (s)"})
-    runs: str = field(default="runs/constrained", metadata={"help": "training runs folder"})
+    runs: str = field(default="runs/constrained", metadata={
+        "type": output_dir, "help": "training runs folder"})
     out: str = field(default="out/constrained", metadata={
         "type": output_dir, "help": "output folder"})
     jobs: int = field(default=1, metadata={

@@ -23,7 +23,7 @@ from pathlib import Path
 
 import torch
 
-from dbb_gym._arguments import float_in, int_at_least, output_dir
+from dbb_gym._arguments import existing_dir, float_in, int_at_least, output_dir
 from dbb_gym.engine.config import SENSING
 from dbb_gym.training import command_line, parse_args, run_name, write_summary
 
@@ -69,6 +69,7 @@ class Args:
         "type": output_dir, "help": "output folder"})
     exp_name: str = field(default="bm", metadata={"help": "experiment name in the run name"})
     table: str = field(default="", metadata={
+        "type": existing_dir,
         "help": "print the training table of the runs under this folder (no training)"})
 
 

@@ -23,7 +23,13 @@ import time
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 
-from dbb_gym._arguments import float_in, int_at_least, output_dir, scenario_name
+from dbb_gym._arguments import (
+    float_in,
+    int_at_least,
+    optional_output_dir,
+    output_dir,
+    scenario_name,
+)
 from dbb_gym.rllib import POLICY_LAYOUTS
 from dbb_gym.training import TaskOptions, command_line, parse_args, run_name, write_summary
 
@@ -64,6 +70,7 @@ class Args(TaskOptions):
     seed: int = field(default=0, metadata={"help": "seed of everything"})
     out: str = field(default="runs", metadata={"type": output_dir, "help": "output folder"})
     checkpoint_dir: str = field(default="", metadata={
+        "type": optional_output_dir,
         "help": "where the checkpoint goes ('': {out}/{run}/checkpoint)"})
     checkpoint_every: int = field(default=0, metadata={
         "help": "also checkpoint every this many iterations (0: at the end only)"})

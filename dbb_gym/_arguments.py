@@ -206,6 +206,11 @@ def output_dir(text: str) -> str:
     return text
 
 
+def optional_output_dir(text: str) -> str:
+    """:func:`output_dir`, or ``""`` (none given: the script's default place)."""
+    return text if text == "" else output_dir(text)
+
+
 def scenario_name(text: str) -> str:
     """A preset name, ``"random"`` or a ``.json`` / ``.yaml`` scenario file that exists."""
     from dbb_gym.engine.task import SCENARIO_NAMES

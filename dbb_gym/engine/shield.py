@@ -27,8 +27,19 @@ stepped.
 | ``solve_time`` | seconds with ``timing=True`` (default 0.0: deterministic infos) |
 | ``reason`` | why a ``"fallback"`` was applied (``""`` otherwise) |
 | ``resolving`` | the deadlock resolution's push is on (always False without ``deadlock``) |
-| ``certified`` | the applied input carries the full certificate (below) |
+| ``certified`` | the input carries the certificate (below); the last step's promises held |
 | ``backup`` | the gatekeeper's backup manoeuvre replaced the CBF-QP's input |
+| ``promise_broken`` | the last step's promises that failed (:data:`PROMISES`; ``""``: none) |
+| ``model_error`` | the box's one-step prediction error of its footprint this step (m) |
+| ``tube`` | the margin added to every D_j for the measured error (m) |
+| ``broken_promises`` | steps this episode whose certified predecessor's promise failed |
+
+**The deformation limits hold on the grasp** (:class:`~dbb_gym.cbf.filter.GraspEnvelope`):
+the d_x, d_y rows bound the grippers' spread along the box's axes, which eq. (9) moves by
+exactly u's stretch inputs, within ``DEFORMATION_ENVELOPE`` of its rest; a sagging sheet's
+grasp may not shrink (past d_z^max the rows spread it). Each step, :class:`PromiseKeeper`
+checks what the last certified step promised and widens D_j by the measured model error
+(docs/safety.md, *The certificate against the grasp*).
 
 **The certificate over the obstacle set and a horizon** (:mod:`dbb_gym.cbf.backup`,
 docs/design.md §15): the CBF-QP's input is applied only if, from the state it leads to,
@@ -95,7 +106,11 @@ SAG_MARGIN = 0.05
 SAG_LIFT = 2.0
 #: omega_d (1/s) of the environments' deformation barrier (FilterConfig.dims_barrier_rate).
 DIMS_BARRIER_RATE = 0.5
-#: The environments' shield keeps d_x, d_y within these fractions of the rest sheet.
+#: The environments' shield keeps the grasp's spread along the box's x and y axes within
+#: these fractions of its rest spread (GraspEnvelope; the rest sheet's sides for the named
+#: grasps). 0.35: what the scripted controllers use on the held-out tasks (down to 0.37 of
+#: rest); the model's error over the range is measured and covered by the tube margin
+#: (docs/safety.md, The certificate against the grasp).
 DEFORMATION_ENVELOPE = (0.35, 1.3)
 #: The promises a certified step makes about the next one (``info["cbf"]["promise_broken"]``
 #: names those that did not hold, comma-separated): ``"footprint"``, the measured box's
@@ -122,11 +137,13 @@ MODEL_ERROR_MARGIN = 0.07
 
 
 def deformation_limits(scenario: Scenario) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
-    """``d^min``, ``d^max`` ``(3,)`` (m) the environments keep the box within (eq. 34).
+    """``d^min``, ``d^max`` ``(3,)`` (m) the environments keep within (eq. 34).
 
     The scenario's filter limits, with d_x, d_y also within :data:`DEFORMATION_ENVELOPE`
-    of the rest sheet: what the environments' shield enforces and what
-    ``info["costs"]`` counts as overstretched or folded.
+    of the rest sheet. The environments' shield holds the d_x, d_y limits on the grasp
+    (its spread in the sheet's units, :class:`~dbb_gym.cbf.filter.GraspEnvelope`) and the
+    d_z limit on the sag; ``info["costs"]`` counts the grasp beyond them as overstretched
+    or folded.
     """
     limits, rest = scenario.filter.limits, np.asarray(scenario.sheet.size)
     low, high = DEFORMATION_ENVELOPE

@@ -110,8 +110,9 @@ class DeformableTransportEnv(RenderingMixin, gym.Env):
     action when shielded; ``ResidualAction`` maps it back to its own action space);
     ``cbf`` when shielded. ``costs``: the separate cost terms a constrained-RL (CMDP) user
     sums or bounds, each 0.0 or 1.0 per step: ``collision`` (= ``cost``), ``inside_d``
-    (a node inside some D_j), ``overstretch`` and ``fold`` (the box's d_x or d_y above or
-    below the limits the shield keeps: the scenario's d^max, d^min within the
+    (a node inside some D_j), ``overstretch`` and ``fold`` (the grasp's spread along the
+    box's x or y axis, in the sheet's units, more than ``LIMIT_TOLERANCE`` (1 mm) above or
+    below the limits the shield holds it within: the scenario's d^max, d^min within the
     deformation envelope, ``TaskBatch.dims_limits``).
 
     ## Arguments
