@@ -198,7 +198,7 @@ grasp-attacks:
 		$(GRASP) --action-mode grippers --kinds on_route --generations 4 --material $$s; \
 	done
 	$(VENV)/bin/dbb-gym falsify --out docs/safety/grasp --quiet --policy grasp \
-		--kinds on_route closing_gap chaser crossing --generations 16 --population 64 \
+		--kinds on_route closing_gap chaser crossing --generations 32 --population 64 \
 		--episode-seconds 40
 	for s in 0 1 2; do \
 		$(VENV)/bin/dbb-gym falsify --out docs/safety/grasp --quiet --adversary rl --seed $$s \

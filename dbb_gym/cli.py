@@ -202,7 +202,7 @@ def _gif(args: argparse.Namespace) -> int:
 
 
 def _falsify(args: argparse.Namespace) -> int:
-    from dbb_gym.analysis.falsify import falsify, replay, to_markdown
+    from dbb_gym.analysis.falsify import error_table, falsify, replay, to_markdown
     from dbb_gym.engine.generator import TRAP_KINDS
 
     if args.table is not None:
@@ -212,8 +212,10 @@ def _falsify(args: argparse.Namespace) -> int:
 
         scripted = [r for r in reports if r.get("adversary") != "rl"]
         learned = [r for r in reports if r.get("adversary") == "rl"]
+        errors = [r for r in scripted if r.get("model_error")]
         print("\n\n".join(t for t in (scripted and to_markdown(scripted),
-                                       learned and rl_table(learned)) if t))
+                                       learned and rl_table(learned),
+                                       errors and error_table(errors)) if t))
         return 0
     if args.replay is not None:
         result = replay(args.replay, model_path=args.model)

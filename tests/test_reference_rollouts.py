@@ -56,7 +56,7 @@ History of the reference file, so that a difference is never explained away:
 12. Re-recorded when the shield's deformation limits moved onto the grasp and it gained
     its promises and tube margin (issue 47: ``TransportCore._envelope_gain`` and
     ``Shield.promises``, new attributes the pickled states lacked; ``info["cbf"]`` gained
-    ``model_error``, ``tube`` and ``broken_promises``), on an Intel Xeon: the unshielded
+    ``model_error``, ``tube`` and ``broken_promises``), on an AMD EPYC: the unshielded
     rollouts came out within 8.9e-15 of the previous file (scaled as above), the shielded
     ones differ from their second event on (the new rows change the filter's answer), as
     the change intends.

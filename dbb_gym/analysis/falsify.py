@@ -414,6 +414,23 @@ def replay(case: str | Path, model_path: str | None = None) -> dict[str, Any]:
             "replayed_violation_steps": int(result["violation_steps"][0])}
 
 
+def _label(report: dict[str, Any]) -> tuple[str, str]:
+    """A report's policy as the tables name it, and the tasks it searched."""
+    label = report["policy"]
+    if not report.get("shield", True):
+        label += " (no shield)"
+    elif report.get("shield_model") == "online":
+        label += " (online J)"
+    if report.get("face", "vector") != "vector":
+        label += f" ({report['face']} PettingZoo shield)"
+    if report.get("material", "paper") != "paper":
+        label += f" ({report['material']} sheets)"
+    searched = report.get("episodes_per_kind", {})
+    kinds = "traps" if set(searched) <= set(TRAP_KINDS) else \
+        ", ".join(k for k, n in searched.items() if n)
+    return label, kinds
+
+
 def to_markdown(reports: list[dict[str, Any]]) -> str:
     """One row per search: policy, mode, episodes, violations, worst clearance."""
     lines = ["| policy | action mode | search | tasks | episodes | violating episodes | "
@@ -421,20 +438,27 @@ def to_markdown(reports: list[dict[str, Any]]) -> str:
              "broken promises (footprint, sag, error) | worst clearance (m) |",
              "|---|---|---|---|---|---|---|---|---|---|---|"]
     for r in reports:
-        shielded = " (no shield)" if not r.get("shield", True) else \
-            " (online J)" if r.get("shield_model") == "online" else ""
-        if r.get("face", "vector") != "vector":
-            shielded += f" ({r['face']} PettingZoo shield)"
-        if r.get("material", "paper") != "paper":
-            shielded += f" ({r['material']} sheets)"
-        kinds = "traps" if set(r.get("episodes_per_kind", {})) <= set(TRAP_KINDS) else \
-            ", ".join(k for k, n in r["episodes_per_kind"].items() if n)
+        label, kinds = _label(r)
         known = "broken_promises" in r  # reports made before issue 47 lack these
         certified = f"{r['certified_violation_steps']:,}" if known else "—"
-        broken = (f"{r['broken_promises']:,} ({', '.join(str(r[f'broken_{p}']) for p in PROMISES)})"
-                  if known else "—")
-        lines.append(f"| {r['policy']}{shielded} | {r['action_mode']} | "
+        by_kind = ", ".join(str(r[f"broken_{p}"]) for p in PROMISES) if known else ""
+        broken = f"{r['broken_promises']:,} ({by_kind})" if known else "—"
+        lines.append(f"| {label} | {r['action_mode']} | "
                      f"{r.get('method', 'cem')} | {kinds} | {r['episodes']:,} | "
                      f"{r['violating_episodes']} | {r['violation_steps']:,} | {certified} | "
                      f"{r['uncertified_steps']:,} | {broken} | {r['worst_clearance']:+.3f} |")
+    return "\n".join(lines)
+
+
+def error_table(reports: list[dict[str, Any]]) -> str:
+    """One row per shielded search: the episodes' largest one-step errors (m), quantiles."""
+    lines = ["| policy | action mode | tasks | episodes | median (m) | p99 (m) | largest (m) |",
+             "|---|---|---|---|---|---|---|"]
+    for r in reports:
+        error = r.get("model_error")
+        if not error:
+            continue
+        label, kinds = _label(r)
+        lines.append(f"| {label} | {r['action_mode']} | {kinds} | {r['episodes']:,} | "
+                     f"{error['median']:.3f} | {error['p99']:.3f} | {error['max']:.3f} |")
     return "\n".join(lines)
