@@ -127,8 +127,6 @@ ERROR_BOUND = 0.1
 SWING_PERIOD = 2.0
 #: s: how long a prediction error keeps the margin widened (two swing periods).
 ERROR_MEMORY = 4.0
-#: m: the tube margin never falls below this (the error of a still sheet, with a reserve).
-TUBE_FLOOR = 0.0
 #: Least margin D_j - rho_j the environments' shield keeps, as a fraction of the sheet's
 #: longer side: the mesh's swing relative to the box model reached 0.046 of it (0.14 m
 #: for the 3 m sheet; 0.052 on an earlier build) under the obstacle-seeking adversary
@@ -348,7 +346,7 @@ class PromiseKeeper:
         self._sensed: NDArray[np.bool_] | None = None
         self._promised = np.zeros(num_envs, bool)  # the last step was certified
         self.model_error = np.zeros(num_envs)
-        self.tube = np.full(num_envs, TUBE_FLOOR)
+        self.tube = np.zeros(num_envs)
         self.broken = np.zeros(num_envs, bool)
         self.unsafe = np.zeros(num_envs, bool)
         self.promise_broken = np.full(num_envs, "", dtype=object)
@@ -361,7 +359,7 @@ class PromiseKeeper:
         self._predicted[idx] = np.nan
         self._promised[idx] = False
         self.model_error[idx] = 0.0
-        self.tube[idx] = TUBE_FLOOR
+        self.tube[idx] = 0.0
         self.broken[idx] = False
         self.unsafe[idx] = False
         self.promise_broken[idx] = ""
@@ -381,7 +379,7 @@ class PromiseKeeper:
         self._errors[:, self._cursor] = self.model_error
         self._cursor = (self._cursor + 1) % self._errors.shape[1]
         speed = self._errors.max(axis=1) / self.dt
-        self.tube = np.maximum(TUBE_FLOOR, speed * SWING_PERIOD / np.pi)
+        self.tube = speed * SWING_PERIOD / np.pi
         if self.depth is None or self._floor is None or self._sensed is None:
             footprint = np.zeros(len(valid), bool)
         else:
