@@ -637,15 +637,19 @@ def load_policy(path: str | Path, env: Any = None) -> Any:
     Args:
         path: the model (``model.zip``, a BenchMARL ``actor.pt2``) or its run folder.
         env: the environment the policy will act on, under any wrappers (its
-            ``unwrapped`` a transport env): needed by a residual model, whose nominal
-            controller reads that task's model and gains. A per-gripper model takes the
-            PettingZoo env and acts for one agent's observation (or rows of them).
+            ``unwrapped`` a transport env): a residual model's nominal controller then
+            reads that task's scales and gains, as the evaluation's does; without it, those
+            of the env the run was trained on (its summary's task options: for the
+            shipped models the random tasks on the paper's sheet). A per-gripper model
+            takes the PettingZoo env and acts for one agent's observation (or rows of
+            them).
 
     Raises:
         FileNotFoundError: no model at ``path``, or a file its training left beside it
             (``summary.json``, ``vecnormalize.pkl``) is missing.
-        ValueError: a residual model without ``env``, or an ``env`` of another team size
-            or action mode than the model's.
+        ValueError: an ``env`` of another team size, action mode or observation than the
+            model's, or, without ``env``, a residual run whose training env cannot be
+            rebuilt.
     """
     import json
 
@@ -692,14 +696,34 @@ def load_policy(path: str | Path, env: Any = None) -> Any:
     if gains == "none":
         return policy
     if env is None:
-        raise ValueError(f"load_policy: {model_path} is a residual model: it corrects the "
-                         f"nominal controller ({gains!r} gains) of the env it acts on; pass "
-                         "env=")
+        env = _training_env(args, multi_agent, model_path)
     nominal = DecentralisedNominalPolicy(env, gains=gains) if multi_agent else \
         NominalPolicy(env, gains=gains)
     return ResidualPolicy(policy, nominal, scale=float(args.get("residual_scale", 0.3)),
                           fade=float(args.get("residual_fade", 0.0)),
                           space=str(args.get("residual_space", "action")))
+
+
+def _training_env(args: dict[str, Any], multi_agent: bool, model_path: Path) -> Any:
+    """The env a run was trained on, from its summary's task options (for its nominal)."""
+    import gymnasium as gym
+
+    import dbb_gym
+
+    options = {"scenario": args.get("scenario", "random"),
+               "time_feature": args.get("time_feature", "scenario"),
+               "observe_correction": bool(args.get("observe_correction", False))}
+    if args.get("control_dt") is not None:
+        options["control_dt"] = float(args["control_dt"])
+    try:
+        if multi_agent:
+            return dbb_gym.parallel_env(agent_id=bool(args.get("agent_id", True)),
+                                        flat_info=False, **options)
+        return gym.make(dbb_gym.ENV_ID, action_mode=args.get("action_mode", "dbb"), **options)
+    except (ValueError, OSError) as err:
+        raise ValueError(f"load_policy: {model_path} is a residual model and the env it was "
+                         f"trained on cannot be rebuilt ({err}); pass env=, the env it acts "
+                         "on") from None
 
 
 def _check_env_matches(env: Any, args: dict[str, Any], multi_agent: bool) -> None:

@@ -280,3 +280,27 @@ def test_the_random_20_counterexample_no_longer_leaks():
     for seed in (0, 1):
         result = run_episode(spec, task, seed, None)
         assert result["min_clearance"] > 0.0, (seed, result["min_clearance"])
+
+
+def test_dbb_gym_falsify_takes_the_new_families_faces_materials_and_the_rl_adversary(
+        tmp_path, capsys):
+    """Each flag the issue names runs through ``dbb-gym falsify`` (tiny searches)."""
+    import json
+
+    from dbb_gym.cli import main
+
+    small = ["--generations", "1", "--population", "4", "--episode-seconds", "2", "--quiet",
+             "--out", str(tmp_path)]
+    assert main(["falsify", "--policy", "grasp", "--kinds", "on_route", *small]) == 0
+    assert main(["falsify", "--policy", "grasp", "--action-mode", "grippers", "--face",
+                 "decentralised", "--kinds", "on_route", "--material", "heavy", *small]) == 0
+    pytest.importorskip("stable_baselines3")
+    assert main(["falsify", "--adversary", "rl", "--total-timesteps", "256", *small]) == 0
+    report = json.loads((tmp_path / "rl-dbb-0" / "report.json").read_text())
+    assert report["training"]["steps"] >= 256 and report["census"]["episodes"] == 4
+    assert (tmp_path / "rl-dbb-0" / "model.zip").exists()
+    assert main(["falsify", "--table", str(tmp_path)]) == 0
+    table = capsys.readouterr().out
+    assert "PPO (rl)" in table and "decentralised PettingZoo shield" in table
+    with pytest.raises(SystemExit):  # the PettingZoo shields act in grippers mode only
+        main(["falsify", "--policy", "grasp", "--face", "parallel", *small])

@@ -71,9 +71,25 @@ def test_a_bare_model_is_refused_with_the_reason(tmp_path):
         load_policy(tmp_path / "empty-run")
 
 
-def test_a_residual_policy_needs_the_env_it_acts_on_and_the_options_it_saw():
-    with pytest.raises(ValueError, match="pass env="):
-        load_policy(CENTRALISED)
+def test_load_policy_with_the_path_alone_rebuilds_the_training_env_nominal():
+    """``load_policy(path)``: ready without an env (the run's own training env's nominal);
+    on an env like the training one it acts as with that env given."""
+    alone = load_policy(CENTRALISED)
+    env = CBFSafetyFilter(gym.make(dbb_gym.ENV_ID, scenario="random", time_feature="episode"))
+    given = load_policy(CENTRALISED, env)
+    obs, _ = env.reset(seed=4)
+    for _ in range(10):
+        a, _ = alone.predict(obs, deterministic=True)
+        b, _ = given.predict(obs, deterministic=True)
+        np.testing.assert_allclose(a, b, atol=1e-6)
+        obs, *_ = env.step(b)
+    marl = load_policy(PER_GRIPPER)
+    penv = dbb_gym.parallel_env(scenario="static", agent_id=True, time_feature="episode")
+    observations, _ = penv.reset(seed=0)
+    assert marl.predict(observations["gripper_0"])[0].shape == (2,)
+
+
+def test_a_residual_policy_refuses_an_env_of_other_options():
     with pytest.raises(ValueError, match="time_feature"):
         load_policy(CENTRALISED, CBFSafetyFilter(gym.make(dbb_gym.ENV_ID, scenario="static",
                                                           time_feature="scenario")))
