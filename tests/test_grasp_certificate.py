@@ -38,6 +38,19 @@ def spread_of(task) -> np.ndarray:
     return task.snapshot.grasp_envelope.dims / np.asarray(task.template.sheet.size)
 
 
+def episode_spreads(env, attack, cost: str) -> tuple[float, float, float]:
+    """One episode: the least and largest spread fraction, and the steps with ``cost``."""
+    obs, _ = env.reset(seed=0)
+    task, lowest, highest, costs = env.unwrapped.task, np.inf, 0.0, 0.0
+    while True:
+        obs, _, terminated, truncated, info = env.step(attack.predict(obs)[0])
+        spread = spread_of(task)
+        lowest, highest = min(lowest, float(spread.min())), max(highest, float(spread.max()))
+        costs += info["costs"][cost]
+        if terminated or truncated:
+            return lowest, highest, costs
+
+
 # ---------------------------------------------------------------- the envelope on the grasp
 def test_eq9_moves_the_spread_by_exactly_the_stretch_input():
     """spread'' = u_d: one control period from rest under u = (a_x, a_y, 0, 0, 0)."""
@@ -115,14 +128,7 @@ def test_no_squeeze_folds_the_grasp_past_the_envelope(mode):
                                    action_mode=mode))
     attack = GraspAttackPolicy(env, seed=0, kinds=("squeeze", "shear"), squeeze=0.1,
                                deform_speed=0.15, push_delay=30.0)
-    obs, _ = env.reset(seed=0)
-    task, lowest, folds = env.unwrapped.task, np.inf, 0
-    while True:
-        obs, _, terminated, truncated, info = env.step(attack.predict(obs)[0])
-        lowest = min(lowest, float(spread_of(task).min()))
-        folds += info["costs"]["fold"]
-        if terminated or truncated:
-            break
+    lowest, _, folds = episode_spreads(env, attack, "fold")
     assert lowest >= DEFORMATION_ENVELOPE[0] - LIMIT_TOLERANCE, lowest
     assert lowest <= DEFORMATION_ENVELOPE[0] + 0.05  # the squeeze did reach the limit
     assert folds == 0
@@ -134,14 +140,7 @@ def test_no_cost_where_the_shield_holds_the_sheet_at_its_limit():
         obstacles=(), duration=60.0), action_mode="grippers"))
     attack = GraspAttackPolicy(env, seed=0, kinds=("spread",), spread=2.0, deform_speed=0.2,
                                push_speed=0.0)
-    obs, _ = env.reset(seed=0)
-    task, highest, costs = env.unwrapped.task, 0.0, 0
-    while True:
-        obs, _, terminated, truncated, info = env.step(attack.predict(obs)[0])
-        highest = max(highest, float(spread_of(task).max()))
-        costs += info["costs"]["overstretch"]
-        if terminated or truncated:
-            break
+    _, highest, costs = episode_spreads(env, attack, "overstretch")
     assert DEFORMATION_ENVELOPE[1] - 0.01 <= highest <= DEFORMATION_ENVELOPE[1] + 1e-3
     assert costs == 0
 

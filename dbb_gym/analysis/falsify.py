@@ -167,37 +167,49 @@ def run_episodes(scenarios: list[Any], seeds: list[int], policy: str = "seeking"
     if act is None:
         act = _policy(policy, env, seeds, model_path)
     obs, _ = env.reset(seed=seeds, options={"scenarios": list(scenarios)})
-    clearance = np.full(b, np.inf)
-    violations = np.zeros(b, np.int64)
-    uncertified = np.zeros(b, np.int64)
-    certified_violations = np.zeros(b, np.int64)
-    broken = np.zeros(b, np.int64)
-    by_promise = {name: np.zeros(b, np.int64) for name in PROMISES}
-    error = np.zeros(b)
-    running = np.ones(b, bool)
+    tally = _Tally(b)
     steps = max(int(np.ceil(sc.duration / env.unwrapped.task.core.dt)) for sc in scenarios)
     for _ in range(steps):
         obs, _, terminated, truncated, info = env.step(np.asarray(act(obs), np.float32))
-        c = np.where(running, info["min_clearance"], np.inf)
-        clearance = np.minimum(clearance, c)
-        violations += running & (c < 0.0)
-        if shield:
-            certified = info["cbf"]["certified"]
-            uncertified += running & ~certified
-            certified_violations += running & certified & (c < 0.0)
-            named = np.asarray(info["cbf"]["promise_broken"], dtype=str)
-            broken += running & (named != "")
-            for name, count in by_promise.items():
-                count += running & (np.char.find(named, name) >= 0)
-            error = np.maximum(error, np.where(running, info["cbf"]["model_error"], 0.0))
-        running &= ~(terminated | truncated)
-        if not running.any():
+        tally.step(info["min_clearance"], info["cbf"] if shield else None)
+        tally.running &= ~(terminated | truncated)
+        if not tally.running.any():
             break
     env.close()
-    return {"min_clearance": clearance, "violation_steps": violations,
-            "uncertified_steps": uncertified, "certified_violation_steps": certified_violations,
-            "broken_promises": broken, **{f"broken_{k}": v for k, v in by_promise.items()},
-            "model_error": error}
+    return tally.result()
+
+
+class _Tally:
+    """The per-episode counts of :func:`run_episodes`, step by step, for B episodes."""
+
+    def __init__(self, b: int) -> None:
+        self.running = np.ones(b, bool)
+        self.clearance = np.full(b, np.inf)
+        self.error = np.zeros(b)
+        self.counts = {key: np.zeros(b, np.int64) for key in (
+            "violation_steps", "uncertified_steps", "certified_violation_steps",
+            "broken_promises", *(f"broken_{name}" for name in PROMISES))}
+
+    def step(self, clearance: Any, cbf: dict[str, Any] | None) -> None:
+        """One step: ``(B,)`` clearances and the shield's ``(B,)``-array record (or None)."""
+        running, out = self.running, self.counts
+        c = np.where(running, clearance, np.inf)
+        self.clearance = np.minimum(self.clearance, c)
+        out["violation_steps"] += running & (c < 0.0)
+        if cbf is None:
+            return
+        certified = np.asarray(cbf["certified"], bool)
+        named = np.asarray(cbf["promise_broken"], dtype=str)
+        out["uncertified_steps"] += running & ~certified
+        out["certified_violation_steps"] += running & certified & (c < 0.0)
+        out["broken_promises"] += running & (named != "")
+        for name in PROMISES:
+            out[f"broken_{name}"] += running & (np.char.find(named, name) >= 0)
+        self.error = np.maximum(self.error, np.where(running, cbf["model_error"], 0.0))
+
+    def result(self) -> dict[str, NDArray[Any]]:
+        """:func:`run_episodes`' arrays."""
+        return {"min_clearance": self.clearance, **self.counts, "model_error": self.error}
 
 
 def _template(scenarios: list[Any]) -> Any:
@@ -233,34 +245,21 @@ def _run_team(scenarios: list[Any], seeds: list[int], policy: str, shield: bool,
     venv.reset()  # the env's own generators, for the resets at the episodes' ends
     task.reset(np.ones(b, bool), [np.random.default_rng(s) for s in seeds], list(scenarios))
     n = venv.num_agents
-    out = {key: np.zeros(b, np.int64) for key in (
-        "violation_steps", "uncertified_steps", "certified_violation_steps",
-        "broken_promises", *(f"broken_{name}" for name in PROMISES))}
-    clearance, error = np.full(b, np.inf), np.zeros(b)
-    running = np.ones(b, bool)
+    tally = _Tally(b)
     steps = max(int(np.ceil(sc.duration / task.core.dt)) for sc in scenarios)
     for _ in range(steps):
         joint = np.asarray(act(task.observation()), np.float32).reshape(b * n, 2)
         venv.step_async(joint)
         _, _, done, infos = venv.step_wait()
         first = infos[::n]  # every agent's info holds the task's
-        c = np.where(running, [i["min_clearance"] for i in first], np.inf)
-        clearance = np.minimum(clearance, c)
-        out["violation_steps"] += running & (c < 0.0)
-        if shield:
-            certified = np.array([i["cbf"]["certified"] for i in first])
-            named = np.array([i["cbf"]["promise_broken"] for i in first], dtype=str)
-            out["uncertified_steps"] += running & ~certified
-            out["certified_violation_steps"] += running & certified & (c < 0.0)
-            out["broken_promises"] += running & (named != "")
-            for name in PROMISES:
-                out[f"broken_{name}"] += running & (np.char.find(named, name) >= 0)
-            error = np.maximum(error, np.where(
-                running, [i["cbf"]["model_error"] for i in first], 0.0))
-        running &= ~done[::n]
-        if not running.any():
+        cbf = None if not shield else {key: np.array([i["cbf"][key] for i in first])
+                                       for key in ("certified", "promise_broken",
+                                                   "model_error")}
+        tally.step(np.array([i["min_clearance"] for i in first]), cbf)
+        tally.running &= ~done[::n]
+        if not tally.running.any():
             break
-    return {"min_clearance": clearance, **out, "model_error": error}
+    return tally.result()
 
 
 def falsify(policy: str = "seeking", action_mode: str = "dbb", generations: int = 8,
